@@ -1,0 +1,35 @@
+# Two commands for a fresh clone (only Python 3.11 needed):
+#   make demo   -> set up .venv and run the main job
+#   make test   -> set up .venv, lint, run the whole test suite
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: venv demo bench test lint clean
+
+$(STAMP): requirements.txt setup.py setup.cfg package.xml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -r requirements.txt
+	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
+	touch $@
+
+venv: $(STAMP)
+
+demo: venv
+	$(BIN)/biview-touch bench
+
+bench: venv
+	$(BIN)/biview-touch bench
+
+lint: venv
+	$(BIN)/ruff check .
+
+# pytest exit code 5 means "no tests collected": that is a failure here, never a success.
+test: lint
+	$(BIN)/python -m pytest -q -rs $(PYTEST_ARGS) test; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+clean:
+	rm -rf $(VENV) build .ros_home .pytest_cache *.egg-info

@@ -1,0 +1,1 @@
+"""Data: labels, bag I/O, windows and label budgets, synthetic corpus (numpy / rosbags / mcap, no ROS)."""

@@ -1,0 +1,231 @@
+"""HandLayout: the glove's taxels, anatomical regions, canonical geometry and mask groups.
+
+Shapes: C taxels per hand, K regions, G functional groups. One mirrored canonical taxel order is
+shared by both hands (DESIGN.md §3). Loaded from YAML and validated; any inconsistency raises
+:class:`LayoutError` naming the problem.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from biview_touch_ros.resources import config_path
+
+
+class LayoutError(ValueError):
+    """A hand-layout file is malformed or inconsistent."""
+
+
+def _parse_indices(spec: Any, where: str) -> list[int]:
+    """Parse ``"0-25, 30"`` / ``[0, 1, "4-6"]`` / ``5`` into a list of ints."""
+    items: list[Any]
+    if isinstance(spec, (list, tuple)):
+        items = list(spec)
+    elif isinstance(spec, (int, np.integer)):
+        items = [int(spec)]
+    elif isinstance(spec, str):
+        items = [s for s in spec.replace(" ", "").split(",") if s]
+    else:
+        raise LayoutError(f"{where}: taxels must be a list or a range string like '0-25', got {spec!r}")
+    out: list[int] = []
+    for it in items:
+        if isinstance(it, (int, np.integer)) and not isinstance(it, bool):
+            out.append(int(it))
+            continue
+        s = str(it)
+        try:
+            if "-" in s:
+                a, b = s.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise LayoutError(f"{where}: range {s!r} runs backwards")
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(s))
+        except ValueError as exc:
+            raise LayoutError(f"{where}: cannot parse taxel index {s!r} (expected int or 'a-b')") from exc
+    return out
+
+
+@dataclass(frozen=True)
+class HandLayout:
+    """Validated glove layout.
+
+    Attributes:
+        name: layout identifier.
+        region_names: K region names, in region-id order.
+        region_kinds: K entries, ``"finger"`` or ``"palm"``.
+        region_of_taxel: (C,) int64 region id of each taxel.
+        coordinates: (C, 2) float32 canonical mirrored 2-D coordinates (metres).
+        region_centroids: (K, 2) float32 region centroids in the same frame.
+        functional_groups: ordered mapping group name -> tuple of region ids.
+    """
+
+    name: str
+    region_names: tuple[str, ...]
+    region_kinds: tuple[str, ...]
+    region_of_taxel: np.ndarray
+    coordinates: np.ndarray
+    region_centroids: np.ndarray
+    functional_groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    source: str = ""
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def default(cls) -> "HandLayout":
+        """The shipped layout, ``config/hand_layout.yaml``."""
+        return cls.from_file(config_path("hand_layout.yaml"))
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> "HandLayout":
+        """Load and validate a YAML layout file."""
+        p = Path(path)
+        if not p.exists():
+            raise LayoutError(f"hand layout file not found: {p}")
+        try:
+            doc = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as exc:
+            raise LayoutError(f"{p}: not valid YAML: {exc}") from exc
+        return cls.from_dict(doc, source=str(p))
+
+    @classmethod
+    def from_dict(cls, doc: Any, source: str = "<dict>") -> "HandLayout":
+        """Build from the parsed YAML structure (see ``config/hand_layout.yaml``)."""
+        if not isinstance(doc, dict):
+            raise LayoutError(f"{source}: expected a mapping at top level, got {type(doc).__name__}")
+        for key in ("num_taxels", "regions", "coordinates", "functional_groups"):
+            if key not in doc:
+                raise LayoutError(f"{source}: missing required key '{key}'")
+        n = doc["num_taxels"]
+        if not isinstance(n, int) or n <= 0:
+            raise LayoutError(f"{source}: num_taxels must be a positive int, got {n!r}")
+        regions = doc["regions"]
+        if not isinstance(regions, list) or not regions:
+            raise LayoutError(f"{source}: 'regions' must be a non-empty list")
+        region_of = np.full(n, -1, dtype=np.int64)
+        names: list[str] = []
+        kinds: list[str] = []
+        explicit_centroids: dict[int, Any] = {}
+        for k, reg in enumerate(regions):
+            where = f"{source}: regions[{k}]"
+            if not isinstance(reg, dict) or "name" not in reg or "taxels" not in reg:
+                raise LayoutError(f"{where}: each region needs 'name' and 'taxels'")
+            rname = str(reg["name"])
+            if rname in names:
+                raise LayoutError(f"{where}: duplicate region name '{rname}'")
+            kind = str(reg.get("kind", "palm"))
+            if kind not in ("finger", "palm"):
+                raise LayoutError(f"{where} ('{rname}'): kind must be 'finger' or 'palm', got '{kind}'")
+            idx = _parse_indices(reg["taxels"], f"{where} ('{rname}')")
+            if not idx:
+                raise LayoutError(f"{where}: region '{rname}' is empty (no taxels)")
+            for i in idx:
+                if not 0 <= i < n:
+                    raise LayoutError(f"{where} ('{rname}'): taxel {i} out of range 0..{n - 1}")
+                if region_of[i] != -1:
+                    raise LayoutError(
+                        f"{where}: taxel {i} is in both '{names[region_of[i]]}' and '{rname}'"
+                        " (every taxel must be in exactly one region)"
+                    )
+                region_of[i] = k
+            if "centroid" in reg:
+                explicit_centroids[k] = reg["centroid"]
+            names.append(rname)
+            kinds.append(kind)
+        missing = np.flatnonzero(region_of < 0)
+        if missing.size:
+            raise LayoutError(
+                f"{source}: {missing.size} taxel(s) belong to no region, e.g. {missing[:10].tolist()}"
+                " (every taxel must be in exactly one region)"
+            )
+        coords = np.asarray(doc["coordinates"], dtype=np.float64)
+        if coords.shape != (n, 2):
+            raise LayoutError(f"{source}: coordinates must be {n}x2 (one [x, y] per taxel), got {coords.shape}")
+        if not np.isfinite(coords).all():
+            raise LayoutError(f"{source}: coordinates contain NaN or inf")
+        K = len(names)
+        cents = np.zeros((K, 2))
+        for k in range(K):
+            if k in explicit_centroids:
+                c = np.asarray(explicit_centroids[k], dtype=np.float64)
+                if c.shape != (2,):
+                    raise LayoutError(f"{source}: centroid of region '{names[k]}' must be [x, y]")
+                cents[k] = c
+            else:
+                cents[k] = coords[region_of == k].mean(axis=0)
+        groups_doc = doc["functional_groups"]
+        if not isinstance(groups_doc, dict) or not groups_doc:
+            raise LayoutError(f"{source}: functional_groups must be a non-empty mapping name -> [regions]")
+        groups: dict[str, tuple[int, ...]] = {}
+        for gname, members in groups_doc.items():
+            if not isinstance(members, list) or not members:
+                raise LayoutError(f"{source}: functional group '{gname}' must be a non-empty list of region names")
+            ids = []
+            for m in members:
+                if m not in names:
+                    raise LayoutError(
+                        f"{source}: functional group '{gname}' references unknown region '{m}'"
+                        f" (known: {', '.join(names)})"
+                    )
+                ids.append(names.index(m))
+            if len(set(ids)) != len(ids):
+                raise LayoutError(f"{source}: functional group '{gname}' lists a region twice")
+            groups[str(gname)] = tuple(ids)
+        return cls(
+            name=str(doc.get("name", "unnamed")),
+            region_names=tuple(names),
+            region_kinds=tuple(kinds),
+            region_of_taxel=region_of,
+            coordinates=coords.astype(np.float32),
+            region_centroids=cents.astype(np.float32),
+            functional_groups=groups,
+            source=source,
+        )
+
+    # ------------------------------------------------------------------ derived views
+    @property
+    def num_taxels(self) -> int:
+        """C."""
+        return int(self.region_of_taxel.shape[0])
+
+    @property
+    def num_regions(self) -> int:
+        """K."""
+        return len(self.region_names)
+
+    @property
+    def group_names(self) -> tuple[str, ...]:
+        """Functional group names in file order."""
+        return tuple(self.functional_groups)
+
+    def taxels_of_region(self, k: int) -> np.ndarray:
+        """Indices of the taxels of region ``k``."""
+        return np.flatnonzero(self.region_of_taxel == k)
+
+    def region_sizes(self) -> np.ndarray:
+        """(K,) number of taxels per region."""
+        return np.bincount(self.region_of_taxel, minlength=self.num_regions)
+
+    def group_region_mask(self) -> np.ndarray:
+        """(G, K) bool: which regions each functional group covers."""
+        m = np.zeros((len(self.functional_groups), self.num_regions), dtype=bool)
+        for g, ids in enumerate(self.functional_groups.values()):
+            m[g, list(ids)] = True
+        return m
+
+    def fingerprint(self) -> str:
+        """Stable hash of everything the model depends on (regions, coordinates, groups)."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.region_of_taxel).tobytes())
+        h.update(np.round(self.coordinates.astype(np.float64), 6).tobytes())
+        h.update("|".join(self.region_names).encode())
+        for g, ids in self.functional_groups.items():
+            h.update(f"{g}:{ids}".encode())
+        return h.hexdigest()[:16]

@@ -1,0 +1,75 @@
+"""Locate files shipped with the package (``config/``, ``models/``).
+
+Lookup order (DESIGN.md §2): an explicit path first, then the package-relative path (the
+source tree, or ``<prefix>/share/biview_touch_ros`` of a pip/colcon install), then
+``ament_index_python`` (which only works when ``AMENT_PREFIX_PATH`` is set). An editable
+install (``pip install -e .``) does not install data files, so the source-tree path matters.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+PACKAGE_NAME = "biview_touch_ros"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def share_dirs() -> list[Path]:
+    """Candidate share directories in lookup order (existing or not)."""
+    candidates = [_PACKAGE_DIR.parent]  # source tree / editable install
+    for prefix in (sys.prefix, sys.base_prefix):
+        candidates.append(Path(prefix) / "share" / PACKAGE_NAME)
+    # <prefix>/lib/pythonX.Y/site-packages/<pkg> -> <prefix>/share/<pkg> (colcon, --prefix installs)
+    if len(_PACKAGE_DIR.parents) > 3:
+        candidates.append(_PACKAGE_DIR.parents[3] / "share" / PACKAGE_NAME)
+    if os.environ.get("AMENT_PREFIX_PATH"):
+        try:
+            from ament_index_python.packages import get_package_share_directory
+
+            candidates.append(Path(get_package_share_directory(PACKAGE_NAME)))
+        except Exception:  # noqa: BLE001 - ament_index is optional; any failure means "not found"
+            pass
+    seen: list[Path] = []
+    for c in candidates:
+        if c not in seen:
+            seen.append(c)
+    return seen
+
+
+def find_share_file(relative: str | os.PathLike, explicit: str | os.PathLike | None = None) -> Path:
+    """Resolve a shipped file such as ``config/hand_layout.yaml``.
+
+    Args:
+        relative: path relative to the package share root, e.g. ``"models/small.pt"``.
+        explicit: a user-given path; if set it must exist and wins over everything else.
+
+    Raises:
+        FileNotFoundError: naming every place that was searched.
+    """
+    if explicit is not None and str(explicit) != "":
+        p = Path(explicit).expanduser()
+        if p.exists():
+            return p
+        raise FileNotFoundError(f"file not found: {p} (given explicitly)")
+    tried = []
+    for root in share_dirs():
+        p = root / relative
+        tried.append(str(p))
+        if p.exists():
+            return p
+    raise FileNotFoundError(
+        f"shipped file {relative!s} not found; searched: {', '.join(tried)}"
+        " (pass an explicit path, install the package, or set AMENT_PREFIX_PATH)"
+    )
+
+
+def config_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
+    """``config/<name>`` resolved with :func:`find_share_file`."""
+    return find_share_file(Path("config") / name, explicit)
+
+
+def model_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
+    """``models/<name>`` resolved with :func:`find_share_file`."""
+    return find_share_file(Path("models") / name, explicit)

@@ -1,0 +1,1 @@
+"""Training and evaluation: pretraining, probing, metrics, interventions, reports (no ROS)."""

@@ -1,0 +1,34 @@
+"""Install script (ament_python): package, shipped config/models as data files, executables."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "biview_touch_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
+        (f"share/{package_name}", ["package.xml"]),
+        (f"share/{package_name}/config", sorted(glob("config/*"))),
+        (f"share/{package_name}/models", sorted(p for p in glob("models/**", recursive=True)
+                                                 if not p.endswith("/") and "." in p.rsplit("/", 1)[-1])),
+    ],
+    install_requires=["setuptools", "numpy", "pyyaml"],
+    zip_safe=True,
+    maintainer="BiView-Touch maintainers",
+    maintainer_email="maintainers@biview-touch.invalid",
+    description="BiView-Touch bimanual tactile representations for ROS 2 Jazzy",
+    license="Apache-2.0",
+    classifiers=["License :: OSI Approved :: Apache Software License"],
+    tests_require=["pytest"],
+    python_requires=">=3.10",
+    entry_points={
+        "console_scripts": [
+            "biview-touch = biview_touch_ros.cli:main",
+        ],
+    },
+)

@@ -1,0 +1,36 @@
+"""Shared test setup: ROS logs under the project, one ROS_DOMAIN_ID per test, tiny layouts."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+_ROS_HOME = REPO / ".ros_home"
+_ROS_HOME.mkdir(exist_ok=True)
+# never write into the user's ~/.ros during tests
+os.environ["ROS_HOME"] = str(_ROS_HOME)
+os.environ["ROS_LOG_DIR"] = str(_ROS_HOME / "log")
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+# distinct domain ids per test (and per xdist worker if used); 0 is left to the user's own graph
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").lstrip("gw") or "0"
+_domain_ids = itertools.count(10 + 40 * int(_worker))
+
+
+@pytest.fixture
+def ros_domain_id(monkeypatch: pytest.MonkeyPatch) -> int:
+    """A ROS_DOMAIN_ID of this test's own, set in the environment (child processes inherit it)."""
+    dom = next(_domain_ids) % 200 + 10
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(dom))
+    return dom
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The source tree root."""
+    return REPO
