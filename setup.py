@@ -29,6 +29,9 @@ setup(
     entry_points={
         "console_scripts": [
             "biview-touch = biview_touch_ros.cli:main",
+            "inference_node = biview_touch_ros.ros.inference_node:main",
+            "glove_sim_node = biview_touch_ros.ros.glove_sim_node:main",
+            "bag_player = biview_touch_ros.ros.bag_player:main",
         ],
     },
 )

@@ -1,0 +1,83 @@
+"""Throughput of the shared TimeSynchronizer and RollingWindow (prints numbers; asserts nothing).
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_sync.py [--seconds 60]``
+(seconds of simulated 60 Hz bimanual glove data per case).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from biview_touch_ros.sync import TimeSynchronizer, pair_streams
+from biview_touch_ros.window import RollingWindow
+
+MS = 1_000_000
+
+
+def jittered(n: int, period_ns: int, offset_ns: int, jitter_ns: int, rng: np.random.Generator) -> list[int]:
+    """(n,) in-order stamps: a fixed-rate clock plus uniform jitter (ns)."""
+    return (offset_ns + np.arange(n) * period_ns + rng.integers(0, jitter_ns, n)).tolist()
+
+
+def merged(left: list[int], right: list[int]) -> list[tuple[str, int]]:
+    """Both streams as one arrival sequence in stamp order."""
+    events = [("left", t) for t in left] + [("right", t) for t in right]
+    events.sort(key=lambda e: e[1])
+    return events
+
+
+def bench_live(name: str, events: list[tuple[str, int]], slop_ns: int, **kwargs: int) -> None:
+    sync = TimeSynchronizer(slop_ns, **kwargs)
+    frame = np.zeros(290, np.float32)
+    t0 = time.perf_counter()
+    pairs = 0
+    for side, stamp in events:
+        pairs += len(sync.add(side, stamp, frame))
+    pairs += len(sync.flush())
+    dt = time.perf_counter() - t0
+    st = sync.stats
+    print(
+        f"{name:<38} {pairs:>8d} pairs  {pairs / dt:>11,.0f} pairs/s  {len(events) / dt:>11,.0f} frames/s"
+        f"  dropped={st.dropped_total()}"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per case (60 Hz)")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    period = 16_666_667
+    n = int(args.seconds * 60)
+    left = jittered(n, period, 0, 2 * MS, rng)
+    right = jittered(n, period, 3 * MS, 2 * MS, rng)
+    print(f"TimeSynchronizer / RollingWindow, {args.seconds:g} s of 60 Hz glove frames per case")
+    bench_live("live add(), 60 Hz + 60 Hz, stamp order", merged(left, right), slop_ns=8 * MS)
+    bench_live(
+        "live add(), reorder window 1 frame", merged(left, right), slop_ns=8 * MS, reorder_ns=period
+    )
+    fast = jittered(10 * n, period // 10, 0, MS // 10, rng)
+    bench_live("live add(), 600 Hz + 60 Hz (10x)", merged(fast, right), slop_ns=2 * MS)
+
+    t0 = time.perf_counter()
+    li, _, _ = pair_streams(left, right, slop_ns=8 * MS)
+    dt = time.perf_counter() - t0
+    print(f"{'offline pair_streams()':<38} {li.size:>8d} pairs  {li.size / dt:>11,.0f} pairs/s")
+
+    win = RollingWindow(60, 290, stride=10)
+    frames = rng.random((256, 290), dtype=np.float32)
+    pushes = 10 * n
+    t0 = time.perf_counter()
+    due = 0
+    for k in range(pushes):
+        if win.push(frames[k & 255], k):
+            due += int(win.latest().shape[0] == 60)
+    dt = time.perf_counter() - t0
+    print(f"{'RollingWindow(60, 290, stride 10)':<38} {pushes:>8d} push   {pushes / dt:>11,.0f} push/s   {due} windows")
+
+
+if __name__ == "__main__":
+    main()

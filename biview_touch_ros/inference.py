@@ -1,0 +1,240 @@
+"""Predictor: a frozen BiView-Touch checkpoint -> per-window predictions (no ROS).
+
+Input windows are raw glove readings in the layout's canonical taxel order: ``left`` and
+``right`` of shape (T, C) float32 (or (N, T, C) for :meth:`Predictor.predict_batch`). The model
+normalizes them with the input statistics stored in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.model.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
+from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES, probabilities
+from biview_touch_ros.resources import model_path
+
+DEFAULT_CHECKPOINT = "biview_small.pt"
+HANDS = ("left", "right")
+_DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}
+
+
+class InputError(ValueError):
+    """A window handed to the Predictor has the wrong shape, dtype or non-finite values."""
+
+
+def resolve_dtype(dtype: str | torch.dtype) -> torch.dtype:
+    """``"float32" | "bfloat16"`` (or a torch dtype) -> torch dtype, with a clear error otherwise."""
+    if isinstance(dtype, torch.dtype):
+        if dtype in (torch.float32, torch.bfloat16):
+            return dtype
+    elif str(dtype).lower() in _DTYPES:
+        return _DTYPES[str(dtype).lower()]
+    raise ValueError(f"unsupported dtype {dtype!r}: expected 'float32' or 'bfloat16'")
+
+
+def prediction_names(horizons_ms: Sequence[int]) -> list[str]:
+    """The fixed order of named values a :class:`Prediction` flattens to (used by ``~/prediction``).
+
+    Per hand (left, then right): ``<hand>/phase/<class>`` for the 6 phase classes in
+    PHASE_CLASSES order, ``<hand>/contact``, ``<hand>/transition/<h>ms`` per horizon,
+    ``<hand>/force`` (newtons, a regression value, not a probability); then
+    ``wrist/<class>`` for the 4 wrist-motion classes.
+    """
+    names: list[str] = []
+    for hand in HANDS:
+        names += [f"{hand}/phase/{c}" for c in PHASE_CLASSES]
+        names.append(f"{hand}/contact")
+        names += [f"{hand}/transition/{int(h)}ms" for h in horizons_ms]
+        names.append(f"{hand}/force")
+    names += [f"wrist/{c}" for c in WRIST_CLASSES]
+    return names
+
+
+@dataclass(frozen=True)
+class HandPrediction:
+    """One hand's outputs: ``phase_probs`` (6,), ``contact_prob``, ``transition_probs`` (H,), ``force`` (N)."""
+
+    phase_probs: np.ndarray
+    contact_prob: float
+    transition_probs: np.ndarray
+    force: float
+
+    @property
+    def phase(self) -> str:
+        """Most probable phase class name."""
+        return PHASE_CLASSES[int(np.argmax(self.phase_probs))]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Predictions for one bimanual window."""
+
+    left: HandPrediction
+    right: HandPrediction
+    wrist_motion_probs: np.ndarray
+    horizons_ms: tuple[int, ...]
+
+    @property
+    def wrist_motion(self) -> str:
+        """Most probable wrist-motion class name."""
+        return WRIST_CLASSES[int(np.argmax(self.wrist_motion_probs))]
+
+    def values(self) -> np.ndarray:
+        """Flat float64 vector in :func:`prediction_names` order."""
+        out: list[float] = []
+        for h in (self.left, self.right):
+            out += [*h.phase_probs.tolist(), h.contact_prob, *h.transition_probs.tolist(), h.force]
+        out += self.wrist_motion_probs.tolist()
+        return np.asarray(out, dtype=np.float64)
+
+    def named_values(self) -> list[tuple[str, float]]:
+        """``[(name, value), ...]`` in :func:`prediction_names` order."""
+        return list(zip(prediction_names(self.horizons_ms), self.values().tolist(), strict=True))
+
+
+@dataclass(frozen=True)
+class BatchPrediction:
+    """Predictions for N windows: ``phase_probs`` (N,2,6), ``contact_prob`` (N,2),
+    ``transition_probs`` (N,2,H), ``force`` (N,2), ``wrist_motion_probs`` (N,4); hand axis = (left, right)."""
+
+    phase_probs: np.ndarray
+    contact_prob: np.ndarray
+    transition_probs: np.ndarray
+    force: np.ndarray
+    wrist_motion_probs: np.ndarray
+    horizons_ms: tuple[int, ...]
+
+    def __len__(self) -> int:
+        return int(self.phase_probs.shape[0])
+
+    def __getitem__(self, i: int) -> Prediction:
+        hands = [
+            HandPrediction(
+                phase_probs=self.phase_probs[i, h].copy(),
+                contact_prob=float(self.contact_prob[i, h]),
+                transition_probs=self.transition_probs[i, h].copy(),
+                force=float(self.force[i, h]),
+            )
+            for h in range(2)
+        ]
+        return Prediction(hands[0], hands[1], self.wrist_motion_probs[i].copy(), self.horizons_ms)
+
+
+class Predictor:
+    """Frozen backbone + readout heads; thread-compatible (one call at a time per instance)."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        heads: torch.nn.Module,
+        layout: HandLayout,
+        device: str | torch.device = "cpu",
+        dtype: str | torch.dtype = "float32",
+        model_id: str = "",
+    ) -> None:
+        self.device = torch.device(device)
+        self.dtype = resolve_dtype(dtype)
+        self.layout = layout
+        self.model = model.to(self.device).eval()
+        self.heads = heads.to(self.device).eval()
+        for p in list(self.model.parameters()) + list(self.heads.parameters()):
+            p.requires_grad_(False)
+        self.cfg = model.cfg
+        self.window = int(self.cfg.window)
+        self.num_taxels = layout.num_taxels
+        self.horizons_ms = tuple(int(h) for h in self.cfg.heads.horizons_ms)
+        self.model_id = model_id or f"{self.cfg.name}:{layout.fingerprint()}"
+        missing = {"phase", "contact", "transition", "wrist", "force"} - set(heads.task_names)
+        if missing:
+            raise ValueError(f"readout heads lack task(s) {sorted(missing)}; the Predictor needs all five")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike | None = None,
+        device: str | torch.device = "cpu",
+        dtype: str | torch.dtype = "float32",
+        layout: HandLayout | None = None,
+    ) -> "Predictor":
+        """Load a checkpoint (default: the shipped ``models/biview_small.pt``).
+
+        Raises ``CheckpointError`` for a missing, truncated, foreign or mismatched file.
+        """
+        p = model_path(DEFAULT_CHECKPOINT) if path is None or str(path) == "" else Path(path)
+        ckpt: Checkpoint = load_checkpoint(p)
+        lay = layout or HandLayout.default()
+        model = build_model(ckpt, lay)
+        heads = build_heads(ckpt)
+        return cls(model, heads, lay, device=device, dtype=dtype, model_id=ckpt.model_id)
+
+    # ------------------------------------------------------------------ validation
+    def check_windows(self, x: np.ndarray | torch.Tensor, name: str, batched: bool) -> torch.Tensor:
+        """Validate a (T,C) or (N,T,C) window and return it as a float32 tensor on the device."""
+        want = f"(N, {self.window}, {self.num_taxels})" if batched else f"({self.window}, {self.num_taxels})"
+        if not isinstance(x, (np.ndarray, torch.Tensor)):
+            raise InputError(f"{name}: expected a numpy array of shape {want}, got {type(x).__name__}")
+        t = torch.as_tensor(x)
+        if not (t.is_floating_point()):
+            raise InputError(f"{name}: expected float32 values, got dtype {t.dtype}")
+        nd = 3 if batched else 2
+        if t.dim() != nd or tuple(t.shape[-2:]) != (self.window, self.num_taxels) or (batched and t.shape[0] == 0):
+            raise InputError(f"{name}: window has shape {tuple(t.shape)}, expected {want} (frames x taxels)")
+        t = t.to(device=self.device, dtype=torch.float32)
+        finite = torch.isfinite(t)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero()[0].tolist()
+            raise InputError(
+                f"{name}: {int((~finite).sum())} non-finite value(s) (NaN/inf), first at index {tuple(bad)};"
+                " expected finite readings"
+            )
+        return t
+
+    # ------------------------------------------------------------------ inference
+    @torch.inference_mode()
+    def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
+            r_lr, r_rl = self.model.features(left, right)
+            out = self.heads(r_lr, r_rl)
+        return {k: v.float() for k, v in probabilities(out).items()}
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
+        """One bimanual window: ``left``, ``right`` (T, C) float32 raw readings -> :class:`Prediction`."""
+        lt = self.check_windows(left, "left", batched=False)[None]
+        rt = self.check_windows(right, "right", batched=False)[None]
+        return self._to_batch(self._forward(lt, rt))[0]
+
+    def predict_batch(self, left: np.ndarray, right: np.ndarray, batch_size: int = 64) -> BatchPrediction:
+        """Many windows: ``left``, ``right`` (N, T, C) -> :class:`BatchPrediction` (processed in chunks)."""
+        lt = self.check_windows(left, "left", batched=True)
+        rt = self.check_windows(right, "right", batched=True)
+        if lt.shape[0] != rt.shape[0]:
+            raise InputError(f"left has {lt.shape[0]} windows but right has {rt.shape[0]}; expected equal counts")
+        if batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        chunks = [self._forward(lt[i:i + batch_size], rt[i:i + batch_size]) for i in range(0, lt.shape[0], batch_size)]
+        merged = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
+        return self._to_batch(merged)
+
+    def warmup(self, iterations: int = 2) -> None:
+        """Run a few forwards on zeros so the first real inference is not the slow one."""
+        z = torch.zeros(1, self.window, self.num_taxels, device=self.device)
+        for _ in range(max(0, iterations)):
+            self._forward(z, z)
+
+    def _to_batch(self, out: dict[str, torch.Tensor]) -> BatchPrediction:
+        return BatchPrediction(
+            phase_probs=out["phase"].cpu().numpy(),
+            contact_prob=out["contact"].cpu().numpy(),
+            transition_probs=out["transition"].cpu().numpy(),
+            force=out["force"].cpu().numpy(),
+            wrist_motion_probs=out["wrist"].cpu().numpy(),
+            horizons_ms=self.horizons_ms,
+        )

@@ -1,0 +1,189 @@
+"""Checkpoint files: one ``torch.save`` file with weights, config, layout fingerprint, heads, provenance.
+
+Loading is safe (``torch.load(weights_only=True)``: no pickled code runs). Every failure mode is a
+:class:`CheckpointError` that says what was wrong with which file and what was expected.
+
+File layout (a plain dict of tensors and primitives)::
+
+    format: "biview_touch_checkpoint", format_version: 1
+    model_config: ModelConfig.to_dict()
+    layout: {name, fingerprint, num_taxels, num_regions}
+    model: BiViewTouch.state_dict()
+    heads: {tasks: [...], state_dict: ReadoutHeads.state_dict()} | None
+    provenance: {created, command, git, data, ...}   # free-form, JSON-like
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.model.config import ConfigError, ModelConfig
+
+FORMAT_NAME = "biview_touch_checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable, of another kind, or does not match."""
+
+
+@dataclass
+class Checkpoint:
+    """A loaded, validated checkpoint (tensors on CPU)."""
+
+    path: Path
+    config: ModelConfig
+    layout: dict[str, Any]
+    model_state: dict[str, torch.Tensor]
+    heads: dict[str, Any] | None
+    provenance: dict[str, Any]
+
+    @property
+    def model_id(self) -> str:
+        """Short human-readable id: config name + layout fingerprint + file name."""
+        return f"{self.config.name}:{self.layout.get('fingerprint', '?')}:{self.path.name}"
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    model: torch.nn.Module,
+    layout: HandLayout,
+    heads: torch.nn.Module | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``model`` (a BiViewTouch) and optional readout ``heads`` to ``path`` atomically."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    prov = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+    prov.update(provenance or {})
+    blob = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "model_config": model.cfg.to_dict(),
+        "layout": {
+            "name": layout.name,
+            "fingerprint": layout.fingerprint(),
+            "num_taxels": layout.num_taxels,
+            "num_regions": layout.num_regions,
+        },
+        "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "heads": None
+        if heads is None
+        else {
+            "tasks": list(heads.task_names),
+            "state_dict": {k: v.detach().cpu().clone() for k, v in heads.state_dict().items()},
+        },
+        "provenance": prov,
+    }
+    tmp = p.with_name(p.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, p)
+    return p
+
+
+def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
+    """Load and validate a checkpoint file (safe: ``weights_only=True``)."""
+    p = Path(path)
+    if not p.exists():
+        raise CheckpointError(f"checkpoint not found: {p}")
+    if p.is_dir():
+        raise CheckpointError(f"checkpoint path is a directory, expected a .pt file: {p}")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a truncated file fails anywhere inside the unpickler (even KeyError)
+        size = p.stat().st_size
+        raise CheckpointError(
+            f"{p}: not a readable checkpoint ({size} bytes; truncated, corrupt or not a torch file): {exc}"
+        ) from exc
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT_NAME:
+        kind = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise CheckpointError(f"{p}: not a BiView-Touch checkpoint (format {kind!r}, expected {FORMAT_NAME!r})")
+    if blob.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{p}: checkpoint format_version {blob.get('format_version')!r}, this package reads {FORMAT_VERSION}"
+        )
+    for key in ("model_config", "layout", "model"):
+        if key not in blob:
+            raise CheckpointError(f"{p}: checkpoint lacks '{key}'")
+    try:
+        cfg = ModelConfig.from_dict(blob["model_config"])
+    except ConfigError as exc:
+        raise CheckpointError(f"{p}: invalid model config in checkpoint: {exc}") from exc
+    return Checkpoint(
+        path=p,
+        config=cfg,
+        layout=dict(blob["layout"]),
+        model_state=blob["model"],
+        heads=blob.get("heads"),
+        provenance=dict(blob.get("provenance") or {}),
+    )
+
+
+def check_layout(ckpt: Checkpoint, layout: HandLayout) -> None:
+    """Raise :class:`CheckpointError` unless ``ckpt`` was trained for ``layout``."""
+    want = ckpt.layout
+    if want.get("num_taxels") != layout.num_taxels or want.get("num_regions") != layout.num_regions:
+        raise CheckpointError(
+            f"{ckpt.path}: checkpoint is for a layout with {want.get('num_taxels')} taxels / "
+            f"{want.get('num_regions')} regions ('{want.get('name')}'), but the layout in use "
+            f"('{layout.name}', {layout.source}) has {layout.num_taxels} taxels / {layout.num_regions} regions"
+        )
+    if want.get("fingerprint") != layout.fingerprint():
+        raise CheckpointError(
+            f"{ckpt.path}: checkpoint layout fingerprint {want.get('fingerprint')} ('{want.get('name')}') does not "
+            f"match the layout in use {layout.fingerprint()} ('{layout.name}', {layout.source}): "
+            "same sizes but different regions, coordinates or groups"
+        )
+
+
+def build_model(ckpt: Checkpoint, layout: HandLayout) -> torch.nn.Module:
+    """Instantiate a BiViewTouch from ``ckpt`` for ``layout`` and load its weights strictly."""
+    from biview_touch_ros.model.biview import BiViewTouch
+
+    check_layout(ckpt, layout)
+    model = BiViewTouch(ckpt.config, layout)
+    _load_strict(model, ckpt.model_state, ckpt.path, "model")
+    return model
+
+
+def build_heads(ckpt: Checkpoint) -> torch.nn.Module:
+    """Instantiate the checkpoint's ReadoutHeads and load their weights strictly."""
+    from biview_touch_ros.model.heads import ReadoutHeads
+
+    if not ckpt.heads:
+        raise CheckpointError(
+            f"{ckpt.path}: checkpoint has no readout heads (a pretrain-only checkpoint);"
+            " run `biview-touch probe` to fit heads before using it for prediction"
+        )
+    heads = ReadoutHeads(ckpt.config, ckpt.config.num_patches, int(ckpt.layout["num_regions"]),
+                         tasks=tuple(ckpt.heads["tasks"]))
+    _load_strict(heads, ckpt.heads["state_dict"], ckpt.path, "heads")
+    return heads
+
+
+def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: Path, what: str) -> None:
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    bad = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in state and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
+    if missing or unexpected or bad:
+        parts = []
+        if missing:
+            parts.append(f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}")
+        if unexpected:
+            parts.append(f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}")
+        if bad:
+            parts.append(f"shape mismatch {bad[:3]}")
+        raise CheckpointError(f"{path}: {what} weights do not match the config in the file: " + "; ".join(parts))
+    module.load_state_dict(state, strict=True)

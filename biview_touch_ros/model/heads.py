@@ -1,0 +1,290 @@
+"""Readout heads over the frozen, UNPOOLED bimanual decoder tokens (seed §Experiments, readout protocol).
+
+Input: ``r_lr`` = R^{L<-R} and ``r_rl`` = R^{R<-L}, each (B, P, K, d_d), stacked to
+X = [R^{L<-R}; R^{R<-L}] of shape (B, 2, P, K, d_d); hand index 0 = left, 1 = right everywhere
+below. No temporal or regional pooling: every one of the N = 2*P*K tokens keeps its own weights.
+
+Design (factorized head, one per task, each sized to ``cfg.heads.param_budget`` parameters):
+
+    per token:  LayerNorm(d_d) -> Linear(d_d -> h) -> GELU           shared over the N tokens
+    flatten:    (B, N*h)        -> Linear(N*h -> m) -> GELU -> Linear(m -> out)
+
+A plain linear map of the flattened tokens would need N*d_d*out parameters (paper: 33,792 inputs
+per class) and its size would depend on the number of classes; the per-token bottleneck h keeps
+every token's identity (position-specific weights in the flatten layer) at a fraction of that.
+The token width is h = max(1, round(d_d / TOKEN_DIM_DIVISOR)) (paper d_d=128 -> 8, small 48 -> 3,
+tiny 16 -> 1) and the hidden width m is solved from the budget:
+
+    params(m) = 2 d_d + (d_d h + h) + (N h m + m) + (m out + out)
+    m = round((budget - 2 d_d - d_d h - h - out) / (N h + 1 + out))
+
+(:meth:`ReadoutHeads.param_counts` reports the actual counts; paper: ~193K per task.)
+
+Tasks and outputs (logits unless stated):
+    ``phase``      (B, 2, 6)  per hand, classes :data:`PHASE_CLASSES`
+    ``contact``    (B, 2)     per hand, binary
+    ``transition`` (B, 2, H)  per hand per horizon (``cfg.heads.horizons_ms``), binary "the phase
+                               changes within the horizon"
+    ``wrist``      (B, 4)     bimanual wrist motion, classes :data:`WRIST_CLASSES`
+    ``force``      (B, 2)     per hand, regression in newtons (N) of the window's force target
+                               (defined by ``data.labels``); the head outputs
+                               ``force_mean + force_std * raw`` with two non-trained buffers a probe
+                               can set (:meth:`ReadoutHeads.set_force_normalization`) to fit on
+                               standardized targets while still predicting newtons.
+Pure torch, no ROS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from biview_touch_ros.model.config import ModelConfig
+
+__all__ = [
+    "ALL_TASKS",
+    "HANDS",
+    "PHASE_CLASSES",
+    "TASK_KINDS",
+    "TOKEN_DIM_DIVISOR",
+    "WRIST_CLASSES",
+    "FactorizedHead",
+    "ReadoutHeads",
+    "factorized_head_params",
+    "probabilities",
+    "solve_hidden_width",
+    "token_dim_for",
+]
+
+PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
+WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
+HANDS: tuple[str, ...] = ("left", "right")
+ALL_TASKS: tuple[str, ...] = ("phase", "contact", "transition", "wrist", "force")
+# how each task's outputs turn into probabilities in :func:`probabilities`
+TASK_KINDS: dict[str, str] = {
+    "phase": "softmax",
+    "contact": "sigmoid",
+    "transition": "sigmoid",
+    "wrist": "softmax",
+    "force": "regression",
+}
+# per-token bottleneck width h = max(1, round(d_d / TOKEN_DIM_DIVISOR)): 8 dims per token at the
+# paper's d_d = 128, which leaves a hidden width of ~90 inside a 193K budget
+TOKEN_DIM_DIVISOR = 16
+
+
+def token_dim_for(d_d: int) -> int:
+    """Per-token bottleneck width h for decoder width ``d_d``."""
+    return max(1, round(d_d / TOKEN_DIM_DIVISOR))
+
+
+def factorized_head_params(d_d: int, token_dim: int, num_tokens: int, hidden: int, out_dim: int) -> int:
+    """Exact parameter count of a :class:`FactorizedHead` (see the module docstring)."""
+    return 2 * d_d + (d_d * token_dim + token_dim) + (num_tokens * token_dim * hidden + hidden) + (
+        hidden * out_dim + out_dim
+    )
+
+
+def solve_hidden_width(budget: int, d_d: int, token_dim: int, num_tokens: int, out_dim: int, task: str = "") -> int:
+    """Hidden width m whose :func:`factorized_head_params` is closest to ``budget``.
+
+    Raises:
+        ValueError: the budget cannot even fit m = 1.
+    """
+    fixed = 2 * d_d + d_d * token_dim + token_dim + out_dim
+    per_unit = num_tokens * token_dim + 1 + out_dim
+    m = round((budget - fixed) / per_unit)
+    if m < 1:
+        minimum = factorized_head_params(d_d, token_dim, num_tokens, 1, out_dim)
+        raise ValueError(
+            f"readout head{f' {task!r}' if task else ''}: param_budget={budget} is too small for"
+            f" {num_tokens} tokens of width d_d={d_d} (token dim {token_dim}, {out_dim} outputs);"
+            f" the smallest head has {minimum} parameters"
+        )
+    return int(m)
+
+
+class FactorizedHead(nn.Module):
+    """Per-token projection + flatten MLP: (B, N, d_d) -> (B, out_dim).
+
+    Args:
+        d_d: token width.
+        num_tokens: N tokens per sample (2 * P * K).
+        token_dim: h, per-token bottleneck width.
+        hidden: m, hidden width of the flatten MLP.
+        out_dim: number of outputs.
+    """
+
+    def __init__(self, d_d: int, num_tokens: int, token_dim: int, hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.num_tokens = int(num_tokens)
+        self.d_d = int(d_d)
+        self.norm = nn.LayerNorm(d_d)
+        self.token_proj = nn.Linear(d_d, token_dim)
+        self.hidden = nn.Linear(num_tokens * token_dim, hidden)
+        self.out = nn.Linear(hidden, out_dim)
+        self.act = nn.GELU()
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        """(B, N, d_d) -> (B, out_dim)."""
+        h = self.act(self.token_proj(self.norm(tokens)))  # (B, N, h)
+        return self.out(self.act(self.hidden(h.flatten(1))))
+
+
+class ReadoutHeads(nn.Module):
+    """One :class:`FactorizedHead` per task over [R^{L<-R}; R^{R<-L}].
+
+    Args:
+        cfg: model config (uses ``d_d``, ``heads.param_budget``, ``heads.horizons_ms``).
+        num_patches: P.
+        num_regions: K.
+        tasks: subset of :data:`ALL_TASKS`, in the order heads are built and outputs returned.
+        seed: if given, initialise the heads from this seed without touching the global RNG
+            (independent head seeds for repeated probes); otherwise use the global RNG.
+    """
+
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        num_patches: int,
+        num_regions: int,
+        tasks: Sequence[str] = ALL_TASKS,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        tasks = tuple(tasks)
+        if not tasks:
+            raise ValueError(f"ReadoutHeads needs at least one task (choose from {', '.join(ALL_TASKS)})")
+        unknown = [t for t in tasks if t not in ALL_TASKS]
+        if unknown:
+            raise ValueError(f"unknown readout task(s) {unknown}; known tasks: {', '.join(ALL_TASKS)}")
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"readout tasks listed twice: {list(tasks)}")
+        if num_patches < 1 or num_regions < 1:
+            raise ValueError(f"num_patches and num_regions must be positive, got {num_patches}, {num_regions}")
+        self.d_d = int(cfg.d_d)
+        self.num_patches = int(num_patches)
+        self.num_regions = int(num_regions)
+        self.horizons_ms = tuple(int(h) for h in cfg.heads.horizons_ms)
+        self.param_budget = int(cfg.heads.param_budget)
+        self.token_dim = token_dim_for(self.d_d)
+        self._tasks = tasks
+        num_tokens = len(HANDS) * self.num_patches * self.num_regions
+        self._out_shapes = {t: self._out_shape(t) for t in tasks}
+        self.hidden_widths = {
+            t: solve_hidden_width(
+                self.param_budget, self.d_d, self.token_dim, num_tokens, math.prod(self._out_shapes[t]), t
+            )
+            for t in tasks
+        }
+        with torch.random.fork_rng(devices=[], enabled=seed is not None):
+            if seed is not None:
+                torch.manual_seed(int(seed))
+            self.heads = nn.ModuleDict(
+                {
+                    t: FactorizedHead(
+                        self.d_d, num_tokens, self.token_dim, self.hidden_widths[t], math.prod(self._out_shapes[t])
+                    )
+                    for t in tasks
+                }
+            )
+        self.register_buffer("force_mean", torch.zeros(()))
+        self.register_buffer("force_std", torch.ones(()))
+
+    def _out_shape(self, task: str) -> tuple[int, ...]:
+        hands = len(HANDS)
+        return {
+            "phase": (hands, len(PHASE_CLASSES)),
+            "contact": (hands,),
+            "transition": (hands, len(self.horizons_ms)),
+            "wrist": (len(WRIST_CLASSES),),
+            "force": (hands,),
+        }[task]
+
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        """The tasks of these heads, in output order."""
+        return self._tasks
+
+    def output_shape(self, task: str) -> tuple[int, ...]:
+        """Per-sample output shape of ``task`` (without the batch dimension)."""
+        return self._out_shapes[task]
+
+    def param_counts(self) -> dict[str, int]:
+        """Actual trainable parameters per task head."""
+        return {t: sum(p.numel() for p in self.heads[t].parameters()) for t in self._tasks}
+
+    def spec(self) -> dict[str, Any]:
+        """JSON-friendly description of the heads (for checkpoints and model cards)."""
+        return {
+            "tasks": list(self._tasks),
+            "design": "factorized: per-token LayerNorm+Linear(d_d->h)+GELU, flatten, Linear(N*h->m)+GELU+Linear",
+            "input": f"[R_LR; R_RL] unpooled (B, 2, {self.num_patches}, {self.num_regions}, {self.d_d})",
+            "token_dim": self.token_dim,
+            "hidden_widths": dict(self.hidden_widths),
+            "param_budget": self.param_budget,
+            "param_counts": self.param_counts(),
+            "output_shapes": {t: list(s) for t, s in self._out_shapes.items()},
+            "horizons_ms": list(self.horizons_ms),
+            "phase_classes": list(PHASE_CLASSES),
+            "wrist_classes": list(WRIST_CLASSES),
+            "force_units": "N",
+        }
+
+    @torch.no_grad()
+    def set_force_normalization(self, mean: float, std: float) -> None:
+        """Force output = ``mean + std * raw`` (newtons); fit the head on (target - mean) / std."""
+        if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
+            raise ValueError(f"force normalization needs a finite mean and a finite std > 0, got {mean}, {std}")
+        self.force_mean.fill_(float(mean))
+        self.force_std.fill_(float(std))
+
+    def forward(self, r_lr: Tensor, r_rl: Tensor) -> dict[str, Tensor]:
+        """Readout of every task.
+
+        Args:
+            r_lr: (B, P, K, d_d) R^{L<-R}, the left hand completed from the right.
+            r_rl: (B, P, K, d_d) R^{R<-L}.
+
+        Returns:
+            task -> logits (or newtons for ``force``) of shape (B, *:meth:`output_shape`).
+        """
+        want = (self.num_patches, self.num_regions, self.d_d)
+        for name, r in (("r_lr", r_lr), ("r_rl", r_rl)):
+            if r.dim() != 4 or tuple(r.shape[1:]) != want:
+                raise ValueError(f"ReadoutHeads: {name} must be (B, {', '.join(map(str, want))}), got {tuple(r.shape)}")
+        if r_lr.shape[0] != r_rl.shape[0]:
+            raise ValueError(f"ReadoutHeads: r_lr has batch {r_lr.shape[0]} but r_rl has {r_rl.shape[0]}")
+        tokens = torch.stack((r_lr, r_rl), dim=1).flatten(1, 3)  # (B, 2*P*K, d_d)
+        out: dict[str, Tensor] = {}
+        for t in self._tasks:
+            y = self.heads[t](tokens).view(tokens.shape[0], *self._out_shapes[t])
+            if t == "force":
+                y = self.force_mean + self.force_std * y
+            out[t] = y
+        return out
+
+
+def probabilities(outputs: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Turn :meth:`ReadoutHeads.forward` outputs into probabilities.
+
+    Softmax over the last axis for ``phase`` and ``wrist``, sigmoid for ``contact`` and
+    ``transition``; ``force`` is a regression value (newtons) and is passed through unchanged.
+    """
+    probs: dict[str, Tensor] = {}
+    for task, y in outputs.items():
+        kind = TASK_KINDS.get(task)
+        if kind is None:
+            raise ValueError(f"probabilities: unknown task output '{task}' (known: {', '.join(ALL_TASKS)})")
+        if kind == "softmax":
+            probs[task] = torch.softmax(y, dim=-1)
+        elif kind == "sigmoid":
+            probs[task] = torch.sigmoid(y)
+        else:
+            probs[task] = y
+    return probs

@@ -1,0 +1,508 @@
+"""TimeSynchronizer: pair left and right glove frames by stamp (DESIGN.md §4 "Time sync").
+
+Pure Python, no ROS: the inference node, the offline window builder and the tests share it.
+
+Matching rule (deterministic, stated once): a left frame at stamp ``l`` and a right frame at stamp
+``r`` form a pair iff each is the other's **nearest** frame on the opposite side (mutual nearest
+neighbours over the whole streams; equal distances go to the earlier frame) **and**
+``|l - r| <= slop_ns`` (inclusive: ``|dt| == slop`` pairs, ``slop + 1`` ns does not). Pairs never
+cross, so emitted pairs are strictly increasing in both stamps.
+
+Online, a pair is released only once it is *settled*, i.e. no frame that can still arrive could
+change it: the nearest opposite frame of ``x`` is settled as soon as the opposite side has shown a
+stamp ``>= x + reorder_ns`` (later frames are farther away). Hence for in-order streams the
+output is identical for every arrival interleaving (as long as no queue overflows), and equal to
+the offline mutual-nearest matching; :func:`pair_streams` is that offline matching. Latency: with
+``reorder_ns`` = 0 a pair is released when each side has a frame at or after the other's stamp,
+i.e. usually on the next frame of the side that is behind in stamp (immediately when both stamps
+are equal); ``reorder_ns`` adds up to that much.
+
+Entries that can no longer pair are dropped and counted by :class:`DropReason`; per-side queues
+hold at most ``queue_size`` entries (a stopped partner stream makes the other queue fill and drop
+its oldest entries as OVERFLOW, so memory stays bounded under any rate mismatch).
+
+A stamp older than the newest one of its side by more than ``regression_tolerance_ns`` (a bag loop,
+a clock reset) resets both queues (entries counted as RESET) and calls ``on_reset(reason)`` so
+windows and downstream state can reset too; pair order is then non-decreasing within each such
+epoch. Smaller out-of-order steps are inserted in order, or dropped as LATE when that side already
+decided past them; with ``reorder_ns`` > 0, decisions wait until each side has moved that far past
+them, so frames arriving up to ``reorder_ns`` out of stamp order pair exactly as if in order.
+
+Thread safety: every method may be called from any thread. ``on_pair`` / ``on_reset`` run outside
+the internal lock, in emission order; a callback may call :meth:`TimeSynchronizer.add` (its pairs are
+delivered after the current ones). When several threads add concurrently, the thread already
+delivering callbacks delivers the others' too, so :meth:`add` may return before the callbacks for
+its own pairs have run; its return value always holds exactly the pairs its call emitted.
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import copy
+import numbers
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+SIDES: tuple[str, str] = ("left", "right")
+_OTHER = {"left": "right", "right": "left"}
+
+#: Default per-side queue bound (entries): 2 s of frames at 60 Hz.
+DEFAULT_QUEUE_SIZE = 120
+#: Default tolerance for backwards stamps before they count as a regression (bag loop / clock reset).
+DEFAULT_REGRESSION_TOLERANCE_NS = 500_000_000
+
+
+class DropReason(str, Enum):
+    """Why an incoming frame never became part of a pair."""
+
+    UNMATCHED = "unmatched"  #: settled with no mutual-nearest partner within slop
+    DUPLICATE = "duplicate"  #: same side, same stamp as a queued or recently removed frame (first one kept)
+    LATE = "late"  #: older than what its side already decided (last emitted / dropped frame)
+    OVERFLOW = "overflow"  #: oldest entry evicted because the side's queue exceeded queue_size
+    RESET = "reset"  #: discarded from the queues by a reset (stamp regression or reset())
+
+
+@dataclass(frozen=True)
+class Pair:
+    """Two frames judged simultaneous.
+
+    Attributes:
+        stamp_ns: the pair's time = the LATER of the two frame stamps (the moment both views
+            exist); strictly increasing over the pairs of one epoch.
+        left_stamp_ns, right_stamp_ns: the frames' own stamps (ns).
+        left, right: the payloads given to :meth:`TimeSynchronizer.add`.
+    """
+
+    stamp_ns: int
+    left_stamp_ns: int
+    right_stamp_ns: int
+    left: Any
+    right: Any
+
+    @property
+    def dt_ns(self) -> int:
+        """right_stamp_ns - left_stamp_ns (|dt_ns| <= slop)."""
+        return self.right_stamp_ns - self.left_stamp_ns
+
+
+def _zero_drops() -> dict[str, dict[DropReason, int]]:
+    return {s: {r: 0 for r in DropReason} for s in SIDES}
+
+
+@dataclass
+class SyncStats:
+    """Counters of a :class:`TimeSynchronizer` (a snapshot; see :attr:`TimeSynchronizer.stats`).
+
+    Attributes:
+        received: frames given to add(), per side.
+        pairs: pairs emitted.
+        dropped: per side, per :class:`DropReason`, frames that never became part of a pair.
+        resets: queue resets (stamp regressions and explicit reset() calls).
+        queued: entries waiting in each side's queue at snapshot time.
+    """
+
+    received: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
+    pairs: int = 0
+    dropped: dict[str, dict[DropReason, int]] = field(default_factory=_zero_drops)
+    resets: int = 0
+    queued: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
+
+    def dropped_total(self, reason: DropReason | None = None, side: str | None = None) -> int:
+        """Dropped frames, summed over sides and/or reasons not given."""
+        sides = SIDES if side is None else (side,)
+        reasons = list(DropReason) if reason is None else [reason]
+        return sum(self.dropped[s][r] for s in sides for r in reasons)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON-friendly dict (reason names as strings), e.g. for /diagnostics."""
+        return {
+            "received": dict(self.received),
+            "pairs": self.pairs,
+            "dropped": {s: {r.value: n for r, n in self.dropped[s].items()} for s in SIDES},
+            "resets": self.resets,
+            "queued": dict(self.queued),
+        }
+
+
+class _SideQueue:
+    """One side's state: stamp-sorted pending entries plus what was already decided."""
+
+    __slots__ = ("stamps", "data", "max_seen", "floor", "recent", "recent_set")
+
+    def __init__(self, recent_len: int) -> None:
+        self.stamps: list[int] = []
+        self.data: list[Any] = []
+        self.max_seen: int | None = None  # newest stamp received in this epoch
+        self.floor: int | None = None  # newest stamp removed from the queue (emitted or dropped)
+        self.recent: collections.deque[int] = collections.deque(maxlen=recent_len)
+        self.recent_set: set[int] = set()
+
+    def contains(self, stamp: int) -> bool:
+        i = bisect.bisect_left(self.stamps, stamp)
+        return (i < len(self.stamps) and self.stamps[i] == stamp) or stamp in self.recent_set
+
+    def remember(self, stamp: int) -> None:
+        if len(self.recent) == self.recent.maxlen:
+            self.recent_set.discard(self.recent[0])
+        self.recent.append(stamp)
+        self.recent_set.add(stamp)
+        self.floor = stamp
+
+    def pop_front(self, k: int = 1) -> list[tuple[int, Any]]:
+        out = list(zip(self.stamps[:k], self.data[:k], strict=True))
+        del self.stamps[:k]
+        del self.data[:k]
+        for stamp, _ in out:
+            self.remember(stamp)
+        return out
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"TimeSynchronizer: {name} must be an integer, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise ValueError(f"TimeSynchronizer: {name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+class TimeSynchronizer:
+    """Pairs left/right frames by stamp; see the module docstring for the exact rule.
+
+    Args:
+        slop_ns: largest |left - right| stamp difference that may pair (inclusive), ns >= 0.
+        queue_size: bound on each side's pending queue (entries >= 1).
+        on_pair: called with each emitted :class:`Pair`, in order, outside the lock.
+        on_reset: called with a reason string after each reset, outside the lock.
+        regression_tolerance_ns: a stamp more than this older than its side's newest one is a
+            regression (reset); smaller backward steps are out-of-order arrivals.
+        reorder_ns: how far out of stamp order a frame may arrive (a frame arrives before its side
+            has shown a stamp more than this newer) and still be paired exactly as if in order.
+            Decisions wait that much longer; 0 (default) assumes in-order streams, the lowest latency.
+    """
+
+    def __init__(
+        self,
+        slop_ns: int,
+        queue_size: int = DEFAULT_QUEUE_SIZE,
+        on_pair: Callable[[Pair], None] | None = None,
+        on_reset: Callable[[str], None] | None = None,
+        regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
+        reorder_ns: int = 0,
+    ) -> None:
+        self.slop_ns = _check_int("slop_ns", slop_ns, 0)
+        self.queue_size = _check_int("queue_size", queue_size, 1)
+        self.regression_tolerance_ns = _check_int("regression_tolerance_ns", regression_tolerance_ns, 0)
+        self.reorder_ns = _check_int("reorder_ns", reorder_ns, 0)
+        if self.reorder_ns > self.regression_tolerance_ns:
+            raise ValueError(
+                f"TimeSynchronizer: reorder_ns ({self.reorder_ns}) must not exceed regression_tolerance_ns"
+                f" ({self.regression_tolerance_ns}): a frame that late would count as a regression"
+            )
+        for name, cb in (("on_pair", on_pair), ("on_reset", on_reset)):
+            if cb is not None and not callable(cb):
+                raise TypeError(f"TimeSynchronizer: {name} must be callable or None, got {cb!r}")
+        self._on_pair = on_pair
+        self._on_reset = on_reset
+        self._lock = threading.Lock()
+        self._stats = SyncStats()
+        self._q = {s: _SideQueue(self.queue_size) for s in SIDES}
+        self._outbox: collections.deque[tuple[str, Any]] = collections.deque()
+        self._delivering = False
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: Mapping[str, Any],
+        on_pair: Callable[[Pair], None] | None = None,
+        on_reset: Callable[[str], None] | None = None,
+    ) -> TimeSynchronizer:
+        """Build from a config mapping (e.g. the ``sync:`` block of a YAML file).
+
+        Keys: ``slop_ms`` (float, required), ``queue_size`` (int), ``regression_tolerance_ms``
+        (float), ``reorder_ms`` (float); absent optional keys take the constructor defaults.
+        """
+        if not isinstance(cfg, Mapping):
+            raise TypeError(f"TimeSynchronizer.from_config: expected a mapping, got {type(cfg).__name__}")
+        known = {"slop_ms", "queue_size", "regression_tolerance_ms", "reorder_ms"}
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise ValueError(
+                f"TimeSynchronizer.from_config: unknown key(s) {unknown} (expected some of {sorted(known)})"
+            )
+        if "slop_ms" not in cfg:
+            raise ValueError("TimeSynchronizer.from_config: missing required key 'slop_ms'")
+
+        def ms_to_ns(key: str) -> int:
+            v = cfg[key]
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"TimeSynchronizer.from_config: '{key}' must be a finite number >= 0 (ms), got {v!r}")
+            return int(round(float(v) * 1e6))
+
+        kwargs: dict[str, Any] = {"slop_ns": ms_to_ns("slop_ms")}
+        if "queue_size" in cfg:
+            kwargs["queue_size"] = cfg["queue_size"]
+        if "regression_tolerance_ms" in cfg:
+            kwargs["regression_tolerance_ns"] = ms_to_ns("regression_tolerance_ms")
+        if "reorder_ms" in cfg:
+            kwargs["reorder_ns"] = ms_to_ns("reorder_ms")
+        return cls(on_pair=on_pair, on_reset=on_reset, **kwargs)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def stats(self) -> SyncStats:
+        """A copy of the counters."""
+        with self._lock:
+            snap = copy.deepcopy(self._stats)
+            snap.queued = {s: len(self._q[s].stamps) for s in SIDES}
+        return snap
+
+    def add(self, side: str, stamp_ns: int, data: Any) -> list[Pair]:
+        """Offer one frame; returns the pairs this call emitted (possibly empty), oldest first.
+
+        Args:
+            side: ``"left"`` or ``"right"``.
+            stamp_ns: the frame's stamp, integer nanoseconds >= 0.
+            data: any payload; handed back unchanged in :class:`Pair`.
+        """
+        if side not in _OTHER:
+            raise ValueError(f"TimeSynchronizer.add: side must be 'left' or 'right', got {side!r}")
+        if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, numbers.Integral):
+            raise TypeError(
+                f"TimeSynchronizer.add: stamp_ns must be an integer number of nanoseconds, got {stamp_ns!r}"
+                f" ({type(stamp_ns).__name__})"
+            )
+        stamp = int(stamp_ns)
+        if stamp < 0:
+            raise ValueError(f"TimeSynchronizer.add: stamp_ns must be >= 0, got {stamp} ({side})")
+        with self._lock:
+            pairs = self._add_locked(side, stamp, data)
+        self._deliver()
+        return pairs
+
+    def flush(self) -> list[Pair]:
+        """End of stream: emit every pair that can still be made, drop the rest as UNMATCHED.
+
+        The queues are empty afterwards. What was decided stays decided: a frame that arrives later
+        and is older than the last emitted or dropped frame of its side is LATE; call :meth:`reset`
+        to start an unrelated stream.
+        """
+        with self._lock:
+            pairs = self._resolve(final=True)  # with nothing left to arrive, every entry is settled
+        self._deliver()
+        return pairs
+
+    def reset(self, reason: str) -> None:
+        """Discard all pending entries (counted as RESET) and forget the stamp history."""
+        with self._lock:
+            self._reset_locked(str(reason))
+        self._deliver()
+
+    # ------------------------------------------------------------------ internals (lock held)
+    def _reset_locked(self, reason: str) -> None:
+        for s in SIDES:
+            self._stats.dropped[s][DropReason.RESET] += len(self._q[s].stamps)
+            self._q[s] = _SideQueue(self.queue_size)
+        self._stats.resets += 1
+        if self._on_reset is not None:
+            self._outbox.append(("reset", reason))
+
+    def _add_locked(self, side: str, stamp: int, data: Any) -> list[Pair]:
+        stats = self._stats
+        stats.received[side] += 1
+        q = self._q[side]
+        if q.max_seen is not None and stamp < q.max_seen - self.regression_tolerance_ns:
+            self._reset_locked(
+                f"{side} stamp regression: {stamp} ns is {(q.max_seen - stamp) / 1e6:.3f} ms older than the"
+                f" newest {side} stamp {q.max_seen} ns (tolerance {self.regression_tolerance_ns / 1e6:g} ms)"
+            )
+            q = self._q[side]
+        if q.contains(stamp):
+            stats.dropped[side][DropReason.DUPLICATE] += 1
+            return []
+        if q.floor is not None and stamp < q.floor:
+            stats.dropped[side][DropReason.LATE] += 1
+            return []
+        i = bisect.bisect_right(q.stamps, stamp)
+        q.stamps.insert(i, stamp)
+        q.data.insert(i, data)
+        if q.max_seen is None or stamp > q.max_seen:
+            q.max_seen = stamp
+        excess = len(q.stamps) - self.queue_size
+        if excess > 0:
+            q.pop_front(excess)
+            stats.dropped[side][DropReason.OVERFLOW] += excess
+        return self._resolve(final=False)
+
+    def _nearest(self, x: int, side: str, final: bool) -> tuple[bool, int | None]:
+        """Nearest frame to stamp ``x`` on ``side``: (settled, queue index or None if it is gone).
+
+        Every frame of ``side`` with a stamp <= ``known`` = newest - reorder_ns has arrived; a frame
+        above ``known`` may still arrive, so the answer is settled only if no such frame could win.
+        """
+        q = self._q[side]
+        known = None
+        if not final:
+            if q.max_seen is None or q.max_seen - self.reorder_ns < x:
+                return False, None  # a frame at or before x may still arrive
+            known = q.max_seen - self.reorder_ns
+        if q.floor is not None and q.floor >= x:
+            return True, None  # both neighbours of x were already removed
+        st = q.stamps
+        j = bisect.bisect_left(st, x)
+        after = st[j] if j < len(st) else None
+        before = st[j - 1] if j > 0 else q.floor
+        if known is not None and (after is None or after > known):
+            # an unseen frame in (known, after) could be nearer, unless `before` is at least as near
+            if before is None or x - before > known + 1 - x:
+                return False, None
+        if after is None and before is None:
+            return True, None
+        if after is None or (before is not None and x - before <= after - x):
+            return True, (j - 1 if j > 0 else None)
+        return True, j
+
+    def _resolve(self, final: bool) -> list[Pair]:
+        """Emit every settled mutual-nearest pair and drop every settled loser, fronts first."""
+        emitted: list[Pair] = []
+        stats = self._stats
+        progressed = True
+        while progressed:
+            progressed = False
+            for side in SIDES:
+                q = self._q[side]
+                if not q.stamps:
+                    continue
+                other = _OTHER[side]
+                oq = self._q[other]
+                x = q.stamps[0]
+                settled, p = self._nearest(x, other, final)
+                if not settled:
+                    continue
+                if p is None or abs(oq.stamps[p] - x) > self.slop_ns:
+                    q.pop_front(1)
+                    stats.dropped[side][DropReason.UNMATCHED] += 1
+                    progressed = True
+                    break
+                settled, back = self._nearest(oq.stamps[p], side, final)
+                if not settled:
+                    continue
+                if back != 0:  # x's nearest prefers another frame: x can never pair
+                    q.pop_front(1)
+                    stats.dropped[side][DropReason.UNMATCHED] += 1
+                    progressed = True
+                    break
+                if p > 0:  # older opposite entries lie between matched pairs: unmatched
+                    oq.pop_front(p)
+                    stats.dropped[other][DropReason.UNMATCHED] += p
+                (xs, xd), = q.pop_front(1)
+                (ys, yd), = oq.pop_front(1)
+                (ls, ld), (rs, rd) = ((xs, xd), (ys, yd)) if side == "left" else ((ys, yd), (xs, xd))
+                pair = Pair(stamp_ns=max(ls, rs), left_stamp_ns=ls, right_stamp_ns=rs, left=ld, right=rd)
+                emitted.append(pair)
+                stats.pairs += 1
+                if self._on_pair is not None:
+                    self._outbox.append(("pair", pair))
+                progressed = True
+                break
+        return emitted
+
+    # ------------------------------------------------------------------ callbacks (lock not held)
+    def _deliver(self) -> None:
+        """Run queued callbacks in order, outside the lock; one thread delivers at a time."""
+        with self._lock:
+            if self._delivering or not self._outbox:
+                return
+            self._delivering = True
+        try:
+            while True:
+                with self._lock:
+                    if not self._outbox:
+                        self._delivering = False
+                        return
+                    kind, item = self._outbox.popleft()
+                if kind == "pair":
+                    self._on_pair(item)  # type: ignore[misc]
+                else:
+                    self._on_reset(item)  # type: ignore[misc]
+        except BaseException:
+            with self._lock:
+                self._delivering = False
+            raise
+
+
+def stream_epochs(stamps: Sequence[int] | np.ndarray, regression_tolerance_ns: int) -> np.ndarray:
+    """(N,) int64 epoch of each frame: +1 at every stamp regression, with the synchronizer's rule.
+
+    A frame starts a new epoch when its stamp is more than ``regression_tolerance_ns`` older than the
+    newest stamp of the current epoch (a bag loop or clock reset inside a recording).
+    """
+    epochs = np.zeros(len(stamps), dtype=np.int64)
+    epoch, newest = 0, None
+    for i, t in enumerate(np.asarray(stamps).tolist()):
+        if newest is not None and t < newest - regression_tolerance_ns:
+            epoch, newest = epoch + 1, t
+        elif newest is None or t > newest:
+            newest = t
+        epochs[i] = epoch
+    return epochs
+
+
+def pair_streams(
+    left_stamps: Sequence[int] | np.ndarray,
+    right_stamps: Sequence[int] | np.ndarray,
+    slop_ns: int,
+    regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
+) -> tuple[np.ndarray, np.ndarray, SyncStats]:
+    """Offline pairing of two recorded streams with the same rule as the live synchronizer.
+
+    Each stream is split into epochs at stamp regressions (:func:`stream_epochs`); the k-th epochs
+    of both streams are merged by stamp (left first on equal stamps, recording order among equal
+    stamps of one side, so the later copy of a duplicate is the one dropped) and fed to one
+    :class:`TimeSynchronizer` with an unbounded queue, flushed at the end of every epoch. For in-order
+    streams the result is therefore the exact mutual-nearest matching of the module docstring, per
+    epoch.
+
+    Args:
+        left_stamps: (N_L,) int stamps (ns) of the left frames, in recording order.
+        right_stamps: (N_R,) int stamps (ns) of the right frames, in recording order.
+        slop_ns: pairing tolerance (inclusive), ns.
+        regression_tolerance_ns: see :class:`TimeSynchronizer`.
+
+    Returns:
+        (left_idx, right_idx, stats): (M,) int64 indices into the input streams of the M pairs, in
+        emission order, and the synchronizer's counters.
+    """
+    arrays = []
+    for side, given in zip(SIDES, (left_stamps, right_stamps), strict=True):
+        a = np.asarray(given)
+        if a.ndim != 1 or not (a.size == 0 or np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(
+                f"pair_streams: {side}_stamps must be a 1-D integer array (ns), got shape {a.shape} {a.dtype}"
+            )
+        arrays.append(a.astype(np.int64))
+    ls, rs = arrays
+    stamps = np.concatenate([ls, rs])
+    side_of = np.concatenate([np.zeros(ls.size, np.int64), np.ones(rs.size, np.int64)])
+    index = np.concatenate([np.arange(ls.size), np.arange(rs.size)])
+    epochs = np.concatenate(
+        [stream_epochs(ls, regression_tolerance_ns), stream_epochs(rs, regression_tolerance_ns)]
+    )
+    order = np.lexsort((index, side_of, stamps, epochs))
+    sync = TimeSynchronizer(slop_ns, queue_size=max(1, stamps.size), regression_tolerance_ns=regression_tolerance_ns)
+    pairs: list[Pair] = []
+    current = 0
+    for k in order.tolist():
+        if epochs[k] != current:
+            pairs.extend(sync.flush())  # end of this epoch: release what it can still pair
+            current = int(epochs[k])
+        pairs.extend(sync.add(SIDES[side_of[k]], int(stamps[k]), int(index[k])))
+    pairs.extend(sync.flush())
+    li = np.fromiter((p.left for p in pairs), dtype=np.int64, count=len(pairs))
+    ri = np.fromiter((p.right for p in pairs), dtype=np.int64, count=len(pairs))
+    return li, ri, sync.stats
