@@ -1,0 +1,801 @@
+"""Read rosbag2 bags into numpy glove / force / wrist streams, fast, with specific errors.
+
+Accepted inputs (:func:`open_bag`):
+
+* a bag directory with ``metadata.yaml`` (metadata versions 4-9, mcap or sqlite3 storage, split
+  bags with several files, zstd file/message compression) -- read with ``rosbags.rosbag2.Reader``;
+* a single ``.mcap`` file -- read with ``rosbags`` (the ros2-profile MCAP reader) using the
+  schema names stored in the file; its embedded ``rosbag2`` metadata record (custom data) is read
+  with the ``mcap`` library;
+* a single ``.db3`` file -- read directly with the :mod:`sqlite3` module (``topics`` /
+  ``messages`` tables, embedded ``metadata`` table if present).
+
+:func:`read_glove_streams` pulls the glove taxel topics (and optionally the calibrated force and
+wrist pose topics) out of a bag in one pass and decodes the CDR payloads in batches with
+:mod:`biview_touch_ros.data.cdr` (no per-message deserialization into Python objects).
+
+Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
+
+Every failure is a :class:`BagError` subclass (a ``ValueError``) whose message says what was wrong,
+where (bag, file, topic, message index or byte offset) and what was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from biview_touch_ros.data import cdr
+
+SESSION_KEY = "biview_touch/session"
+SUPPORTED_METADATA_VERSIONS = (4, 5, 6, 7, 8, 9)
+SUPPORTED_STORAGE = ("mcap", "sqlite3")
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+MULTIARRAY_TYPE = "std_msgs/msg/Float32MultiArray"
+POSE_TYPE = "geometry_msgs/msg/PoseStamped"
+FRAME_TYPES = (IMAGE_TYPE, MULTIARRAY_TYPE)
+POSE_TYPES = (POSE_TYPE,)
+
+DEFAULT_TOPICS: dict[str, str] = {
+    "left": "/glove/left/taxels",
+    "right": "/glove/right/taxels",
+    "left_force": "/glove/left/force",
+    "right_force": "/glove/right/force",
+    "left_pose": "/wrist/left/pose",
+    "right_pose": "/wrist/right/pose",
+}
+
+
+# ============================================================================= errors
+
+
+class BagError(ValueError):
+    """Base class of every bag-reading error in this module."""
+
+
+class BagNotFoundError(BagError):
+    """The given bag path does not exist."""
+
+
+class MissingMetadataError(BagError):
+    """A bag directory has no ``metadata.yaml``."""
+
+
+class MetadataError(BagError):
+    """``metadata.yaml`` (or a file's embedded metadata / session JSON) is malformed."""
+
+
+class UnsupportedBagError(BagError):
+    """The bag uses a metadata version, storage plugin, file type or serialization we cannot read."""
+
+
+class CorruptBagError(BagError):
+    """A storage file is truncated or corrupt, or a message payload cannot be decoded.
+
+    Attributes:
+        file: the storage file at fault, where it could be determined.
+        offset: byte offset in ``file`` up to which it was readable, where known.
+        message_index: index of the failing message (in read order of the requested topics), where known.
+    """
+
+    def __init__(
+        self, msg: str, *, file: Path | None = None, offset: int | None = None, message_index: int | None = None
+    ) -> None:
+        super().__init__(msg)
+        self.file = file
+        self.offset = offset
+        self.message_index = message_index
+
+
+class MissingTopicError(BagError):
+    """A required glove topic is absent from the bag or has no messages."""
+
+
+class NoGloveTopicsError(MissingTopicError):
+    """The bag holds none of the wanted glove topics (the message lists what it does hold)."""
+
+
+class UnsupportedMessageTypeError(BagError):
+    """A glove / force / pose topic carries a message type we do not decode."""
+
+
+class TaxelWidthError(BagError):
+    """A frame's taxel count does not match the hand layout."""
+
+
+class WrongEncodingError(BagError):
+    """A glove Image is not ``32FC1``."""
+
+
+# ============================================================================= bag info
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic of a bag: name, message type, message count."""
+
+    name: str
+    msgtype: str
+    count: int
+
+
+@dataclass(frozen=True)
+class BagInfo:
+    """What a bag holds.
+
+    Attributes:
+        path: the bag directory or file as given.
+        storage: ``"mcap"`` or ``"sqlite3"``.
+        metadata_version: rosbag2 metadata version (``None`` for a single file without embedded metadata).
+        files: the storage files, in read order.
+        topics: topic name -> :class:`TopicInfo`.
+        start_ns, end_ns: first / last log time (ns); 0 for an empty bag.
+        message_count: messages over all topics.
+        compression: ``"file:zstd"``, ``"message:zstd"`` or ``""``.
+        custom_data: the metadata ``custom_data`` mapping (str -> str).
+        session: the parsed ``biview_touch/session`` JSON, or ``None`` when absent.
+        size_bytes: total size of the storage files.
+    """
+
+    path: Path
+    storage: str
+    metadata_version: int | None
+    files: tuple[Path, ...]
+    topics: dict[str, TopicInfo]
+    start_ns: int
+    end_ns: int
+    message_count: int
+    compression: str = ""
+    custom_data: dict[str, str] = field(default_factory=dict)
+    session: dict[str, Any] | None = None
+    size_bytes: int = 0
+
+    @property
+    def duration_ns(self) -> int:
+        """``end_ns - start_ns`` (0 for an empty bag)."""
+        return max(0, self.end_ns - self.start_ns)
+
+    def describe_topics(self) -> str:
+        """One ``name [type] (n msgs)`` entry per topic, comma separated (for error messages)."""
+        if not self.topics:
+            return "(no topics)"
+        return ", ".join(f"{t.name} [{t.msgtype}] ({t.count} msgs)" for t in self.topics.values())
+
+
+def _parse_session(custom: dict[str, str], where: str) -> dict[str, Any] | None:
+    raw = custom.get(SESSION_KEY)
+    if raw is None:
+        return None
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise MetadataError(f"{where}: custom_data[{SESSION_KEY!r}] is not valid JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise MetadataError(
+            f"{where}: custom_data[{SESSION_KEY!r}] must be a JSON object, got {type(value).__name__}"
+        )
+    return value
+
+
+def _custom_from_yaml_text(text: str, where: str) -> tuple[int | None, dict[str, str]]:
+    """(version, custom_data) from a serialized rosbag2 metadata YAML (embedded in a file)."""
+    try:
+        doc = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise MetadataError(f"{where}: embedded rosbag2 metadata is not valid YAML ({exc})") from None
+    if isinstance(doc, dict) and "rosbag2_bagfile_information" in doc:
+        doc = doc["rosbag2_bagfile_information"]
+    if not isinstance(doc, dict):
+        return None, {}
+    version = doc.get("version")
+    custom = doc.get("custom_data") or {}
+    return (int(version) if isinstance(version, int) else None), {str(k): str(v) for k, v in custom.items()}
+
+
+# ============================================================================= diagnosis of corrupt files
+
+
+def _scan_mcap(path: Path) -> tuple[bool, int, int, str]:
+    """Read an MCAP file record by record; ``(ok, good_offset, messages, detail)``.
+
+    ``good_offset`` is the byte offset after the last record read intact.
+    """
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    n = 0
+    good = 0
+    with path.open("rb") as f:
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                good = f.tell()
+                if isinstance(rec, Message):
+                    n += 1
+        except Exception as exc:  # noqa: BLE001 - any parse failure is the diagnosis we report
+            detail = str(exc)
+            return False, good, n, f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
+    return True, good, n, ""
+
+
+def _scan_sqlite(path: Path) -> tuple[bool, str]:
+    """Open a .db3 with sqlite3 and read every message row; ``(ok, detail)``."""
+    try:
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            con.execute("SELECT count(*) FROM topics").fetchone()
+            for _ in con.execute("SELECT topic_id, timestamp, length(data) FROM messages"):
+                pass
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        return False, f"{type(exc).__name__}: {exc}"
+    return True, ""
+
+
+def _diagnose(files: Sequence[Path], cause: BaseException, what: str, message_index: int | None) -> CorruptBagError:
+    """Find which storage file is damaged and build the error naming it."""
+    for f in files:
+        if not f.exists():
+            return CorruptBagError(f"{what}: storage file {f} is missing", file=f, message_index=message_index)
+        if f.suffix == ".mcap":
+            ok, offset, n, detail = _scan_mcap(f)
+            if not ok:
+                size = f.stat().st_size
+                return CorruptBagError(
+                    f"{what}: MCAP file {f} is truncated or corrupt: readable up to byte offset {offset} of "
+                    f"{size} ({n} messages intact before it); {detail}. Expected a complete MCAP file ending in "
+                    "a footer -- was the recording interrupted? (`mcap recover` can salvage the intact part)",
+                    file=f, offset=offset, message_index=message_index,
+                )
+        elif f.suffix == ".db3":
+            ok, detail = _scan_sqlite(f)
+            if not ok:
+                return CorruptBagError(
+                    f"{what}: sqlite3 file {f} is truncated or corrupt ({detail}); expected a rosbag2 sqlite3 "
+                    "database with 'topics' and 'messages' tables",
+                    file=f, message_index=message_index,
+                )
+    where = f" at message #{message_index}" if message_index is not None else ""
+    names = ", ".join(str(f) for f in files)
+    return CorruptBagError(
+        f"{what}: cannot read the bag{where} ({type(cause).__name__}: {cause}); storage files: {names}",
+        file=files[0] if len(files) == 1 else None, message_index=message_index,
+    )
+
+
+# ============================================================================= backends
+
+
+class _RosbagsBackend:
+    """A bag directory or a single .mcap file, read with ``rosbags.rosbag2.Reader``."""
+
+    def __init__(self, path: Path, files: Sequence[Path]) -> None:
+        from rosbags.rosbag2 import Reader
+
+        self.files = tuple(files)
+        self._path = path
+        try:
+            self._reader = Reader(path)
+            self._reader.open()
+        except Exception as exc:  # noqa: BLE001 - rosbags raises ReaderError, apsw / OS / struct errors
+            raise _diagnose(self.files, exc, f"bag {path}", None) from exc
+
+    def topics(self) -> dict[str, TopicInfo]:
+        out: dict[str, TopicInfo] = {}
+        for name, info in self._reader.topics.items():
+            msgtype = info.msgtype or "/".join(sorted({c.msgtype for c in info.connections}))
+            out[name] = TopicInfo(name, msgtype, int(info.msgcount))
+        return out
+
+    def span(self) -> tuple[int, int, int]:
+        n = int(self._reader.message_count)
+        if n == 0:
+            return 0, 0, 0
+        return int(self._reader.start_time), int(self._reader.end_time) - 1, n
+
+    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        wanted = set(topics)
+        conns = [c for c in self._reader.connections if c.topic in wanted]
+        if not conns:
+            return
+        for conn, log_ns, data in self._reader.messages(connections=conns):
+            yield conn.topic, log_ns, data
+
+    def close(self) -> None:
+        with suppress(Exception):
+            self._reader.close()
+
+
+class _SqliteBackend:
+    """A single rosbag2 ``.db3`` file read with the :mod:`sqlite3` module."""
+
+    def __init__(self, path: Path) -> None:
+        self.files = (path,)
+        self._path = path
+        try:
+            self._con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+            tables = {r[0] for r in self._con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except sqlite3.Error as exc:
+            raise CorruptBagError(
+                f"sqlite3 file {path} is truncated or corrupt ({type(exc).__name__}: {exc}); expected a rosbag2 "
+                "sqlite3 database",
+                file=path,
+            ) from exc
+        if not {"topics", "messages"} <= tables:
+            self._con.close()
+            raise CorruptBagError(
+                f"{path} is a sqlite3 database but not a rosbag2 bag: tables {sorted(tables)}, expected 'topics' "
+                "and 'messages'",
+                file=path,
+            )
+        self._tables = tables
+        try:
+            rows = self._con.execute("SELECT id, name, type, serialization_format FROM topics ORDER BY id").fetchall()
+            stats = self._con.execute(
+                "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages GROUP BY topic_id"
+            ).fetchall()
+        except sqlite3.Error as exc:
+            self._con.close()
+            raise CorruptBagError(f"sqlite3 file {path} is corrupt ({type(exc).__name__}: {exc})", file=path) from exc
+        bad = sorted({fmt for _, _, _, fmt in rows if fmt != "cdr"})
+        if bad:
+            self._con.close()
+            raise UnsupportedBagError(f"{path}: serialization format(s) {bad} not supported, expected 'cdr'")
+        by_id = {cid: (n, lo, hi) for cid, n, lo, hi in stats}
+        self._ids: dict[str, list[int]] = {}
+        self._topics: dict[str, TopicInfo] = {}
+        for cid, name, msgtype, _ in rows:
+            self._ids.setdefault(name, []).append(cid)
+            prev = self._topics.get(name)
+            count = by_id.get(cid, (0, 0, 0))[0] + (prev.count if prev else 0)
+            self._topics[name] = TopicInfo(name, msgtype, count)
+        lows = [lo for n, lo, _ in by_id.values() if n]
+        highs = [hi for n, _, hi in by_id.values() if n]
+        total = sum(n for n, _, _ in by_id.values())
+        self._span = (min(lows), max(highs), total) if total else (0, 0, 0)
+        self._id_topic = {cid: name for cid, name, _, _ in rows}
+
+    def embedded_metadata(self) -> tuple[int | None, dict[str, str]]:
+        if "metadata" not in self._tables:
+            return None, {}
+        row = self._con.execute("SELECT metadata_version, metadata FROM metadata ORDER BY id DESC LIMIT 1").fetchone()
+        if row is None:
+            return None, {}
+        version, custom = _custom_from_yaml_text(row[1], f"sqlite3 file {self._path}")
+        return (version if version is not None else int(row[0])), custom
+
+    def topics(self) -> dict[str, TopicInfo]:
+        return dict(self._topics)
+
+    def span(self) -> tuple[int, int, int]:
+        return self._span
+
+    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        ids = [cid for t in topics for cid in self._ids.get(t, [])]
+        if not ids:
+            return
+        marks = ",".join("?" * len(ids))
+        cur = self._con.execute(
+            f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) ORDER BY timestamp, id", ids
+        )
+        id_topic = self._id_topic
+        for cid, log_ns, data in cur:
+            yield id_topic[cid], log_ns, data
+
+    def close(self) -> None:
+        with suppress(sqlite3.Error):
+            self._con.close()
+
+
+def _mcap_embedded_metadata(path: Path) -> tuple[int | None, dict[str, str]]:
+    """(version, custom_data) from the ``rosbag2`` metadata record of an MCAP file, if any."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        for rec in make_reader(f).iter_metadata():
+            if rec.name == "rosbag2" and "serialized_metadata" in rec.metadata:
+                return _custom_from_yaml_text(rec.metadata["serialized_metadata"], f"MCAP file {path}")
+    return None, {}
+
+
+# ============================================================================= open_bag
+
+
+def _load_metadata_yaml(bagdir: Path) -> dict[str, Any]:
+    meta_path = bagdir / "metadata.yaml"
+    if not meta_path.is_file():
+        present = sorted(p.name for p in bagdir.iterdir())[:20]
+        storage = [n for n in present if n.endswith((".mcap", ".db3"))]
+        hint = (
+            f"; it holds storage file(s) {storage}: pass one of them directly, or recreate the metadata with "
+            "`ros2 bag reindex`"
+            if storage
+            else ""
+        )
+        raise MissingMetadataError(
+            f"bag directory {bagdir} has no metadata.yaml (expected a rosbag2 bag directory; contents: "
+            f"{present or 'empty'}){hint}"
+        )
+    try:
+        doc = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise MetadataError(f"{meta_path} is not valid YAML ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("rosbag2_bagfile_information"), dict):
+        raise MetadataError(f"{meta_path}: expected a top-level 'rosbag2_bagfile_information' mapping")
+    info = doc["rosbag2_bagfile_information"]
+    for key in ("version", "storage_identifier", "relative_file_paths", "topics_with_message_count"):
+        if key not in info:
+            raise MetadataError(f"{meta_path}: rosbag2_bagfile_information has no '{key}' key")
+    version = info["version"]
+    if not isinstance(version, int) or version not in SUPPORTED_METADATA_VERSIONS:
+        raise UnsupportedBagError(
+            f"{meta_path}: metadata version {version!r} not supported, expected one of "
+            f"{SUPPORTED_METADATA_VERSIONS[0]}-{SUPPORTED_METADATA_VERSIONS[-1]}"
+        )
+    if info["storage_identifier"] not in SUPPORTED_STORAGE:
+        raise UnsupportedBagError(
+            f"{meta_path}: storage plugin {info['storage_identifier']!r} not supported, expected one of "
+            f"{list(SUPPORTED_STORAGE)}"
+        )
+    formats = sorted({str((t.get("topic_metadata") or {}).get("serialization_format"))
+                      for t in info["topics_with_message_count"] or []} - {"cdr"})
+    if formats:
+        raise UnsupportedBagError(f"{meta_path}: serialization format(s) {formats} not supported, expected 'cdr'")
+    mode = str(info.get("compression_mode") or "").lower()
+    fmt = str(info.get("compression_format") or "")
+    if mode not in ("", "none") and fmt != "zstd":
+        raise UnsupportedBagError(f"{meta_path}: compression format {fmt!r} not supported, expected 'zstd'")
+    return info
+
+
+class Bag:
+    """An open bag (directory or single file). Use as a context manager; see :func:`open_bag`."""
+
+    def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        if not path.exists():
+            raise BagNotFoundError(f"bag not found: {path} (expected a rosbag2 directory, a .mcap or a .db3 file)")
+        self.path = path
+        version: int | None
+        custom: dict[str, str]
+        compression = ""
+        if path.is_dir():
+            meta = _load_metadata_yaml(path)
+            version = int(meta["version"])
+            storage = str(meta["storage_identifier"])
+            files = tuple(path / Path(str(p)).name for p in meta["relative_file_paths"])
+            missing = [str(f) for f in files if not f.exists()]
+            if missing:
+                raise CorruptBagError(
+                    f"bag {path}: metadata.yaml lists storage file(s) that do not exist: {missing}",
+                    file=Path(missing[0]),
+                )
+            mode = str(meta.get("compression_mode") or "").lower()
+            if mode and mode != "none":
+                compression = f"{mode}:{meta.get('compression_format') or '?'}"
+            custom = {str(k): str(v) for k, v in (meta.get("custom_data") or {}).items()}
+            self._backend: _RosbagsBackend | _SqliteBackend = _RosbagsBackend(path, files)
+        elif path.suffix == ".mcap":
+            storage, files = "mcap", (path,)
+            self._backend = _RosbagsBackend(path, files)
+            try:
+                version, custom = _mcap_embedded_metadata(path)
+            except MetadataError:
+                self._backend.close()
+                raise
+            except Exception as exc:  # noqa: BLE001 - mcap library errors on a damaged summary
+                self._backend.close()
+                raise _diagnose(files, exc, f"bag {path}", None) from exc
+        elif path.suffix == ".db3":
+            storage, files = "sqlite3", (path,)
+            self._backend = _SqliteBackend(path)
+            version, custom = self._backend.embedded_metadata()
+        else:
+            raise UnsupportedBagError(
+                f"{path}: not a bag (expected a rosbag2 directory with metadata.yaml, a .mcap or a .db3 file; "
+                f"got a file with suffix {path.suffix!r})"
+            )
+        where = f"bag {path}"
+        try:
+            session = _parse_session(custom, where)
+        except MetadataError:
+            self._backend.close()
+            raise
+        start, end, count = self._backend.span()
+        self.info = BagInfo(
+            path=path,
+            storage=storage,
+            metadata_version=version,
+            files=files,
+            topics=self._backend.topics(),
+            start_ns=start,
+            end_ns=end,
+            message_count=count,
+            compression=compression,
+            custom_data=custom,
+            session=session,
+            size_bytes=sum(f.stat().st_size for f in files if f.exists()),
+        )
+
+    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        """Yield ``(topic, log_time_ns, payload)`` for the given topics in log-time order.
+
+        Raises:
+            CorruptBagError: naming the damaged file and the index of the failing message.
+        """
+        n = 0
+        try:
+            for item in self._backend.raw(list(topics)):
+                yield item
+                n += 1
+        except BagError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - storage libraries raise many unrelated error types
+            raise _diagnose(self.info.files, exc, f"bag {self.path}", n) from exc
+
+    def close(self) -> None:
+        """Release the storage files."""
+        self._backend.close()
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_bag(path: str | Path) -> Bag:
+    """Open a bag directory (metadata v4-9, mcap/sqlite3, split) or a single .mcap / .db3 file."""
+    return Bag(path)
+
+
+def bag_info(path: str | Path) -> BagInfo:
+    """:class:`BagInfo` of a bag without reading its messages."""
+    with open_bag(path) as bag:
+        return bag.info
+
+
+# ============================================================================= glove streams
+
+
+@dataclass
+class TopicStream:
+    """One decoded topic.
+
+    Attributes:
+        topic, msgtype: where it came from.
+        stamps_ns: (N,) int64 sample time: ``header.stamp`` (Image, PoseStamped) or the log time
+            (Float32MultiArray, which has no header); see ``stamp_source``.
+        log_ns: (N,) int64 bag log (receive) time.
+        values: (N, C) float32 taxel frames, or (N, 7) float64 poses ``[x, y, z, qx, qy, qz, qw]``.
+        stamp_source: ``"header"`` or ``"log_time"``.
+        read: messages read from the bag (before dropping non-finite ones).
+        nonfinite_dropped: messages skipped because they held NaN or inf.
+    """
+
+    topic: str
+    msgtype: str
+    stamps_ns: np.ndarray
+    log_ns: np.ndarray
+    values: np.ndarray
+    stamp_source: str
+    read: int
+    nonfinite_dropped: int
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+    def stats(self) -> dict[str, Any]:
+        """JSON-able summary (counts, stamp source, first/last stamp)."""
+        return {
+            "topic": self.topic,
+            "msgtype": self.msgtype,
+            "read": self.read,
+            "kept": len(self),
+            "nonfinite_dropped": self.nonfinite_dropped,
+            "stamp_source": self.stamp_source,
+            "first_stamp_ns": int(self.stamps_ns[0]) if len(self) else None,
+            "last_stamp_ns": int(self.stamps_ns[-1]) if len(self) else None,
+        }
+
+
+@dataclass
+class GloveStreams:
+    """Decoded glove, force and wrist streams of one bag.
+
+    Attributes:
+        info: the bag's :class:`BagInfo`.
+        left, right: taxel streams (N_l, C) / (N_r, C) float32.
+        left_force, right_force: calibrated force streams (newtons per taxel), or ``None`` if the
+            bag has no such topic (or it was not requested).
+        left_pose, right_pose: wrist pose streams (N, 7) float64, or ``None``.
+        missing: roles whose optional topic the bag lacks, e.g. ``["left_pose"]``.
+    """
+
+    info: BagInfo
+    left: TopicStream
+    right: TopicStream
+    left_force: TopicStream | None = None
+    right_force: TopicStream | None = None
+    left_pose: TopicStream | None = None
+    right_pose: TopicStream | None = None
+    missing: list[str] = field(default_factory=list)
+
+    def stats(self) -> dict[str, Any]:
+        """Per-role stream statistics (including non-finite frames dropped) and the missing roles."""
+        out: dict[str, Any] = {"missing": list(self.missing)}
+        for role in DEFAULT_TOPICS:
+            s = getattr(self, role)
+            out[role] = s.stats() if s is not None else None
+        return out
+
+
+def _decode(
+    topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], width: int, bag: Bag, pos: list[int]
+) -> TopicStream:
+    """Decode one topic's payloads; maps decoder errors onto :class:`BagError` subclasses."""
+    where = f"bag {bag.path}, topic {topic} [{msgtype}]"
+    logs = np.asarray(log_ns, dtype=np.int64)
+    try:
+        if msgtype == IMAGE_TYPE:
+            stamps, values = cdr.decode_images(payloads, width=width)
+            source = "header"
+        elif msgtype == MULTIARRAY_TYPE:
+            values = cdr.decode_float32_multiarrays(payloads, width=width)
+            stamps, source = logs.copy(), "log_time"
+        else:
+            stamps, values = cdr.decode_poses(payloads)
+            source = "header"
+    except cdr.CdrEncodingError as exc:
+        raise WrongEncodingError(
+            f"{where}: message #{exc.index} has image encoding {exc.got!r}, expected {exc.expected!r} "
+            "(one float32 per taxel)"
+        ) from None
+    except cdr.CdrShapeError as exc:
+        raise TaxelWidthError(
+            f"{where}: taxel width mismatch at message #{exc.index}: got {exc.got}, expected {exc.expected} "
+            "(the hand layout's taxel count C)"
+        ) from None
+    except cdr.CdrError as exc:
+        idx = exc.index
+        bag_idx = pos[idx] if idx is not None and idx < len(pos) else None
+        files = bag.info.files
+        file = files[0] if len(files) == 1 else None
+        raise CorruptBagError(
+            f"{where}: cannot decode message #{idx} of the topic (#{bag_idx} of those read from the bag, log time "
+            f"{log_ns[idx] if idx is not None else '?'} ns): {exc.reason}; files: {', '.join(map(str, files))}",
+            file=file, message_index=bag_idx,
+        ) from None
+    finite = np.isfinite(values).all(axis=1)
+    dropped = int(values.shape[0] - finite.sum())
+    if dropped:
+        values, stamps, logs = values[finite], stamps[finite], logs[finite]
+    return TopicStream(topic, msgtype, stamps, logs, values, source, len(payloads), dropped)
+
+
+def read_glove_streams(
+    path: str | Path,
+    left_topic: str = DEFAULT_TOPICS["left"],
+    right_topic: str = DEFAULT_TOPICS["right"],
+    *,
+    left_force_topic: str | None = DEFAULT_TOPICS["left_force"],
+    right_force_topic: str | None = DEFAULT_TOPICS["right_force"],
+    left_pose_topic: str | None = DEFAULT_TOPICS["left_pose"],
+    right_pose_topic: str | None = DEFAULT_TOPICS["right_pose"],
+    num_taxels: int | None = None,
+) -> GloveStreams:
+    """Read the glove taxel topics (required) and force / pose topics (optional) of one bag.
+
+    Args:
+        path: bag directory, ``.mcap`` or ``.db3`` file.
+        left_topic, right_topic: taxel topics (``sensor_msgs/msg/Image`` 32FC1 1 x C, or
+            ``std_msgs/msg/Float32MultiArray`` of C values).
+        left_force_topic, right_force_topic: calibrated force topics (same types); ``None`` to skip.
+            Absent from the bag -> the stream is ``None`` and the role is listed in ``missing``.
+        left_pose_topic, right_pose_topic: wrist ``geometry_msgs/msg/PoseStamped`` topics; ``None`` to skip.
+        num_taxels: C; defaults to the shipped hand layout's taxel count.
+
+    Returns:
+        :class:`GloveStreams`; frames with NaN/inf are dropped and counted per stream.
+
+    Raises:
+        NoGloveTopicsError: neither taxel topic is in the bag (the message lists what is).
+        MissingTopicError: one taxel topic is absent or has no messages.
+        UnsupportedMessageTypeError, WrongEncodingError, TaxelWidthError, CorruptBagError, ...
+    """
+    if num_taxels is None:
+        from biview_touch_ros.layout import HandLayout
+
+        num_taxels = HandLayout.default().num_taxels
+    roles = {
+        "left": left_topic,
+        "right": right_topic,
+        "left_force": left_force_topic,
+        "right_force": right_force_topic,
+        "left_pose": left_pose_topic,
+        "right_pose": right_pose_topic,
+    }
+    with open_bag(path) as bag:
+        info = bag.info
+        present = {r: t for r, t in roles.items() if t is not None and t in info.topics}
+        if "left" not in present and "right" not in present:
+            raise NoGloveTopicsError(
+                f"bag {path} has none of the glove topics {left_topic}, {right_topic}; it holds: "
+                f"{info.describe_topics()} (pass the right topic names, e.g. --left-topic / --right-topic)"
+            )
+        for r in ("left", "right"):
+            if r not in present:
+                raise MissingTopicError(
+                    f"bag {path} has no {r} glove topic {roles[r]}; it holds: {info.describe_topics()}"
+                )
+            if info.topics[roles[r]].count == 0:
+                raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages")
+        for r, t in present.items():
+            msgtype = info.topics[t].msgtype
+            allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES
+            if msgtype not in allowed:
+                raise UnsupportedMessageTypeError(
+                    f"bag {path}: topic {t} ({r.replace('_', ' ')}) has message type {msgtype!r}, expected one of "
+                    f"{list(allowed)}"
+                )
+        topic_roles: dict[str, list[str]] = {}
+        for r, t in present.items():
+            topic_roles.setdefault(t, []).append(r)
+        payloads: dict[str, list[bytes]] = {t: [] for t in topic_roles}
+        logs: dict[str, list[int]] = {t: [] for t in topic_roles}
+        positions: dict[str, list[int]] = {t: [] for t in topic_roles}
+        for i, (topic, log_ns, data) in enumerate(bag.messages(topic_roles)):
+            payloads[topic].append(data)
+            logs[topic].append(log_ns)
+            positions[topic].append(i)
+        streams: dict[str, TopicStream] = {}
+        for t, rs in topic_roles.items():
+            msgtype = info.topics[t].msgtype
+            s = _decode(t, msgtype, payloads[t], logs[t], num_taxels, bag, positions[t])
+            for r in rs:
+                streams[r] = s
+            payloads[t] = []
+    missing = [r for r in roles if r not in ("left", "right") and roles[r] is not None and r not in present]
+    return GloveStreams(
+        info=info,
+        left=streams["left"],
+        right=streams["right"],
+        left_force=streams.get("left_force"),
+        right_force=streams.get("right_force"),
+        left_pose=streams.get("left_pose"),
+        right_pose=streams.get("right_pose"),
+        missing=missing,
+    )
+
+
+__all__ = [
+    "DEFAULT_TOPICS",
+    "SESSION_KEY",
+    "Bag",
+    "BagError",
+    "BagInfo",
+    "BagNotFoundError",
+    "CorruptBagError",
+    "GloveStreams",
+    "MetadataError",
+    "MissingMetadataError",
+    "MissingTopicError",
+    "NoGloveTopicsError",
+    "TaxelWidthError",
+    "TopicInfo",
+    "TopicStream",
+    "UnsupportedBagError",
+    "UnsupportedMessageTypeError",
+    "WrongEncodingError",
+    "bag_info",
+    "open_bag",
+    "read_glove_streams",
+]

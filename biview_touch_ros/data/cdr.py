@@ -1,0 +1,478 @@
+"""Fast CDR decoding of glove and wrist messages straight into numpy.
+
+Decodes batches of serialized ROS 2 messages (XCDR1 plain CDR, as rosbag2 stores them) without
+building a Python object per message or per field:
+
+* ``sensor_msgs/msg/Image`` (32FC1, 1 x C) -> stamps (N,) int64 ns, frames (N, C) float32
+* ``std_msgs/msg/Float32MultiArray`` (headerless) -> frames (N, C) float32
+* ``geometry_msgs/msg/PoseStamped`` -> stamps (N,) int64 ns, poses (N, 7) float64
+  ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion)
+
+How: the variable-length prefix of one message (encapsulation, header, frame id, encoding, ...)
+is parsed once with :mod:`struct` to find the field offsets. Messages of the same byte length
+whose structural bytes equal that reference message share those offsets, so the whole group is
+viewed as one (n, length) uint8 matrix and the stamps and payload are sliced out with
+``np.frombuffer`` views. Messages that differ structurally (another frame id of the same total
+length, say) fall back to a per-message :mod:`struct` parse. Either way each message is validated.
+
+Errors are :class:`CdrError` (a ``ValueError``) carrying the index of the offending message within
+the batch; :mod:`biview_touch_ros.data.bagio` adds topic and file.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+Buffer = bytes | bytearray | memoryview
+
+_ENCAPSULATION_LE = b"\x00\x01"
+_ENCAPSULATION_BE = b"\x00\x00"
+_CDR_ORIGIN = 4  # CDR alignment is relative to the end of the 4-byte encapsulation header
+_NS_PER_S = 1_000_000_000
+IMAGE_ENCODING_32FC1 = "32FC1"
+POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+class CdrError(ValueError):
+    """A serialized message could not be decoded.
+
+    Attributes:
+        index: position of the offending message in the decoded batch (``None`` if unknown).
+        reason: what was wrong, without the position.
+    """
+
+    def __init__(self, reason: str, index: int | None = None) -> None:
+        self.index = index
+        self.reason = reason
+        where = f"message #{index}: " if index is not None else ""
+        super().__init__(f"{where}{reason}")
+
+
+class CdrEncodingError(CdrError):
+    """An Image's ``encoding`` is not the expected one (e.g. ``mono8`` instead of ``32FC1``)."""
+
+    def __init__(self, got: str, expected: str, index: int | None = None) -> None:
+        self.got = got
+        self.expected = expected
+        super().__init__(f"image encoding is {got!r}, expected {expected!r}", index)
+
+
+class CdrShapeError(CdrError):
+    """A frame's taxel count (or image shape) is not the expected one."""
+
+    def __init__(self, got: str, expected: str, index: int | None = None) -> None:
+        self.got = got
+        self.expected = expected
+        super().__init__(f"frame shape is {got}, expected {expected}", index)
+
+
+# ----------------------------------------------------------------------------- primitive reads
+
+
+def _align(pos: int, n: int) -> int:
+    """Round ``pos`` (an absolute offset) up to a multiple of ``n`` relative to the CDR origin."""
+    rel = pos - _CDR_ORIGIN
+    return _CDR_ORIGIN + (rel + n - 1) // n * n
+
+
+def _endian(buf: Buffer, index: int | None) -> str:
+    """``'<'`` or ``'>'`` from the encapsulation header; raises on anything but plain CDR."""
+    if len(buf) < _CDR_ORIGIN:
+        raise CdrError(f"payload is {len(buf)} bytes, shorter than the 4-byte CDR encapsulation header", index)
+    head = bytes(buf[:2])
+    if head == _ENCAPSULATION_LE:
+        return "<"
+    if head == _ENCAPSULATION_BE:
+        return ">"
+    raise CdrError(
+        f"unsupported CDR encapsulation {head.hex()} (expected 0001 little-endian or 0000 big-endian plain CDR)", index
+    )
+
+
+class _Cursor:
+    """Bounds-checked struct reader over one payload (used once per group, or on the slow path)."""
+
+    __slots__ = ("buf", "pos", "end", "index")
+
+    def __init__(self, buf: Buffer, endian: str, index: int | None) -> None:
+        self.buf = buf
+        self.pos = _CDR_ORIGIN
+        self.end = endian
+        self.index = index
+
+    def _need(self, n: int, what: str) -> None:
+        if self.pos + n > len(self.buf):
+            raise CdrError(
+                f"payload truncated reading {what}: needs {n} bytes at offset {self.pos}, "
+                f"payload is {len(self.buf)} bytes",
+                self.index,
+            )
+
+    def u32(self, what: str) -> int:
+        self.pos = _align(self.pos, 4)
+        self._need(4, what)
+        (v,) = struct.unpack_from(self.end + "I", self.buf, self.pos)
+        self.pos += 4
+        return int(v)
+
+    def i32(self, what: str) -> int:
+        self.pos = _align(self.pos, 4)
+        self._need(4, what)
+        (v,) = struct.unpack_from(self.end + "i", self.buf, self.pos)
+        self.pos += 4
+        return int(v)
+
+    def u8(self, what: str) -> int:
+        self._need(1, what)
+        v = self.buf[self.pos]
+        self.pos += 1
+        return int(v)
+
+    def string(self, what: str) -> str:
+        n = self.u32(f"{what} length")
+        if n == 0:
+            return ""
+        self._need(n, what)
+        raw = bytes(self.buf[self.pos : self.pos + n])
+        self.pos += n
+        if raw[-1:] != b"\x00":
+            raise CdrError(f"{what} is not NUL-terminated (corrupt payload)", self.index)
+        try:
+            return raw[:-1].decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CdrError(f"{what} is not valid UTF-8 (corrupt payload): {exc}", self.index) from None
+
+    def stamp(self) -> int:
+        sec = self.i32("header.stamp.sec")
+        nsec = self.u32("header.stamp.nanosec")
+        if nsec >= _NS_PER_S:
+            raise CdrError(f"header.stamp.nanosec is {nsec}, expected < 1e9 (corrupt payload)", self.index)
+        return sec * _NS_PER_S + nsec
+
+
+# ----------------------------------------------------------------------------- per-message layouts
+
+
+@dataclass(frozen=True)
+class ImageLayout:
+    """Field offsets and values of one serialized ``sensor_msgs/msg/Image``.
+
+    Attributes:
+        endian: ``'<'`` or ``'>'`` (CDR byte order of the fields).
+        stamp_ns: header stamp, ns.
+        frame_id: header frame id.
+        height, width, step: image shape fields (step in bytes per row).
+        encoding: pixel encoding string, e.g. ``"32FC1"``.
+        data_bigendian: the ``is_bigendian`` flag of the pixel data.
+        data_offset: byte offset of the first pixel byte in the payload.
+        data_len: number of pixel bytes.
+    """
+
+    endian: str
+    stamp_ns: int
+    frame_id: str
+    height: int
+    width: int
+    step: int
+    encoding: str
+    data_bigendian: bool
+    data_offset: int
+    data_len: int
+
+
+def parse_image_layout(buf: Buffer, index: int | None = None) -> ImageLayout:
+    """Parse the fixed and variable-length fields of one serialized Image (no pixel copy)."""
+    end = _endian(buf, index)
+    cur = _Cursor(buf, end, index)
+    stamp = cur.stamp()
+    frame_id = cur.string("header.frame_id")
+    height = cur.u32("height")
+    width = cur.u32("width")
+    encoding = cur.string("encoding")
+    bigendian = cur.u8("is_bigendian")
+    step = cur.u32("step")
+    n = cur.u32("data length")
+    if cur.pos + n > len(buf):
+        raise CdrError(
+            f"payload truncated: image data needs {n} bytes at offset {cur.pos}, payload is {len(buf)} bytes", index
+        )
+    return ImageLayout(end, stamp, frame_id, height, width, step, encoding, bool(bigendian), cur.pos, n)
+
+
+@dataclass(frozen=True)
+class MultiArrayLayout:
+    """Field offsets of one serialized ``std_msgs/msg/Float32MultiArray``.
+
+    Attributes:
+        endian: CDR byte order.
+        dims: ``(label, size, stride)`` per layout dimension.
+        data_offset_field: the ``layout.data_offset`` value (elements skipped at the front of data).
+        count: number of float32 elements in ``data``.
+        data_start: byte offset of ``data[0]`` in the payload.
+    """
+
+    endian: str
+    dims: tuple[tuple[str, int, int], ...]
+    data_offset_field: int
+    count: int
+    data_start: int
+
+    @property
+    def values(self) -> int:
+        """Usable values per message: ``count - data_offset_field``."""
+        return self.count - self.data_offset_field
+
+
+def parse_multiarray_layout(buf: Buffer, index: int | None = None) -> MultiArrayLayout:
+    """Parse the layout prefix of one serialized Float32MultiArray."""
+    end = _endian(buf, index)
+    cur = _Cursor(buf, end, index)
+    ndim = cur.u32("layout.dim length")
+    if ndim > 64:
+        raise CdrError(f"layout.dim has {ndim} entries (corrupt payload?), expected a handful", index)
+    dims = []
+    for k in range(ndim):
+        label = cur.string(f"layout.dim[{k}].label")
+        size = cur.u32(f"layout.dim[{k}].size")
+        stride = cur.u32(f"layout.dim[{k}].stride")
+        dims.append((label, size, stride))
+    data_offset = cur.u32("layout.data_offset")
+    count = cur.u32("data length")
+    start = _align(cur.pos, 4)
+    if start + 4 * count > len(buf):
+        raise CdrError(
+            f"payload truncated: data needs {4 * count} bytes at offset {start}, payload is {len(buf)} bytes", index
+        )
+    if data_offset > count:
+        raise CdrError(f"layout.data_offset {data_offset} exceeds the {count} data elements", index)
+    return MultiArrayLayout(end, tuple(dims), data_offset, count, start)
+
+
+@dataclass(frozen=True)
+class PoseLayout:
+    """Field offsets of one serialized ``geometry_msgs/msg/PoseStamped``.
+
+    Attributes:
+        endian: CDR byte order.
+        stamp_ns: header stamp, ns.
+        frame_id: header frame id.
+        pose_offset: byte offset of ``pose.position.x`` (7 float64 follow).
+    """
+
+    endian: str
+    stamp_ns: int
+    frame_id: str
+    pose_offset: int
+
+
+def parse_pose_layout(buf: Buffer, index: int | None = None) -> PoseLayout:
+    """Parse the header of one serialized PoseStamped and locate its 7 float64 values."""
+    end = _endian(buf, index)
+    cur = _Cursor(buf, end, index)
+    stamp = cur.stamp()
+    frame_id = cur.string("header.frame_id")
+    off = _align(cur.pos, 8)
+    if off + 56 > len(buf):
+        raise CdrError(f"payload truncated: pose needs 56 bytes at offset {off}, payload is {len(buf)} bytes", index)
+    return PoseLayout(end, stamp, frame_id, off)
+
+
+# ----------------------------------------------------------------------------- batch machinery
+
+
+def _lengths(payloads: Sequence[Buffer]) -> np.ndarray:
+    return np.fromiter((len(p) for p in payloads), dtype=np.int64, count=len(payloads))
+
+
+def _groups(lengths: np.ndarray) -> list[np.ndarray]:
+    """Indices of the messages of each distinct byte length, in first-seen order (stable)."""
+    order = np.argsort(lengths, kind="stable")
+    sorted_len = lengths[order]
+    cuts = np.flatnonzero(np.diff(sorted_len)) + 1
+    return sorted(np.split(order, cuts), key=lambda g: int(g[0]))
+
+
+def _matrix(payloads: Sequence[Buffer], idx: np.ndarray, length: int) -> np.ndarray:
+    """(len(idx), length) uint8 view over the concatenated payloads of one group."""
+    joined = b"".join(payloads[int(i)] for i in idx)
+    return np.frombuffer(joined, dtype=np.uint8).reshape(len(idx), length)
+
+
+def _same_as_first(mat: np.ndarray, spans: Sequence[tuple[int, int]]) -> np.ndarray:
+    """(n,) bool: rows whose bytes in every ``[a, b)`` span equal row 0's."""
+    ok = np.ones(mat.shape[0], dtype=bool)
+    for a, b in spans:
+        if b > a:
+            ok &= (mat[:, a:b] == mat[0, a:b]).all(axis=1)
+    return ok
+
+
+def _stamps_from(mat: np.ndarray, endian: str, first_index: np.ndarray) -> np.ndarray:
+    """(n,) int64 ns from the header stamp at bytes 4..12 of each row; validates nanosec."""
+    sec = mat[:, 4:8].copy().view(endian + "i4").reshape(-1).astype(np.int64)
+    nsec = mat[:, 8:12].copy().view(endian + "u4").reshape(-1).astype(np.int64)
+    bad = np.flatnonzero(nsec >= _NS_PER_S)
+    if bad.size:
+        i = int(first_index[bad[0]])
+        raise CdrError(f"header.stamp.nanosec is {int(nsec[bad[0]])}, expected < 1e9 (corrupt payload)", i)
+    return sec * _NS_PER_S + nsec
+
+
+def _floats_from(mat: np.ndarray, start: int, count: int, dtype: str) -> np.ndarray:
+    """(n, count) values of ``dtype`` starting at byte ``start`` of each row (copied)."""
+    size = np.dtype(dtype).itemsize
+    block = np.ascontiguousarray(mat[:, start : start + size * count])
+    return block.view(dtype).reshape(mat.shape[0], count)
+
+
+# ----------------------------------------------------------------------------- Image
+
+
+def _check_image(lay: ImageLayout, encoding: str, width: int | None, index: int) -> int:
+    """Validate one Image layout; returns its taxel count."""
+    if lay.encoding != encoding:
+        raise CdrEncodingError(lay.encoding, encoding, index)
+    if lay.height != 1:
+        raise CdrShapeError(f"{lay.height}x{lay.width} (height x width)", f"1x{width if width else 'C'}", index)
+    if width is not None and lay.width != width:
+        raise CdrShapeError(f"1x{lay.width} ({lay.width} taxels)", f"1x{width} ({width} taxels)", index)
+    if lay.step < 4 * lay.width or lay.data_len < lay.step * lay.height:
+        raise CdrError(
+            f"image step {lay.step} / data length {lay.data_len} too small for width {lay.width} float32 "
+            f"(expected step >= {4 * lay.width} and data >= step * height)",
+            index,
+        )
+    return lay.width
+
+
+def decode_images(
+    payloads: Sequence[Buffer], *, encoding: str = IMAGE_ENCODING_32FC1, width: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Decode serialized 1 x C float Images.
+
+    Args:
+        payloads: N serialized ``sensor_msgs/msg/Image`` messages.
+        encoding: the required pixel encoding (only ``"32FC1"`` decodes to float32).
+        width: the required taxel count C; ``None`` takes the first message's width and requires
+            every other message to match it.
+
+    Returns:
+        ``(stamps_ns (N,) int64, frames (N, C) float32)`` in input order.
+
+    Raises:
+        CdrEncodingError, CdrShapeError, CdrError: naming the index of the first bad message.
+    """
+    if encoding != IMAGE_ENCODING_32FC1:
+        raise ValueError(f"decode_images decodes only {IMAGE_ENCODING_32FC1!r} images, got encoding={encoding!r}")
+    n = len(payloads)
+    if n == 0:
+        return np.empty(0, np.int64), np.empty((0, width or 0), np.float32)
+    if width is None:
+        width = _check_image(parse_image_layout(payloads[0], 0), encoding, None, 0)
+    stamps = np.empty(n, np.int64)
+    frames = np.empty((n, width), np.float32)
+    lengths = _lengths(payloads)
+    for idx in _groups(lengths):
+        i0 = int(idx[0])
+        lay = parse_image_layout(payloads[i0], i0)
+        _check_image(lay, encoding, width, i0)
+        mat = _matrix(payloads, idx, int(lengths[i0]))
+        same = _same_as_first(mat, [(0, 4), (12, lay.data_offset)])
+        fast, slow = idx[same], idx[~same]
+        if fast.size:
+            sub = mat[same] if slow.size else mat
+            stamps[fast] = _stamps_from(sub, lay.endian, fast)
+            dt = (">" if lay.data_bigendian else "<") + "f4"
+            frames[fast] = _floats_from(sub, lay.data_offset, width, dt)
+        for i in slow:
+            i = int(i)
+            one = parse_image_layout(payloads[i], i)
+            _check_image(one, encoding, width, i)
+            dt = (">" if one.data_bigendian else "<") + "f4"
+            stamps[i] = one.stamp_ns
+            frames[i] = np.frombuffer(payloads[i], dtype=dt, count=width, offset=one.data_offset)
+    return stamps, frames
+
+
+# ----------------------------------------------------------------------------- Float32MultiArray
+
+
+def _check_multiarray(lay: MultiArrayLayout, width: int | None, index: int) -> int:
+    if width is not None and lay.values != width:
+        extra = f" (data has {lay.count}, layout.data_offset {lay.data_offset_field})" if lay.data_offset_field else ""
+        raise CdrShapeError(f"{lay.values} values{extra}", f"{width} values (one per taxel)", index)
+    return lay.values
+
+
+def decode_float32_multiarrays(payloads: Sequence[Buffer], *, width: int | None = None) -> np.ndarray:
+    """Decode serialized Float32MultiArray frames (``data[data_offset:]`` is the frame).
+
+    Args:
+        payloads: N serialized ``std_msgs/msg/Float32MultiArray`` messages.
+        width: required values per message C (``None``: the first message's count, for all).
+
+    Returns:
+        frames (N, C) float32 in input order (the message has no stamp; use the log time).
+    """
+    n = len(payloads)
+    if n == 0:
+        return np.empty((0, width or 0), np.float32)
+    if width is None:
+        width = _check_multiarray(parse_multiarray_layout(payloads[0], 0), None, 0)
+    frames = np.empty((n, width), np.float32)
+    lengths = _lengths(payloads)
+    for idx in _groups(lengths):
+        i0 = int(idx[0])
+        lay = parse_multiarray_layout(payloads[i0], i0)
+        _check_multiarray(lay, width, i0)
+        mat = _matrix(payloads, idx, int(lengths[i0]))
+        same = _same_as_first(mat, [(0, lay.data_start)])
+        fast, slow = idx[same], idx[~same]
+        start = lay.data_start + 4 * lay.data_offset_field
+        if fast.size:
+            sub = mat[same] if slow.size else mat
+            frames[fast] = _floats_from(sub, start, width, lay.endian + "f4")
+        for i in slow:
+            i = int(i)
+            one = parse_multiarray_layout(payloads[i], i)
+            _check_multiarray(one, width, i)
+            off = one.data_start + 4 * one.data_offset_field
+            frames[i] = np.frombuffer(payloads[i], dtype=one.endian + "f4", count=width, offset=off)
+    return frames
+
+
+# ----------------------------------------------------------------------------- PoseStamped
+
+
+def decode_poses(payloads: Sequence[Buffer]) -> tuple[np.ndarray, np.ndarray]:
+    """Decode serialized PoseStamped messages.
+
+    Returns:
+        ``(stamps_ns (N,) int64, poses (N, 7) float64 [x, y, z, qx, qy, qz, qw])`` in input order.
+    """
+    n = len(payloads)
+    stamps = np.empty(n, np.int64)
+    poses = np.empty((n, 7), np.float64)
+    if n == 0:
+        return stamps, poses
+    lengths = _lengths(payloads)
+    for idx in _groups(lengths):
+        i0 = int(idx[0])
+        lay = parse_pose_layout(payloads[i0], i0)
+        mat = _matrix(payloads, idx, int(lengths[i0]))
+        same = _same_as_first(mat, [(0, 4), (12, lay.pose_offset)])
+        fast, slow = idx[same], idx[~same]
+        if fast.size:
+            sub = mat[same] if slow.size else mat
+            stamps[fast] = _stamps_from(sub, lay.endian, fast)
+            poses[fast] = _floats_from(sub, lay.pose_offset, 7, lay.endian + "f8")
+        for i in slow:
+            i = int(i)
+            one = parse_pose_layout(payloads[i], i)
+            stamps[i] = one.stamp_ns
+            poses[i] = np.frombuffer(payloads[i], dtype=one.endian + "f8", count=7, offset=one.pose_offset)
+    return stamps, poses

@@ -1,0 +1,222 @@
+"""Corpus config: load ``config/corpus_*.yaml`` (with ``extends``), apply overrides, validate.
+
+The file's sections are declared in :data:`CORPUS_SPEC`; task entries are validated against
+their family's parameter spec by :mod:`biview_touch_ros.data.corpus.tasks`. Units are in the key
+names: ``_s`` seconds, ``_m`` metres, ``_rad`` radians, ``_n`` newtons, ``_hz`` hertz. ``[lo, hi]``
+values are uniform ranges.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from biview_touch_ros.data.corpus.schema import CorpusConfigError, Field, check_map, deep_merge
+from biview_touch_ros.resources import config_path
+
+F = Field
+
+_QOS = F("map", spec={
+    "reliability": F("choice", choices=("reliable", "best_effort")),
+    "durability": F("choice", choices=("volatile", "transient_local")),
+    "depth": F("int", lo=1, hi=10000),
+})
+
+_HOME = F("map", spec={
+    "position_m": F("vec", n=3, lo=-5.0, hi=5.0),
+    "rpy_rad": F("vec", n=3, lo=-7.0, hi=7.0),
+})
+
+#: Declared layout of the corpus YAML (everything except the per-family task parameters).
+CORPUS_SPEC: dict[str, Field] = {
+    "extends": F("str", optional=True, doc="base config file this one overrides"),
+    "corpus": F("map", spec={
+        "name": F("str"),
+        "seed": F("int", lo=0, hi=2**63 - 1),
+        "hours": F("float", lo=1e-4, hi=10000.0, doc="target recorded hours (at least one session per task x role)"),
+        "participants": F("int", lo=2, hi=999),
+        "storage": F("choice", choices=("mcap", "sqlite3")),
+        "layout": F("str", doc="hand layout file (config/ name or path)"),
+        "session_duration_s": F("range", lo=5.0, hi=36000.0),
+        "start_epoch_s": F("int", lo=0, hi=4_000_000_000),
+        "session_gap_s": F("range", lo=0.0, hi=1e6),
+        "idle_start_s": F("range", lo=0.5, hi=60.0),
+        "idle_end_s": F("range", lo=0.5, hi=60.0),
+        "cycle_gap_s": F("range", lo=0.2, hi=60.0),
+    }),
+    "splits": F("map", spec={
+        "heldout_task": F("str", doc="task name held out entirely (split heldout_task)"),
+        "test_participants": F("int", lo=1, hi=998),
+        "val_fraction": F("float", lo=0.0, hi=0.5),
+    }),
+    "glove": F("map", spec={
+        "rate_hz": F("float", lo=1.0, hi=2000.0),
+        "topics": F("map", spec={k: F("str") for k in ("left_taxels", "right_taxels", "left_force", "right_force")}),
+        "frame_ids": F("map", spec={"left": F("str"), "right": F("str")}),
+        "clock_offset_s": F("range", lo=0.0, hi=1.0),
+        "stamp_jitter_s": F("float", lo=0.0, hi=0.1),
+        "stamp_jitter_max_s": F("float", lo=0.0, hi=0.1),
+        "transport_delay_s": F("range", lo=0.0, hi=1.0),
+        "drop_rate": F("float", lo=0.0, hi=0.5),
+        "burst_rate_hz": F("float", lo=0.0, hi=10.0),
+        "burst_frames": F("int_range", lo=1, hi=10000),
+        "qos": _QOS,
+    }),
+    "tracker": F("map", spec={
+        "rate_hz": F("float", lo=1.0, hi=2000.0),
+        "topics": F("map", spec={"left": F("str"), "right": F("str")}),
+        "frame_id": F("str"),
+        "clock_offset_s": F("range", lo=0.0, hi=1.0),
+        "stamp_jitter_s": F("float", lo=0.0, hi=0.1),
+        "stamp_jitter_max_s": F("float", lo=0.0, hi=0.1),
+        "transport_delay_s": F("range", lo=0.0, hi=1.0),
+        "drop_rate": F("float", lo=0.0, hi=0.5),
+        "position_noise_m": F("float", lo=0.0, hi=0.05),
+        "rotation_noise_rad": F("float", lo=0.0, hi=0.5),
+        "home": F("map", spec={"left": _HOME, "right": _HOME}),
+        "qos": _QOS,
+    }),
+    "participant": F("map", spec={
+        "gain": F("range", lo=0.05, hi=20.0),
+        "force_scale": F("range", lo=0.05, hi=20.0),
+        "speed": F("range", lo=0.1, hi=10.0),
+        "tremor_pos_m": F("range", lo=0.0, hi=0.01),
+        "tremor_rot_rad": F("range", lo=0.0, hi=0.1),
+        "force_tremor": F("range", lo=0.0, hi=0.3),
+    }),
+    "contact": F("map", spec={
+        "touch_s": F("range", lo=0.0, hi=5.0),
+        "touch_fraction": F("range", lo=0.0, hi=1.0),
+        "release_s": F("range", lo=0.0, hi=5.0),
+        "blob_sigma_m": F("range", lo=1e-4, hi=0.2),
+        "blob_floor": F("float", lo=0.0, hi=1.0),
+        "blob_jitter_m": F("float", lo=0.0, hi=0.05),
+        "tremor_hz": F("range", lo=0.01, hi=100.0),
+        "tremor_components": F("int", lo=1, hi=64),
+        "coupling_gate_n": F("float", lo=1e-3, hi=100.0),
+    }),
+    "motion": F("map", spec={
+        "reach_direction": F("vec", n=3, lo=-1.0, hi=1.0, doc="hand-canonical (medial, forward, up) reach direction"),
+        "tremor_hz": F("range", lo=0.01, hi=100.0),
+        "tremor_components": F("int", lo=1, hi=64),
+    }),
+    "sensor": F("map", spec={
+        "f0_n": F("float", lo=1e-3, hi=1000.0),
+        "f0_spread": F("float", lo=0.0, hi=2.0),
+        "crosstalk": F("float", lo=0.0, hi=1.0),
+        "crosstalk_radius_m": F("float", lo=0.0, hi=0.2),
+        "crosstalk_sigma_m": F("float", lo=1e-4, hi=0.2),
+        "offset": F("range", lo=0.0, hi=1.0),
+        "drift_per_min": F("float", lo=0.0, hi=1.0),
+        "common_drift": F("float", lo=0.0, hi=1.0),
+        "common_drift_period_s": F("range", lo=1.0, hi=1e6),
+        "noise_std": F("float", lo=0.0, hi=1.0),
+        "dead_fraction": F("range", lo=0.0, hi=1.0),
+        "saturated_fraction": F("range", lo=0.0, hi=1.0),
+        "adc_bits": F("int", lo=0, hi=32, doc="quantization bits of the reading (0 = none)"),
+    }),
+    "tasks": F("list", lo=1, item=F("any_map"), doc="task programs (see tasks.py)"),
+}
+
+#: CLI / API override name -> dotted config key.
+OVERRIDE_KEYS: dict[str, str] = {
+    "hours": "corpus.hours",
+    "participants": "corpus.participants",
+    "seed": "corpus.seed",
+    "storage": "corpus.storage",
+    "rate_hz": "glove.rate_hz",
+}
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise CorpusConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise CorpusConfigError(f"{path}: expected a mapping at top level, got {type(doc).__name__}")
+    return doc
+
+
+def _resolve(name: str | os.PathLike, relative_to: Path | None = None) -> Path:
+    p = Path(name).expanduser()
+    if p.exists():
+        return p
+    if relative_to is not None and (relative_to / p).exists():
+        return relative_to / p
+    try:
+        return config_path(p.name)
+    except FileNotFoundError as exc:
+        raise CorpusConfigError(f"corpus config {str(name)!r} not found ({exc})") from exc
+
+
+def load_raw(path: str | os.PathLike, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Read a corpus YAML and everything it ``extends`` (deep-merged, child wins); unvalidated."""
+    p = _resolve(path).resolve()
+    if p in _chain:
+        raise CorpusConfigError(f"{p}: 'extends' cycle: {' -> '.join(str(c) for c in (*_chain, p))}")
+    doc = _read_yaml(p)
+    base = doc.pop("extends", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str):
+        raise CorpusConfigError(f"{p}: extends: expected a file name, got {base!r}")
+    parent = load_raw(_resolve(base, p.parent), (*_chain, p))
+    return deep_merge(parent, doc)
+
+
+def apply_overrides(doc: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """Set ``overrides`` (names of :data:`OVERRIDE_KEYS`; ``None`` values are skipped) in a copy."""
+    out = json.loads(json.dumps(doc))
+    for name, value in (overrides or {}).items():
+        if value is None:
+            continue
+        if name not in OVERRIDE_KEYS:
+            raise CorpusConfigError(f"unknown override {name!r} (known: {', '.join(OVERRIDE_KEYS)})")
+        node = out
+        *parents, leaf = OVERRIDE_KEYS[name].split(".")
+        for key in parents:
+            node = node.setdefault(key, {})
+        node[leaf] = value
+    return out
+
+
+def validate(doc: dict[str, Any], source: str = "<corpus config>") -> dict[str, Any]:
+    """Check the corpus sections (not the task parameters) and cross-field constraints."""
+    try:
+        cfg = check_map(doc, CORPUS_SPEC, "")
+    except CorpusConfigError as exc:
+        raise CorpusConfigError(f"{source}: {exc}") from None
+    for sect in ("glove", "tracker"):
+        period = 1.0 / cfg[sect]["rate_hz"]
+        if cfg[sect]["stamp_jitter_max_s"] >= period / 2:
+            raise CorpusConfigError(
+                f"{source}: {sect}.stamp_jitter_max_s={cfg[sect]['stamp_jitter_max_s']} must be below half the"
+                f" sample period ({period / 2:.6f} s at {sect}.rate_hz={cfg[sect]['rate_hz']})"
+                " to keep stamps increasing"
+            )
+    if not any(cfg["motion"]["reach_direction"]):
+        raise CorpusConfigError(f"{source}: motion.reach_direction must not be the zero vector")
+    n_test = cfg["splits"]["test_participants"]
+    if n_test >= cfg["corpus"]["participants"]:
+        raise CorpusConfigError(
+            f"{source}: splits.test_participants={n_test} leaves no training participant"
+            f" (corpus.participants={cfg['corpus']['participants']})"
+        )
+    cfg.pop("extends", None)
+    return cfg
+
+
+def load_corpus_config(path: str | os.PathLike, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Load, override and validate a corpus config file; returns the normalized mapping."""
+    return validate(apply_overrides(load_raw(path), overrides), source=str(path))
+
+
+def config_digest(cfg: dict[str, Any]) -> str:
+    """Stable short hash of a validated config (key order independent)."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]

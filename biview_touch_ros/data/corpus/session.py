@@ -1,0 +1,159 @@
+"""Simulate one session: task program -> ground-truth force, glove readings and wrist poses.
+
+Everything of a session is computed at once as arrays (no per-frame Python): the program's
+contacts are evaluated at each glove's own sample times, coupled across hands with the task's
+ground-truth matrices and lags, passed through the sensor model, and the wrist moves are
+evaluated at the tracker's sample times.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from biview_touch_ros.data.corpus.motion import WristModel, quat_from_rpy
+from biview_touch_ros.data.corpus.physics import HandForceModel, PatternSampler, couple
+from biview_touch_ros.data.corpus.plan import SESSION, SIDES, SessionPlan, stream
+from biview_touch_ros.data.corpus.program import ProgramBuilder
+from biview_touch_ros.data.corpus.sensor import GloveSensor, crosstalk_weights, sample_clock, transport_delay
+from biview_touch_ros.data.corpus.tasks import build_session_program
+from biview_touch_ros.layout import HandLayout
+
+
+@dataclass
+class GloveStream:
+    """One glove's recording: stamps/log times (N,) int64 ns, readings and force (N, C) float32."""
+
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    taxels: np.ndarray
+    force: np.ndarray
+
+
+@dataclass
+class PoseStream:
+    """One wrist's recording: stamps/log times (M,) int64 ns, poses (M, 7) float64 (xyz, qxyzw)."""
+
+    stamp_ns: np.ndarray
+    log_ns: np.ndarray
+    poses: np.ndarray
+
+
+@dataclass
+class SessionRecording:
+    """A simulated session ready to be written (keyed by side ``"left"``/``"right"``)."""
+
+    plan: SessionPlan
+    duration_s: float
+    glove: dict[str, GloveStream]
+    wrist: dict[str, PoseStream]
+    coupling: dict[str, np.ndarray]
+    lag_s: dict[str, float]
+    sensor: dict[str, dict[str, Any]] = field(default_factory=dict)
+    contacts: dict[str, int] = field(default_factory=dict)
+
+
+def side_of(plan: SessionPlan, role: str) -> str:
+    """Side playing ``role`` in this session."""
+    return plan.active if role == "active" else plan.support
+
+
+def role_of(plan: SessionPlan, side: str) -> str:
+    """Role of ``side`` in this session."""
+    return "active" if side == plan.active else "support"
+
+
+def direction_key(plan: SessionPlan, target_side: str) -> str:
+    """Role-level coupling key (``support<-active`` / ``active<-support``) of a target side."""
+    return "support<-active" if role_of(plan, target_side) == "support" else "active<-support"
+
+
+def side_key(target_side: str) -> str:
+    """Side-level coupling key of a target side: ``L<-R`` or ``R<-L``."""
+    return "L<-R" if target_side == "left" else "R<-L"
+
+
+class SessionSimulator:
+    """Simulates sessions of one validated config on one layout (shared precomputations)."""
+
+    def __init__(self, cfg: dict[str, Any], layout: HandLayout) -> None:
+        self.cfg = cfg
+        self.layout = layout
+        cc = cfg["contact"]
+        self.patterns = PatternSampler(layout, tuple(cc["blob_sigma_m"]), cc["blob_floor"], cc["blob_jitter_m"])
+        s = cfg["sensor"]
+        self.crosstalk = crosstalk_weights(layout, s["crosstalk_radius_m"], s["crosstalk_sigma_m"])
+
+    def simulate(self, plan: SessionPlan) -> SessionRecording:
+        """Simulate ``plan``; deterministic in ``(corpus seed, plan.index)``."""
+        cfg, layout = self.cfg, self.layout
+        c = cfg["corpus"]
+        rng = stream(c["seed"], SESSION, plan.index)
+        who = plan.participant
+        b = ProgramBuilder(rng, self.patterns, cfg["contact"], who, np.asarray(cfg["motion"]["reach_direction"]))
+        t_start = float(rng.uniform(*c["idle_start_s"]))
+        idle_end = float(rng.uniform(*c["idle_end_s"]))
+        end = build_session_program(plan.task, b, t_start, plan.duration_s - idle_end, c["cycle_gap_s"])
+        duration = max(plan.duration_s, end + idle_end)
+
+        K, C = layout.num_regions, layout.num_taxels
+        n_trem = cfg["contact"]["tremor_components"]
+        hands = {}
+        for side in SIDES:
+            hands[side] = HandForceModel(
+                contacts=b.contacts[role_of(plan, side)], tremor_amp=who.force_tremor,
+                tremor_freqs=rng.uniform(*cfg["contact"]["tremor_hz"], size=n_trem),
+                tremor_phases=rng.uniform(0, 2 * np.pi, size=n_trem), num_regions=K)
+        lags = {d: float(rng.uniform(*plan.task.lag_s[d])) for d in plan.task.lag_s}
+
+        g = cfg["glove"]
+        glove: dict[str, GloveStream] = {}
+        coupling: dict[str, np.ndarray] = {}
+        lag_by_side: dict[str, float] = {}
+        sensor_info: dict[str, dict[str, Any]] = {}
+        for side in SIDES:
+            other = "right" if side == "left" else "left"
+            t = sample_clock(duration, g["rate_hz"], float(rng.uniform(*g["clock_offset_s"])), g["stamp_jitter_s"],
+                             g["stamp_jitter_max_s"], g["drop_rate"], g["burst_rate_hz"], tuple(g["burst_frames"]), rng)
+            d = direction_key(plan, side)
+            M = plan.task.coupling[d]
+            own_R = hands[side].region_force(t)
+            own_F = hands[side].taxel_force(t, C)
+            src_R = hands[other].region_force(t - lags[d]) if M.any() else np.zeros_like(own_R)
+            force, _ = couple(own_F, own_R, src_R, M, cfg["contact"]["coupling_gate_n"], layout.region_of_taxel)
+            force = force.astype(np.float32)
+            sensor = GloveSensor.sample(cfg["sensor"], layout, who.gain, rng, weights=self.crosstalk)
+            taxels = sensor.read(force, t, rng)
+            stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
+            log = stamp + np.round(transport_delay(len(t), g["transport_delay_s"], rng) * 1e9).astype(np.int64)
+            glove[side] = GloveStream(stamp_ns=stamp, log_ns=log, taxels=taxels, force=force)
+            coupling[side_key(side)] = M
+            lag_by_side[side_key(side)] = lags[d]
+            sensor_info[side] = {"dead_taxels": np.flatnonzero(sensor.dead).tolist(),
+                                 "saturated_taxels": np.flatnonzero(sensor.saturated).tolist(),
+                                 "gain": round(sensor.gain, 6)}
+
+        tr = cfg["tracker"]
+        mc = cfg["motion"]
+        wrist: dict[str, PoseStream] = {}
+        tracker_offset = float(rng.uniform(*tr["clock_offset_s"]))
+        for side in SIDES:
+            home = tr["home"][side]
+            model = WristModel(
+                side=side, home_pos=np.asarray(home["position_m"]),
+                home_quat=quat_from_rpy(np.asarray(home["rpy_rad"])),
+                moves=b.moves[role_of(plan, side)], tremor_pos_m=who.tremor_pos_m, tremor_rot_rad=who.tremor_rot_rad,
+                tremor_freqs=rng.uniform(*mc["tremor_hz"], size=(2, 3, mc["tremor_components"])),
+                tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc["tremor_components"])))
+            t = sample_clock(duration, tr["rate_hz"], tracker_offset, tr["stamp_jitter_s"], tr["stamp_jitter_max_s"],
+                             tr["drop_rate"], 0.0, (1, 1), rng)
+            poses = model.poses(t, tr["position_noise_m"], tr["rotation_noise_rad"], rng)
+            stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
+            log = stamp + np.round(transport_delay(len(t), tr["transport_delay_s"], rng) * 1e9).astype(np.int64)
+            wrist[side] = PoseStream(stamp_ns=stamp, log_ns=log, poses=poses)
+
+        return SessionRecording(plan=plan, duration_s=duration, glove=glove, wrist=wrist, coupling=coupling,
+                                lag_s=lag_by_side, sensor=sensor_info,
+                                contacts={side: len(b.contacts[role_of(plan, side)]) for side in SIDES})
