@@ -1,0 +1,282 @@
+"""``biview-touch demo``: simulated gloves and the inference node over DDS, watched live in the terminal.
+
+Starts ``glove_sim_node`` (synthetic-corpus sessions at 60 Hz) and ``inference_node`` (the shipped
+model, or ``--model PATH``) as separate processes on a free ``ROS_DOMAIN_ID`` of its own (localhost
+discovery), shows per hand the predicted phase, contact and transition probabilities next to the
+simulator's ground truth, input rates and latency for ``--duration`` seconds, prints a summary
+(frames, inferences, drops, latency p50/p99, agreement of the predicted phase with the ground truth)
+and exits 0. Ctrl-C stops both children and prints the summary so far (exit 130). Settings:
+``config/demo.yaml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from biview_touch_ros.data.labels import PHASE_CLASSES
+from biview_touch_ros.resources import config_path, model_path
+from biview_touch_ros.ros.probe import GraphProbe, Received
+from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
+
+HANDS = ("left", "right")
+PHASES = PHASE_CLASSES  # the order of <hand>/phase/<class> in ~/prediction and of the simulator's phase index
+DEFAULT_MODEL = "biview_small.pt"
+_KEYS = {"duration_s", "model", "domain_range", "domain_probe_s", "domain_attempts", "startup_timeout_s",
+         "refresh_s", "plain_period_s", "ground_truth_match_ms", "stop_grace_s", "node_parameters",
+         "sim_parameters"}
+
+
+class DemoError(RuntimeError):
+    """The demo cannot run (a child failed to start, bad config); exit code 1."""
+
+
+class NoModelError(DemoError):
+    """No checkpoint to serve; exit code 2."""
+
+
+def load_demo_config(path: str | os.PathLike | None = None) -> dict[str, Any]:
+    """``config/demo.yaml`` (or ``path``), checked for unknown / missing keys."""
+    p = config_path("demo.yaml", path)
+    doc = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    unknown, missing = sorted(set(doc) - _KEYS), sorted(_KEYS - set(doc))
+    if unknown or missing:
+        raise DemoError(f"{p}: unknown key(s) {unknown}, missing key(s) {missing}")
+    lo, hi = doc["domain_range"]
+    if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi):
+        raise DemoError(f"{p}: domain_range must be [low, high] integers, got {doc['domain_range']!r}")
+    return doc
+
+
+def resolve_model(explicit: str | None, configured: str) -> Path:
+    """The checkpoint to serve, or a :class:`DemoError` telling how to get one."""
+    given = explicit or configured
+    if given:
+        p = Path(given).expanduser()
+        if not p.is_file():
+            raise NoModelError(f"model checkpoint not found: {p}")
+        return p
+    try:
+        return model_path(DEFAULT_MODEL)
+    except FileNotFoundError:
+        raise NoModelError(
+            f"no trained model: models/{DEFAULT_MODEL} is not in this checkout yet. It is produced by the "
+            "training pipeline (corpus -> windows -> pretrain -> probe; see the README, 'Training the shipped "
+            "model', and models/MODEL_CARD.md). To run the demo with another checkpoint: "
+            "biview-touch demo --model PATH/TO/checkpoint.pt"
+        ) from None
+
+
+def ros_param_args(params: dict[str, Any]) -> list[str]:
+    """``{"stride": 5}`` -> ``["-p", "stride:=5"]`` (booleans as true/false)."""
+    out: list[str] = []
+    for k, v in params.items():
+        text = ("true" if v else "false") if isinstance(v, bool) else str(v)
+        out += ["-p", f"{k}:={text}"]
+    return out
+
+
+@dataclass
+class Agreement:
+    """Running agreement of predicted phase / contact with the simulator's ground truth, per hand."""
+
+    phase_hits: dict[str, int] = field(default_factory=lambda: {h: 0 for h in HANDS})
+    contact_hits: dict[str, int] = field(default_factory=lambda: {h: 0 for h in HANDS})
+    n: dict[str, int] = field(default_factory=lambda: {h: 0 for h in HANDS})
+    last_truth: dict[str, str] = field(default_factory=lambda: {h: "?" for h in HANDS})
+
+    def add(self, rec: Received, probe: GraphProbe, tol_ns: int) -> None:
+        for hand in HANDS:
+            gt = probe.ground_truth_at(hand, rec.stamp_ns, tol_ns)
+            if gt is None or gt.get(f"{hand}/phase", -1) < 0:
+                continue
+            truth = int(gt[f"{hand}/phase"])
+            pred = max(range(len(PHASES)), key=lambda k: rec.values[f"{hand}/phase/{PHASES[k]}"])
+            self.n[hand] += 1
+            self.phase_hits[hand] += int(pred == truth)
+            self.contact_hits[hand] += int((rec.values[f"{hand}/contact"] >= 0.5) == (gt[f"{hand}/contact"] >= 0.5))
+            self.last_truth[hand] = PHASES[truth]
+
+    def rate(self, hand: str, what: str = "phase") -> float | None:
+        hits = self.phase_hits if what == "phase" else self.contact_hits
+        return hits[hand] / self.n[hand] if self.n[hand] else None
+
+
+def _pct(v: float | None) -> str:
+    return "  n/a" if v is None else f"{100 * v:5.1f}%"
+
+
+def _ms(v: Any) -> str:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return "n/a"
+    return "n/a" if f != f else f"{f:.1f} ms"
+
+
+def render(probe: GraphProbe, rec: Received | None, agree: Agreement, elapsed: float, duration: float,
+           domain: int) -> list[str]:
+    """The live view's lines."""
+    inp, inf = probe.status("inputs"), probe.status("inference")
+    sess = probe.sessions[-1] if probe.sessions else {}
+    task = f"{sess.get('session_id', '?')} {sess.get('task', '?')} ({sess.get('roles', {}).get('active', '?')} active)"
+    lines = [f"BiView-Touch live  t={elapsed:5.1f}/{duration:g} s  ROS_DOMAIN_ID={domain}  session {task}",
+             f"{'hand':6} {'predicted phase':24} {'truth':15} {'contact':8} transition p (per horizon)"]
+    for hand in HANDS:
+        if rec is None:
+            lines.append(f"{hand:6} (waiting for the first prediction)")
+            continue
+        probs = [rec.values[f"{hand}/phase/{c}"] for c in PHASES]
+        k = max(range(len(PHASES)), key=probs.__getitem__)
+        trans = "  ".join(f"{n.rsplit('/', 1)[-1]} {v:.2f}" for n, v in rec.values.items()
+                          if n.startswith(f"{hand}/transition/"))
+        lines.append(f"{hand:6} {PHASES[k] + f' ({probs[k]:.2f})':24} {agree.last_truth[hand]:15} "
+                     f"{rec.values[f'{hand}/contact']:<8.2f} {trans}")
+    if rec is not None:
+        wrist = max((n for n in rec.values if n.startswith("wrist/")), key=rec.values.__getitem__)
+        lines.append(f"wrist  {wrist.split('/', 1)[1]} ({rec.values[wrist]:.2f})")
+    lines.append(
+        f"inputs L {float(inp.get('left.rate_hz', 'nan')):5.1f} Hz  R {float(inp.get('right.rate_hz', 'nan')):5.1f} Hz"
+        f" | inferences {inf.get('inferences', 0)} | latency p50 {_ms(inf.get('latency_ms.p50'))}"
+        f" p99 {_ms(inf.get('latency_ms.p99'))} | phase agreement L {_pct(agree.rate('left'))}"
+        f" R {_pct(agree.rate('right'))}")
+    return lines
+
+
+def summary(probe: GraphProbe, agree: Agreement, elapsed: float, domain: int, logs: Path,
+            received_predictions: int) -> list[str]:
+    """The closing summary's lines."""
+    inp, sync, inf = probe.status("inputs"), probe.status("sync"), probe.status("inference")
+    bad = {h: sum(int(v) for k, v in inp.items() if k.startswith(f"{h}.dropped.")) for h in HANDS}
+    sync_drops = ", ".join(f"{k.replace('.dropped.', ' ')} {v}" for k, v in sync.items()
+                           if ".dropped." in k and v not in ("0", 0)) or "none"
+    lat = f"p50 {_ms(inf.get('latency_ms.p50'))}  p99 {_ms(inf.get('latency_ms.p99'))}"
+    infer = f"p50 {_ms(inf.get('inference_ms.p50'))}  p99 {_ms(inf.get('inference_ms.p99'))}"
+    contact = f"left {_pct(agree.rate('left', 'contact'))}  right {_pct(agree.rate('right', 'contact'))}"
+    sessions = ", ".join(f"{s.get('session_id')} {s.get('task')}" for s in probe.sessions) or "(none seen)"
+    return [
+        f"BiView-Touch demo summary ({elapsed:.1f} s live, ROS_DOMAIN_ID {domain})",
+        f"  model              {inf.get('model_id', '(unknown)')}",
+        f"  frames received    left {inp.get('left.received', 0)}  right {inp.get('right.received', 0)}"
+        f"  (invalid dropped: left {bad['left']}, right {bad['right']})",
+        f"  paired frames      {sync.get('pairs', 0)}  (sync drops: {sync_drops})",
+        f"  inferences         {inf.get('inferences', 0)} published, {received_predictions} received here, "
+        f"{inf.get('window_dropped_latest_only', 0)} windows dropped by the latest-only slot",
+        f"  latency            stamp->publish {lat}; inference {infer}",
+        f"  phase agreement    left {_pct(agree.rate('left'))} (n={agree.n['left']})  right "
+        f"{_pct(agree.rate('right'))} (n={agree.n['right']})  vs. the simulator's force-derived ground truth",
+        f"  contact agreement  {contact}",
+        f"  sessions played    {sessions}",
+        f"  logs               {logs}",
+    ]
+
+
+def _check_children(children: list[ManagedProcess]) -> None:
+    for c in children:
+        rc = c.poll()
+        if rc is not None:
+            tail = "\n".join(c.output().strip().splitlines()[-15:])
+            raise DemoError(f"{c.name} exited with code {rc} during the demo; its log ({c.log_path}) ends:\n{tail}")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Run the demo; returns the exit code (0, or 130 after Ctrl-C)."""
+    cfg = load_demo_config(args.config)
+    model = resolve_model(args.model, str(cfg["model"] or ""))
+    duration = float(args.duration if args.duration is not None else cfg["duration_s"])
+    if not duration > 0:
+        raise DemoError(f"--duration must be > 0 s, got {duration}")
+    lo, hi = cfg["domain_range"]
+    domain = args.domain_id if args.domain_id is not None else pick_free_domain(
+        lo, hi, float(cfg["domain_probe_s"]), int(cfg["domain_attempts"]))
+    logs = Path(tempfile.mkdtemp(prefix="biview-demo-"))
+    ros_home = os.environ.get("ROS_HOME") or str(logs / "ros_home")
+    env = ros_env(domain, ros_home=ros_home)
+    live = sys.stdout.isatty() and not args.no_live
+    print(f"biview-touch demo: ROS_DOMAIN_ID={domain}, model {model}, logs in {logs}", flush=True)
+    children: list[ManagedProcess] = []
+    probe: GraphProbe | None = None
+    agree = Agreement()
+    started = elapsed = 0.0
+    received = 0
+    interrupted = False
+    try:
+        children.append(ManagedProcess([*executable("glove_sim_node"), "--ros-args",
+                                        *ros_param_args(dict(cfg["sim_parameters"]))],
+                                       env, logs / "glove_sim_node.log", "glove_sim_node"))
+        children.append(ManagedProcess([*executable("inference_node"), "--ros-args", "-p", f"model_path:={model}",
+                                        *ros_param_args(dict(cfg["node_parameters"]))],
+                                       env, logs / "inference_node.log", "inference_node"))
+        probe = GraphProbe(domain, sim_fqn="/glove_sim_node", max_records=20000, name="biview_demo_view")
+        print("starting the simulated gloves and the inference node (model load + warm-up) ...", flush=True)
+        deadline = time.monotonic() + float(cfg["startup_timeout_s"])
+        while not (probe.diagnostics_count > 0 and probe.status("inference").get("lifecycle_active") == "True"):
+            _check_children(children)
+            if time.monotonic() > deadline:
+                raise DemoError(f"the inference node did not become active within {cfg['startup_timeout_s']} s; "
+                                f"see {logs / 'inference_node.log'}")
+            time.sleep(0.1)
+        started = time.monotonic()
+        tol_ns = int(round(float(cfg["ground_truth_match_ms"]) * 1e6))
+        period = float(cfg["refresh_s"] if live else cfg["plain_period_s"])
+        next_draw = started
+        seen = 0
+        while (elapsed := time.monotonic() - started) < duration:
+            _check_children(children)
+            recs = probe.snapshot()
+            for rec in recs[seen:]:
+                agree.add(rec, probe, tol_ns)
+            seen = len(recs)
+            received = seen
+            if time.monotonic() >= next_draw:
+                lines = render(probe, recs[-1] if recs else None, agree, elapsed, duration, domain)
+                if live:
+                    sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
+                else:
+                    sys.stdout.write(lines[-1] + "\n")
+                sys.stdout.flush()
+                next_draw += period
+            time.sleep(0.05)
+        probe.wait_for_diagnostics(1, timeout=3.0)
+        for rec in probe.snapshot()[seen:]:
+            agree.add(rec, probe, tol_ns)
+        received = len(probe.snapshot())
+    except KeyboardInterrupt:
+        interrupted = True
+        elapsed = time.monotonic() - started if started else 0.0
+    finally:
+        for c in reversed(children):
+            c.stop(float(cfg["stop_grace_s"]))
+    if probe is not None:
+        print("\n".join(summary(probe, agree, elapsed, domain, logs, received)), flush=True)
+        probe.close()
+    if interrupted:
+        print("interrupted: both children stopped", file=sys.stderr)
+        return 130
+    return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``biview-touch demo``."""
+    parser.add_argument("--duration", type=float, default=None, help="seconds of live view (default: demo.yaml)")
+    parser.add_argument("--model", default=None, help="checkpoint to serve (default: models/biview_small.pt)")
+    parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID to use (default: a free one)")
+    parser.add_argument("--config", default=None, help="demo settings (default: config/demo.yaml)")
+    parser.add_argument("--no-live", action="store_true", help="plain status lines instead of the live view")
+
+
+def main(args: argparse.Namespace) -> int:
+    """``biview-touch demo``; returns the exit code."""
+    try:
+        return run_demo(args)
+    except DemoError as exc:
+        print(f"biview-touch demo: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, NoModelError) else 1

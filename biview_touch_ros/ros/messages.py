@@ -1,0 +1,202 @@
+"""ROS message <-> numpy adapters for glove frames and predictions.
+
+Glove frames (one hand, one sample, C taxels in the layout's canonical order):
+
+* ``sensor_msgs/msg/Image``: encoding ``32FC1``, height 1, width C, step 4*C, ``header.stamp`` =
+  sample time. Big-endian pixel data (``is_bigendian = 1``) is accepted and byte-swapped.
+* ``std_msgs/msg/Float32MultiArray``: C values after ``layout.data_offset``; headerless, so the
+  caller stamps it (the node uses the arrival time on its clock).
+
+Decoding never trusts the sender: a frame with the wrong encoding, shape or width, a truncated
+payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one of
+:data:`FRAME_DROP_REASONS` so the node can count drops per reason.
+
+Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped values:
+``name`` = :func:`joint_state_names` (the Predictor's ``prediction_names`` followed by
+:data:`STATUS_NAMES`), ``position`` = the values in the same order, ``velocity``/``effort`` empty.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+NS_PER_S = 1_000_000_000
+IMAGE_ENCODING = "32FC1"
+FRAME_DROP_REASONS = ("wrong_encoding", "wrong_shape", "wrong_width", "truncated", "non_finite")
+# appended after the model's values in every ~/prediction message: 1.0 while that glove is stale
+STATUS_NAMES = ("status/left_stale", "status/right_stale")
+
+
+class FrameError(ValueError):
+    """A glove message that cannot be used as a frame.
+
+    Attributes:
+        reason: one of :data:`FRAME_DROP_REASONS` (the drop counter it belongs to).
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        if reason not in FRAME_DROP_REASONS:
+            raise ValueError(f"unknown frame drop reason {reason!r}; expected one of {FRAME_DROP_REASONS}")
+        self.reason = reason
+        super().__init__(message)
+
+
+# ----------------------------------------------------------------------------- time
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """``builtin_interfaces/Time`` -> integer nanoseconds."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    """Integer nanoseconds (>= 0) -> ``builtin_interfaces/Time``."""
+    ns = int(ns)
+    if ns < 0:
+        raise ValueError(f"cannot represent a negative time ({ns} ns) as builtin_interfaces/Time")
+    return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
+
+
+# ----------------------------------------------------------------------------- frames in
+
+
+def _check_finite(frame: np.ndarray, what: str) -> np.ndarray:
+    if not np.isfinite(frame).all():
+        bad = np.flatnonzero(~np.isfinite(frame))
+        raise FrameError(
+            "non_finite",
+            f"{what}: {bad.size} NaN/inf value(s), first at taxel {int(bad[0])}; expected finite readings",
+        )
+    return frame
+
+
+def image_to_frame(msg: Image, num_taxels: int, what: str = "frame") -> np.ndarray:
+    """Decode one 32FC1 1 x C Image into a (C,) float32 frame (a copy, native byte order).
+
+    Args:
+        msg: the received Image.
+        num_taxels: C, the taxel count of the layout in use.
+        what: a name for the source (topic) used in error messages.
+
+    Raises:
+        FrameError: wrong encoding, shape, width, truncated data or NaN/inf values.
+    """
+    if msg.encoding != IMAGE_ENCODING:
+        raise FrameError(
+            "wrong_encoding", f"{what}: image encoding is {msg.encoding!r}, expected {IMAGE_ENCODING!r}"
+        )
+    if msg.height != 1:
+        raise FrameError(
+            "wrong_shape", f"{what}: image is {msg.height}x{msg.width}, expected 1x{num_taxels} (height 1)"
+        )
+    if msg.width != num_taxels:
+        raise FrameError(
+            "wrong_width", f"{what}: image width is {msg.width} taxels, expected {num_taxels} (the hand layout's C)"
+        )
+    need = 4 * num_taxels
+    data = msg.data
+    if len(data) < need or msg.step < need:
+        raise FrameError(
+            "truncated", f"{what}: image carries {len(data)} data bytes (step {msg.step}), expected {need} (4 x C)"
+        )
+    dtype = ">f4" if msg.is_bigendian else "<f4"
+    frame = np.frombuffer(data, dtype=dtype, count=num_taxels).astype(np.float32)
+    return _check_finite(frame, what)
+
+
+def multiarray_to_frame(msg: Float32MultiArray, num_taxels: int, what: str = "frame") -> np.ndarray:
+    """Decode one Float32MultiArray (C values after ``layout.data_offset``) into a (C,) float32 frame.
+
+    Raises:
+        FrameError: wrong value count or NaN/inf values.
+    """
+    offset = int(msg.layout.data_offset)
+    n = len(msg.data) - offset
+    if n != num_taxels:
+        raise FrameError(
+            "wrong_width",
+            f"{what}: array holds {n} values after data_offset {offset}, expected {num_taxels} (the hand layout's C)",
+        )
+    frame = np.asarray(msg.data, dtype=np.float32)[offset:].copy()
+    return _check_finite(frame, what)
+
+
+# ----------------------------------------------------------------------------- frames out
+
+
+def frame_to_image(frame: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
+    """(C,) frame -> 32FC1 1 x C Image stamped ``stamp_ns`` (little-endian data)."""
+    f = np.ascontiguousarray(frame, dtype="<f4")
+    if f.ndim != 1:
+        raise ValueError(f"frame_to_image: expected a (C,) frame, got shape {f.shape}")
+    msg = Image()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.height = 1
+    msg.width = int(f.shape[0])
+    msg.encoding = IMAGE_ENCODING
+    msg.is_bigendian = 0
+    msg.step = 4 * int(f.shape[0])
+    msg.data = f.tobytes()
+    return msg
+
+
+def frame_to_multiarray(frame: np.ndarray, label: str = "taxels") -> Float32MultiArray:
+    """(C,) frame -> Float32MultiArray with one dimension named ``label``."""
+    f = np.ascontiguousarray(frame, dtype=np.float32)
+    if f.ndim != 1:
+        raise ValueError(f"frame_to_multiarray: expected a (C,) frame, got shape {f.shape}")
+    msg = Float32MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=int(f.shape[0]), stride=int(f.shape[0]))]
+    msg.data = f
+    return msg
+
+
+# ----------------------------------------------------------------------------- predictions
+
+
+def joint_state_names(prediction_names: Sequence[str]) -> list[str]:
+    """Names of a ``~/prediction`` message: the model's ``prediction_names`` then :data:`STATUS_NAMES`."""
+    return [*prediction_names, *STATUS_NAMES]
+
+
+def prediction_to_joint_state(
+    names: Sequence[str],
+    values: np.ndarray,
+    stamp_ns: int,
+    stale: tuple[bool, bool] = (False, False),
+    frame_id: str = "",
+) -> JointState:
+    """Named values (F,) + stale flags (left, right) -> JointState stamped ``stamp_ns``.
+
+    Args:
+        names: F + 2 names from :func:`joint_state_names`.
+        values: (F,) the Prediction's ``values()`` in ``prediction_names`` order.
+        stamp_ns: stamp of the window's last frame.
+        stale: whether the left / right glove was stale when the window was formed.
+        frame_id: header frame id.
+    """
+    vals = np.asarray(values, dtype=np.float64).ravel()
+    if len(names) != vals.size + len(STATUS_NAMES):
+        raise ValueError(
+            f"prediction_to_joint_state: {len(names)} names for {vals.size} values + {len(STATUS_NAMES)} status"
+            " flags; build names with joint_state_names(prediction_names)"
+        )
+    msg = JointState()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.name = list(names)
+    msg.position = [*vals.tolist(), float(stale[0]), float(stale[1])]
+    return msg
+
+
+def joint_state_to_dict(msg: JointState) -> dict[str, float]:
+    """``~/prediction`` message -> ``{name: value}`` (for consumers such as the demo and tests)."""
+    if len(msg.name) != len(msg.position):
+        raise ValueError(f"JointState has {len(msg.name)} names but {len(msg.position)} positions")
+    return dict(zip(msg.name, (float(v) for v in msg.position), strict=True))

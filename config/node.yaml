@@ -1,0 +1,60 @@
+# ROS parameters of the package's nodes (`--ros-args --params-file config/node.yaml`).
+# These are also the defaults the nodes declare: every parameter is listed here, none is
+# hard-coded. Meaning, units and constraints: biview_touch_ros/ros/params.py (also shown by
+# `ros2 param describe`). Topics are remapped with `-r`, e.g. `-r left/taxels:=/my_glove/left`.
+inference_node:
+  ros__parameters:
+    model_path: ""            # "" = the shipped models/biview_small.pt; runtime change = hot swap
+    layout_path: ""           # "" = the shipped config/hand_layout.yaml (another glove: its own file)
+    device: cpu               # cpu | cuda | cuda:N | mps
+    dtype: float32            # float32 | bfloat16
+    torch_threads: 1          # set once at start-up; 0 = torch default
+    window: 60                # T frames; must equal the checkpoint's window
+    stride: 5                 # paired frames between two inferences
+    frame_rate_hz: 60.0       # nominal glove rate (diagnostics compare against it)
+    input_type: image         # image (sensor_msgs/Image 32FC1 1xC) | float32_multiarray
+    qos:
+      profile: sensor_data    # sensor_data (best effort) | reliable
+      depth: 10
+    sync:
+      slop_ms: 8.0            # pair frames with |left - right| <= 8 ms (half a 60 Hz period)
+      queue_size: 120         # per-side bound: 2 s at 60 Hz
+      regression_tolerance_ms: 500.0
+    stale:
+      timeout_s: 0.5          # no frame for 0.5 s -> that glove is stale
+      policy: stop            # stop | flag
+      check_period_s: 0.05
+    inference:
+      warmup_iterations: 2
+    diagnostics:
+      period_s: 1.0
+      latency_samples: 1000
+      min_rate_fraction: 0.5  # input below half the nominal rate -> WARN
+    markers:
+      enabled: true
+      max_rate_hz: 10.0
+      frame_id: biview_hands
+      hand_spacing_m: 0.25
+      intensity_full_scale: 1.0   # corpus readings are ~0..1 (piezoresistive, saturating)
+      point_size_m: 0.006
+      region_size_m: 0.02
+      text_height_m: 0.02
+    autostart: true           # walk to active without a lifecycle manager
+    log_throttle_s: 5.0
+
+glove_sim_node:
+  ros__parameters:
+    corpus_config: corpus_small.yaml   # config/<name> or a path
+    rate_hz: 0.0              # 0 = the corpus config's rate (60 Hz)
+    seed: -1                  # -1 = the corpus config's seed
+    tasks: ""                 # comma-separated task names; "" = all
+    start_session: 0
+    input_type: image         # image | float32_multiarray
+    qos:
+      profile: sensor_data
+      depth: 10
+    publish_force: false
+    publish_wrist: true
+    ground_truth_window: 60   # T of the ~/ground_truth labels (= the node's window)
+    tick_hz: 250.0
+    max_catchup_messages: 200

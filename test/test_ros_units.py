@@ -1,0 +1,276 @@
+"""The ROS adapters without DDS: message conversion, markers, parameter specs, diagnostics meters, worker threads."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticStatus
+
+from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.ros import params as P
+from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics, diagnostics_to_dict
+from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle, intensity_colours
+from biview_touch_ros.ros.messages import (
+    STATUS_NAMES,
+    FrameError,
+    frame_to_image,
+    frame_to_multiarray,
+    image_to_frame,
+    joint_state_names,
+    joint_state_to_dict,
+    multiarray_to_frame,
+    ns_to_stamp,
+    prediction_to_joint_state,
+    stamp_to_ns,
+)
+from biview_touch_ros.ros.worker import InferenceWorker, LatestSlot, ModelLoader
+
+C = 290
+
+
+# ----------------------------------------------------------------------------- messages
+
+
+def test_image_round_trip_and_big_endian() -> None:
+    f = np.linspace(0, 1, C, dtype=np.float32)
+    msg = frame_to_image(f, 1_234_567_890_123, "left_glove")
+    assert (msg.height, msg.width, msg.step, msg.encoding) == (1, C, 4 * C, "32FC1")
+    assert stamp_to_ns(msg.header.stamp) == 1_234_567_890_123
+    np.testing.assert_array_equal(image_to_frame(msg, C), f)
+    msg.is_bigendian = 1
+    msg.data = f.astype(">f4").tobytes()
+    np.testing.assert_array_equal(image_to_frame(msg, C), f)
+
+
+@pytest.mark.parametrize(("edit", "reason", "text"), [
+    (lambda m: setattr(m, "encoding", "mono8"), "wrong_encoding", "'mono8', expected '32FC1'"),
+    (lambda m: setattr(m, "height", 2), "wrong_shape", "expected 1x290"),
+    (lambda m: setattr(m, "width", 289), "wrong_width", "width is 289 taxels, expected 290"),
+    (lambda m: setattr(m, "data", bytes(100)), "truncated", "100 data bytes"),
+])
+def test_image_errors_name_the_reason(edit, reason: str, text: str) -> None:
+    msg = frame_to_image(np.zeros(C, np.float32), 1, "x")
+    edit(msg)
+    with pytest.raises(FrameError, match=text) as info:
+        image_to_frame(msg, C, "left/taxels")
+    assert info.value.reason == reason and "left/taxels" in str(info.value)
+
+
+def test_non_finite_and_multiarray() -> None:
+    f = np.zeros(C, np.float32)
+    f[7] = np.nan
+    with pytest.raises(FrameError, match="first at taxel 7") as info:
+        image_to_frame(frame_to_image(f, 1, "x"), C)
+    assert info.value.reason == "non_finite"
+    g = np.arange(C, dtype=np.float32)
+    np.testing.assert_array_equal(multiarray_to_frame(frame_to_multiarray(g), C), g)
+    with pytest.raises(FrameError, match="holds 289 values") as info:
+        multiarray_to_frame(frame_to_multiarray(g[:-1]), C)
+    assert info.value.reason == "wrong_width"
+
+
+def test_prediction_message_names_values_stamp() -> None:
+    names = joint_state_names(["a", "b"])
+    assert names == ["a", "b", *STATUS_NAMES]
+    msg = prediction_to_joint_state(names, np.array([0.25, 0.5]), 5_000_000_001, stale=(False, True))
+    assert stamp_to_ns(msg.header.stamp) == 5_000_000_001
+    assert joint_state_to_dict(msg) == {"a": 0.25, "b": 0.5, "status/left_stale": 0.0, "status/right_stale": 1.0}
+    with pytest.raises(ValueError, match="3 names for 2 values"):
+        prediction_to_joint_state(["a", "b", "c"], np.array([1.0, 2.0]), 0)
+    with pytest.raises(ValueError, match="negative"):
+        ns_to_stamp(-1)
+
+
+def test_markers_show_both_hands_region_intensity_and_phase() -> None:
+    layout = HandLayout.default()
+    style = MarkerStyle("hands", 0.25, 1.0, 0.006, 0.02, 0.02)
+    m = HandMarkers(layout, style)
+    frame = np.zeros(C, np.float32)
+    frame[layout.taxels_of_region(0)] = 1.0  # thumb fully loaded
+    arr = m.build(7, {"left": frame, "right": np.zeros(C, np.float32)},
+                  {"left": HandSummary("loading", 0.8, 0.9), "right": HandSummary("no_contact", 0.7, 0.1)})
+    assert [(k.ns, k.id) for k in arr.markers] == [("left", 0), ("left", 1), ("left", 2),
+                                                   ("right", 0), ("right", 1), ("right", 2)]
+    regions = arr.markers[1]
+    assert len(regions.points) == layout.num_regions
+    assert regions.colors[0].r == pytest.approx(intensity_colours(np.array([1.0]))[0, 0])
+    assert regions.colors[1].r == pytest.approx(intensity_colours(np.array([0.0]))[0, 0])
+    assert arr.markers[2].text == "left: loading 0.80 | contact 0.90"
+    # hands drawn spacing/2 either side of 0; the left one mirrored back, so the thumbs face each other
+    thumb_x = float(layout.region_centroids[0][0])
+    assert thumb_x < 0  # canonical layout: thumb towards -x for both hands
+    assert arr.markers[1].points[0].x == pytest.approx(-0.125 - thumb_x)
+    assert arr.markers[4].points[0].x == pytest.approx(0.125 + thumb_x)
+    with pytest.raises(ValueError, match="hand_spacing_m must be > 0"):
+        MarkerStyle("hands", 0.0, 1.0, 0.006, 0.02, 0.02)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def test_node_yaml_defaults_cover_every_spec() -> None:
+    inf = P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS)
+    sim = P.load_defaults(P.GLOVE_SIM_NODE, P.GLOVE_SIM_SPECS)
+    assert set(inf) == {s.name for s in P.INFERENCE_SPECS} and inf["sync.slop_ms"] == 8.0
+    assert set(sim) == {s.name for s in P.GLOVE_SIM_SPECS}
+
+
+def test_load_defaults_rejects_unknown_missing_and_bad_values(tmp_path: Path) -> None:
+    doc = yaml.safe_load(Path(P.config_path(P.NODE_CONFIG)).read_text())
+    doc["inference_node"]["ros__parameters"]["bogus"] = 1
+    bad = tmp_path / "node.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(P.ParamError, match=r"unknown parameter\(s\) \['bogus'\]"):
+        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+    del doc["inference_node"]["ros__parameters"]["bogus"]
+    doc["inference_node"]["ros__parameters"]["stride"] = 0
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(P.ParamError, match="'stride' = 0 is invalid: 0 is below the minimum 1"):
+        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+    del doc["inference_node"]["ros__parameters"]["stride"]
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(P.ParamError, match=r"lacks default\(s\) for \['stride'\]"):
+        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+
+
+def test_check_value_rules() -> None:
+    specs = P.spec_table(P.INFERENCE_SPECS)
+    assert P.check_value(specs["stride"], 5) is None
+    assert P.check_value(specs["stride"], True) == "expected a int, got bool True"
+    assert P.check_value(specs["dtype"], "float16") == "'float16' is not one of float32, bfloat16"
+    assert P.check_value(specs["stale.timeout_s"], 0.0) == "0.0 must be > 0"
+    assert P.check_value(specs["device"], "tpu") == "device 'tpu' is not cpu, cuda, cuda:N or mps"
+    assert "file not found" in P.check_value(specs["model_path"], "/no/such.pt")
+    assert P.check_value(specs["model_path"], "") is None
+    d = specs["stride"].descriptor()
+    assert d.integer_range[0].from_value == 1 and not d.read_only
+    assert specs["window"].descriptor().read_only
+
+
+# ----------------------------------------------------------------------------- diagnostics
+
+
+def test_rate_meter_and_sample_stats_are_bounded() -> None:
+    r = RateMeter(window_s=1.0, max_events=100)
+    for i in range(1000):
+        r.tick(10.0 + i * 0.001)
+    assert r.rate(11.0) == pytest.approx(100.0)  # bounded memory: only the last 100 events are kept
+    assert r.rate(100.0) == 0.0
+    s = SampleStats(10)
+    assert all(np.isnan(s.percentiles(50, 99)))
+    for v in range(100):
+        s.add(float(v))
+    assert s.count == 100 and s.percentiles(0, 100) == (90.0, 99.0)
+
+
+def _health(**kw) -> NodeHealth:
+    base = dict(node_name="n", stamp_ns=1, nominal_rate_hz=60.0, min_rate_fraction=0.5,
+                rates_hz={"left": 60.0, "right": 59.0}, received={"left": 5, "right": 5},
+                frame_drops={"left": {"wrong_width": 2}, "right": {"wrong_width": 0}},
+                sync={"pairs": 3, "resets": 0, "dropped": {"left": {"unmatched": 1}, "right": {}},
+                      "queued": {"left": 0, "right": 1}},
+                buffer_fill={"left": 30, "right": 30}, window=60, stride=5, model_id="m", inferences=4,
+                slot_dropped=1, discarded_after_reset=0, inference_failures=0, inference_ms=(1.0, 2.0),
+                latency_ms=(3.0, 4.0), stale={"left": False, "right": False},
+                waiting={"left": False, "right": False}, since_last_frame_s={"left": 0.01, "right": None},
+                stale_policy="stop", pipeline_resets=0, last_reset_reason="", last_reload="loaded m",
+                reload_failed=False)
+    base.update(kw)
+    return NodeHealth(**base)
+
+
+def test_diagnostics_levels_and_values() -> None:
+    d = diagnostics_to_dict(build_diagnostics(_health()))
+    assert {k: v["level"] for k, v in d.items()} == {"n: inputs": 0, "n: sync": 0, "n: inference": 0,
+                                                     "n: staleness": 0}
+    assert d["n: inputs"]["left.dropped.wrong_width"] == "2" and d["n: sync"]["left.dropped.unmatched"] == "1"
+    assert d["n: inference"]["buffer_fill.left"] == "30/60" and d["n: inference"]["latency_ms.p99"] == "4.000"
+    d = diagnostics_to_dict(build_diagnostics(_health(stale={"left": False, "right": True}, model_id=None,
+                                                      rates_hz={"left": 10.0, "right": 59.0})))
+    assert d["n: staleness"]["level"] == DiagnosticStatus.WARN[0] and "right" in d["n: staleness"]["message"]
+    assert d["n: inference"]["level"] == DiagnosticStatus.ERROR[0]
+    assert d["n: inputs"]["level"] == 1 and "left 10.0 Hz" in d["n: inputs"]["message"]
+
+
+# ----------------------------------------------------------------------------- worker threads
+
+
+def test_latest_slot_drops_the_oldest() -> None:
+    s: LatestSlot[int] = LatestSlot()
+    assert s.put(1) is None and s.put(2) == 1 and s.put(3) == 2
+    assert s.dropped == 2 and s.take(0.01) == 3 and s.take(0.01) is None
+
+
+def test_worker_runs_newest_items_off_thread_and_survives_errors() -> None:
+    seen, errors = [], []
+    gate = threading.Event()
+
+    def handler(x: int) -> None:
+        gate.wait(2.0)
+        if x == 13:
+            raise RuntimeError("boom")
+        seen.append((x, threading.current_thread().name))
+
+    w = InferenceWorker(handler, lambda item, exc, tb: errors.append((item, str(exc))))
+    try:
+        w.submit(1)
+        time.sleep(0.1)  # the worker holds item 1 (blocked on the gate)
+        for x in range(2, 10):
+            w.submit(x)  # burst: only the newest waits
+        gate.set()
+        assert w.wait_idle(5.0)
+        assert [x for x, _ in seen] == [1, 9] and w.slot.dropped == 7
+        assert all(name == "biview-inference" for _, name in seen)
+        w.submit(13)
+        assert w.wait_idle(5.0) and errors == [(13, "boom")] and w.failed == 1
+        w.submit(20)
+        assert w.wait_idle(5.0) and seen[-1][0] == 20
+    finally:
+        w.stop()
+
+
+def test_model_loader_reports_success_failure_and_superseded() -> None:
+    done = []
+    release = threading.Event()
+
+    def build(req):
+        release.wait(2.0)
+        if req.path == "bad":
+            raise ValueError("corrupt")
+        return f"model:{req.path}"
+
+    loader = ModelLoader(build, lambda req, model, err: done.append((req.path, model, err)))
+    try:
+        loader.request("a", "cpu", "float32")
+        time.sleep(0.1)  # "a" is building
+        loader.request("b", "cpu", "float32")
+        loader.request("bad", "cpu", "float32")  # supersedes the queued "b"
+        release.set()
+        deadline = time.monotonic() + 5
+        while len(done) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert done[0][0] == "b" and done[0][1] is None and "superseded" in done[0][2]
+        assert done[1] == ("a", "model:a", None)
+        assert done[2] == ("bad", None, "ValueError: corrupt")
+    finally:
+        loader.stop()
+
+
+def test_stale_tracker_transitions() -> None:
+    from biview_touch_ros.ros.staleness import StaleTracker
+
+    t = StaleTracker(0.5, now=0.0)
+    assert t.check(1.0) == [] and t.waiting(1.0) == {"left": True, "right": True}  # never seen: waiting, not stale
+    assert t.arrived("left", 1.0) is False and t.arrived("right", 1.0) is False
+    assert t.check(1.5) == []  # exactly the timeout: still live
+    assert t.check(1.6) == [("left", pytest.approx(0.6)), ("right", pytest.approx(0.6))]
+    assert t.check(2.0) == [] and t.any_stale  # reported once
+    assert t.arrived("right", 2.1) is True and t.stale == {"left": True, "right": False}
+    assert t.since_last(2.1) == {"left": pytest.approx(1.1), "right": 0.0}
+    with pytest.raises(ValueError, match="timeout_s must be > 0"):
+        StaleTracker(0.0, 0.0)
