@@ -18,7 +18,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 venv: $(STAMP)
 
 demo: venv
-	$(BIN)/biview-touch bench
+	$(BIN)/biview-touch demo
 
 bench: venv
 	$(BIN)/biview-touch bench

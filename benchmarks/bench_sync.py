@@ -1,4 +1,4 @@
-"""Throughput of the shared TimeSynchronizer and RollingWindow (prints numbers; asserts nothing).
+"""Throughput of the shared TimeSynchronizer, RollingWindow and StreamPipeline (prints numbers; asserts nothing).
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_sync.py [--seconds 60]``
 (seconds of simulated 60 Hz bimanual glove data per case).
@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 
-from biview_touch_ros.sync import TimeSynchronizer, pair_streams
+from biview_touch_ros.stream import StreamPipeline, stream_recording
+from biview_touch_ros.sync import TimeSynchronizer
 from biview_touch_ros.window import RollingWindow
 
 MS = 1_000_000
@@ -54,7 +55,7 @@ def main() -> None:
     n = int(args.seconds * 60)
     left = jittered(n, period, 0, 2 * MS, rng)
     right = jittered(n, period, 3 * MS, 2 * MS, rng)
-    print(f"TimeSynchronizer / RollingWindow, {args.seconds:g} s of 60 Hz glove frames per case")
+    print(f"TimeSynchronizer / RollingWindow / StreamPipeline, {args.seconds:g} s of 60 Hz glove frames per case")
     bench_live("live add(), 60 Hz + 60 Hz, stamp order", merged(left, right), slop_ns=8 * MS)
     bench_live(
         "live add(), reorder window 1 frame", merged(left, right), slop_ns=8 * MS, reorder_ns=period
@@ -62,10 +63,16 @@ def main() -> None:
     fast = jittered(10 * n, period // 10, 0, MS // 10, rng)
     bench_live("live add(), 600 Hz + 60 Hz (10x)", merged(fast, right), slop_ns=2 * MS)
 
-    t0 = time.perf_counter()
-    li, _, _ = pair_streams(left, right, slop_ns=8 * MS)
-    dt = time.perf_counter() - t0
-    print(f"{'offline pair_streams()':<38} {li.size:>8d} pairs  {li.size / dt:>11,.0f} pairs/s")
+    frames_l = rng.random((n, 290), dtype=np.float32)
+    frames_r = rng.random((n, 290), dtype=np.float32)
+    for order in ("arrival", "epochs"):
+        pipe = StreamPipeline(290, 60, 10, slop_ns=8 * MS, queue_size=2 * n, keep_pairs=True)
+        t0 = time.perf_counter()
+        windows = sum(1 for _ in stream_recording(pipe, np.asarray(left), frames_l, np.asarray(right), frames_r,
+                                                  order=order))
+        dt = time.perf_counter() - t0
+        print(f"{f'StreamPipeline T=60 S=10, {order} order':<38} {pipe.pairs_pushed:>8d} pairs  "
+              f"{pipe.pairs_pushed / dt:>11,.0f} pairs/s  {2 * n / dt:>11,.0f} frames/s  {windows} windows")
 
     win = RollingWindow(60, 290, stride=10)
     frames = rng.random((256, 290), dtype=np.float32)

@@ -1,15 +1,13 @@
-"""Offline replay (``biview-touch replay BAG --out DIR``) and the frame -> window pipeline it shares with the node.
+"""Offline replay (``biview-touch replay BAG --out DIR``): the node's pipeline and Predictor over a bag.
 
-:class:`StreamPipeline` is the one path from glove frames to model windows, used by the live
-inference node (frames arrive over DDS) and by :func:`replay_bag` (frames come from a bag): the
-shared :class:`~biview_touch_ros.sync.TimeSynchronizer` pairs left and right frames, each pair is
-pushed into two :class:`~biview_touch_ros.window.RollingWindow` rings (one per hand), and every
-``stride`` pairs a :class:`WindowJob` with copies of both (T, C) windows is emitted. A stamp
-regression seen by the synchronizer (bag loop, clock reset) or an explicit :meth:`StreamPipeline.reset`
-clears both windows and starts a new *generation*, so no window ever mixes data from before and
-after a reset. The replay feeds the bag's frames in stamp order, which (the synchronizer's
-documented property) produces the same pairs as any in-order live arrival, so online and offline
-predictions on one bag agree.
+The bag's frames are fed to :class:`~biview_touch_ros.stream.StreamPipeline` (the one frame ->
+pair -> window path, shared with the live node and the window cache) in live arrival order
+(:func:`~biview_touch_ros.stream.merged_frames`: by stamp, each stream keeping its recording order),
+which (the synchronizer's documented property) produces the same pairs as any in-order live
+arrival, so online and offline predictions on one bag agree. Labels, when the bag has force / pose
+topics, come from the window cache's label functions
+(:func:`~biview_touch_ros.data.windows.session_label_inputs`,
+:func:`~biview_touch_ros.data.windows.window_labels`), so replay metrics and cache labels agree.
 
 No ROS import here: this module is part of the ML core.
 """
@@ -21,7 +19,7 @@ import csv
 import json
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,193 +28,8 @@ import numpy as np
 import yaml
 
 from biview_touch_ros.resources import config_path
-from biview_touch_ros.sync import DEFAULT_QUEUE_SIZE, DEFAULT_REGRESSION_TOLERANCE_NS, Pair, TimeSynchronizer
-from biview_touch_ros.window import RollingWindow
-
-SIDES = ("left", "right")
-
-
-@dataclass(frozen=True)
-class WindowJob:
-    """One bimanual window ready for the Predictor.
-
-    Attributes:
-        index: windows emitted by the pipeline so far (0-based, over all generations).
-        generation: pipeline epoch; increments on every reset.
-        stamp_ns: stamp of the window's last pair (``Pair.stamp_ns``: the later of its two frame stamps).
-        left, right: (T, C) float32 copies of the two windows, oldest frame first.
-        left_stamps, right_stamps: (T,) int64 each frame's own stamp (ns) on its side.
-        pair_index: (T,) int64 index of each frame's pair among all pairs the pipeline pushed.
-        stale: whether the left / right frames were held (stale glove under the ``flag`` policy).
-    """
-
-    index: int
-    generation: int
-    stamp_ns: int
-    left: np.ndarray
-    right: np.ndarray
-    left_stamps: np.ndarray
-    right_stamps: np.ndarray
-    pair_index: np.ndarray
-    stale: tuple[bool, bool] = (False, False)
-
-
-class StreamPipeline:
-    """Glove frames (per side, stamped) -> synchronized pairs -> rolling windows -> :class:`WindowJob`.
-
-    Not thread-safe: call it from one thread (the node's executor thread, or the replay loop).
-
-    Args:
-        num_taxels: C.
-        window: T, frames per window.
-        stride: S, pairs between two emitted windows (the first one when the windows first fill).
-        slop_ns: synchronizer pairing tolerance (inclusive), ns.
-        queue_size: synchronizer per-side queue bound (frames).
-        regression_tolerance_ns: backward stamp step that counts as a regression (reset), ns.
-        stale_gap_ns: a gap between consecutive pair stamps larger than this restarts the windows
-            (a stalled glove's old frames are never glued to new ones); None disables it.
-        keep_pairs: remember every pushed pair's stamps (:attr:`pair_stamps`; for offline labels).
-    """
-
-    def __init__(
-        self,
-        num_taxels: int,
-        window: int,
-        stride: int,
-        slop_ns: int,
-        queue_size: int = DEFAULT_QUEUE_SIZE,
-        regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
-        stale_gap_ns: int | None = None,
-        keep_pairs: bool = False,
-    ) -> None:
-        self.num_taxels = int(num_taxels)
-        self.window = int(window)
-        self.stride = int(stride)
-        self.sync = TimeSynchronizer(slop_ns, queue_size=queue_size, on_reset=self._on_sync_reset,
-                                     regression_tolerance_ns=regression_tolerance_ns)
-        self._frames = {s: RollingWindow(window, num_taxels, stride, stale_after_ns=stale_gap_ns) for s in SIDES}
-        self._stamps = {  # per side: each frame's own stamp; "pair": the pair's index
-            s: RollingWindow(window, 1, stride, dtype=np.int64, stale_after_ns=stale_gap_ns)
-            for s in (*SIDES, "pair")
-        }
-        self.pairs_pushed = 0
-        self.keep_pairs = bool(keep_pairs)
-        self._pair_log: list[tuple[int, int, int]] = []
-        self._last_frame: dict[str, np.ndarray | None] = {s: None for s in SIDES}
-        self.generation = 0
-        self.emitted = 0
-        self.resets = 0
-        self.sync_resets = 0
-        self.last_reset_reason = ""
-        self._held_pairs = 0
-
-    # ------------------------------------------------------------------ state
-    @property
-    def fill(self) -> dict[str, int]:
-        """Frames currently held per hand window (0..T)."""
-        return {s: self._frames[s].count for s in SIDES}
-
-    @property
-    def window_resets(self) -> int:
-        """Resets the windows performed on their own (stamp gaps), summed over both hands."""
-        return self._frames["left"].resets
-
-    def pair_stamps(self) -> np.ndarray:
-        """(P, 3) int64 ``[left_stamp, right_stamp, pair_stamp]`` of every pushed pair (``keep_pairs`` only)."""
-        if not self.keep_pairs:
-            raise RuntimeError("StreamPipeline.pair_stamps: construct the pipeline with keep_pairs=True")
-        return np.asarray(self._pair_log, dtype=np.int64).reshape(-1, 3)
-
-    def last_frame(self, side: str) -> np.ndarray | None:
-        """The newest frame seen on ``side`` (held for the ``flag`` staleness policy), or None."""
-        return self._last_frame[side]
-
-    def _on_sync_reset(self, reason: str) -> None:
-        self.sync_resets += 1
-        self._clear_windows(reason)
-
-    def restart_windows(self, reason: str) -> None:
-        """Clear both windows (new generation) but keep the synchronizer's queues (glove stale / back)."""
-        self._clear_windows(reason)
-
-    def _clear_windows(self, reason: str) -> None:
-        for rings in (self._frames, self._stamps):
-            for w in rings.values():
-                w.reset(reason)
-        self.generation += 1
-        self.resets += 1
-        self.last_reset_reason = reason
-
-    def reset(self, reason: str) -> None:
-        """Drop queued frames and both windows; a new generation starts."""
-        self.sync.reset(reason)  # calls _on_sync_reset
-
-    # ------------------------------------------------------------------ input
-    def add(self, side: str, stamp_ns: int, frame: np.ndarray) -> list[WindowJob]:
-        """Offer one validated (C,) float32 frame; returns the windows that became due (usually 0 or 1)."""
-        self._last_frame[side] = frame
-        jobs = []
-        for pair in self.sync.add(side, stamp_ns, frame):
-            job = self._push(pair)
-            if job is not None:
-                jobs.append(job)
-        return jobs
-
-    def add_held(self, live_side: str, stamp_ns: int, frame: np.ndarray) -> list[WindowJob]:
-        """Pair a frame of ``live_side`` with the other side's last frame, bypassing the synchronizer.
-
-        Used while the other glove is stale under the ``flag`` policy; the emitted windows carry
-        ``stale = True`` for the held side. The frame is also offered to the synchronizer, so that
-        when the stale glove returns its first frames pair as usual. Returns [] when the other side
-        never sent a frame.
-        """
-        other = "right" if live_side == "left" else "left"
-        held = self._last_frame[other]
-        jobs = self.add(live_side, stamp_ns, frame)  # normally no pair: the other side sends nothing
-        if held is None:
-            return jobs
-        stamp = int(stamp_ns)
-        left, right = (frame, held) if live_side == "left" else (held, frame)
-        pair = Pair(stamp_ns=stamp, left_stamp_ns=stamp, right_stamp_ns=stamp, left=left, right=right)
-        self._held_pairs += 1
-        job = self._push(pair, stale=(other == "left", other == "right"))
-        return jobs + ([job] if job is not None else [])
-
-    def flush(self) -> list[WindowJob]:
-        """End of stream: pair what can still be paired."""
-        jobs = [self._push(p) for p in self.sync.flush()]
-        return [j for j in jobs if j is not None]
-
-    def _push(self, pair: Pair, stale: tuple[bool, bool] = (False, False)) -> WindowJob | None:
-        stamp = pair.stamp_ns
-        due = self._frames["left"].push(pair.left, stamp)
-        due_r = self._frames["right"].push(pair.right, stamp)
-        self._stamps["left"].push(np.array([pair.left_stamp_ns], dtype=np.int64), stamp)
-        self._stamps["right"].push(np.array([pair.right_stamp_ns], dtype=np.int64), stamp)
-        self._stamps["pair"].push(np.array([self.pairs_pushed], dtype=np.int64), stamp)
-        if self.keep_pairs:
-            self._pair_log.append((pair.left_stamp_ns, pair.right_stamp_ns, stamp))
-        self.pairs_pushed += 1
-        if due != due_r:  # both rings see the same stamps, so this cannot happen unless misused
-            raise RuntimeError(f"StreamPipeline: left/right windows out of step at stamp {stamp} ns")
-        if not due:
-            return None
-        job = WindowJob(
-            index=self.emitted,
-            generation=self.generation,
-            stamp_ns=stamp,
-            left=np.array(self._frames["left"].latest()),
-            right=np.array(self._frames["right"].latest()),
-            left_stamps=np.array(self._stamps["left"].latest()[:, 0]),
-            right_stamps=np.array(self._stamps["right"].latest()[:, 0]),
-            pair_index=np.array(self._stamps["pair"].latest()[:, 0]),
-            stale=stale,
-        )
-        self.emitted += 1
-        return job
-
-
-# ================================================================================ offline replay
+from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
+from biview_touch_ros.sync import SIDES
 
 
 @dataclass(frozen=True)
@@ -275,49 +88,6 @@ class ReplayResult:
     names: list[str]
     metrics: dict[str, Any] | None
     summary: dict[str, Any] = field(default_factory=dict)
-
-
-def merged_frames(left_stamps: np.ndarray, right_stamps: np.ndarray) -> Iterator[tuple[str, int]]:
-    """Interleave two streams by stamp, each keeping its own order (left first on ties): ``(side, index)``."""
-    i = j = 0
-    nl, nr = len(left_stamps), len(right_stamps)
-    while i < nl or j < nr:
-        if j >= nr or (i < nl and left_stamps[i] <= right_stamps[j]):
-            yield "left", i
-            i += 1
-        else:
-            yield "right", j
-            j += 1
-
-
-def window_labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms: Sequence[int],
-                  bag: Path) -> dict[str, np.ndarray] | None:
-    """Labels of the replayed windows, computed exactly as the window cache computes them.
-
-    Adapter over :mod:`biview_touch_ros.data.windows`' per-hand label inputs and window labels
-    (the one implementation of the label rules on bags). Returns None when the bag has neither
-    force nor pose topics.
-
-    Args:
-        streams: the bag's :class:`~biview_touch_ros.data.bagio.GloveStreams`.
-        pairs: (P, 3) ``[left_stamp, right_stamp, pair_stamp]`` of every pair.
-        pair_index: (M, T) pair index of each window's frames.
-        horizons_ms: transition horizons of the model.
-    """
-    from biview_touch_ros.data import labels as L
-    from biview_touch_ros.data import windows as W
-
-    if all(getattr(streams, r) is None for r in ("left_force", "right_force", "left_pose", "right_pose")):
-        return None
-    wcfg = W.load_windows_config()
-    lcfg = L.default_config()
-    horizons = L.horizon_frames(horizons_ms, wcfg.rate_hz)
-    hands = {
-        "left": W._hand_inputs(streams.left_force, streams.left_pose, pairs[:, 0], pairs[:, 2], wcfg, "left", bag),
-        "right": W._hand_inputs(streams.right_force, streams.right_pose, pairs[:, 1], pairs[:, 2], wcfg, "right",
-                                bag),
-    }
-    return W._window_labels(pair_index, hands, wcfg, horizons, lcfg)
 
 
 def evaluate_windows(labels: dict[str, np.ndarray], batch: dict[str, np.ndarray],
@@ -412,13 +182,11 @@ def replay_bag(
             meta["pair_index"].append(j.pair_index)
         jobs.clear()
 
-    frames = {"left": streams.left, "right": streams.right}
-    for side, i in merged_frames(streams.left.stamps_ns, streams.right.stamps_ns):
-        s = frames[side]
-        pending.extend(pipe.add(side, int(s.stamps_ns[i]), s.values[i]))
+    for job in stream_recording(pipe, streams.left.stamps_ns, streams.left.values, streams.right.stamps_ns,
+                                streams.right.values, order="arrival"):
+        pending.append(job)
         if len(pending) >= batch_size:
             run(pending)
-    pending.extend(pipe.flush())
     run(pending)
 
     n = len(meta["stamp_ns"])
@@ -429,7 +197,7 @@ def replay_bag(
     stamps = np.asarray(meta["stamp_ns"], dtype=np.int64)
     values = _flat_values(arrays)
     pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
-    labels = window_labels(streams, pipe.pair_stamps(), pair_index, predictor.horizons_ms, bag_path) if n else None
+    labels = _labels(streams, pipe.pair_stamps(), pair_index, predictor.horizons_ms, bag_path) if n else None
     metrics = evaluate_windows(labels, arrays, predictor.horizons_ms) if labels is not None else None
 
     out.mkdir(parents=True, exist_ok=True)
@@ -458,6 +226,26 @@ def replay_bag(
 
 
 HEAD_ARRAYS = ("phase_probs", "contact_prob", "transition_probs", "force", "wrist_motion_probs")
+
+
+def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms: Sequence[int],
+            bag: Path) -> dict[str, np.ndarray] | None:
+    """Labels of the replayed windows by the window cache's rules; None when the bag has no force / pose topic.
+
+    Args:
+        streams: the bag's :class:`~biview_touch_ros.data.bagio.GloveStreams`.
+        pairs: (P, 3) ``[left_stamp, right_stamp, pair_stamp]`` of every pair (:meth:`StreamPipeline.pair_stamps`).
+        pair_index: (M, T) pair index of each window's frames.
+        horizons_ms: transition horizons of the model (H).
+    """
+    from biview_touch_ros.data import labels as L
+    from biview_touch_ros.data import windows as W
+
+    if all(getattr(streams, r) is None for r in ("left_force", "right_force", "left_pose", "right_pose")):
+        return None
+    wcfg = W.load_windows_config()
+    hands = W.session_label_inputs(streams, pairs, wcfg, bag)
+    return W.window_labels(pair_index, hands, wcfg, L.horizon_frames(horizons_ms, wcfg.rate_hz), L.default_config())
 
 
 def _flat_values(a: dict[str, np.ndarray]) -> np.ndarray:

@@ -12,7 +12,8 @@ Online, a pair is released only once it is *settled*, i.e. no frame that can sti
 change it: the nearest opposite frame of ``x`` is settled as soon as the opposite side has shown a
 stamp ``>= x + reorder_ns`` (later frames are farther away). Hence for in-order streams the
 output is identical for every arrival interleaving (as long as no queue overflows), and equal to
-the offline mutual-nearest matching; :func:`pair_streams` is that offline matching. Latency: with
+the offline mutual-nearest matching (recorded streams are fed in stamp order by
+:func:`biview_touch_ros.stream.stream_recording`). Latency: with
 ``reorder_ns`` = 0 a pair is released when each side has a frame at or after the other's stamp,
 i.e. usually on the next frame of the side that is behind in stamp (immediately when both stamps
 are equal); ``reorder_ns`` adds up to that much.
@@ -451,58 +452,3 @@ def stream_epochs(stamps: Sequence[int] | np.ndarray, regression_tolerance_ns: i
             newest = t
         epochs[i] = epoch
     return epochs
-
-
-def pair_streams(
-    left_stamps: Sequence[int] | np.ndarray,
-    right_stamps: Sequence[int] | np.ndarray,
-    slop_ns: int,
-    regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
-) -> tuple[np.ndarray, np.ndarray, SyncStats]:
-    """Offline pairing of two recorded streams with the same rule as the live synchronizer.
-
-    Each stream is split into epochs at stamp regressions (:func:`stream_epochs`); the k-th epochs
-    of both streams are merged by stamp (left first on equal stamps, recording order among equal
-    stamps of one side, so the later copy of a duplicate is the one dropped) and fed to one
-    :class:`TimeSynchronizer` with an unbounded queue, flushed at the end of every epoch. For in-order
-    streams the result is therefore the exact mutual-nearest matching of the module docstring, per
-    epoch.
-
-    Args:
-        left_stamps: (N_L,) int stamps (ns) of the left frames, in recording order.
-        right_stamps: (N_R,) int stamps (ns) of the right frames, in recording order.
-        slop_ns: pairing tolerance (inclusive), ns.
-        regression_tolerance_ns: see :class:`TimeSynchronizer`.
-
-    Returns:
-        (left_idx, right_idx, stats): (M,) int64 indices into the input streams of the M pairs, in
-        emission order, and the synchronizer's counters.
-    """
-    arrays = []
-    for side, given in zip(SIDES, (left_stamps, right_stamps), strict=True):
-        a = np.asarray(given)
-        if a.ndim != 1 or not (a.size == 0 or np.issubdtype(a.dtype, np.integer)):
-            raise ValueError(
-                f"pair_streams: {side}_stamps must be a 1-D integer array (ns), got shape {a.shape} {a.dtype}"
-            )
-        arrays.append(a.astype(np.int64))
-    ls, rs = arrays
-    stamps = np.concatenate([ls, rs])
-    side_of = np.concatenate([np.zeros(ls.size, np.int64), np.ones(rs.size, np.int64)])
-    index = np.concatenate([np.arange(ls.size), np.arange(rs.size)])
-    epochs = np.concatenate(
-        [stream_epochs(ls, regression_tolerance_ns), stream_epochs(rs, regression_tolerance_ns)]
-    )
-    order = np.lexsort((index, side_of, stamps, epochs))
-    sync = TimeSynchronizer(slop_ns, queue_size=max(1, stamps.size), regression_tolerance_ns=regression_tolerance_ns)
-    pairs: list[Pair] = []
-    current = 0
-    for k in order.tolist():
-        if epochs[k] != current:
-            pairs.extend(sync.flush())  # end of this epoch: release what it can still pair
-            current = int(epochs[k])
-        pairs.extend(sync.add(SIDES[side_of[k]], int(stamps[k]), int(index[k])))
-    pairs.extend(sync.flush())
-    li = np.fromiter((p.left for p in pairs), dtype=np.int64, count=len(pairs))
-    ri = np.fromiter((p.right for p in pairs), dtype=np.int64, count=len(pairs))
-    return li, ri, sync.stats

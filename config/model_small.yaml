@@ -1,12 +1,14 @@
 # BiView-Touch "small" config: same architecture, sized to pretrain on a 2-core CPU in well under
-# an hour and to infer in a few ms. The shipped checkpoint uses it.
+# an hour and to infer in a few ms. The shipped checkpoint uses it. Measured choices (see README):
+# 10-frame segments (P = 6) and 2 heads halve the cost of the per-taxel cross-time attention,
+# which dominates on CPU (thousands of tiny sequences), at the same width as before.
 name: small
 window: 60            # T, frames per window
-patch_len: 5          # CrossFormer segment length -> P = window / patch_len = 12
+patch_len: 10         # CrossFormer segment length -> P = window / patch_len = 6
 d_e: 48               # encoder width
 d_d: 48               # decoder width
-enc_heads: 4
-dec_heads: 4
+enc_heads: 2
+dec_heads: 2
 tsa_blocks: 2         # two-stage-attention blocks in the taxel encoder
 cross_taxel: router   # full | router (CrossFormer router attention for the cross-taxel stage)
 routers: 6            # router tokens per patch (router variant only)

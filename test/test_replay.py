@@ -1,4 +1,4 @@
-"""The frame -> window pipeline shared by node and replay, and ``biview-touch replay`` (no ROS transport)."""
+"""``biview-touch replay``: the node's pipeline and Predictor over a bag (no ROS transport), labels as the cache."""
 
 from __future__ import annotations
 
@@ -19,11 +19,9 @@ from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.replay import ReplayConfig, ReplayError, StreamPipeline, merged_frames, replay_bag
+from biview_touch_ros.replay import ReplayConfig, ReplayError, replay_bag
 
 C, T, S = 290, 60, 5
-DT = 16_666_667
-T0 = 1_000_000_000_000
 
 
 @pytest.fixture(scope="module")
@@ -42,82 +40,6 @@ def corpus_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("corpus")
     res = generate_corpus("corpus_small.yaml", out, tasks=["bar_lift"], progress=False)
     return out / res.manifest["sessions"][0]["bag"]
-
-
-def pipeline(**kw) -> StreamPipeline:
-    args = {"num_taxels": C, "window": T, "stride": S, "slop_ns": 8_000_000, "stale_gap_ns": 500_000_000}
-    args.update(kw)
-    return StreamPipeline(**args)
-
-
-def feed(p: StreamPipeline, left: np.ndarray, right: np.ndarray, stamps: np.ndarray) -> list:
-    jobs = []
-    for i, s in enumerate(stamps):
-        jobs += p.add("left", int(s), left[i])
-        jobs += p.add("right", int(s), right[i])
-    return jobs
-
-
-def frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return rng.random((n, C), dtype=np.float32), rng.random((n, C), dtype=np.float32)
-
-
-# ----------------------------------------------------------------------------- pipeline
-
-
-def test_windows_are_due_every_stride_with_their_frames_and_stamps() -> None:
-    n = T + 3 * S + 2
-    left, right = frames(n, 0)
-    stamps = T0 + DT * np.arange(n, dtype=np.int64)
-    jobs = feed(pipeline(), left, right, stamps)
-    ends = list(range(T - 1, n, S))
-    assert [j.stamp_ns for j in jobs] == [int(stamps[e]) for e in ends]
-    for j, e in zip(jobs, ends, strict=True):
-        np.testing.assert_array_equal(j.left, left[e - T + 1:e + 1])
-        np.testing.assert_array_equal(j.right, right[e - T + 1:e + 1])
-        np.testing.assert_array_equal(j.left_stamps, stamps[e - T + 1:e + 1])
-        np.testing.assert_array_equal(j.pair_index, np.arange(e - T + 1, e + 1))
-        assert j.generation == 0 and j.stale == (False, False)
-    assert not np.shares_memory(jobs[0].left, jobs[1].left)  # jobs own their data
-
-
-def test_regression_starts_a_new_generation_with_only_new_frames() -> None:
-    left, right = frames(2 * T, 1)
-    first = T0 + DT * np.arange(T, dtype=np.int64)
-    second = T0 - 5_000_000_000 + DT * np.arange(T, dtype=np.int64)
-    p = pipeline()
-    jobs = feed(p, left[:T], right[:T], first) + feed(p, left[T:], right[T:], second)
-    assert [j.generation for j in jobs] == [0, 1]
-    np.testing.assert_array_equal(jobs[1].left, left[T:])
-    assert p.sync_resets == 1 and "regression" in p.last_reset_reason
-
-
-def test_stamp_gap_restarts_the_windows() -> None:
-    left, right = frames(T + T // 2 + T, 2)
-    stamps = T0 + DT * np.arange(len(left), dtype=np.int64)
-    stamps[T + T // 2:] += 2_000_000_000  # a 2 s stall (> the 0.5 s stale gap)
-    jobs = feed(pipeline(stride=1000), left, right, stamps)
-    assert [j.stamp_ns for j in jobs] == [int(stamps[T - 1]), int(stamps[-1])]
-    np.testing.assert_array_equal(jobs[1].left, left[T + T // 2:])
-
-
-def test_held_pairs_flag_the_stale_side_and_reuse_its_last_frame() -> None:
-    left, right = frames(2 * T, 3)
-    stamps = T0 + DT * np.arange(2 * T, dtype=np.int64)
-    p = pipeline(stride=1000)
-    feed(p, left[:1], right[:1], stamps[:1])
-    jobs = []
-    for i in range(1, T + 1):
-        jobs += p.add_held("left", int(stamps[i]), left[i])
-    assert len(jobs) == 1 and jobs[0].stale == (False, True)
-    np.testing.assert_array_equal(jobs[0].right[-1], right[0])
-    np.testing.assert_array_equal(jobs[0].left, left[:T])  # the first pair (synchronized) + T - 1 held ones
-
-
-def test_merged_frames_keep_each_stream_order() -> None:
-    order = list(merged_frames(np.array([1, 3, 3, 2]), np.array([2, 3])))
-    assert order == [("left", 0), ("right", 0), ("left", 1), ("left", 2), ("left", 3), ("right", 1)]
 
 
 # ----------------------------------------------------------------------------- replay

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 import numpy as np
 import pytest
 
-from biview_touch_ros.sync import DropReason, Pair, TimeSynchronizer, pair_streams
+from biview_touch_ros.sync import DropReason, Pair, TimeSynchronizer, stream_epochs
 
 MS = 1_000_000
 PERIOD = 16_666_667  # 60 Hz, ns
@@ -132,8 +132,6 @@ def test_output_is_independent_of_arrival_interleaving() -> None:
         right = sorted(set(rng.randrange(0, 2_000) for _ in range(rng.randint(0, 40))))
         slop = rng.randint(0, 60)
         expected = reference_pairs(left, right, slop)
-        li, ri, _ = pair_streams(left, right, slop)
-        assert [(left[a], right[b]) for a, b in zip(li, ri, strict=True)] == expected
         for _ in range(4):
             sync = TimeSynchronizer(slop_ns=slop, queue_size=200)
             pairs = run(sync, interleave(left, right, rng))
@@ -451,13 +449,9 @@ def test_input_validation() -> None:
         TimeSynchronizer(slop_ns=1, reorder_ns=10, regression_tolerance_ns=5)
     with pytest.raises(TypeError, match="on_pair must be callable"):
         TimeSynchronizer(slop_ns=1, on_pair=3)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="1-D integer"):
-        pair_streams([0.5, 1.5], [1], slop_ns=1)
 
 
-def test_pair_streams_keeps_a_regression_inside_a_stream() -> None:
-    left = [0, 10, 20, 0, 10]  # the recording restarts its clock
-    right = [1, 11, 21, 1, 11]
-    li, ri, stats = pair_streams(left, right, slop_ns=2, regression_tolerance_ns=5)
-    assert li.tolist() == [0, 1, 2, 3, 4] and ri.tolist() == [0, 1, 2, 3, 4]
-    assert stats.resets == 1
+def test_stream_epochs_follow_the_regression_rule() -> None:
+    # a step back within the tolerance stays in the epoch and does not lower its newest stamp
+    assert stream_epochs([0, 10, 20, 16, 21, 0, 10, 3], regression_tolerance_ns=5).tolist() == [0, 0, 0, 0, 0, 1, 1, 2]
+    assert stream_epochs([], regression_tolerance_ns=5).dtype == np.int64

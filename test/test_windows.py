@@ -296,7 +296,7 @@ def test_cli_windows_ok_and_clean_error(tmp_path: Path, capsys: pytest.CaptureFi
 def test_windows_match_the_live_stream_pipeline(tmp_path: Path, cfg) -> None:
     """The cache holds exactly the windows the node / replay pipeline forms from the same frames."""
     from biview_touch_ros.data.bagio import read_glove_streams
-    from biview_touch_ros.replay import StreamPipeline
+    from biview_touch_ros.stream import StreamPipeline
 
     s = make_session(260, seed=9)
     s.stamps[150:] += 3 * 10**9  # a stale gap: both must restart their windows
@@ -317,6 +317,28 @@ def test_windows_match_the_live_stream_pipeline(tmp_path: Path, cfg) -> None:
     jobs += pipe.flush()
     assert len(jobs) == len(c) == expected_windows(150, 10) + expected_windows(110, 10)
     for k, job in enumerate(jobs):
-        assert job.stamp_ns == c.end_stamp_ns[k]
+        assert job.stamp_ns == c.end_stamp_ns[k] and job.pair_index[-1] == c.frame_end[k]
         np.testing.assert_array_equal(job.left, c.left[k])
         np.testing.assert_array_equal(job.right, c.right[k])
+
+
+def test_clock_restart_inside_a_bag_keeps_every_pair_and_restarts_the_windows(tmp_path: Path, cfg) -> None:
+    """Offline each clock epoch is paired to its end (StreamPipeline ``epochs`` order); no window straddles it."""
+    s = make_session(260, seed=10)
+    logs = [m[2] for m in session_messages(s, pose=False)]  # recording order: the session's own
+    s.stamps[140:] -= 100 * 16_666_667  # then the recorder's clock jumps back 1.67 s (> regression tolerance)
+    msgs = [(t, k, log, m) for (t, k, _, m), log in zip(session_messages(s, pose=False), logs, strict=True)]
+    bag = write_bag(tmp_path / "bag", msgs)
+    meta = build_cache([bag], tmp_path / "c", cfg)
+    rec = meta["sessions"][0]
+    assert rec["paired_frames"] == 260 and rec["sync"]["resets"] == 1 and rec["window_resets"] == 1
+    c = WindowCache(tmp_path / "c")
+    assert len(c) == expected_windows(140, 10) + expected_windows(120, 10)
+    first = expected_windows(140, 10)
+    np.testing.assert_array_equal(c.frame_end[:first], T - 1 + 10 * np.arange(first))
+    np.testing.assert_array_equal(c.frame_end[first:], 140 + T - 1 + 10 * np.arange(len(c) - first))
+    for k in (first - 1, first):
+        e = int(c.frame_end[k])
+        np.testing.assert_array_equal(c.left[k], s.left[e - T + 1:e + 1])
+        np.testing.assert_array_equal(c.right[k], s.right[e - T + 1:e + 1])
+    assert np.all(c.labels["force_left"][first:] >= 0)  # force labels found across the restart too

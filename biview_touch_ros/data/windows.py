@@ -3,14 +3,17 @@
 Per bag (= one session):
 
 1. :func:`~biview_touch_ros.data.bagio.read_glove_streams` decodes the taxel, force and wrist topics.
-2. The shared synchronizer pairs left/right frames (:func:`biview_touch_ros.sync.pair_streams`,
-   the offline driver of :class:`~biview_touch_ros.sync.TimeSynchronizer`, slop from the config).
-3. The paired frames run through the shared :class:`~biview_touch_ros.window.RollingWindow` (one
-   per hand, T frames, stride S; a third one carries the pair indices, so each window knows its
-   frames exactly, across resets and stale gaps).
-4. Labels come from :mod:`biview_touch_ros.data.labels` on the calibrated force topic (matched to
-   each taxel frame by stamp) and on the wrist poses resampled at the window's frame stamps
-   (linear position, normalized-lerp rotation). Anything not measurable is -1, never invented.
+2. The frames run through :class:`~biview_touch_ros.stream.StreamPipeline`, the same frame ->
+   pair -> window code as the live node and the replay (synchronizer slop / regression tolerance,
+   T, stride S and restart gap from the config), fed in its offline ``"epochs"`` order
+   (:func:`~biview_touch_ros.stream.stream_recording`: each stream's clock restarts are epoch
+   boundaries at which everything that can still pair is paired, with an unbounded synchronizer
+   queue). Each window carries the indices of its pairs, exact across resets and gaps.
+3. Labels (:func:`session_label_inputs`, then :func:`window_labels`) come from
+   :mod:`biview_touch_ros.data.labels` on the calibrated force topic (matched to each taxel frame
+   by stamp) and on the wrist poses resampled at the window's pair stamps (linear position,
+   normalized-lerp rotation). Anything not measurable is -1, never invented. The replay computes
+   its labels with the same two functions.
 
 The cache directory (T frames, C taxels, H horizons, N windows in all):
 
@@ -45,7 +48,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,12 +57,11 @@ import numpy as np
 import yaml
 
 from biview_touch_ros.data import labels as L
-from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, TopicStream, read_glove_streams
+from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, GloveStreams, TopicStream, read_glove_streams
 from biview_touch_ros.data.budgets import BudgetError, session_budget
 from biview_touch_ros.layout import HandLayout, LayoutError
 from biview_touch_ros.resources import config_path
-from biview_touch_ros.sync import pair_streams
-from biview_touch_ros.window import RollingWindow
+from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
 
 CACHE_FORMAT = "biview_touch_window_cache"
 CACHE_VERSION = 1
@@ -340,19 +342,43 @@ def measured_rate_hz(stamps: np.ndarray) -> float | None:
 
 
 @dataclass
-class _HandLabels:
-    """Per-hand label inputs of one session, indexed by paired frame."""
+class HandLabelInputs:
+    """What the labels of one hand need, per pair of one session (P pairs, Nf force samples).
 
-    total_force: np.ndarray | None  # (Nf,) float64 hand force of the stamp-sorted force stream, N
-    force_idx: np.ndarray  # (P,) index into total_force
-    force_ok: np.ndarray  # (P,) bool
-    poses: np.ndarray  # (P, 7)
-    pose_ok: np.ndarray  # (P,) bool
+    Attributes:
+        total_force: (Nf,) float64 total hand force (N) of the stamp-sorted force stream, or None
+            when the bag has no force messages for this hand.
+        force_idx: (P,) int64 row of ``total_force`` matched to this hand's frame of each pair (0 where invalid).
+        force_ok: (P,) bool whether a force sample lies within ``force_match_ms`` of that frame.
+        poses: (P, 7) float64 wrist pose ``[x, y, z, qx, qy, qz, qw]`` at each pair stamp (0 where invalid).
+        pose_ok: (P,) bool whether the pose could be resampled there (inside the track, no long gap).
+        notes: why labels will be -1, human-readable (kept in the cache's session record).
+    """
+
+    total_force: np.ndarray | None
+    force_idx: np.ndarray
+    force_ok: np.ndarray
+    poses: np.ndarray
+    pose_ok: np.ndarray
     notes: list[str] = field(default_factory=list)
 
 
-def _hand_inputs(force: TopicStream | None, pose: TopicStream | None, frame_stamps: np.ndarray,
-                 pair_stamps: np.ndarray, cfg: WindowsConfig, hand: str, bag: Path) -> _HandLabels:
+def hand_label_inputs(force: TopicStream | None, pose: TopicStream | None, frame_stamps: np.ndarray,
+                      pair_stamps: np.ndarray, cfg: WindowsConfig, hand: str, bag: Path) -> HandLabelInputs:
+    """Match one hand's force samples and resample its wrist poses onto the session's pairs.
+
+    Args:
+        force: the hand's calibrated force stream ((Nf, C') newtons), or None.
+        pose: the hand's wrist pose stream ((Np, 7)), or None.
+        frame_stamps: (P,) int64 stamp of this hand's frame in each pair (force is matched to it).
+        pair_stamps: (P,) int64 pair stamps (poses are resampled there: the same instants for both hands).
+        cfg: windows config (``force_match_ms``, ``pose_max_gap_ms``).
+        hand: ``"left"`` / ``"right"`` (for the notes).
+        bag: the bag (for error messages).
+
+    Raises:
+        WindowsError: the force topic holds negative / non-finite values (not a calibrated force).
+    """
     P = frame_stamps.size
     notes: list[str] = []
     total = None
@@ -380,7 +406,29 @@ def _hand_inputs(force: TopicStream | None, pose: TopicStream | None, frame_stam
         if P and not pok.all():
             notes.append(f"{int((~pok).sum())} of {P} frames lie outside the {hand} wrist pose track (or in gaps "
                          f"> {cfg.pose_max_gap_ms:g} ms): windows holding them get wrist label -1")
-    return _HandLabels(total, fidx, fok, poses, pok, notes)
+    return HandLabelInputs(total, fidx, fok, poses, pok, notes)
+
+
+def session_label_inputs(streams: GloveStreams, pairs: np.ndarray, cfg: WindowsConfig,
+                         bag: Path) -> dict[str, HandLabelInputs]:
+    """Both hands' :class:`HandLabelInputs` of one session.
+
+    Args:
+        streams: the session's decoded topics (force / pose streams may be None).
+        pairs: (P, 3) int64 ``[left_stamp, right_stamp, pair_stamp]`` of every pair, in pair-index
+            order (:meth:`~biview_touch_ros.stream.StreamPipeline.pair_stamps`).
+        cfg: windows config.
+        bag: the bag (for messages).
+
+    Returns:
+        ``{"left": ..., "right": ...}``.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 3)
+    return {
+        "left": hand_label_inputs(streams.left_force, streams.left_pose, pairs[:, 0], pairs[:, 2], cfg, "left", bag),
+        "right": hand_label_inputs(streams.right_force, streams.right_pose, pairs[:, 1], pairs[:, 2], cfg, "right",
+                                   bag),
+    }
 
 
 def session_fields(session: dict[str, Any] | None, bag: Path) -> dict[str, Any]:
@@ -438,9 +486,26 @@ def _open_writers(tmp: Path, T: int, C: int, H: int) -> _Writers:
     return _Writers({k: NpyStreamWriter(tmp / f"{k}.npy", dt, shp) for k, (dt, shp) in spec.items()})
 
 
-def _window_labels(win_idx: np.ndarray, hands: dict[str, _HandLabels], cfg: WindowsConfig,
-                   horizons: tuple[int, ...], lcfg: L.LabelConfig) -> dict[str, np.ndarray]:
-    """Labels of M windows given their (M, T) paired-frame indices."""
+def window_labels(win_idx: np.ndarray, hands: dict[str, HandLabelInputs], cfg: WindowsConfig,
+                  horizons: Sequence[int], lcfg: L.LabelConfig) -> dict[str, np.ndarray]:
+    """Labels of M windows (the one implementation of the label rules on recorded sessions).
+
+    A window gets a hand's phase / contact / force label only when each of its T frames has a
+    matched force sample, a transition label per horizon when its last frame has one (the future
+    force track decides), and a wrist label when both wrists resample at all T pair stamps;
+    otherwise -1.
+
+    Args:
+        win_idx: (M, T) int64 pair index of each window's frames (:attr:`WindowJob.pair_index` rows).
+        hands: ``"left"`` / ``"right"`` -> :class:`HandLabelInputs` (:func:`session_label_inputs`).
+        cfg: windows config (``rate_hz`` for the wrist motion).
+        horizons: (H,) transition horizons in frames (:func:`~biview_touch_ros.data.labels.horizon_frames`).
+        lcfg: label rules.
+
+    Returns:
+        name -> array, names as :data:`LABEL_ARRAYS`: ``phase_*``, ``contact_*``, ``wrist`` (M,) int8,
+        ``transition_*`` (M, H) int8, ``force_*`` (M,) float32 newtons; -1 where unknown.
+    """
     M = win_idx.shape[0]
     out: dict[str, np.ndarray] = {}
     for hand, h in hands.items():
@@ -471,51 +536,41 @@ def _window_labels(win_idx: np.ndarray, hands: dict[str, _HandLabels], cfg: Wind
     return out
 
 
-def _stream_windows(left: np.ndarray, right: np.ndarray, li: np.ndarray, ri: np.ndarray, pair_stamps: np.ndarray,
-                    cfg: WindowsConfig, writers: _Writers, bag: Path) -> tuple[np.ndarray, int]:
-    """Push paired frames through the shared RollingWindow rings; stream the due windows to disk.
+def session_pipeline(cfg: WindowsConfig, num_taxels: int, frames: int) -> StreamPipeline:
+    """The :class:`~biview_touch_ros.stream.StreamPipeline` that windows one session.
 
     Args:
-        left, right: (N_l, C) / (N_r, C) float32 frames of each hand.
-        li, ri: (P,) int64 frame index of each pair's left / right frame, in pair order.
-        pair_stamps: (P,) int64 pair stamps (ns).
-
-    Returns:
-        ``(win_idx (M, T) int64 paired-frame indices of each written window, window resets)``.
+        cfg: windows config (T, stride S, ``sync.slop_ms``, ``sync.regression_tolerance_ms``, ``window_gap_ms``).
+        num_taxels: C.
+        frames: N_L + N_R frames of the session, used as the synchronizer's queue bound, i.e. no
+            bound (offline the whole recording is at hand; the live bound only guards the node's memory).
     """
-    P, C = pair_stamps.size, left.shape[1]
-    T = cfg.window
-    gap_ns = int(round(cfg.window_gap_ms * 1e6))
-    wl = RollingWindow(T, C, cfg.stride, stale_after_ns=gap_ns)
-    wr = RollingWindow(T, C, cfg.stride, stale_after_ns=gap_ns)
-    wi = RollingWindow(T, 1, cfg.stride, dtype=np.int64, stale_after_ns=gap_ns)  # which pairs each window holds
-    chunk = cfg.write_chunk_windows
+    return StreamPipeline(
+        num_taxels, cfg.window, cfg.stride, slop_ns=int(round(cfg.slop_ms * 1e6)), queue_size=max(1, int(frames)),
+        regression_tolerance_ns=int(round(cfg.regression_tolerance_ms * 1e6)),
+        stale_gap_ns=int(round(cfg.window_gap_ms * 1e6)), keep_pairs=True,
+    )
+
+
+def _write_windows(jobs: Iterator[WindowJob], T: int, C: int, chunk: int, writers: _Writers) -> np.ndarray:
+    """Stream the windows' (T, C) frames to disk, ``chunk`` windows per write; returns their (M, T) pair indices."""
     buf_l = np.empty((chunk, T, C), np.float32)
     buf_r = np.empty((chunk, T, C), np.float32)
     k = 0
     rows: list[np.ndarray] = []
-    index_col = np.arange(P, dtype=np.int64)[:, None]
-    for p in range(P):
-        s = int(pair_stamps[p])
-        due = wl.push(left[li[p]], s)
-        due_r = wr.push(right[ri[p]], s)
-        due_i = wi.push(index_col[p], s)
-        if not (due == due_r == due_i):  # the three rings see identical stamps: they cannot disagree
-            raise RuntimeError(f"bag {bag}: rolling windows disagree at paired frame {p} (internal error)")
-        if due:
-            buf_l[k] = wl.latest()
-            buf_r[k] = wr.latest()
-            rows.append(np.array(wi.latest()[:, 0]))
-            k += 1
-            if k == chunk:
-                writers.arrays["left"].append(buf_l)
-                writers.arrays["right"].append(buf_r)
-                k = 0
+    for job in jobs:
+        buf_l[k] = job.left
+        buf_r[k] = job.right
+        rows.append(job.pair_index)
+        k += 1
+        if k == chunk:
+            writers.arrays["left"].append(buf_l)
+            writers.arrays["right"].append(buf_r)
+            k = 0
     if k:
         writers.arrays["left"].append(buf_l[:k])
         writers.arrays["right"].append(buf_r[:k])
-    win_idx = np.stack(rows) if rows else np.zeros((0, T), np.int64)
-    return win_idx, int(wl.resets)
+    return np.stack(rows) if rows else np.zeros((0, T), np.int64)
 
 
 def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.LabelConfig,
@@ -544,12 +599,11 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         if rec[key] not in tables[key]:
             tables[key].append(rec[key])
         ids[key] = tables[key].index(rec[key])
-    li, ri, sync_stats = pair_streams(
-        g.left.stamps_ns, g.right.stamps_ns, int(round(cfg.slop_ms * 1e6)),
-        regression_tolerance_ns=int(round(cfg.regression_tolerance_ms * 1e6)),
-    )
-    lst, rst = g.left.stamps_ns[li], g.right.stamps_ns[ri]
-    pst = np.maximum(lst, rst)
+    pipe = session_pipeline(cfg, layout.num_taxels, len(g.left) + len(g.right))
+    jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs")
+    win_idx = _write_windows(jobs, cfg.window, layout.num_taxels, cfg.write_chunk_windows, writers)
+    pairs = pipe.pair_stamps()
+    pst = pairs[:, 2]
     P = int(pst.size)
     measured = measured_rate_hz(pst)
     if measured is not None and abs(measured / cfg.rate_hz - 1.0) > cfg.rate_tolerance:
@@ -558,11 +612,7 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
             f"{cfg.rate_hz:g} (tolerance {cfg.rate_tolerance:.0%}); horizons and wrist windows would be "
             f"wrong -- set rate_hz in {cfg.source} (or --config) to the glove's frame rate"
         )
-    hands = {
-        "left": _hand_inputs(g.left_force, g.left_pose, lst, pst, cfg, "left", bag),
-        "right": _hand_inputs(g.right_force, g.right_pose, rst, pst, cfg, "right", bag),
-    }
-    win_idx, resets = _stream_windows(g.left.values, g.right.values, li, ri, pst, cfg, writers, bag)
+    hands = session_label_inputs(g, pairs, cfg, bag)
     M = win_idx.shape[0]
     ends = win_idx[:, -1] if M else np.zeros(0, np.int64)
     writers.arrays["end_stamp_ns"].append(pst[ends])
@@ -570,7 +620,7 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
     writers.arrays["session"].append(np.full(M, session_row, np.int32))
     for key in SESSION_FIELDS:
         writers.arrays[key].append(np.full(M, ids[key], np.int32))
-    labels = _window_labels(win_idx, hands, cfg, horizons, lcfg)
+    labels = window_labels(win_idx, hands, cfg, horizons, lcfg)
     for name in LABEL_ARRAYS:
         writers.arrays[name].append(labels[name])
     rec.update({
@@ -578,8 +628,8 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         "paired_frames": P,
         "windows": M,
         "measured_rate_hz": None if measured is None else round(measured, 4),
-        "window_resets": resets,
-        "sync": sync_stats.as_dict(),
+        "window_resets": pipe.window_restarts,
+        "sync": pipe.sync.stats.as_dict(),
         "streams": g.stats(),
         "label_notes": hands["left"].notes + hands["right"].notes,
         "files": [{"path": str(f.resolve()), "size": f.stat().st_size, "mtime_ns": f.stat().st_mtime_ns}

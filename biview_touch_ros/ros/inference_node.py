@@ -16,7 +16,7 @@ Interface (all names relative, remappable):
 * service ``~/reload`` (``std_srvs/Trigger``): reload ``model_path`` (e.g. after the file changed).
 
 Data path: subscription callback (executor thread) -> decode + validate -> shared
-:class:`~biview_touch_ros.replay.StreamPipeline` (TimeSynchronizer + two RollingWindows) -> every
+:class:`~biview_touch_ros.stream.StreamPipeline` (TimeSynchronizer + two RollingWindows) -> every
 ``stride`` pairs a window job goes into a latest-only slot -> one worker thread runs the Predictor
 and publishes. A burst replaces pending work instead of queueing it. Bad frames (encoding, width,
 NaN/inf) are dropped, counted per reason and logged throttled.
@@ -61,7 +61,6 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.replay import StreamPipeline, WindowJob
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, rclpy_argv
 from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics
@@ -77,6 +76,7 @@ from biview_touch_ros.ros.messages import (
 )
 from biview_touch_ros.ros.staleness import StaleTracker
 from biview_touch_ros.ros.worker import InferenceWorker, LoadRequest, ModelLoader
+from biview_touch_ros.stream import StreamPipeline, WindowJob
 
 SIDES = ("left", "right")
 _RELOAD_KEYS = ("model_path", "device", "dtype")
