@@ -14,6 +14,16 @@ import sys
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("biview_touch_ros.bench", "inference latency / throughput benchmark"),
+    "corpus": ("biview_touch_ros.data.corpus.generate", "write a synthetic bimanual glove corpus as rosbag2 bags"),
+    "windows": ("biview_touch_ros.data.windows", "bags -> memory-mappable window cache with labels"),
+    "pretrain": ("biview_touch_ros.train.pretrain", "self-supervised BiView-Touch pretraining from a window cache"),
+    "probe": ("biview_touch_ros.train.probe", "frozen-feature readouts + raw baselines on label budgets"),
+    "evaluate": ("biview_touch_ros.train.evaluate", "metrics, context interventions, dependence maps, report"),
+    "node": ("biview_touch_ros.ros.inference_node", "run the online inference node (lifecycle, ROS 2)"),
+    "sim-glove": ("biview_touch_ros.ros.glove_sim_node", "simulated glove drivers publishing the synthetic corpus"),
+    "play": ("biview_touch_ros.ros.bag_player", "publish a bag's topics live with /clock (rate, loop, remap)"),
+    "replay": ("biview_touch_ros.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
+    "demo": ("biview_touch_ros.ros.demo", "simulated gloves + inference node over DDS with a live terminal view"),
 }
 
 

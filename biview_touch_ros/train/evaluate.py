@@ -1,0 +1,381 @@
+"""``biview-touch evaluate``: score a probe run, intervene on the source context, map dependence.
+
+Input: a probe directory (``biview-touch probe`` output; it names the cache, the backbones, the
+trained heads and their predictions). Stages (each can be skipped with ``--skip``):
+
+* ``label_efficiency``: balanced accuracy / accuracy / macro-F1 (phase, contact, wrist), AUPRC +
+  prevalence + bAcc per transition horizon, MAE / RMSE of force, per method x eval split x label
+  budget, mean +- spread over head seeds; confusion matrices.
+* ``interventions``: the source-context interventions (``train/interventions.py``) x target
+  visibility (full / region / hand) with the heads of one budget fixed (all seeds); the L_sync /
+  L_layout ablation partners get the temporal-shift / region-permutation conditions.
+* ``transitions``: future contact transitions on the held-out task under paired / zero-source /
+  no-cross-attention context.
+* ``force``: force regression with a masked target region / masked target hand.
+* ``dependence``: per-region dependence maps vs the corpus's ground-truth coupling (Spearman rho,
+  split-half reproducibility).
+
+Writes ``OUT/evaluation.json``; ``--report DIR`` also renders the markdown report with plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.model.checkpoint import CheckpointError, build_model, load_checkpoint
+from biview_touch_ros.model.losses import ObjectiveConfig
+from biview_touch_ros.model.teacher import EMATeacher
+from biview_touch_ros.train.cachedata import CacheView, open_cache
+from biview_touch_ros.train.config import SettingsError, as_choice, as_int, check_keys, read_yaml
+from biview_touch_ros.train.dependence import dependence_map
+from biview_touch_ros.train.interventions import (
+    INTERVENTIONS,
+    VISIBILITIES,
+    intervened_outputs,
+    plan_intervention,
+    visibility_mask,
+)
+from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
+from biview_touch_ros.train.runlog import provenance, write_json
+from biview_touch_ros.train.scoring import aggregate, confusions, score, score_target_hands
+
+EVAL_FILE = "evaluation.json"
+STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence")
+_TOP = ("main_method", "reference_methods", "sync_ablation", "layout_ablation", "compute_dtype", "batch_size",
+        "interventions", "transitions", "force", "dependence")
+
+
+class EvaluateError(RuntimeError):
+    """Evaluation cannot run (missing probe run, bad settings, ...)."""
+
+
+# ---------------------------------------------------------------------------------------- settings
+def _names(d: Mapping, key: str, source: str, allowed: Sequence[str] | None = None) -> tuple[str, ...]:
+    v = d[key]
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise SettingsError(f"{source}: '{key}' must be a list of names, got {v!r}")
+    if allowed is not None:
+        bad = [x for x in v if x not in allowed]
+        if bad:
+            raise SettingsError(f"{source}: '{key}' has unknown entries {bad} (choose from {', '.join(allowed)})")
+    return tuple(v)
+
+
+@dataclass(frozen=True)
+class EvaluateSettings:
+    """``config/evaluate.yaml`` (see the file for each key)."""
+
+    doc: dict
+    source: str
+
+    @classmethod
+    def load(cls, path: str | None = None) -> EvaluateSettings:
+        """Load ``path`` or the shipped ``config/evaluate.yaml``; validated."""
+        doc, source = read_yaml(path or "evaluate", "{name}.yaml")
+        return cls.from_dict(doc, source)
+
+    @classmethod
+    def from_dict(cls, doc: dict, source: str = "evaluate settings") -> EvaluateSettings:
+        """Validate every key and sub-key; raises :class:`SettingsError`."""
+        check_keys(doc, _TOP, source)
+        if not isinstance(doc["main_method"], str):
+            raise SettingsError(f"{source}: 'main_method' must be a backbone name, got {doc['main_method']!r}")
+        _names(doc, "reference_methods", source)
+        for key in ("sync_ablation", "layout_ablation"):
+            if not isinstance(doc[key], dict):
+                raise SettingsError(f"{source}: '{key}' must be a mapping with 'with' and 'without'")
+            check_keys(doc[key], ("with", "without"), f"{source}: {key}")
+        as_choice(doc, "compute_dtype", source, ("float32", "bfloat16"))
+        as_int(doc, "batch_size", source, 1)
+        iv = doc["interventions"]
+        s = f"{source}: interventions"
+        check_keys(iv, ("methods", "split", "budget", "max_windows", "visibilities", "names", "same_task",
+                        "shift_frames", "seed"), s)
+        _names(iv, "methods", s)
+        _names(iv, "visibilities", s, VISIBILITIES)
+        _names(iv, "names", s, INTERVENTIONS)
+        for k in ("max_windows", "shift_frames", "seed"):
+            as_int(iv, k, s, 0)
+        if not isinstance(iv["budget"], (int, float)) or not 0 < iv["budget"] <= 1:
+            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {iv['budget']!r}")
+        if not isinstance(iv["same_task"], bool):
+            raise SettingsError(f"{s}: 'same_task' must be true or false")
+        tr = doc["transitions"]
+        check_keys(tr, ("split", "names"), f"{source}: transitions")
+        _names(tr, "names", f"{source}: transitions", INTERVENTIONS)
+        fo = doc["force"]
+        check_keys(fo, ("split", "visibilities"), f"{source}: force")
+        _names(fo, "visibilities", f"{source}: force", VISIBILITIES)
+        de = doc["dependence"]
+        s = f"{source}: dependence"
+        check_keys(de, ("methods", "tasks", "windows_per_group", "controls", "repeats", "batch_size", "seed"), s)
+        _names(de, "methods", s)
+        _names(de, "tasks", s)
+        as_int(de, "windows_per_group", s, 2)
+        for k in ("controls", "repeats", "seed"):
+            as_int(de, k, s, 0)
+        as_int(de, "batch_size", s, 1)
+        return cls(doc=doc, source=source)
+
+    def __getitem__(self, key: str) -> Any:
+        return self.doc[key]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Compute dtype of the intervention forwards."""
+        return torch.bfloat16 if self.doc["compute_dtype"] == "bfloat16" else torch.float32
+
+
+# ---------------------------------------------------------------------------------------- loading
+def load_backbone(path: str | Path, layout: HandLayout) -> tuple[nn.Module, EMATeacher, str]:
+    """Backbone from a checkpoint plus its EMA teacher.
+
+    The teacher comes from ``train_state.pt`` in the checkpoint's run directory when present;
+    otherwise a teacher is built from the student encoder itself (noted in the returned string).
+    """
+    ckpt = load_checkpoint(path)
+    model = build_model(ckpt, layout).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    obj = ckpt.provenance.get("objective")
+    objective = ObjectiveConfig.from_dict(obj) if isinstance(obj, dict) else ObjectiveConfig.load()
+    state = Path(path).with_name("train_state.pt")
+    steps = int((ckpt.provenance.get("train_config") or {}).get("steps", 1))
+    teacher = EMATeacher(model.encoder, model.cfg.d_e, model.cfg.d_d, objective.momentum_start,
+                         objective.momentum_end, total_steps=max(1, steps), projection_seed=objective.projection_seed)
+    note = "student encoder (no train_state.pt next to the checkpoint)"
+    if state.is_file():
+        st = torch.load(state, map_location="cpu", weights_only=True)
+        teacher.load_state_dict(st["teacher"])
+        note = f"EMA teacher from {state} (step {st.get('step')})"
+    return model, teacher.eval(), note
+
+
+def _method_heads(probe_dir: Path, record: Mapping, method: str, budget: float, view: CacheView,
+                  model: nn.Module) -> list[nn.Module]:
+    runs = [r for r in record["runs"] if r["method"] == method and abs(r["budget"] - budget) < 1e-9]
+    if not runs:
+        raise EvaluateError(f"probe run has no heads for method {method!r} at budget {budget:g}"
+                            f" (budgets probed: {sorted({r['budget'] for r in record['runs']})})")
+    return [load_head(probe_dir, r, model.num_patches, model.num_regions, view.num_taxels)
+            for r in sorted(runs, key=lambda r: r["seed"])]
+
+
+# ---------------------------------------------------------------------------------------- stages
+def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> tuple[dict, dict]:
+    """Scores of every probe run's saved predictions; (results, confusion matrices)."""
+    horizons = view.horizons_ms
+    results: dict = {}
+    conf: dict = {}
+    largest = max(record["settings"]["budgets"])
+    by_key: dict[tuple[str, str, float], list[dict]] = {}
+    for run in record["runs"]:
+        for split, rel in run["predictions"].items():
+            with np.load(probe_dir / rel) as z:
+                preds = {k: z[k] for k in z.files if k != "index"}
+                index = z["index"]
+            labels = view.labels(index)
+            by_key.setdefault((run["method"], split, run["budget"]), []).append(score(preds, labels, horizons))
+            if abs(run["budget"] - largest) < 1e-9:
+                c = confusions(preds, labels)
+                slot = conf.setdefault(run["method"], {}).setdefault(split, {})
+                for k, v in c.items():
+                    slot[k] = (np.asarray(slot[k]) + np.asarray(v)).tolist() if k in slot else v
+    for (method, split, budget), recs in by_key.items():
+        results.setdefault(method, {}).setdefault(split, {})[f"{budget:g}"] = aggregate(recs)
+    return results, conf
+
+
+def run_conditions(model: nn.Module, heads: Sequence[nn.Module], view: CacheView, layout: HandLayout,
+                   index: np.ndarray, pool: np.ndarray, names: Sequence[str], visibilities: Sequence[str],
+                   iv: Mapping, batch_size: int, dtype: torch.dtype) -> dict:
+    """{intervention: {visibility: {"metrics": aggregated over heads, "donor_found", "shift_frames", "same_task"}}}."""
+    horizons = view.horizons_ms
+    labels = view.labels(index)
+    out: dict = {}
+    for vis in visibilities:
+        mask = visibility_mask(vis, layout, index.size, model.num_patches, int(iv["seed"]) + 17)
+        for name in names:
+            per_head: list[dict[int, dict]] = [{} for _ in heads]
+            found, shift, same = [], [], []
+            for hand in (0, 1):
+                plan = plan_intervention(view, index, hand, name, pool, int(iv["seed"]), model.num_regions,
+                                         same_task=bool(iv["same_task"]), shift_frames=int(iv["shift_frames"]))
+                outs = intervened_outputs(model, heads, view, plan, mask, batch_size, dtype)
+                for slot, o in zip(per_head, outs, strict=True):
+                    slot[hand] = o
+                found.append(plan.donor_found.mean())
+                shift.append(plan.shift_frames.mean())
+                same.append(plan.same_task.mean())
+            recs = [score_target_hands(ph, labels, horizons) for ph in per_head]
+            out.setdefault(name, {})[vis] = {"metrics": aggregate(recs), "donor_found": float(np.mean(found)),
+                                             "shift_frames": float(np.mean(shift)), "same_task": float(np.mean(same)),
+                                             "windows": int(index.size)}
+    return out
+
+
+def _subset(view: CacheView, split: str, cap: int) -> tuple[np.ndarray, np.ndarray]:
+    pool = view.split_indices(split)
+    return eval_index(view, split, cap), pool
+
+
+def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: EvaluateSettings,
+                 cache: str | Path | None = None, skip: Sequence[str] = (), report_dir: str | Path | None = None,
+                 log=print) -> dict:
+    """All stages; returns (and writes) the evaluation record."""
+    probe_dir = Path(probe_dir)
+    rec_path = probe_dir / PROBE_FILE
+    if not rec_path.is_file():
+        raise EvaluateError(f"{probe_dir} is not a probe run: no {PROBE_FILE} (run `biview-touch probe` first)")
+    record = json.loads(rec_path.read_text())
+    out_dir = Path(out_dir) if out_dir else probe_dir / "eval"
+    layout = HandLayout.default()
+    view = open_cache(cache or record["cache"]["path"], layout)
+    methods = record["methods"]
+    by_name = {name.split("/")[0]: m["backbone"] for name, m in methods.items() if m["kind"] == "frozen"}
+    results: dict[str, Any] = {"settings": settings.doc, "probe_dir": str(probe_dir), "cache": view.identity(),
+                               "methods": methods, "budgets": record["settings"]["budgets"],
+                               "head_seeds": record["settings"]["head_seeds"], "eval_splits": record["eval_splits"],
+                               "horizons_ms": list(view.horizons_ms), "region_names": list(layout.region_names),
+                               "timing_s": {}, "notes": []}
+    t0 = time.perf_counter()
+    if "label_efficiency" not in skip:
+        results["label_efficiency"], results["confusion"] = label_efficiency(probe_dir, record, view)
+        results["timing_s"]["label_efficiency"] = round(time.perf_counter() - t0, 1)
+        log(f"evaluate: label efficiency of {len(results['label_efficiency'])} methods")
+    loaded: dict[str, tuple] = {}
+
+    def backbone(name: str):
+        if name not in loaded:
+            loaded[name] = load_backbone(by_name[name], layout)
+            results["notes"].append(f"{name}: teacher = {loaded[name][2]}")
+        return loaded[name]
+
+    def readout_name(name: str) -> str:
+        cands = [m for m in methods if m.split("/")[0] == name]
+        return f"{name}/bilateral" if f"{name}/bilateral" in cands else cands[0]
+
+    iv = settings["interventions"]
+    dtype, bs = settings.dtype, int(settings["batch_size"])
+    if "interventions" not in skip:
+        t = time.perf_counter()
+        index, pool = _subset(view, iv["split"], int(iv["max_windows"]))
+        plan: dict[str, tuple[list[str], list[str]]] = {m: (list(iv["names"]), list(iv["visibilities"]))
+                                                       for m in iv["methods"] if m in by_name}
+        for pair, extra in (("sync_ablation", "temporal_shift"), ("layout_ablation", "region_permutation")):
+            for role in ("with", "without"):
+                m = settings[pair][role]
+                if m in by_name and m not in plan:
+                    plan[m] = (["paired", extra], ["full"])
+                elif m in by_name and extra not in plan[m][0]:
+                    plan[m][0].append(extra)
+        results["interventions"] = {}
+        for m, (names, vis) in plan.items():
+            model, _, _ = backbone(m)
+            heads = _method_heads(probe_dir, record, readout_name(m), float(iv["budget"]), view, model)
+            results["interventions"][m] = {iv["split"]: run_conditions(model, heads, view, layout, index, pool, names,
+                                                                       vis, iv, bs, dtype)}
+            log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
+        results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
+    main = settings["main_method"]
+    if "transitions" not in skip and main in by_name:
+        t = time.perf_counter()
+        tr = settings["transitions"]
+        index, pool = _subset(view, tr["split"], int(iv["max_windows"]))
+        if index.size:
+            model, _, _ = backbone(main)
+            heads = _method_heads(probe_dir, record, readout_name(main), float(iv["budget"]), view, model)
+            results["transitions"] = {main: {tr["split"]: run_conditions(model, heads, view, layout, index, pool,
+                                                                         list(tr["names"]), ["full"], iv, bs, dtype)}}
+        else:
+            results["notes"].append(f"transitions: split {tr['split']!r} has no windows")
+        results["timing_s"]["transitions"] = round(time.perf_counter() - t, 1)
+    if "force" not in skip:
+        t = time.perf_counter()
+        fo = settings["force"]
+        index, pool = _subset(view, fo["split"], int(iv["max_windows"]))
+        results["force"] = {}
+        for m in methods:
+            if methods[m]["kind"] != "frozen":
+                continue
+            model, _, _ = backbone(m.split("/")[0])
+            heads = _method_heads(probe_dir, record, m, float(iv["budget"]), view, model)
+            results["force"][m] = {fo["split"]: run_conditions(model, heads, view, layout, index, pool, ["paired"],
+                                                               ["full", *fo["visibilities"]], iv, bs, dtype)}
+        results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
+    if "dependence" not in skip:
+        t = time.perf_counter()
+        de = settings["dependence"]
+        groups = view.coupling_groups()
+        wanted = set(de["tasks"])
+        results["dependence"] = {}
+        for m in de["methods"]:
+            if m not in by_name:
+                continue
+            model, teacher, _ = backbone(m)
+            if model.cfg.decoder == "within":
+                results["notes"].append(f"dependence: {m} has no cross-hand decoder; skipped")
+                continue
+            maps = []
+            for key, g in sorted(groups.items()):
+                if wanted and g["task"] not in wanted:
+                    continue
+                idx = view.cache.session_indices(g["sessions"])
+                cap = int(de["windows_per_group"])
+                if idx.size > cap:
+                    idx = idx[np.linspace(0, idx.size - 1, cap).round().astype(np.int64)]
+                maps += [d.to_dict() | {"task": g["task"], "active": g["active"], "coupled": g["coupled"]}
+                         for d in dependence_map(model, teacher, view, layout, key, idx, g, int(de["controls"]),
+                                                 int(de["repeats"]), int(de["seed"]), int(de["batch_size"]))]
+            results["dependence"][m] = maps
+            log(f"evaluate: dependence maps of {m}: {len(maps)} (group, direction) maps")
+        if not groups:
+            results["notes"].append("dependence: the cache's sessions carry no ground-truth coupling metadata")
+        results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
+    results["provenance"] = provenance()
+    write_json(out_dir / EVAL_FILE, results)
+    if report_dir is not None:
+        from biview_touch_ros.train.report import write_report
+
+        write_report(json.loads((out_dir / EVAL_FILE).read_text()), report_dir)
+    return results
+
+
+# ---------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``biview-touch evaluate``."""
+    parser.add_argument("probe", help="probe directory (from `biview-touch probe`)")
+    parser.add_argument("--out", default=None, help="output directory (default: PROBE/eval)")
+    parser.add_argument("--cache", default=None, help="window cache (default: the one the probe run used)")
+    parser.add_argument("--config", default=None, help="evaluate settings YAML (default: config/evaluate.yaml)")
+    parser.add_argument("--report", default=None, metavar="DIR", help="also write the markdown report + PNGs to DIR")
+    parser.add_argument("--skip", nargs="*", default=[], choices=STAGES, help="stages to skip")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry point of ``biview-touch evaluate``."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        settings = EvaluateSettings.load(args.config)
+        res = run_evaluate(args.probe, args.out, settings, cache=args.cache, skip=args.skip, report_dir=args.report)
+    except (EvaluateError, SettingsError, CheckpointError, ValueError, FileNotFoundError) as exc:
+        print(f"biview-touch evaluate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.probe) / "eval"
+    print(f"evaluate: wrote {out / EVAL_FILE}" + (f" and the report in {args.report}" if args.report else "")
+          + f" (stage seconds: {res['timing_s']})")
+    return 0

@@ -1,0 +1,497 @@
+"""``biview-touch pretrain``: self-supervised BiView-Touch pretraining from a window cache.
+
+Objective (seed §Method): functional masking (one primary group + distractors, p from
+``config/objective.yaml``), both directions alternating with shared parameters, EMA-teacher targets,
+counterfactual Delta (time-shifted within-session source) and pi (source-region derangement)
+branches, L = L_comp + lambda_sync L_sync + lambda_layout L_layout; AdamW (lr 2e-4, wd 0.05 on
+weight matrices) with linear warm-up + cosine decay; cosine EMA momentum 0.996 -> 1.0.
+
+Run directory (``--out RUN``):
+
+* ``train_state.pt``: resumable state (model, EMA teacher, AdamW moments, step, settings); loaded
+  with ``weights_only=True``. ``--resume`` continues from it bit-for-bit: the learning rate and the
+  EMA momentum are pure functions of the step, and every random draw of step s (data order,
+  directions, masks, Delta sources, permutations) is seeded from (seed, s) for the whole global
+  batch and sliced by rank (dropout: from (seed, s, rank)), so there is no generator state that
+  could drift, and a DDP run draws what the single-process run with the same global batch draws.
+* ``checkpoint.pt``: the backbone for probing (``model.checkpoint`` format, no heads).
+* ``metrics.jsonl``: one line per ``log_every`` steps (loss terms, ranking gaps, lr, momentum,
+  collapse diagnostics, windows/s) plus ``collapse_warning`` events; ``loss_curve.png``; ``run.json``.
+
+Multi-process: ``torchrun --nproc-per-node N -m biview_touch_ros.cli pretrain ...`` (or the
+``biview-touch`` script under torchrun) uses DistributedDataParallel over the step module; the global
+batch is split over ranks and rank 0 writes every file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.model.biview import BiViewTouch
+from biview_touch_ros.model.checkpoint import save_checkpoint
+from biview_touch_ros.model.config import ModelConfig
+from biview_touch_ros.model.losses import ObjectiveConfig, collapse_stats
+from biview_touch_ros.model.masking import FunctionalMask, sample_functional_mask
+from biview_touch_ros.model.teacher import EMATeacher
+from biview_touch_ros.train import distributed as dist_glue
+from biview_touch_ros.train.batches import (
+    STREAM_MASK,
+    STREAM_PERM,
+    STREAM_TORCH,
+    WindowPairSampler,
+    gather_windows,
+    step_seed,
+)
+from biview_touch_ros.train.cachedata import CacheView, open_cache
+from biview_touch_ros.train.config import SettingsError, TrainConfig
+from biview_touch_ros.train.plots import plot_loss_curve
+from biview_touch_ros.train.runlog import MetricsLog, provenance, read_jsonl, write_json
+from biview_touch_ros.train.step import PretrainStep, random_derangements
+
+log = logging.getLogger("biview_touch.pretrain")
+
+STATE_FILE = "train_state.pt"
+CHECKPOINT_FILE = "checkpoint.pt"
+METRICS_FILE = "metrics.jsonl"
+STATE_FORMAT = "biview_touch_train_state"
+
+
+class PretrainError(RuntimeError):
+    """Pretraining cannot start or resume (bad cache, mismatched state file, ...)."""
+
+
+# ---------------------------------------------------------------------------------------- pieces
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Learning rate of optimizer step ``step`` (0-based): linear warm-up, then cosine to min_lr_ratio * lr."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / (cfg.warmup_steps + 1)
+    span = max(1, cfg.steps - cfg.warmup_steps - 1)
+    t = min(1.0, (step - cfg.warmup_steps) / span)
+    floor = cfg.lr * cfg.min_lr_ratio
+    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def input_stats(view: CacheView, index: np.ndarray, n: int, seed: int, floor_ratio: float) -> tuple[np.ndarray,
+                                                                                                    np.ndarray]:
+    """Per-taxel mean / std over both hands of ``n`` training windows drawn with ``seed``.
+
+    The layout's taxel order is shared by both hands (mirrored canonical order), so one (C,) pair
+    serves both. A taxel's std is floored at ``floor_ratio`` x the median taxel std (dead taxels).
+
+    Returns:
+        (mean (C,), std (C,)) float32.
+    """
+    pick = np.sort(np.random.default_rng(seed).choice(index, size=min(n, index.size), replace=False))
+    acc = np.zeros(view.num_taxels, dtype=np.float64)
+    acc2 = np.zeros(view.num_taxels, dtype=np.float64)
+    count = 0
+    for chunk in np.array_split(pick, max(1, pick.size // 64)):
+        for arr in (view.left, view.right):
+            x = gather_windows(arr, chunk).astype(np.float64).reshape(-1, view.num_taxels)
+            acc += x.sum(axis=0)
+            acc2 += (x * x).sum(axis=0)
+            count += x.shape[0]
+    mean = acc / count
+    std = np.sqrt(np.maximum(acc2 / count - mean * mean, 0.0))
+    floor = max(float(np.median(std)) * floor_ratio, 1e-6)
+    return mean.astype(np.float32), np.maximum(std, floor).astype(np.float32)
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on >= 2-D weight matrices only (biases, norms, 1-D embeddings/tokens: 0)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (decay if p.dim() >= 2 and not name.endswith("mask_token") else no_decay).append(p)
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr, betas=cfg.betas,
+    )
+
+
+@dataclass
+class PretrainResult:
+    """What a run (or a resumed part of it) did."""
+
+    run_dir: Path
+    start_step: int
+    end_step: int
+    total_steps: int
+    seconds: float
+    windows_per_s: float
+    final: dict[str, float]
+    collapse_warnings: int
+
+    @property
+    def finished(self) -> bool:
+        """True once every configured step has run."""
+        return self.end_step >= self.total_steps
+
+
+# ---------------------------------------------------------------------------------------- trainer
+class Pretrainer:
+    """Holds model, EMA teacher, optimizer and sampler; :meth:`run` trains and writes the run dir.
+
+    Args:
+        cache: window-cache directory (``biview-touch windows`` output).
+        run_dir: output directory.
+        cfg: training settings.
+        layout: hand layout (default: the shipped one); must match the cache.
+        resume: continue from ``run_dir/train_state.pt`` (error if missing or incompatible).
+        ctx: distributed context (default: from the torchrun environment).
+        progress: show a tqdm progress bar on rank 0.
+    """
+
+    def __init__(self, cache: str | Path, run_dir: str | Path, cfg: TrainConfig, layout: HandLayout | None = None,
+                 resume: bool = False, ctx: dist_glue.DistContext | None = None, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.ctx = ctx or dist_glue.init_distributed("cpu")
+        self.layout = layout or HandLayout.default()
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        self.view = open_cache(cache, self.layout)
+        self.train_index = self.view.split_indices(cfg.split)
+        if self.train_index.size < 2:
+            raise PretrainError(
+                f"{cache}: split {cfg.split!r} has {self.train_index.size} window(s); pretraining needs at least 2"
+                f" (splits in this cache: {self.view.split_sizes()})"
+            )
+        self.objective = ObjectiveConfig.load(cfg.objective)
+        base = ModelConfig.load(cfg.model)
+        if base.window != self.view.window:
+            raise PretrainError(f"model config {base.name!r} expects T={base.window} frames but the cache windows"
+                                f" have T={self.view.window}")
+        self.model_cfg = base.replace(decoder=cfg.decoder)
+        torch.manual_seed(cfg.seed)
+        self.model = BiViewTouch(self.model_cfg, self.layout).to(self.ctx.device)
+        mean, std = input_stats(self.view, self.train_index, cfg.stats_windows, cfg.seed, cfg.std_floor_ratio)
+        self.model.set_input_stats(torch.from_numpy(mean), torch.from_numpy(std))
+        self.step_module = PretrainStep(self.model, self.objective, cfg.uses_sync, cfg.uses_layout)
+        # DDP broadcasts rank 0's weights here; the teacher is copied from the synchronized student
+        self.ddp = dist_glue.wrap_ddp(self.step_module, self.ctx, find_unused_parameters=False)
+        self.teacher = EMATeacher(self.model.encoder, self.model_cfg.d_e, self.model_cfg.d_d,
+                                  self.objective.momentum_start, self.objective.momentum_end,
+                                  total_steps=cfg.steps, projection_seed=self.objective.projection_seed)
+        self.teacher.to(self.ctx.device)
+        self.optimizer = build_optimizer(self.model, cfg)
+        self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
+                                         cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
+                                         self.ctx.rank, self.ctx.world_size)
+        self.step = 0
+        if resume:
+            self._load_state()
+        self.autocast = torch.autocast(self.ctx.device.type, dtype=torch.bfloat16, enabled=cfg.dtype == "bfloat16")
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bit-for-bit (plain tensors and primitives only)."""
+        return {
+            "format": STATE_FORMAT,
+            "step": self.step,
+            "train_config": self.cfg.to_dict(),
+            "model_config": self.model_cfg.to_dict(),
+            "objective": self.objective.to_dict(),
+            "layout_fingerprint": self.layout.fingerprint(),
+            "cache": self.view.identity(),
+            "world_size": self.ctx.world_size,
+            "model": self.model.state_dict(),
+            "teacher": self.teacher.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def _load_state(self) -> None:
+        path = self.run_dir / STATE_FILE
+        if not path.is_file():
+            raise PretrainError(f"--resume: no training state at {path} (start without --resume)")
+        try:
+            st = torch.load(path, map_location=self.ctx.device, weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear error
+            raise PretrainError(f"--resume: {path} is not a readable training state: {exc}") from exc
+        if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
+            raise PretrainError(f"--resume: {path} is not a BiView-Touch training state")
+        checks = {
+            "train_config": self.cfg.to_dict(),
+            "model_config": self.model_cfg.to_dict(),
+            "objective": self.objective.to_dict(),
+            "layout_fingerprint": self.layout.fingerprint(),
+            "cache": self.view.identity(),
+        }
+        for key, want in checks.items():
+            if st.get(key) != want:
+                raise PretrainError(
+                    f"--resume: {path} was written with a different {key.replace('_', ' ')}:"
+                    f" saved {st.get(key)!r}, now {want!r}; resume needs identical settings and data"
+                )
+        if st.get("world_size") != self.ctx.world_size:
+            log.warning("resuming a %s-process run with %s processes: batches are identical, floating-point "
+                        "reduction order is not", st.get("world_size"), self.ctx.world_size)
+        self.model.load_state_dict(st["model"])
+        self.teacher.load_state_dict(st["teacher"])
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.step = int(st["step"])
+
+    def save(self) -> None:
+        """Write ``train_state.pt`` and ``checkpoint.pt`` atomically (rank 0 only)."""
+        if not self.ctx.is_main:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.run_dir / (STATE_FILE + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(self.run_dir / STATE_FILE)
+        save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=provenance(
+            kind="pretrained backbone", variant=self.cfg.variant, step=self.step, total_steps=self.cfg.steps,
+            train_config=self.cfg.to_dict(), objective=self.objective.to_dict(), cache=self.view.identity(),
+        ))
+
+    # ------------------------------------------------------------------ one step
+    def _tensors(self, batch) -> dict[str, torch.Tensor]:
+        dev = self.ctx.device
+        left = torch.from_numpy(gather_windows(self.view.left, batch.index)).to(dev)
+        right = torch.from_numpy(gather_windows(self.view.right, batch.index)).to(dev)
+        hand = torch.from_numpy(batch.hand_t).to(dev)
+        is_left = (hand == 0)[:, None, None]
+        target = torch.where(is_left, left, right)
+        source = torch.where(is_left, right, left)
+        out = {"target": self.model.normalize(target), "source": self.model.normalize(source), "hand": hand}
+        if self.step_module.use_sync:
+            sl = torch.from_numpy(gather_windows(self.view.left, batch.shifted)).to(dev)
+            sr = torch.from_numpy(gather_windows(self.view.right, batch.shifted)).to(dev)
+            out["shifted"] = self.model.normalize(torch.where(is_left, sr, sl))
+        return out
+
+    def _draws(self, step: int, batch: int):
+        """Masks and source derangements of this rank's ``batch`` windows of global batch ``step``.
+
+        Drawn for the whole global batch from (seed, step) and sliced by rank, so a DDP run sees
+        exactly the masks of the single-process run with the same global batch.
+        """
+        cfg, G, lo = self.cfg, self.cfg.batch_size, self.ctx.rank * batch
+        gen = torch.Generator().manual_seed(step_seed(cfg.seed, step, STREAM_MASK))
+        full = sample_functional_mask(self.layout, G, self.model_cfg.num_patches, gen, self.objective.p_distractor)
+        masks = FunctionalMask(full.primary[lo:lo + batch], full.masked[lo:lo + batch],
+                               full.group_index[lo:lo + batch]).to(self.ctx.device)
+        perm = None
+        if self.step_module.use_layout:
+            pgen = torch.Generator().manual_seed(step_seed(cfg.seed, step, STREAM_PERM))
+            perm = random_derangements(G, self.layout.num_regions, pgen)[lo:lo + batch].to(self.ctx.device)
+        return masks, perm
+
+    def train_step(self) -> dict[str, float]:
+        """Run optimizer step ``self.step`` and advance; returns its scalar metrics."""
+        s, cfg = self.step, self.cfg
+        torch.manual_seed(step_seed(cfg.seed, s, STREAM_TORCH, self.ctx.rank))  # dropout etc.
+        batch = self.sampler.batch(s)
+        t = self._tensors(batch)
+        masks, perm = self._draws(s, batch.index.size)
+        lr = lr_at(s, cfg)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.model.train()
+        with self.autocast:
+            z_t = self.teacher.targets(t["target"]).float()
+            out = self.ddp(t["target"], t["source"], t.get("shifted"), t["hand"], masks.masked, masks.primary,
+                           z_t, perm)
+        self.optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        if cfg.grad_clip > 0:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+        else:
+            grads = [p.grad.norm() for p in params if p.grad is not None]
+            grad_norm = float(torch.linalg.vector_norm(torch.stack(grads))) if grads else 0.0
+        self.optimizer.step()
+        momentum = self.teacher.update(self.model.encoder, s)
+        self.step = s + 1
+        zt_stats, zh_stats = collapse_stats(z_t), collapse_stats(out["z_hat"])
+        metrics = {k: float(v.detach()) for k, v in out.items() if k not in ("z_hat", "e_plus") and v.dim() == 0}
+        metrics.update(lr=lr, momentum=momentum, grad_norm=grad_norm, delta_fallback=batch.delta_fallback,
+                       zt_std_ratio=zt_stats["batch_std_ratio"], zhat_std_ratio=zh_stats["batch_std_ratio"],
+                       zt_mean_norm=zt_stats["mean_norm"])
+        return metrics
+
+    @torch.no_grad()
+    def probe_loss(self, probe_step: int = 0, batches: int = 2) -> dict[str, float]:
+        """Objective on fixed batches (those of steps ``probe_step`` ..), without training.
+
+        The windows, directions, masks, Delta sources and permutations are the ones optimizer step
+        ``probe_step + i`` draws, so two calls before/after training compare like with like.
+
+        Returns:
+            mean ``loss``, ``comp``, ``sync``, ``layout`` and the target spread ``zt_std_ratio``.
+        """
+        saved = self.step
+        acc: dict[str, float] = {}
+        self.model.eval()
+        try:
+            for i in range(batches):
+                self.step = probe_step + i
+                batch = self.sampler.batch(self.step)
+                t = self._tensors(batch)
+                masks, perm = self._draws(self.step, batch.index.size)
+                with self.autocast:
+                    z_t = self.teacher.targets(t["target"]).float()
+                    out = self.step_module(t["target"], t["source"], t.get("shifted"), t["hand"], masks.masked,
+                                           masks.primary, z_t, perm)
+                vals = {k: float(out[k]) for k in ("loss", "comp", "sync", "layout")}
+                vals["zt_std_ratio"] = collapse_stats(z_t)["batch_std_ratio"]
+                for k, v in vals.items():
+                    acc[k] = acc.get(k, 0.0) + v / batches
+        finally:
+            self.step = saved
+        return acc
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop_after: int | None = None) -> PretrainResult:
+        """Train from the current step to ``cfg.steps`` (or to ``stop_after``), logging and checkpointing.
+
+        Args:
+            stop_after: stop once this absolute step count is reached (an "interruption"; the
+                schedules still span ``cfg.steps``).
+        """
+        cfg, main = self.cfg, self.ctx.is_main
+        end = cfg.steps if stop_after is None else min(cfg.steps, int(stop_after))
+        start = self.step
+        if start >= end:
+            log.info("pretrain: already at step %d of %d; nothing to do", start, cfg.steps)
+            return PretrainResult(self.run_dir, start, start, cfg.steps, 0.0, 0.0, {}, 0)
+        mlog = MetricsLog(self.run_dir / METRICS_FILE, resume_step=start if start > 0 else None, enabled=main)
+        bar = _progress(total=cfg.steps, initial=start, enabled=main and self.progress)
+        warnings = 0
+        final: dict[str, float] = {}
+        t0 = time.perf_counter()
+        t_last, steps_last = t0, start
+        try:
+            while self.step < end:
+                m = self.train_step()
+                s = self.step
+                if s % cfg.log_every == 0 or s == end:
+                    now = time.perf_counter()
+                    m = dist_glue.all_reduce_mean(m, self.ctx)
+                    m["windows_per_s"] = (s - steps_last) * cfg.batch_size / max(now - t_last, 1e-9)
+                    t_last, steps_last = now, s
+                    mlog.write({"step": s, "epoch": round(self.sampler.epoch_of(s), 4), **m})
+                    collapsed = [k for k in ("zt_std_ratio", "zhat_std_ratio")
+                                 if m[k] < self.objective.collapse_std_ratio]
+                    if collapsed:
+                        warnings += 1
+                        msg = (f"step {s}: possible representation collapse: "
+                               + ", ".join(f"{k}={m[k]:.4f}" for k in collapsed)
+                               + f" < floor {self.objective.collapse_std_ratio}")
+                        mlog.write({"event": "collapse_warning", "step": s, "message": msg})
+                        if main:
+                            _write_line(bar, "WARNING " + msg)
+                    final = m
+                    bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "comp", "sync", "layout") if k in m})
+                bar.update(1)
+                if s % cfg.checkpoint_every == 0 or s == end:
+                    self.save()
+        finally:
+            bar.close()
+        seconds = time.perf_counter() - t0
+        done = self.step - start
+        result = PretrainResult(self.run_dir, start, self.step, cfg.steps, seconds,
+                                done * cfg.batch_size / max(seconds, 1e-9), final, warnings)
+        if main:
+            records = read_jsonl(self.run_dir / METRICS_FILE)
+            plot_loss_curve(records, self.run_dir / "loss_curve.png", title=f"pretraining ({cfg.variant})")
+            write_json(self.run_dir / "run.json", {
+                "variant": cfg.variant, "train_config": cfg.to_dict(), "model_config": self.model_cfg.to_dict(),
+                "objective": self.objective.to_dict(), "cache": self.view.identity(),
+                "parameters": self.model.num_parameters(), "world_size": self.ctx.world_size,
+                "last_segment": {"start_step": start, "end_step": self.step, "seconds": round(seconds, 2),
+                                 "windows_per_s": round(result.windows_per_s, 3), "dtype": cfg.dtype,
+                                 "torch_threads": torch.get_num_threads()},
+                "final_metrics": final, "collapse_warnings": warnings,
+                "provenance": provenance(),
+            })
+        return result
+
+
+class _NullBar:
+    def update(self, n: int = 1) -> None:  # noqa: D102 - tqdm-compatible no-op
+        pass
+
+    def set_postfix(self, *a: Any, **k: Any) -> None:  # noqa: D102
+        pass
+
+    def close(self) -> None:  # noqa: D102
+        pass
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return _NullBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="pretrain", unit="step", dynamic_ncols=True, file=sys.stderr)
+
+
+def _write_line(bar: Any, msg: str) -> None:
+    if hasattr(bar, "write"):
+        bar.write(msg, file=sys.stderr)
+    else:
+        print(msg, file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``biview-touch pretrain``."""
+    parser.add_argument("cache", help="window cache directory (from `biview-touch windows`)")
+    parser.add_argument("--out", required=True, help="run directory (checkpoint, state, metrics, plots)")
+    parser.add_argument("--config", default="small", help="train settings: name (config/train_<name>.yaml) or path")
+    parser.add_argument("--variant", choices=("cross", "dense", "within", "no_sync", "no_layout"),
+                        help="override the settings' variant")
+    parser.add_argument("--steps", type=int, help="override the number of optimizer steps")
+    parser.add_argument("--batch-size", type=int, help="override the global batch size")
+    parser.add_argument("--seed", type=int, help="override the seed")
+    parser.add_argument("--dtype", choices=("float32", "bfloat16"), help="override the compute dtype")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
+    parser.add_argument("--stop-after", type=int, metavar="STEP",
+                        help="stop at this step (schedules still span --steps; continue later with --resume)")
+    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads per process (0 = default)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry point of ``biview-touch pretrain``."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        cfg = TrainConfig.load(args.config).replace(variant=args.variant, steps=args.steps,
+                                                    batch_size=args.batch_size, seed=args.seed, dtype=args.dtype)
+    except SettingsError as exc:
+        print(f"biview-touch pretrain: {exc}", file=sys.stderr)
+        return 2
+    ctx = dist_glue.init_distributed(args.device)
+    try:
+        trainer = Pretrainer(args.cache, args.out, cfg, resume=args.resume, ctx=ctx, progress=not args.no_progress)
+        result = trainer.run(stop_after=args.stop_after)
+    except (PretrainError, ValueError, FileNotFoundError) as exc:
+        print(f"biview-touch pretrain: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        with contextlib.suppress(Exception):
+            dist_glue.shutdown(ctx)
+    if ctx.is_main:
+        state = "finished" if result.finished else f"stopped at step {result.end_step}/{result.total_steps}"
+        print(f"pretrain {cfg.variant}: {state}; steps {result.start_step}->{result.end_step} in "
+              f"{result.seconds:.1f} s ({result.windows_per_s:.2f} windows/s); loss "
+              f"{result.final.get('loss', float('nan')):.4f}; collapse warnings {result.collapse_warnings};"
+              f" checkpoint {Path(args.out) / CHECKPOINT_FILE}")
+    return 0

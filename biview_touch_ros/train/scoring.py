@@ -1,0 +1,116 @@
+"""Readout outputs + labels -> flat metric records, and their aggregation over head seeds.
+
+Per-hand tasks (phase, contact, transition, force) pool the two hands' windows into one set (2n
+samples); wrist motion is one label per window. Decisions: phase / wrist = argmax of the class
+probabilities; contact / transition = probability >= 0.5 (the heads were trained with balanced
+class weights, so 0.5 is the balanced operating point). Keys of a record::
+
+    phase.bacc  phase.acc  phase.macro_f1      (same for contact, wrist)
+    transition.<h>ms.bacc  .auprc  .prevalence
+    force.mae  force.rmse                       (newtons)
+
+Aggregated records map each key to :func:`~biview_touch_ros.train.metrics.mean_spread` over seeds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.train.metrics import (
+    accuracy,
+    average_precision,
+    balanced_accuracy,
+    confusion_matrix,
+    macro_f1,
+    mae,
+    mean_spread,
+    rmse,
+)
+
+__all__ = ["aggregate", "confusions", "score", "score_target_hands"]
+
+
+def _cls(prefix: str, y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
+    return {f"{prefix}.bacc": balanced_accuracy(y, yhat), f"{prefix}.acc": accuracy(y, yhat),
+            f"{prefix}.macro_f1": macro_f1(y, yhat)}
+
+
+def score(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray], horizons_ms: Sequence[int],
+          hands: Sequence[int] = (0, 1)) -> dict[str, float]:
+    """Metrics of one readout on n windows.
+
+    Args:
+        preds: readout probabilities (``phase`` (n, 2, 6), ``contact`` (n, 2), ``transition``
+            (n, 2, H), ``wrist`` (n, 4), ``force`` (n, 2) N); absent tasks are skipped.
+        labels: cache labels of the same windows (see ``CacheView.labels``).
+        horizons_ms: transition horizons (key names).
+        hands: which hands' per-hand outputs to score (pooled).
+    """
+    hs = list(hands)
+    out: dict[str, float] = {}
+    if "phase" in preds:
+        out.update(_cls("phase", labels["phase"][:, hs].ravel(), preds["phase"][:, hs].argmax(-1).ravel()))
+    if "contact" in preds:
+        out.update(_cls("contact", labels["contact"][:, hs].ravel(),
+                        (preds["contact"][:, hs] >= 0.5).astype(np.int64).ravel()))
+    if "wrist" in preds:
+        out.update(_cls("wrist", labels["wrist"], preds["wrist"].argmax(-1)))
+    if "transition" in preds:
+        for j, h in enumerate(horizons_ms):
+            y = labels["transition"][:, hs, j].ravel()
+            p = preds["transition"][:, hs, j].ravel()
+            known = y[y >= 0]
+            out[f"transition.{h}ms.bacc"] = balanced_accuracy(y, (p >= 0.5).astype(np.int64))
+            out[f"transition.{h}ms.auprc"] = average_precision(y, p)
+            out[f"transition.{h}ms.prevalence"] = float(known.mean()) if known.size else float("nan")
+    if "force" in preds:
+        y, p = labels["force"][:, hs].ravel(), preds["force"][:, hs].ravel()
+        out["force.mae"], out["force.rmse"] = mae(y, p), rmse(y, p)
+    return out
+
+
+def _pool(per_hand: Mapping[int, Mapping[str, np.ndarray]], labels: Mapping[str, np.ndarray]
+          ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Stack the target-hand runs so hand h's outputs are scored against hand h's labels only."""
+    preds: dict[str, list[np.ndarray]] = {}
+    labs: dict[str, list[np.ndarray]] = {}
+    for h, p in per_hand.items():
+        for k, v in p.items():
+            if k == "wrist":
+                preds.setdefault(k, []).append(v)
+            else:  # keep only hand h, as a one-hand axis
+                preds.setdefault(k, []).append(v[:, h:h + 1])
+        for k, v in labels.items():
+            labs.setdefault(k, []).append(v if k == "wrist" else v[:, h:h + 1])
+    return ({k: np.concatenate(v) for k, v in preds.items()}, {k: np.concatenate(v) for k, v in labs.items()})
+
+
+def score_target_hands(per_hand: Mapping[int, Mapping[str, np.ndarray]], labels: Mapping[str, np.ndarray],
+                       horizons_ms: Sequence[int]) -> dict[str, float]:
+    """Metrics when each hand h was the intervened target in its own run ``per_hand[h]``.
+
+    Per-hand tasks use hand h's outputs of run h against hand h's labels (pooled over h); wrist
+    motion pools both runs' predictions (each window counted once per target hand).
+    """
+    preds, labs = _pool(per_hand, labels)
+    return score(preds, labs, horizons_ms, hands=(0,))
+
+
+def confusions(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray]) -> dict[str, list]:
+    """Confusion matrices (rows = true) of phase (hands pooled) and wrist motion."""
+    out = {}
+    if "phase" in preds:
+        out["phase"] = confusion_matrix(labels["phase"].ravel(), preds["phase"].argmax(-1).ravel(),
+                                        len(PHASE_CLASSES)).tolist()
+    if "wrist" in preds:
+        out["wrist"] = confusion_matrix(labels["wrist"], preds["wrist"].argmax(-1), len(WRIST_CLASSES)).tolist()
+    return out
+
+
+def aggregate(records: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """Per key, mean / std / min / max / n over the records (one per head seed)."""
+    keys = sorted({k for r in records for k in r})
+    return {k: mean_spread([r[k] for r in records if k in r]) for k in keys}

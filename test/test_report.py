@@ -1,0 +1,95 @@
+"""evaluate + report on a tiny real run: every stage runs, tables carry the run's own numbers."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+
+import pytest
+from test_train_helpers import tiny_cache
+from test_train_probe import pretrain_tiny, tiny_probe_settings
+
+from biview_touch_ros.train import evaluate as EV
+from biview_touch_ros.train import probe as PR
+from biview_touch_ros.train import report as RP
+from biview_touch_ros.train.config import SettingsError
+
+TINY_EVAL = {
+    "main_method": "biview", "reference_methods": ["within/per_hand", "within/bilateral"],
+    "sync_ablation": {"with": "biview", "without": "no_sync"},
+    "layout_ablation": {"with": "biview", "without": "no_layout"},
+    "compute_dtype": "float32", "batch_size": 8,
+    "interventions": {"methods": ["biview"], "split": "test", "budget": 0.25, "max_windows": 4,
+                      "visibilities": ["full", "region", "hand"],
+                      "names": ["paired", "cross_session_matched_phase", "temporal_shift", "region_permutation",
+                                "zero_source", "no_cross_attention"],
+                      "same_task": True, "shift_frames": 120, "seed": 0},
+    "transitions": {"split": "heldout_task", "names": ["paired", "zero_source", "no_cross_attention"]},
+    "force": {"split": "test", "visibilities": ["region", "hand"]},
+    "dependence": {"methods": ["biview"], "tasks": ["block_handover"], "windows_per_group": 2, "controls": 1,
+                   "repeats": 3, "batch_size": 2, "seed": 0},
+}
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    cache = tiny_cache(tmp_path_factory)
+    root = tmp_path_factory.mktemp("report")
+    backbones = {name: pretrain_tiny(cache, root / name, variant)
+                 for name, variant in (("biview", "cross"), ("no_sync", "no_sync"), ("within", "within"))}
+    probe = tiny_probe_settings(eval_splits=["test", "heldout_task"], budgets=[0.25], max_eval_windows=12, steps=6)
+    PR.run_probe(cache, root / "probe", backbones, ["raw_mlp"], probe, progress=False, log=lambda *_: None)
+    settings = EV.EvaluateSettings.from_dict(copy.deepcopy(TINY_EVAL), "tiny eval")
+    res = EV.run_evaluate(root / "probe", root / "eval", settings, report_dir=root / "report", log=lambda *_: None)
+    print("stage seconds", res["timing_s"])
+    return root, res
+
+
+@pytest.mark.slow
+def test_every_stage_produces_results(evaluated):
+    root, res = evaluated
+    on_disk = json.loads((root / "eval" / EV.EVAL_FILE).read_text())
+    assert set(on_disk["label_efficiency"]) == {"biview", "no_sync", "within/per_hand", "within/bilateral", "raw_mlp"}
+    grid = on_disk["interventions"]["biview"]["test"]
+    assert set(grid) == set(TINY_EVAL["interventions"]["names"])
+    assert set(grid["paired"]) == {"full", "region", "hand"}
+    assert set(on_disk["interventions"]["no_sync"]["test"]) == {"paired", "temporal_shift"}
+    assert set(on_disk["transitions"]["biview"]["heldout_task"]) == {"paired", "zero_source", "no_cross_attention"}
+    assert set(on_disk["force"]) == {"biview", "no_sync", "within/per_hand", "within/bilateral"}
+    deps = on_disk["dependence"]["biview"]
+    assert {d["direction"] for d in deps} == {"L<-R", "R<-L"} and all(d["task"] == "block_handover" for d in deps)
+    assert any("teacher = EMA teacher" in n for n in on_disk["notes"])
+
+
+def test_report_tables_show_the_runs_numbers(evaluated):
+    root, res = evaluated
+    text = (root / "report" / RP.REPORT_FILE).read_text()
+    for heading in ("## Label efficiency", "## Synchronization-loss ablation", "## Source-context interventions",
+                    "## Future contact transitions", "## Force regression", "## Region dependence maps",
+                    "## Findings"):
+        assert heading in text
+    stat = res["label_efficiency"]["biview"]["test"]["0.25"]["phase.bacc"]
+    assert RP._ms(stat) in text
+    for png in ("label_efficiency.png", "confusion_phase.png", "intervention_drops.png", "loss_biview.png"):
+        assert (root / "report" / png).stat().st_size > 1000, png
+        assert f"({png})" in text
+    # change a number in the record: the rendered table follows it (nothing is typed in)
+    edited = copy.deepcopy(res)
+    edited["label_efficiency"]["biview"]["test"]["0.25"]["phase.bacc"] = {"mean": 0.98765, "std": 0.0, "n": 2,
+                                                                         "min": 0, "max": 1}
+    assert "98.77 ± 0.00" in RP.render_markdown(edited)
+    assert "98.77 ± 0.00" not in text
+
+
+def test_evaluate_errors_are_clear(tmp_path, capsys):
+    with pytest.raises(SettingsError, match="interventions.*unknown entries"):
+        bad = copy.deepcopy(TINY_EVAL)
+        bad["interventions"]["names"] = ["paired", "swap_everything"]
+        EV.EvaluateSettings.from_dict(bad, "x")
+    parser = argparse.ArgumentParser()
+    EV.add_arguments(parser)
+    rc = EV.main(parser.parse_args([str(tmp_path)]))
+    err = capsys.readouterr().err
+    assert rc == 2 and "not a probe run" in err and "Traceback" not in err
+    assert EV.EvaluateSettings.load()["main_method"] == "biview"
