@@ -181,8 +181,10 @@ class Predictor:
         want = f"(N, {self.window}, {self.num_taxels})" if batched else f"({self.window}, {self.num_taxels})"
         if not isinstance(x, (np.ndarray, torch.Tensor)):
             raise InputError(f"{name}: expected a numpy array of shape {want}, got {type(x).__name__}")
+        if isinstance(x, np.ndarray) and not x.flags.writeable:
+            x = np.array(x)  # memmapped / read-only windows: torch cannot alias them safely
         t = torch.as_tensor(x)
-        if not (t.is_floating_point()):
+        if not t.is_floating_point():
             raise InputError(f"{name}: expected float32 values, got dtype {t.dtype}")
         nd = 3 if batched else 2
         if t.dim() != nd or tuple(t.shape[-2:]) != (self.window, self.num_taxels) or (batched and t.shape[0] == 0):

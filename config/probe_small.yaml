@@ -7,7 +7,7 @@ head_seeds: [0, 1, 2]         # independently initialised heads per (method, bud
 tasks: [phase, contact, transition, wrist, force]
 eval_splits: [test, heldout_task]   # splits the trained heads are scored on (missing splits are skipped)
 max_eval_windows: 1200        # cap per eval split (evenly spaced subset) to fit the CPU budget
-steps: 200                    # optimizer steps per head training (same for every budget)
+steps: 100                    # optimizer steps per head training (same for every budget; halved for the CPU budget)
 batch_size: 64
 lr: 1.0e-3                    # AdamW
 weight_decay: 1.0e-4

@@ -6,7 +6,8 @@ objective: null           # objective YAML path; null = the shipped config/objec
 variant: cross            # cross | dense | within | no_sync | no_layout (see TrainConfig.variant)
 seed: 0                   # model init, data order, masks, Delta sources and permutations derive from it
 split: train              # window-cache split the backbone is pretrained on
-steps: 600                # optimizer steps (length of the LR and EMA-momentum schedules)
+steps: 250                # optimizer steps (length of the LR and EMA-momentum schedules); 250 x 16 windows
+                          # = 4000 windows: the shipped run took 7.5-15 min per backbone on 2 busy cores (fp32)
 batch_size: 16            # global batch in windows (split evenly over DDP ranks); one direction per window
 lr: 2.0e-4                # AdamW peak learning rate (seed)
 weight_decay: 0.05        # AdamW weight decay on weight matrices (seed); biases / norms / embeddings: 0

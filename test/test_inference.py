@@ -149,3 +149,16 @@ def test_checkpoint_for_other_layout_or_config(tmp_path: Path, tiny_ckpt: Path, 
     torch.save(blob, badcfg)
     with pytest.raises(CheckpointError, match="invalid model config"):
         Predictor.from_checkpoint(badcfg)
+
+
+def test_shipped_model_loads_by_default() -> None:
+    """The Predictor's default checkpoint is the committed models/biview_small.pt (small config)."""
+    pred = Predictor.from_checkpoint()
+    assert pred.cfg.name == "small"
+    assert "biview_small.pt" in pred.model_id
+    left, right = _windows(1, seed=4)
+    p = pred.predict(left[0], right[0])
+    assert np.isfinite(p.values()).all()
+    # read-only (memory-mapped) windows are accepted without copying warnings turning into errors
+    left.setflags(write=False)
+    np.testing.assert_allclose(pred.predict(left[0], right[0]).values(), p.values(), atol=1e-6)
