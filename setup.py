@@ -14,8 +14,8 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
         (f"share/{package_name}", ["package.xml"]),
         (f"share/{package_name}/config", sorted(glob("config/*"))),
-        (f"share/{package_name}/models", sorted(p for p in glob("models/**", recursive=True)
-                                                 if not p.endswith("/") and "." in p.rsplit("/", 1)[-1])),
+        (f"share/{package_name}/models", sorted(glob("models/*.*"))),
+        (f"share/{package_name}/models/report", sorted(glob("models/report/*.*"))),
     ],
     install_requires=["setuptools", "numpy", "pyyaml"],
     zip_safe=True,

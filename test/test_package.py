@@ -56,6 +56,10 @@ CORE_MODULES = [
     "biview_touch_ros.inference",
     "biview_touch_ros.sync",
     "biview_touch_ros.window",
+    "biview_touch_ros.stream",
+    "biview_touch_ros.replay",
+    "biview_touch_ros.train.pretrain",
+    "biview_touch_ros.data.windows",
     "biview_touch_ros.data.labels",
 ]
 
