@@ -136,6 +136,18 @@ class FactorizedHead(nn.Module):
         return self.out(self.act(self.hidden(h.flatten(1))))
 
 
+@torch.no_grad()
+def fill_force_normalization(module: nn.Module, mean: float, std: float) -> None:
+    """Set ``module.force_mean`` / ``module.force_std`` buffers (force output = mean + std * raw, newtons).
+
+    Shared by every readout that regresses force (ReadoutHeads, the per-hand readout, raw baselines).
+    """
+    if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
+        raise ValueError(f"force normalization needs a finite mean and a finite std > 0, got {mean}, {std}")
+    module.force_mean.fill_(float(mean))
+    module.force_std.fill_(float(std))
+
+
 class ReadoutHeads(nn.Module):
     """One :class:`FactorizedHead` per task over [R^{L<-R}; R^{R<-L}].
 
@@ -239,10 +251,7 @@ class ReadoutHeads(nn.Module):
     @torch.no_grad()
     def set_force_normalization(self, mean: float, std: float) -> None:
         """Force output = ``mean + std * raw`` (newtons); fit the head on (target - mean) / std."""
-        if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
-            raise ValueError(f"force normalization needs a finite mean and a finite std > 0, got {mean}, {std}")
-        self.force_mean.fill_(float(mean))
-        self.force_std.fill_(float(std))
+        fill_force_normalization(self, mean, std)
 
     def forward(self, r_lr: Tensor, r_rl: Tensor) -> dict[str, Tensor]:
         """Readout of every task.

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from biview_touch_ros.model.config import ModelConfig
-from biview_touch_ros.model.heads import ALL_TASKS, PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.model.heads import ALL_TASKS, PHASE_CLASSES, WRIST_CLASSES, fill_force_normalization
 
 __all__ = ["BASELINES", "DualBranchCNN", "RawMLP", "build_baseline", "task_output_shapes"]
 
@@ -50,10 +50,7 @@ class _ForceScale(nn.Module):
     @torch.no_grad()
     def set_force_normalization(self, mean: float, std: float) -> None:
         """Fit on (target - mean) / std while predicting newtons."""
-        if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
-            raise ValueError(f"force normalization needs a finite mean and a finite std > 0, got {mean}, {std}")
-        self.force_mean.fill_(float(mean))
-        self.force_std.fill_(float(std))
+        fill_force_normalization(self, mean, std)
 
     def scale(self, y: Tensor) -> Tensor:
         """raw -> newtons."""

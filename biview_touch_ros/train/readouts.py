@@ -15,7 +15,6 @@ Both return the same output dict (``phase`` (B, 2, 6), ``contact`` (B, 2), ``tra
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -28,6 +27,7 @@ from biview_touch_ros.model.heads import (
     WRIST_CLASSES,
     FactorizedHead,
     ReadoutHeads,
+    fill_force_normalization,
     solve_hidden_width,
     token_dim_for,
 )
@@ -87,10 +87,7 @@ class PerHandReadout(nn.Module):
     @torch.no_grad()
     def set_force_normalization(self, mean: float, std: float) -> None:
         """Force output = ``mean + std * raw`` (newtons)."""
-        if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
-            raise ValueError(f"force normalization needs a finite mean and a finite std > 0, got {mean}, {std}")
-        self.force_mean.fill_(float(mean))
-        self.force_std.fill_(float(std))
+        fill_force_normalization(self, mean, std)
 
     def forward(self, r_l: Tensor, r_r: Tensor) -> dict[str, Tensor]:
         """Per-hand readout: r_l, r_r (B, P, K, d_d) -> task outputs (see module docstring)."""
