@@ -34,3 +34,19 @@ def ros_domain_id(monkeypatch: pytest.MonkeyPatch) -> int:
 def repo_root() -> Path:
     """The source tree root."""
     return REPO
+
+
+@pytest.fixture(scope="session")
+def layout():
+    """The shipped hand layout (HandLayout.default())."""
+    from biview_touch_ros.layout import HandLayout
+
+    return HandLayout.default()
+
+
+@pytest.fixture(scope="session")
+def tiny():
+    """The unit-test model config (config/model_tiny.yaml)."""
+    from biview_touch_ros.model import ModelConfig
+
+    return ModelConfig.load("tiny")

@@ -22,11 +22,6 @@ from biview_touch_ros.model.heads import (
 K = 11
 
 
-@pytest.fixture(scope="module")
-def tiny() -> ModelConfig:
-    return ModelConfig.load("tiny")
-
-
 def _inputs(cfg: ModelConfig, B: int = 3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     P = cfg.num_patches

@@ -18,11 +18,6 @@ from biview_touch_ros.resources import config_path
 
 
 @pytest.fixture(scope="module")
-def layout() -> HandLayout:
-    return HandLayout.default()
-
-
-@pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory, layout) -> Path:
     torch.manual_seed(3)
     cfg = ModelConfig.load("tiny")

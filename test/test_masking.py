@@ -12,11 +12,6 @@ from biview_touch_ros.model.masking import FunctionalMask, group_weight_vector, 
 P = 12
 
 
-@pytest.fixture(scope="module")
-def layout() -> HandLayout:
-    return HandLayout.default()
-
-
 def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 

@@ -21,16 +21,6 @@ from biview_touch_ros.model.decoder import GeometricCrossAttention, permute_sour
 B = 2
 
 
-@pytest.fixture(scope="module")
-def layout() -> HandLayout:
-    return HandLayout.default()
-
-
-@pytest.fixture(scope="module")
-def tiny() -> ModelConfig:
-    return ModelConfig.load("tiny")
-
-
 def _model(cfg: ModelConfig, layout: HandLayout, seed: int = 0) -> BiViewTouch:
     torch.manual_seed(seed)
     return BiViewTouch(cfg, layout).eval()

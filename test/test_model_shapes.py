@@ -26,16 +26,6 @@ from biview_touch_ros.model import (
 B = 2
 
 
-@pytest.fixture(scope="module")
-def layout() -> HandLayout:
-    return HandLayout.default()
-
-
-@pytest.fixture(scope="module")
-def tiny() -> ModelConfig:
-    return ModelConfig.load("tiny")
-
-
 def _window(cfg: ModelConfig, layout: HandLayout, batch: int = B, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     return torch.randn(batch, cfg.window, layout.num_taxels, generator=g)
