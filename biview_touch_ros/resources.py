@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 PACKAGE_NAME = "biview_touch_ros"
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -73,3 +74,32 @@ def config_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
 def model_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
     """``models/<name>`` resolved with :func:`find_share_file`."""
     return find_share_file(Path("models") / name, explicit)
+
+
+def load_yaml(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
+    """Parse a YAML file; a syntax error becomes ``error("<path>: not valid YAML: ...")``."""
+    import yaml
+
+    p = Path(path)
+    try:
+        return yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise error(f"{p}: not valid YAML: {exc}") from exc
+
+
+def resolve_named_config(name_or_path: str | os.PathLike, pattern: str, error: type[Exception] = ValueError,
+                         what: str = "config") -> Path:
+    """A shipped config by short name (``"small"`` -> ``config/<pattern with {name}>``) or a YAML path.
+
+    Anything containing a path separator or ending in ``.yaml``/``.yml`` is taken as a path.
+    Raises ``error`` naming the unknown name or the missing file.
+    """
+    s = str(name_or_path)
+    is_path = isinstance(name_or_path, os.PathLike) or "/" in s or os.sep in s or s.endswith((".yaml", ".yml"))
+    try:
+        path = Path(s) if is_path else config_path(pattern.format(name=s))
+    except FileNotFoundError as exc:
+        raise error(f"unknown {what} '{s}': {exc}") from exc
+    if not path.is_file():
+        raise error(f"{what} file not found: {path}")
+    return path

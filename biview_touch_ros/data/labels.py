@@ -33,13 +33,11 @@ import numbers
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_yaml
 
 PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
 WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
@@ -89,10 +87,7 @@ class LabelConfig:
     def from_file(cls, path: str | os.PathLike | None = None) -> LabelConfig:
         """Load ``path`` (default: the shipped ``config/labels.yaml``)."""
         p = config_path("labels.yaml", path)
-        try:
-            doc = yaml.safe_load(Path(p).read_text())
-        except yaml.YAMLError as exc:
-            raise LabelError(f"{p}: not valid YAML: {exc}") from exc
+        doc = load_yaml(p, LabelError)
         return cls.from_dict(doc, source=str(p))
 
     @classmethod

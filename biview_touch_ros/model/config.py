@@ -13,12 +13,9 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import yaml
-
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import load_yaml, resolve_named_config
 
 CROSS_TAXEL_KINDS = ("full", "router")
 DECODER_KINDS = ("cross", "dense", "within")
@@ -252,18 +249,8 @@ class ModelConfig:
 
         A value containing a path separator or ending in ``.yaml``/``.yml`` is treated as a path.
         """
-        s = str(name_or_path)
-        is_path = isinstance(name_or_path, os.PathLike) or os.sep in s or "/" in s or s.endswith((".yaml", ".yml"))
-        try:
-            path = Path(s) if is_path else config_path(f"model_{s}.yaml")
-        except FileNotFoundError as exc:
-            raise ConfigError(f"unknown model config '{s}': {exc}") from exc
-        if not path.is_file():
-            raise ConfigError(f"model config file not found: {path}")
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        path = resolve_named_config(name_or_path, "model_{name}.yaml", ConfigError, "model config")
+        doc = load_yaml(path, ConfigError)
         return cls.from_dict(doc, source=str(path))
 
     # ------------------------------------------------------------------ views

@@ -20,14 +20,12 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from torch import Tensor
 
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_yaml
 
 __all__ = ["ObjectiveConfig", "biview_objective", "branch_error", "collapse_stats"]
 
@@ -63,10 +61,7 @@ class ObjectiveConfig:
     def load(cls, path: str | os.PathLike | None = None) -> ObjectiveConfig:
         """Load ``path`` or, if ``None``, the shipped ``config/objective.yaml``."""
         p = config_path("objective.yaml", path)
-        try:
-            doc = yaml.safe_load(Path(p).read_text())
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{p}: not valid YAML: {exc}") from exc
+        doc = load_yaml(p, ValueError)
         return cls.from_dict(doc, source=str(p))
 
     @classmethod

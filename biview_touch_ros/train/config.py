@@ -11,12 +11,9 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import yaml
-
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import load_yaml, resolve_named_config
 
 VARIANTS = ("cross", "dense", "within", "no_sync", "no_layout")
 DTYPES = ("float32", "bfloat16")
@@ -37,18 +34,8 @@ def read_yaml(name_or_path: str | os.PathLike, default_name: str) -> tuple[dict,
     Returns:
         (mapping, source path as a string).
     """
-    s = str(name_or_path)
-    is_path = isinstance(name_or_path, os.PathLike) or "/" in s or os.sep in s or s.endswith((".yaml", ".yml"))
-    try:
-        path = Path(s) if is_path else config_path(default_name.format(name=s))
-    except FileNotFoundError as exc:
-        raise SettingsError(f"unknown settings '{s}': {exc}") from exc
-    if not path.is_file():
-        raise SettingsError(f"settings file not found: {path}")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise SettingsError(f"{path}: not valid YAML: {exc}") from exc
+    path = resolve_named_config(name_or_path, default_name, SettingsError, "settings")
+    doc = load_yaml(path, SettingsError)
     if not isinstance(doc, dict):
         raise SettingsError(f"{path}: expected a mapping of settings, got {type(doc).__name__}")
     return doc, str(path)
