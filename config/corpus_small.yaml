@@ -3,7 +3,8 @@
 #
 #   biview-touch corpus --config corpus_small.yaml --out DIR
 #
-# One session per task x role configuration (20 sessions of ~15-20 s), 6 participants.
+# One session per task x role configuration (20 sessions of ~15-20 s), 6 participants; the test
+# participants get one session of every task (task x role would leave no training session).
 extends: corpus_train.yaml
 
 corpus:
@@ -19,3 +20,4 @@ corpus:
 splits:
   test_participants: 2
   val_fraction: 0.15
+  test_coverage: task

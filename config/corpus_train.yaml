@@ -10,21 +10,22 @@
 corpus:
   name: biview_synth_train
   seed: 20250101
-  hours: 2.0                     # target recorded hours (at least one session per task x role)
+  hours: 2.4                     # target recorded hours (at least one session per task x role)
   participants: 12               # P01..P12
   storage: mcap                  # mcap | sqlite3
   layout: hand_layout.yaml       # config/ name or path
-  session_duration_s: [120, 240]
+  session_duration_s: [12, 20]   # short sessions (~540): 5 % of train (>= 18 sessions) holds every task x role
   start_epoch_s: 1735722000      # recording clock of the first session (2025-01-01 09:00 UTC)
   session_gap_s: [300, 1800]     # between the planned end of a session and the next start
-  idle_start_s: [1.5, 3.0]       # no contact, no motion at the start of a session
-  idle_end_s: [1.5, 3.0]
+  idle_start_s: [1.0, 2.0]       # no contact, no motion at the start of a session
+  idle_end_s: [1.0, 2.0]
   cycle_gap_s: [1.0, 2.5]        # rest between repetitions of a task program
 
 splits:
   heldout_task: buckle_fastening # like the seed's T17: excluded from pretraining and probe training
   test_participants: 2           # the last N participants: their sessions form the test split
-  val_fraction: 0.1              # of the remaining sessions
+  val_fraction: 0.1              # of the remaining sessions (one per task first)
+  test_coverage: task_role       # none | task | task_role: the test participants get >= 1 session of each
 
 glove:
   rate_hz: 60
@@ -75,6 +76,27 @@ contact:
   tremor_components: 4
   coupling_gate_n: 0.3           # region force at which a contact fully transmits coupled load
 
+wrist_load:                      # the held object's inertial + tilt load on the carrying contacts (physics.py)
+  mass_kg: [0.2, 0.5]            # per session and carrying role (a task's wrist_load.mass_kg overrides)
+  gravity_m_s2: 9.81
+  normal: [0.0, 0.0, 1.0]        # hand-canonical (medial, forward, up) grasp normal at home: the hand bears the weight
+  gate_n: 0.3                    # carrying force at which the load passes fully
+
+choreography:
+  support_jitter_s: [-0.25, 0.25]  # every support-role event (contact, release, move) shifted by its own offset
+
+stats:                           # corpus_stats.json (data/corpus/stats.py); not part of the bag content
+  smooth_s: 0.1                  # moving average of the region signals
+  baseline_quantile: 0.02        # per-session region baseline
+  xcorr_max_lag_s: 0.5
+  ridge_lag_s: [-0.3, 0.3]       # feature lags (own and other hand), must include 0
+  ridge_lag_step_s: 0.1
+  ridge_alpha: 0.1               # per standardized feature
+  frame_step: 2                  # every 2nd frame is a ridge sample
+  min_target_std: 0.05           # skip target regions that barely move in the score half
+  highpass_s: 1.0                # wrist trace: detrend window
+  contact_n: 0.3                 # wrist trace: hand force (force topic) that counts as holding
+
 motion:
   reach_direction: [0.5, 0.85, -0.15]  # (medial, forward, up): towards the work space before the midline
   tremor_hz: [0.5, 3.0]
@@ -99,7 +121,10 @@ sensor:
 # Task programs (families in data/corpus/tasks.py). Grasps map region -> share (normalized).
 # coupling: per direction a lag range and blocks; a block passes `gain` x (source block force)
 # to the target block, split evenly over its regions (negative = load sharing, positive =
-# reaction), through regions in contact, `lag_s` later. Uncoupled families must have no blocks.
+# reaction), through regions in contact, `lag_s` later; `needs_contact: false` (reaction blocks
+# only): the object is pushed into the other hand, so the load needs no prior contact there.
+# Uncoupled families must have no blocks. wrist_load (optional): the roles whose contacts carry
+# the task's object (default both) and its mass_kg range (default wrist_load.mass_kg).
 tasks:
 - name: block_handover
   family: handover
@@ -122,9 +147,11 @@ tasks:
   coupling:
     lag_s: {support<-active: [0.12, 0.25], active<-support: [0.12, 0.25]}
     support<-active:
-    - {target: [thumb, index, middle], source: [thumb, index, middle], gain: -0.45}
+    - {target: [thumb], source: [thumb, index, middle], gain: -0.7}
+    - {target: [index, middle], source: [thumb, index, middle], gain: -0.6}
     active<-support:
-    - {target: [thumb, index, middle], source: [thumb, index, middle], gain: -0.45}
+    - {target: [thumb], source: [thumb, index, middle], gain: -0.7}
+    - {target: [index, middle], source: [thumb, index, middle], gain: -0.6}
 
 - name: pouch_handover
   family: handover
@@ -147,9 +174,13 @@ tasks:
   coupling:
     lag_s: {support<-active: [0.15, 0.3], active<-support: [0.15, 0.3]}
     support<-active:
-    - {target: [distal_central, proximal_central], source: [distal_central, proximal_central, thumb], gain: -0.5}
+    - {target: [distal_central], source: [distal_central, proximal_central, thumb], gain: -0.6}
+    - {target: [proximal_central], source: [distal_central, proximal_central], gain: -0.5}
+    - {target: [thumb], source: [index, middle], gain: -0.4}
     active<-support:
-    - {target: [distal_central, proximal_central], source: [distal_central, proximal_central, thumb], gain: -0.5}
+    - {target: [distal_central], source: [distal_central, proximal_central, thumb], gain: -0.6}
+    - {target: [proximal_central], source: [distal_central, proximal_central], gain: -0.5}
+    - {target: [thumb], source: [index, middle], gain: -0.4}
 
 - name: supported_box
   family: supported_loading
@@ -179,9 +210,11 @@ tasks:
     reach_s: [0.4, 0.7]
   coupling:
     lag_s: {support<-active: [0.05, 0.12], active<-support: [0.05, 0.12]}
-    support<-active:
-    - {target: [distal_central, proximal_central, proximal_thenar, proximal_hypothenar],
-       source: [thumb, index, middle], gain: 0.8}
+    support<-active:                 # the pressed box pushes into the holding palm, region by region
+    - {target: [proximal_central], source: [index, middle], gain: 1.0}
+    - {target: [distal_central], source: [thumb], gain: 0.8}
+    - {target: [proximal_thenar, proximal_hypothenar], source: [thumb, index, middle], gain: 0.4}
+    - {target: [ring, little], source: [index, middle], gain: 0.5, needs_contact: false}  # box tips into free fingers
     active<-support: []
 
 - name: bar_lift
@@ -206,15 +239,17 @@ tasks:
     hold_s: [1.2, 2.5]
     regrip_s: [0.3, 0.6]
     regrip_overlap: [0.3, 0.7]
-    sway_amp: [0.0, 0.0]
-    sway_hz: [1.0, 1.0]
+    sway_amp: [0.1, 0.25]          # the bar sways in the active hand; the support feels it through the bar
+    sway_hz: [0.8, 1.6]
   coupling:
     lag_s: {support<-active: [0.15, 0.3], active<-support: [0.15, 0.3]}
     support<-active:
-    - {target: [thumb, index, middle, distal_central, proximal_central],
-       source: [thumb, index, middle, distal_central, proximal_central], gain: 0.5}
+    - {target: [distal_central], source: [distal_central, proximal_central], gain: 0.9}
+    - {target: [thumb], source: [thumb, index], gain: 0.7}
+    - {target: [index, middle], source: [middle, ring], gain: 0.6}
+    - {target: [little, distal_ulnar], source: [distal_central, proximal_central], gain: 0.8, needs_contact: false}
     active<-support:
-    - {target: [distal_radial, proximal_thenar], source: [distal_central, proximal_central], gain: 0.25}
+    - {target: [distal_radial, proximal_thenar], source: [distal_central, proximal_central], gain: 0.4}
 
 - name: peg_insertion
   family: insertion_holder
@@ -254,7 +289,9 @@ tasks:
   coupling:
     lag_s: {support<-active: [0.05, 0.12], active<-support: [0.05, 0.12]}
     support<-active:
-    - {target: [thumb, proximal_thenar, distal_radial], source: [thumb, index, middle], gain: 0.6}
+    - {target: [proximal_thenar], source: [index, middle], gain: 0.8}
+    - {target: [thumb, distal_radial], source: [thumb], gain: 0.7}
+    - {target: [proximal_central], source: [thumb, index, middle], gain: 0.5, needs_contact: false}  # receptacle pushed into the palm
     active<-support: []
 
 - name: wrench_fastening
@@ -285,8 +322,9 @@ tasks:
   coupling:
     lag_s: {support<-active: [0.05, 0.1], active<-support: [0.05, 0.1]}
     support<-active:
-    - {target: [proximal_thenar, proximal_hypothenar, distal_ulnar], source: [index, middle, distal_central],
-       gain: 0.7}
+    - {target: [proximal_hypothenar, distal_ulnar], source: [index, middle], gain: 0.9}
+    - {target: [proximal_thenar], source: [distal_central], gain: 0.8}
+    - {target: [little], source: [index, middle, distal_central], gain: 0.4, needs_contact: false}  # part twists into the little finger
     active<-support: []
 
 - name: tray_transport
@@ -313,15 +351,16 @@ tasks:
     carry_m: [0.2, 0.35]
     carry_s: [1.2, 2.0]
     load_change_s: [0.8, 1.5]
-    sway_amp: [0.05, 0.15]
+    sway_amp: [0.15, 0.3]
     sway_hz: [0.8, 1.6]
   coupling:
     lag_s: {support<-active: [0.1, 0.25], active<-support: [0.1, 0.25]}
     support<-active:
-    - {target: [distal_central, proximal_central, distal_ulnar, proximal_hypothenar],
-       source: [distal_central, proximal_central, distal_radial, proximal_thenar], gain: 0.45}
+    - {target: [distal_ulnar, proximal_hypothenar], source: [distal_radial, proximal_thenar], gain: 1.0}
+    - {target: [proximal_central], source: [distal_central, proximal_central], gain: 0.7}
+    - {target: [ring, little], source: [index, middle], gain: 0.8, needs_contact: false}  # tray edge pressed into the fingers
     active<-support:
-    - {target: [distal_central, proximal_central], source: [distal_central, proximal_central], gain: 0.2}
+    - {target: [distal_central], source: [distal_central, proximal_central], gain: 0.35}
 
 - name: asymmetric_motion
   family: asymmetric_motion
@@ -345,6 +384,7 @@ tasks:
     brush_regions: {thumb: 1, index: 1, middle: 1, ring: 1, little: 1}
     reach_m: [0.06, 0.12]
     reach_s: [0.4, 0.7]
+  wrist_load: {roles: [active]}  # the block is in the active hand; the mimicking hand is empty (brushes carry nothing)
   coupling:
     lag_s: {support<-active: [0.0, 0.0], active<-support: [0.0, 0.0]}
     support<-active: []

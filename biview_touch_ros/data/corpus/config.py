@@ -53,6 +53,8 @@ CORPUS_SPEC: dict[str, Field] = {
         "heldout_task": F("str", doc="task name held out entirely (split heldout_task)"),
         "test_participants": F("int", lo=1, hi=998),
         "val_fraction": F("float", lo=0.0, hi=0.5),
+        "test_coverage": F("choice", choices=("none", "task", "task_role"),
+                           doc="test participants get >= 1 session of every non-held-out task (x role)"),
     }),
     "glove": F("map", spec={
         "rate_hz": F("float", lo=1.0, hi=2000.0),
@@ -99,6 +101,27 @@ CORPUS_SPEC: dict[str, Field] = {
         "tremor_hz": F("range", lo=0.01, hi=100.0),
         "tremor_components": F("int", lo=1, hi=64),
         "coupling_gate_n": F("float", lo=1e-3, hi=100.0),
+    }),
+    "wrist_load": F("map", spec={
+        "mass_kg": F("range", lo=0.0, hi=20.0, doc="held object mass per session and carrying role (task default)"),
+        "gravity_m_s2": F("float", lo=0.0, hi=100.0),
+        "normal": F("vec", n=3, lo=-1.0, hi=1.0, doc="hand-canonical grasp normal at the home pose"),
+        "gate_n": F("float", lo=1e-3, hi=100.0, doc="carrying force (N) at which the load passes fully"),
+    }),
+    "choreography": F("map", spec={
+        "support_jitter_s": F("range", lo=-5.0, hi=5.0, doc="per-event timing offset of the support role"),
+    }),
+    "stats": F("map", doc="corpus_stats.json settings (not part of the bag content digest)", spec={
+        "smooth_s": F("float", lo=0.0, hi=5.0, doc="moving-average window of the region signals"),
+        "baseline_quantile": F("float", lo=0.0, hi=0.5, doc="per-session region baseline quantile"),
+        "xcorr_max_lag_s": F("float", lo=0.0, hi=5.0),
+        "ridge_lag_s": F("range", lo=-5.0, hi=5.0, doc="other-hand feature lags (s), both signs"),
+        "ridge_lag_step_s": F("float", lo=1e-3, hi=5.0),
+        "ridge_alpha": F("float", lo=0.0, hi=1e6, doc="ridge penalty per standardized feature"),
+        "frame_step": F("int", lo=1, hi=1000, doc="use every n-th frame as a ridge sample"),
+        "min_target_std": F("float", lo=0.0, hi=100.0, doc="targets with a smaller scored std are skipped"),
+        "highpass_s": F("float", lo=0.05, hi=60.0, doc="wrist trace: moving-average detrend window"),
+        "contact_n": F("float", lo=0.0, hi=100.0, doc="wrist trace: hand force (N) counting as holding"),
     }),
     "motion": F("map", spec={
         "reach_direction": F("vec", n=3, lo=-1.0, hi=1.0, doc="hand-canonical (medial, forward, up) reach direction"),
@@ -202,6 +225,11 @@ def validate(doc: dict[str, Any], source: str = "<corpus config>") -> dict[str, 
             )
     if not any(cfg["motion"]["reach_direction"]):
         raise CorpusConfigError(f"{source}: motion.reach_direction must not be the zero vector")
+    lo, hi = cfg["stats"]["ridge_lag_s"]
+    if not lo <= 0.0 <= hi:
+        raise CorpusConfigError(f"{source}: stats.ridge_lag_s [{lo}, {hi}] must include 0 (the target's own frame)")
+    if abs(sum(x * x for x in cfg["wrist_load"]["normal"]) - 1.0) > 1e-3:
+        raise CorpusConfigError(f"{source}: wrist_load.normal {cfg['wrist_load']['normal']} must be a unit vector")
     n_test = cfg["splits"]["test_participants"]
     if n_test >= cfg["corpus"]["participants"]:
         raise CorpusConfigError(
@@ -217,6 +245,13 @@ def load_corpus_config(path: str | os.PathLike, overrides: dict[str, Any] | None
     return validate(apply_overrides(load_raw(path), overrides), source=str(path))
 
 
+#: config sections that do not change what is written into the bags (left out of the digest)
+NON_CONTENT_SECTIONS = ("stats",)
+
+
 def config_digest(cfg: dict[str, Any]) -> str:
-    """Stable short hash of a validated config (key order independent)."""
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+    """Stable short hash of a validated config (key order independent, without :data:`NON_CONTENT_SECTIONS`)."""
+    doc = {k: v for k, v in cfg.items() if k not in NON_CONTENT_SECTIONS}
+    if "config" in doc and isinstance(doc["config"], dict):
+        doc["config"] = {k: v for k, v in doc["config"].items() if k not in NON_CONTENT_SECTIONS}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]

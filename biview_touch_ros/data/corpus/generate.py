@@ -5,9 +5,11 @@ Usage::
     biview-touch corpus --config corpus_small.yaml --out DIR [--hours H] [--participants N]
         [--rate-hz 60] [--seed S] [--storage mcap|sqlite3] [--tasks a,b] [--resume]
 
-One bag per session (``DIR/<session>_<task>_<participant>_<side>-active/``) and
+One bag per session (``DIR/<session>_<task>_<participant>_<side>-active/``),
 ``DIR/corpus.json`` (sessions, splits, tasks with their coupling matrices, participants, the
-validated config). Same seed and config -> byte-identical message payloads.
+validated config) and ``DIR/corpus_stats.json`` (per-task coupling and wrist-trace statistics of
+what was written, :mod:`.stats`; one line per task is printed). Same seed and config ->
+byte-identical message payloads.
 """
 
 from __future__ import annotations
@@ -27,12 +29,21 @@ from biview_touch_ros.data.corpus.config import apply_overrides, config_digest, 
 from biview_touch_ros.data.corpus.plan import SPLITS, SessionPlan, plan_corpus
 from biview_touch_ros.data.corpus.schema import CorpusConfigError
 from biview_touch_ros.data.corpus.session import SessionRecording, SessionSimulator
+from biview_touch_ros.data.corpus.stats import (
+    STATS_FILE,
+    SessionSignals,
+    corpus_stats,
+    read_session_signals,
+    signals_from_recording,
+    summary_lines,
+    write_stats,
+)
 from biview_touch_ros.data.corpus.tasks import DIRECTIONS, TaskSpec, parse_tasks
 from biview_touch_ros.data.corpus.writer import STORAGE, read_session_meta, topic_map, write_session_bag
 from biview_touch_ros.layout import HandLayout, LayoutError
 from biview_touch_ros.resources import config_path
 
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "2.0.0"
 MANIFEST = "corpus.json"
 DEFAULT_CONFIG = "corpus_small.yaml"
 
@@ -48,6 +59,9 @@ class CorpusResult:
     skipped: int
     recorded_s: float
     wall_s: float
+    stats: dict[str, Any] | None = None
+    stats_path: Path | None = None
+    stats_wall_s: float = 0.0
 
     @property
     def speed(self) -> float:
@@ -100,6 +114,8 @@ def session_meta(plan: SessionPlan, rec: SessionRecording, cfg: dict[str, Any], 
         "region_names": list(layout.region_names),
         "coupling": {k: m.round(6).tolist() for k, m in rec.coupling.items()},
         "coupling_lag_s": {k: round(v, 6) for k, v in rec.lag_s.items()},
+        "coupling_free": {k: m.round(6).tolist() for k, m in rec.coupling_free.items()},
+        "object_mass_kg": {k: round(v, 6) for k, v in rec.object_mass_kg.items()},
         "coupled": bool(plan.task.coupled),
         "start_ns": int(rec.glove["left"].stamp_ns[0]),
         "duration_s": round(rec.duration_s, 6),
@@ -113,8 +129,9 @@ def session_meta(plan: SessionPlan, rec: SessionRecording, cfg: dict[str, Any], 
 
 def _task_entry(t: TaskSpec, heldout: str) -> dict[str, Any]:
     return {"family": t.family, "bvt20": t.bvt20, "description": t.description, "coupled": t.coupled,
-            "heldout": t.name == heldout, "coupling": t.coupling_lists(),
-            "coupling_lag_s": {d: t.lag_s[d] for d in DIRECTIONS}}
+            "heldout": t.name == heldout, "coupling": t.coupling_lists(), "coupling_free": t.coupling_free_lists(),
+            "coupling_lag_s": {d: t.lag_s[d] for d in DIRECTIONS}, "carry_roles": list(t.carry_roles),
+            "object_mass_kg": t.mass_kg}
 
 
 def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
@@ -125,7 +142,7 @@ def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
 
 def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | os.PathLike, *,
                     overrides: dict[str, Any] | None = None, tasks: list[str] | None = None,
-                    resume: bool = False, progress: bool = True) -> CorpusResult:
+                    resume: bool = False, progress: bool = True, stats: bool = True) -> CorpusResult:
     """Simulate and write every session of a corpus config.
 
     Args:
@@ -135,6 +152,7 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
         tasks: keep only these tasks' sessions of the full plan (same ids and content).
         resume: keep complete bags written by the same config instead of failing on them.
         progress: show a tqdm bar (recorded seconds; its rate is the x-real-time speed).
+        stats: compute and write ``corpus_stats.json`` (:mod:`.stats`; kept bags are read back).
 
     Raises:
         CorpusConfigError: bad config, override or task name (the message names the key).
@@ -159,6 +177,7 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
     sim = SessionSimulator(cfg, layout)
     storage = cfg["corpus"]["storage"]
     metas: list[dict[str, Any]] = []
+    signals: list[SessionSignals] = []
     written = skipped = 0
     recorded = 0.0
     bar = tqdm(total=round(sum(p.duration_s for p in plans)), unit="s", desc="corpus (recorded s)",
@@ -175,6 +194,8 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
                     why = "pass --resume to keep it" if same else "it was written by a different config or version"
                     raise FileExistsError(f"bag {bag} exists already ({why}); remove it or choose another --out")
                 metas.append(meta)
+                if stats:
+                    signals.append(read_session_signals(bag, meta, layout))
                 skipped += 1
                 recorded += meta["duration_s"]
                 bar.update(round(plan.duration_s))
@@ -187,6 +208,8 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
             meta = session_meta(plan, rec, cfg, layout, digest, counts)
             write_session_bag(rec, out, cfg, layout.num_taxels, meta, storage)
             metas.append(meta)
+            if stats:
+                signals.append(signals_from_recording(rec, layout))
             written += 1
             recorded += rec.duration_s
             bar.update(round(plan.duration_s))
@@ -210,7 +233,8 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
                    "region_names": list(layout.region_names)},
         "topics": topic_map(cfg),
         "coupling_convention": "coupling[d][i][j]: N added to target region i per N on source region j of the other "
-                               "hand, lag s earlier, through regions in contact (see data/corpus/physics.py)",
+                               "hand, lag s earlier, through regions in contact, except the part coupling_free[d][i][j]"
+                               " which needs no contact (see data/corpus/physics.py)",
         "tasks": {t.name: _task_entry(t, heldout) for t in specs},
         "participants": {p.pid: {**p.as_dict(), "held_out": p.pid in test_ids} for p in participants},
         "splits": {s: [m["session_id"] for m in metas if m["split"] == s] for s in SPLITS},
@@ -220,8 +244,16 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
     }
     path = out / MANIFEST
     _write_json_atomic(path, manifest)
+    wall = time.perf_counter() - t_wall
+    doc = stats_path = None
+    if stats:
+        doc = corpus_stats(signals, manifest["tasks"], cfg, layout.num_regions)
+        doc["corpus"] = {"name": cfg["corpus"]["name"], "config_digest": digest, "sessions": len(signals),
+                         "generator_version": GENERATOR_VERSION}
+        stats_path = write_stats(out, doc)
     return CorpusResult(out_dir=out, manifest_path=path, manifest=manifest, written=written, skipped=skipped,
-                        recorded_s=recorded, wall_s=time.perf_counter() - t_wall)
+                        recorded_s=recorded, wall_s=wall, stats=doc, stats_path=stats_path,
+                        stats_wall_s=time.perf_counter() - t_wall - wall)
 
 
 # ---------------------------------------------------------------------------------------- CLI
@@ -238,6 +270,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", help="comma-separated task names: write only their sessions of the full plan")
     parser.add_argument("--resume", action="store_true", help="keep complete bags of an interrupted run")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-stats", action="store_true", help=f"do not compute {STATS_FILE}")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -247,7 +280,7 @@ def main(args: argparse.Namespace) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     try:
         res = generate_corpus(args.config, args.out, overrides=overrides, tasks=tasks, resume=args.resume,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, stats=not args.no_stats)
     except (CorpusConfigError, FileExistsError) as exc:
         print(f"biview-touch corpus: error: {exc}", file=sys.stderr)
         return 2
@@ -255,4 +288,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {res.written} session bag(s) ({res.skipped} kept) to {res.out_dir}: {tot['hours']:.3f} h recorded,"
           f" {tot['messages']} messages, {res.wall_s:.1f} s wall ({res.speed:.0f}x real time);"
           f" manifest {res.manifest_path}")
+    if res.stats is not None:
+        print(f"corpus statistics ({res.stats_wall_s:.1f} s) -> {res.stats_path}")
+        for line in summary_lines(res.stats):
+            print(f"  {line}")
     return 0

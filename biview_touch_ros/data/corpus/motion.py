@@ -8,6 +8,10 @@ is ``exp(sum of rotation vectors x profile + tremor + noise) * q_home`` (rotatio
 tracker axes).
 
 Pose arrays are (N, 7): x, y, z (m), qx, qy, qz, qw.
+
+:meth:`WristModel.kinematics` gives the noise-free (moves only, no tremor) acceleration and
+rotation vector analytically (second derivative of the minimum-jerk profile); the held object's
+load of :mod:`.physics` is computed from it at the glove's sample times.
 """
 
 from __future__ import annotations
@@ -40,6 +44,22 @@ def min_jerk(x: np.ndarray) -> np.ndarray:
     """Minimum-jerk profile 0 -> 1 on [0, 1] (clipped outside)."""
     x = np.clip(x, 0.0, 1.0)
     return x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
+def min_jerk_acc(x: np.ndarray) -> np.ndarray:
+    """Second derivative of :func:`min_jerk` with respect to ``x`` (0 outside [0, 1])."""
+    inside = (x >= 0.0) & (x <= 1.0)
+    return np.where(inside, 60.0 * x - 180.0 * x * x + 120.0 * x**3, 0.0)
+
+
+def rotate(vec: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """(T, 3) vector ``vec`` (3,) rotated by rotation vectors ``rotvec`` (T, 3) (Rodrigues)."""
+    angle = np.linalg.norm(rotvec, axis=1)
+    safe = np.where(angle > 1e-12, angle, 1.0)
+    k = rotvec / safe[:, None]
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    v = np.broadcast_to(vec, rotvec.shape)
+    return v * c + np.cross(k, v) * s + k * (k @ vec)[:, None] * (1.0 - c)
 
 
 def to_tracker(side: str, vec: np.ndarray, rotation: bool) -> np.ndarray:
@@ -113,6 +133,17 @@ class WristModel:
             pos += prof * m.dpos[None, :]
             rot += prof * m.drot[None, :]
         return pos, rot
+
+    def kinematics(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) acceleration (m/s^2) and (T, 3) rotation vector, hand-canonical, from the moves only."""
+        acc = np.zeros((len(t), 3))
+        rot = np.zeros((len(t), 3))
+        for m in self.moves:
+            x = (t - m.t0) / m.duration_s
+            acc += (min_jerk_acc(x) / m.duration_s**2)[:, None] * m.dpos[None, :]
+            if m.drot.any():
+                rot += min_jerk(x)[:, None] * m.drot[None, :]
+        return acc, rot
 
     def poses(self, t: np.ndarray, pos_noise_m: float, rot_noise_rad: float,
               rng: np.random.Generator) -> np.ndarray:

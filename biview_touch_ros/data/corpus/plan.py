@@ -1,8 +1,12 @@
 """Corpus plan: participants, the list of sessions (task x role x participant) and their splits.
 
 Sessions are dealt round-robin over (task, role configuration) so that the first
-``2 * len(tasks)`` sessions cover every task in both roles; participants are dealt from a
-shuffled cycle. The number of sessions is enough to reach ``corpus.hours`` of target duration.
+``2 * len(tasks)`` sessions cover every task in both roles. Participants: first, per
+``splits.test_coverage``, one random session of every non-held-out (task, role) group
+(``task_role``) or of every non-held-out task (``task``, role drawn at random) goes to a held-out
+(test) participant, the test participants taken in turn; then every other session goes to a
+participant with the fewest sessions so far (ties broken at random), so that participants carry
+equal shares. The number of sessions is enough to reach ``corpus.hours`` of target duration.
 
 Splits (by session, never by window):
 
@@ -10,8 +14,9 @@ Splits (by session, never by window):
   probing, like the seed's T17),
 - ``test``: the other sessions of the held-out participants (the last
   ``splits.test_participants`` participant ids),
-- ``val``: a ``splits.val_fraction`` share of the remaining sessions, taken preferably from
-  (task, role) groups that keep at least one training session,
+- ``val``: a ``splits.val_fraction`` share of the remaining sessions: first one session of each
+  task (while the share allows), then any, taken preferably from (task, role) groups that keep
+  at least one training session,
 - ``train``: the rest.
 
 Session ``i + 1`` starts ``session_gap_s`` after the planned end of session ``i`` on the recording
@@ -98,21 +103,50 @@ def plan_corpus(cfg: dict[str, Any], tasks: list[TaskSpec]) -> tuple[list[Sessio
     lo, hi = c["session_duration_s"]
     n_sessions = max(2 * len(tasks), math.ceil(c["hours"] * 3600.0 / ((lo + hi) / 2)))
     groups = [(t, side) for t in tasks for side in ("right", "left")]
-    deal: list[Participant] = []
+    who = _deal_participants(n_sessions, groups, participants, sp, rng)
     plans: list[SessionPlan] = []
     start_ns = int(c["start_epoch_s"]) * 10**9
     for i in range(n_sessions):
         task, active = groups[i % len(groups)]
-        if not deal:
-            deal = [participants[j] for j in rng.permutation(len(participants))]
-        who = deal.pop()
         dur = float(rng.uniform(lo, hi))
-        split = "heldout_task" if task.name == sp["heldout_task"] else ("test" if who.pid in test_ids else "train")
-        plans.append(SessionPlan(index=i, session_id=f"S{i:04d}", task=task, participant=who, active=active,
+        p = who[i]
+        split = "heldout_task" if task.name == sp["heldout_task"] else ("test" if p.pid in test_ids else "train")
+        plans.append(SessionPlan(index=i, session_id=f"S{i:04d}", task=task, participant=p, active=active,
                                  split=split, duration_s=dur, start_ns=start_ns))
         start_ns += int(round((dur + rng.uniform(*c["session_gap_s"])) * 1e9))
     _assign_val(plans, sp["val_fraction"], rng)
     return plans, participants
+
+
+def _deal_participants(n: int, groups: list[tuple[TaskSpec, str]], participants: list[Participant],
+                       sp: dict[str, Any], rng: np.random.Generator) -> list[Participant]:
+    """Participant of each of the ``n`` sessions (module docstring: test coverage, then balance)."""
+    G = len(groups)
+    test = participants[-sp["test_participants"]:]
+    slots: dict[tuple[str, str], list[int]] = {}
+    for i in range(n):
+        t, side = groups[i % G]
+        slots.setdefault((t.name, side), []).append(i)
+    need: list[tuple[str, str]] = []
+    names = list(dict.fromkeys(t.name for t, _ in groups if t.name != sp["heldout_task"]))
+    if sp["test_coverage"] == "task_role":
+        need = [(name, side) for name in names for side in ("right", "left")]
+    elif sp["test_coverage"] == "task":
+        need = [(name, ("right", "left")[int(rng.integers(2))]) for name in names]
+    who: list[Participant | None] = [None] * n
+    count = {p.pid: 0 for p in participants}
+    order = [test[j] for j in rng.permutation(len(test))]
+    for k, g in enumerate(need):
+        i = int(rng.choice(slots[g]))
+        who[i] = order[k % len(order)]
+        count[who[i].pid] += 1
+    for i in range(n):
+        if who[i] is None:
+            tie = rng.permutation(len(participants))
+            j = min(range(len(participants)), key=lambda q: (count[participants[q].pid], tie[q]))
+            who[i] = participants[j]
+            count[who[i].pid] += 1
+    return who  # type: ignore[return-value]
 
 
 def _assign_val(plans: list[SessionPlan], fraction: float, rng: np.random.Generator) -> None:
@@ -125,8 +159,17 @@ def _assign_val(plans: list[SessionPlan], fraction: float, rng: np.random.Genera
     for p in train:
         left[(p.task.name, p.active)] = left.get((p.task.name, p.active), 0) + 1
     order = [train[j] for j in rng.permutation(len(train))]
-    first = [p for p in order if left[(p.task.name, p.active)] >= 2]
     chosen: list[SessionPlan] = []
+    seen: set[str] = set()
+    for p in order:  # one session per task first (from a group that keeps a training session)
+        g = (p.task.name, p.active)
+        if len(chosen) == n_val:
+            break
+        if p.task.name not in seen and left[g] >= 2:
+            left[g] -= 1
+            seen.add(p.task.name)
+            chosen.append(p)
+    first = [p for p in order if left[(p.task.name, p.active)] >= 2 and p not in chosen]
     for p in first:
         if len(chosen) == n_val:
             break

@@ -6,6 +6,13 @@ are sampled and divided by the participant's speed; forces are sampled and multi
 force scale. Contacts may be left *open* (hold until a later :meth:`ProgramBuilder.release`);
 :meth:`ProgramBuilder.checkpoint`/:meth:`ProgramBuilder.rollback` let a program try a cycle and
 drop it if it overruns the session.
+
+Carrying: a contact made by a role listed in ``carry_roles`` holds the task's object (it feels the
+object's inertial and tilt load, see :mod:`.physics`); a load change inherits its grasp's flag and a
+program may override it (brushes never carry). Timing jitter: every event of a role listed in
+``jitter_s`` (contact start, release time, move start) is shifted by its own uniform offset from that
+range, so the two hands' choreography is only loosely co-timed while the physical cross-hand
+coupling (applied later, at a fixed lag) stays locked to the other hand.
 """
 
 from __future__ import annotations
@@ -42,8 +49,11 @@ class ProgramBuilder:
     """Collects one session's contacts and moves per role (times in s from session start)."""
 
     def __init__(self, rng: np.random.Generator, patterns: PatternSampler, contact_cfg: dict[str, Any],
-                 participant: Participant, reach_direction: np.ndarray) -> None:
-        """``reach_direction``: (3,) hand-canonical direction of :meth:`reach` (normalized here)."""
+                 participant: Participant, reach_direction: np.ndarray, carry_roles: tuple[str, ...] = (),
+                 jitter_s: dict[str, list[float]] | None = None) -> None:
+        """``reach_direction``: (3,) hand-canonical direction of :meth:`reach` (normalized here);
+        ``carry_roles``: roles whose contacts carry the object; ``jitter_s``: role -> [lo, hi] s
+        offset range of each of its events (module docstring)."""
         norm = float(np.linalg.norm(reach_direction))
         if norm == 0:
             raise ValueError("reach_direction must not be the zero vector")
@@ -55,6 +65,9 @@ class ProgramBuilder:
         self.contacts: dict[str, list[Contact]] = {r: [] for r in ROLES}
         self.moves: dict[str, list[Move]] = {r: [] for r in ROLES}
         self._open: set[int] = set()
+        self._role: dict[int, str] = {}
+        self.carry_roles = frozenset(carry_roles)
+        self.jitter_s = dict(jitter_s or {})
 
     # ------------------------------------------------------------------ sampling helpers
     def u(self, rng_range: list[float] | tuple[float, float]) -> float:
@@ -77,10 +90,18 @@ class ProgramBuilder:
         """-1 or +1 with equal probability."""
         return float(self.rng.choice((-1.0, 1.0)))
 
+    def _jit(self, role: str, t: float) -> float:
+        """``t`` shifted by this role's per-event timing jitter (unchanged for an unjittered role)."""
+        span = self.jitter_s.get(role)
+        if span is None or span[0] == span[1] == 0.0:
+            return t
+        return max(0.0, t + self.u(span))
+
     # ------------------------------------------------------------------ contacts
     def grasp(self, role: str, shares: np.ndarray | None, peak_n: float, t0: float, load_s: float,
               hold_s: float | None = None, unload_s: float = 0.0, *, touch: bool = True,
-              like: Contact | None = None, mod_amp: float = 0.0, mod_hz: float = 0.0) -> Contact:
+              like: Contact | None = None, mod_amp: float = 0.0, mod_hz: float = 0.0,
+              carries: bool | None = None) -> Contact:
         """Add a contact of ``role``.
 
         Args:
@@ -90,22 +111,26 @@ class ProgramBuilder:
             hold_s: hold duration; ``None`` leaves the contact open until :meth:`release`.
             touch: False for a pure load change (no touch/release steps, starts from zero).
             mod_amp, mod_hz: relative sinusoidal modulation during the contact (sway).
+            carries: whether the contact holds the object (None: as ``like``, else by role).
         """
         if like is not None:
             pattern, region = like.pattern, like.shares
         else:
             assert shares is not None, "grasp needs region shares or like="
             pattern, region = self.patterns.sample(shares, self.rng)
+        if carries is None:
+            carries = like.carries if like is not None else role in self.carry_roles
         c = Contact(
-            t0=t0,
+            t0=self._jit(role, t0),
             touch_s=self.dur(self.cfg["touch_s"]) if touch else 0.0,
             touch_fraction=self.u(self.cfg["touch_fraction"]) if touch else 0.0,
             load_s=load_s, hold_s=0.0 if hold_s is None else hold_s, unload_s=unload_s,
             release_s=self.dur(self.cfg["release_s"]) if touch else 0.0,
             peak_n=peak_n, pattern=pattern, shares=region,
-            mod_amp=mod_amp, mod_hz=mod_hz, mod_phase=float(self.rng.uniform(0, 2 * np.pi)),
+            mod_amp=mod_amp, mod_hz=mod_hz, mod_phase=float(self.rng.uniform(0, 2 * np.pi)), carries=carries,
         )
         self.contacts[role].append(c)
+        self._role[id(c)] = role
         if hold_s is None:
             self._open.add(id(c))
         return c
@@ -117,6 +142,7 @@ class ProgramBuilder:
 
     def release(self, c: Contact, at: float, unload_s: float) -> Contact:
         """End an open contact: unloading starts at ``at`` (or when loading ends, if later)."""
+        at = self._jit(self._role.get(id(c), ""), at)
         c.hold_s = max(0.0, at - c.hold_start)
         c.unload_s = unload_s
         self._open.discard(id(c))
@@ -126,7 +152,7 @@ class ProgramBuilder:
     def move(self, role: str, t0: float, duration_s: float, dpos: tuple[float, float, float] | np.ndarray = (0, 0, 0),
              drot: tuple[float, float, float] | np.ndarray = (0, 0, 0)) -> Move:
         """Add a wrist move (hand-canonical frame: +x medial, +y forward, +z up)."""
-        m = Move(t0=t0, duration_s=duration_s, dpos=np.asarray(dpos, dtype=np.float64),
+        m = Move(t0=self._jit(role, t0), duration_s=duration_s, dpos=np.asarray(dpos, dtype=np.float64),
                  drot=np.asarray(drot, dtype=np.float64))
         self.moves[role].append(m)
         return m

@@ -1,9 +1,10 @@
 """Simulate one session: task program -> ground-truth force, glove readings and wrist poses.
 
 Everything of a session is computed at once as arrays (no per-frame Python): the program's
-contacts are evaluated at each glove's own sample times, coupled across hands with the task's
-ground-truth matrices and lags, passed through the sensor model, and the wrist moves are
-evaluated at the tracker's sample times.
+contacts are evaluated at each glove's own sample times, loaded with the held object's inertial
+and tilt load from the noise-free wrist moves (the wrist trace, :mod:`.physics`), coupled across
+hands with the task's ground-truth matrices and lags, passed through the sensor model, and the
+wrist moves are evaluated at the tracker's sample times.
 """
 
 from __future__ import annotations
@@ -13,8 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.data.corpus.motion import WristModel, quat_from_rpy
-from biview_touch_ros.data.corpus.physics import HandForceModel, PatternSampler, couple
+from biview_touch_ros.data.corpus.motion import WristModel, quat_from_rpy, rotate
+from biview_touch_ros.data.corpus.physics import (
+    HandForceModel,
+    PatternSampler,
+    apply_holding_load,
+    couple,
+    holding_load,
+)
 from biview_touch_ros.data.corpus.plan import SESSION, SIDES, SessionPlan, stream
 from biview_touch_ros.data.corpus.program import ProgramBuilder
 from biview_touch_ros.data.corpus.sensor import GloveSensor, crosstalk_weights, sample_clock, transport_delay
@@ -53,6 +60,8 @@ class SessionRecording:
     lag_s: dict[str, float]
     sensor: dict[str, dict[str, Any]] = field(default_factory=dict)
     contacts: dict[str, int] = field(default_factory=dict)
+    coupling_free: dict[str, np.ndarray] = field(default_factory=dict)
+    object_mass_kg: dict[str, float] = field(default_factory=dict)
 
 
 def side_of(plan: SessionPlan, role: str) -> str:
@@ -92,10 +101,13 @@ class SessionSimulator:
         c = cfg["corpus"]
         rng = stream(c["seed"], SESSION, plan.index)
         who = plan.participant
-        b = ProgramBuilder(rng, self.patterns, cfg["contact"], who, np.asarray(cfg["motion"]["reach_direction"]))
+        task = plan.task
+        b = ProgramBuilder(rng, self.patterns, cfg["contact"], who, np.asarray(cfg["motion"]["reach_direction"]),
+                           carry_roles=task.carry_roles,
+                           jitter_s={"support": cfg["choreography"]["support_jitter_s"]})
         t_start = float(rng.uniform(*c["idle_start_s"]))
         idle_end = float(rng.uniform(*c["idle_end_s"]))
-        end = build_session_program(plan.task, b, t_start, plan.duration_s - idle_end, c["cycle_gap_s"])
+        end = build_session_program(task, b, t_start, plan.duration_s - idle_end, c["cycle_gap_s"])
         duration = max(plan.duration_s, end + idle_end)
 
         K, C = layout.num_regions, layout.num_taxels
@@ -106,11 +118,51 @@ class SessionSimulator:
                 contacts=b.contacts[role_of(plan, side)], tremor_amp=who.force_tremor,
                 tremor_freqs=rng.uniform(*cfg["contact"]["tremor_hz"], size=n_trem),
                 tremor_phases=rng.uniform(0, 2 * np.pi, size=n_trem), num_regions=K)
-        lags = {d: float(rng.uniform(*plan.task.lag_s[d])) for d in plan.task.lag_s}
+        lags = {d: float(rng.uniform(*task.lag_s[d])) for d in task.lag_s}
+
+        tr = cfg["tracker"]
+        mc = cfg["motion"]
+        wl = cfg["wrist_load"]
+        wrists: dict[str, WristModel] = {}
+        mass: dict[str, float] = {}
+        mass_range = task.mass_kg if task.mass_kg is not None else wl["mass_kg"]
+        for side in SIDES:
+            home = tr["home"][side]
+            wrists[side] = WristModel(
+                side=side, home_pos=np.asarray(home["position_m"]),
+                home_quat=quat_from_rpy(np.asarray(home["rpy_rad"])),
+                moves=b.moves[role_of(plan, side)], tremor_pos_m=who.tremor_pos_m, tremor_rot_rad=who.tremor_rot_rad,
+                tremor_freqs=rng.uniform(*mc["tremor_hz"], size=(2, 3, mc["tremor_components"])),
+                tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc["tremor_components"])))
+            carrying = role_of(plan, side) in task.carry_roles
+            mass[side] = float(rng.uniform(*mass_range)) if carrying else 0.0
+        normal_home = np.asarray(wl["normal"], dtype=np.float64)
+        normal_home /= np.linalg.norm(normal_home)
+        gate_n = cfg["contact"]["coupling_gate_n"]
+
+        def own_force(side: str, t: np.ndarray, with_taxels: bool) -> tuple[np.ndarray | None, np.ndarray]:
+            """The hand's own (T, C) taxel (or None) and (T, K) region force: contacts + held-object load."""
+            R = hands[side].region_force(t)
+            F = hands[side].taxel_force(t, C) if with_taxels else None
+            if mass[side] > 0:
+                acc, rot = wrists[side].kinematics(t)
+                load = holding_load(acc, rotate(normal_home, rot), normal_home, mass[side], wl["gravity_m_s2"])
+                carry = hands[side].region_force(t, carrying_only=True)
+                F, R = apply_holding_load(F, R, carry, load, wl["gate_n"], layout.region_of_taxel)
+            return F, R
+
+        free_pattern: dict[str, np.ndarray] = {}
+        for d in task.lag_s:
+            Mf = task.coupling_free[d]
+            P = np.zeros((K, C))
+            for k in np.flatnonzero(Mf.any(axis=1)):
+                P[k] = self.patterns.sample(np.eye(K)[k], rng)[0]
+            free_pattern[d] = P
 
         g = cfg["glove"]
         glove: dict[str, GloveStream] = {}
         coupling: dict[str, np.ndarray] = {}
+        coupling_free: dict[str, np.ndarray] = {}
         lag_by_side: dict[str, float] = {}
         sensor_info: dict[str, dict[str, Any]] = {}
         for side in SIDES:
@@ -118,11 +170,11 @@ class SessionSimulator:
             t = sample_clock(duration, g["rate_hz"], float(rng.uniform(*g["clock_offset_s"])), g["stamp_jitter_s"],
                              g["stamp_jitter_max_s"], g["drop_rate"], g["burst_rate_hz"], tuple(g["burst_frames"]), rng)
             d = direction_key(plan, side)
-            M = plan.task.coupling[d]
-            own_R = hands[side].region_force(t)
-            own_F = hands[side].taxel_force(t, C)
-            src_R = hands[other].region_force(t - lags[d]) if M.any() else np.zeros_like(own_R)
-            force, _ = couple(own_F, own_R, src_R, M, cfg["contact"]["coupling_gate_n"], layout.region_of_taxel)
+            M = task.coupling[d]
+            own_F, own_R = own_force(side, t, with_taxels=True)
+            src_R = own_force(other, t - lags[d], with_taxels=False)[1] if M.any() else np.zeros_like(own_R)
+            force, _ = couple(own_F, own_R, src_R, M, gate_n, layout.region_of_taxel,
+                              M_free=task.coupling_free[d], free_pattern=free_pattern[d])
             force = force.astype(np.float32)
             sensor = GloveSensor.sample(cfg["sensor"], layout, who.gain, rng, weights=self.crosstalk)
             taxels = sensor.read(force, t, rng)
@@ -130,30 +182,23 @@ class SessionSimulator:
             log = stamp + np.round(transport_delay(len(t), g["transport_delay_s"], rng) * 1e9).astype(np.int64)
             glove[side] = GloveStream(stamp_ns=stamp, log_ns=log, taxels=taxels, force=force)
             coupling[side_key(side)] = M
+            coupling_free[side_key(side)] = task.coupling_free[d]
             lag_by_side[side_key(side)] = lags[d]
             sensor_info[side] = {"dead_taxels": np.flatnonzero(sensor.dead).tolist(),
                                  "saturated_taxels": np.flatnonzero(sensor.saturated).tolist(),
                                  "gain": round(sensor.gain, 6)}
 
-        tr = cfg["tracker"]
-        mc = cfg["motion"]
         wrist: dict[str, PoseStream] = {}
         tracker_offset = float(rng.uniform(*tr["clock_offset_s"]))
         for side in SIDES:
-            home = tr["home"][side]
-            model = WristModel(
-                side=side, home_pos=np.asarray(home["position_m"]),
-                home_quat=quat_from_rpy(np.asarray(home["rpy_rad"])),
-                moves=b.moves[role_of(plan, side)], tremor_pos_m=who.tremor_pos_m, tremor_rot_rad=who.tremor_rot_rad,
-                tremor_freqs=rng.uniform(*mc["tremor_hz"], size=(2, 3, mc["tremor_components"])),
-                tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc["tremor_components"])))
             t = sample_clock(duration, tr["rate_hz"], tracker_offset, tr["stamp_jitter_s"], tr["stamp_jitter_max_s"],
                              tr["drop_rate"], 0.0, (1, 1), rng)
-            poses = model.poses(t, tr["position_noise_m"], tr["rotation_noise_rad"], rng)
+            poses = wrists[side].poses(t, tr["position_noise_m"], tr["rotation_noise_rad"], rng)
             stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
             log = stamp + np.round(transport_delay(len(t), tr["transport_delay_s"], rng) * 1e9).astype(np.int64)
             wrist[side] = PoseStream(stamp_ns=stamp, log_ns=log, poses=poses)
 
         return SessionRecording(plan=plan, duration_s=duration, glove=glove, wrist=wrist, coupling=coupling,
                                 lag_s=lag_by_side, sensor=sensor_info,
-                                contacts={side: len(b.contacts[role_of(plan, side)]) for side in SIDES})
+                                contacts={side: len(b.contacts[role_of(plan, side)]) for side in SIDES},
+                                coupling_free=coupling_free, object_mass_kg=mass)

@@ -16,7 +16,12 @@ coupling), ``buckle`` (T17: handovers + misaligned attempt + fastening + separat
 Coupling (``coupling`` of a task, see :mod:`.physics`): per direction ``support<-active`` /
 ``active<-support`` a lag range (s) and blocks ``{target: [regions], source: [regions], gain}``;
 a block adds ``gain / len(target)`` to ``M[i, j]`` for every target ``i`` and source ``j``, i.e. a
-fraction ``gain`` of the source block's force is passed to the target block, split evenly.
+fraction ``gain`` of the source block's force is passed to the target block, split evenly. A block
+with ``needs_contact: false`` (reaction blocks only, ``gain > 0``) is also added to ``M_free``: its
+load reaches the target regions without prior contact (the object is pushed into the other hand).
+
+Held object (``wrist_load`` of a task, optional): ``roles`` whose contacts carry the object (default
+both) and its ``mass_kg`` range (default the config's ``wrist_load.mass_kg``); see :mod:`.physics`.
 """
 
 from __future__ import annotations
@@ -253,7 +258,7 @@ def asymmetric_motion(b: ProgramBuilder, p: dict[str, Any], t0: float, end: floa
         shares = np.zeros_like(p["grasp"])
         shares[b.rng.choice(np.flatnonzero(p["brush_regions"] > 0))] = 1.0
         c = b.grasp("support", shares, b.u(p["brush_n"]), float(ts), b.dur(p["brush_s"]), b.dur(p["brush_s"]),
-                    b.dur(p["brush_s"]))
+                    b.dur(p["brush_s"]), carries=False)
         if c.end > end:
             b.contacts["support"].pop()
 
@@ -392,7 +397,9 @@ class TaskSpec:
     """A validated task: family, parameters (grasps as (K,) share vectors) and coupling truth.
 
     ``coupling[d]`` (K, K) for d in :data:`DIRECTIONS` (target region x source region);
-    ``lag_s[d]``: [lo, hi] seconds.
+    ``coupling_free[d]`` (K, K) its part that needs no contact; ``lag_s[d]``: [lo, hi] seconds;
+    ``carry_roles``: roles holding the object; ``mass_kg``: [lo, hi] object mass (None: the
+    config's ``wrist_load.mass_kg``).
     """
 
     name: str
@@ -402,6 +409,9 @@ class TaskSpec:
     params: dict[str, Any]
     coupling: dict[str, np.ndarray]
     lag_s: dict[str, list[float]]
+    coupling_free: dict[str, np.ndarray]
+    carry_roles: tuple[str, ...]
+    mass_kg: list[float] | None
 
     @property
     def coupled(self) -> bool:
@@ -412,13 +422,23 @@ class TaskSpec:
         """JSON-ready coupling matrices."""
         return {d: np.round(m, 6).tolist() for d, m in self.coupling.items()}
 
+    def coupling_free_lists(self) -> dict[str, list[list[float]]]:
+        """JSON-ready ``needs_contact: false`` parts of the coupling matrices."""
+        return {d: np.round(m, 6).tolist() for d, m in self.coupling_free.items()}
+
 
 _TASK_SPEC = {
     "name": F("str"), "family": F("choice", choices=tuple(FAMILIES)), "bvt20": F("str"), "description": F("str"),
     "params": F("any_map"), "coupling": F("any_map"),
+    "wrist_load": F("map", optional=True, spec={
+        "roles": F("list", item=F("choice", choices=ROLES), doc="roles whose contacts carry the object"),
+        "mass_kg": F("range", lo=0.0, hi=20.0, optional=True, doc="object mass range (default wrist_load.mass_kg)"),
+    }),
 }
 _BLOCK = F("map", spec={"target": F("list", lo=1, item=F("str")), "source": F("list", lo=1, item=F("str")),
-                        "gain": F("float", lo=-5.0, hi=5.0)})
+                        "gain": F("float", lo=-5.0, hi=5.0),
+                        "needs_contact": F("bool", optional=True, default=True,
+                                           doc="false: the load reaches the target without prior contact")})
 _COUPLING_SPEC = {
     "lag_s": F("map", spec={d: F("range", lo=0.0, hi=2.0) for d in DIRECTIONS}),
     **{d: F("list", item=_BLOCK) for d in DIRECTIONS},
@@ -465,22 +485,32 @@ def parse_task(doc: Any, layout: HandLayout, where: str) -> TaskSpec:
     params = {k: _convert(v, fam.params[k], layout, f"{where}.params.{k}") for k, v in raw.items()}
     cp = check_map(top["coupling"], _COUPLING_SPEC, f"{where}.coupling")
     K = layout.num_regions
-    mats = {}
+    mats, free = {}, {}
     for d in DIRECTIONS:
-        M = np.zeros((K, K))
+        M, Mf = np.zeros((K, K)), np.zeros((K, K))
         for i, blk in enumerate(cp[d]):
             w = f"{where}.coupling.{d}[{i}]"
             tgt = _region_ids(blk["target"], layout, f"{w}.target")
             src = _region_ids(blk["source"], layout, f"{w}.source")
             M[np.ix_(tgt, src)] += blk["gain"] / len(tgt)
-        mats[d] = M
+            if not blk["needs_contact"]:
+                if blk["gain"] <= 0:
+                    raise CorpusConfigError(
+                        f"{w}.needs_contact: false needs a reaction block (gain > 0), got gain {blk['gain']}"
+                        " (load sharing acts only through a contact)")
+                Mf[np.ix_(tgt, src)] += blk["gain"] / len(tgt)
+        mats[d], free[d] = M, Mf
         if M.any() and not fam.coupled:
             raise CorpusConfigError(
                 f"{where}.coupling.{d}: family {fam.name!r} runs the hands independently; its coupling blocks"
                 " must be empty (the ground truth of an uncoupled task is zero)"
             )
+    wl = top["wrist_load"] or {}
+    roles = tuple(wl.get("roles", ROLES))
+    mass = wl.get("mass_kg")
     return TaskSpec(name=top["name"], family=fam.name, bvt20=top["bvt20"], description=top["description"],
-                    params=params, coupling=mats, lag_s=cp["lag_s"])
+                    params=params, coupling=mats, lag_s=cp["lag_s"], coupling_free=free, carry_roles=roles,
+                    mass_kg=None if mass is None else list(mass))
 
 
 def parse_tasks(docs: list[Any], layout: HandLayout) -> list[TaskSpec]:
