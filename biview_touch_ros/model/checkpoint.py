@@ -10,6 +10,8 @@ File layout (a plain dict of tensors and primitives)::
     layout: {name, fingerprint, num_taxels, num_regions}
     model: BiViewTouch.state_dict()
     heads: {tasks: [...], state_dict: ReadoutHeads.state_dict()} | None
+           (state_dict includes the scalar ``temperature_<task>`` buffers of the classification
+           tasks; files written before those existed load with T = 1)
     provenance: {created, command, git, data, ...}   # free-form, JSON-like
 """
 
@@ -169,8 +171,14 @@ def build_heads(ckpt: Checkpoint) -> torch.nn.Module:
 
 
 def _load_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], path: Path, what: str) -> None:
+    """Load ``state`` strictly; the only keys a file may lack are the module's ``optional_state_keys()``.
+
+    Those are state added after older files were written (the heads' ``temperature_*`` buffers,
+    default 1.0 = uncalibrated); the module fills them with their defaults when they are absent.
+    """
     own = module.state_dict()
-    missing = sorted(set(own) - set(state))
+    optional = set(module.optional_state_keys()) if hasattr(module, "optional_state_keys") else set()
+    missing = sorted(set(own) - set(state) - optional)
     unexpected = sorted(set(state) - set(own))
     bad = [
         f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"

@@ -31,13 +31,23 @@ Tasks and outputs (logits unless stated):
                                ``force_mean + force_std * raw`` with two non-trained buffers a probe
                                can set (:meth:`ReadoutHeads.set_force_normalization`) to fit on
                                standardized targets while still predicting newtons.
+
+Calibration (temperature scaling): every classification task (``phase``, ``contact``,
+``transition``, ``wrist``; see :data:`CALIBRATED_TASKS`) has one scalar, non-trained buffer
+``temperature_<task>`` (default 1.0) and :meth:`ReadoutHeads.forward` returns ``logits / T``, so
+training (T = 1) is unchanged and every consumer of ``forward`` (Predictor, node, evaluation) gets
+the calibrated outputs. The temperatures are fitted on a validation split by
+:func:`biview_touch_ros.train.calibration.calibrate` and set with
+:meth:`ReadoutHeads.set_temperatures`. A state dict written before temperatures existed (no
+``temperature_*`` keys) still loads strictly, with T = 1 (uncalibrated), see
+:meth:`ReadoutHeads.optional_state_keys`; every other key stays strict.
 Pure torch, no ROS.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -48,6 +58,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ALL_TASKS",
+    "CALIBRATED_TASKS",
     "HANDS",
     "PHASE_CLASSES",
     "TASK_KINDS",
@@ -58,6 +69,7 @@ __all__ = [
     "factorized_head_params",
     "probabilities",
     "solve_hidden_width",
+    "temperature_key",
     "token_dim_for",
 ]
 
@@ -73,6 +85,8 @@ TASK_KINDS: dict[str, str] = {
     "wrist": "softmax",
     "force": "regression",
 }
+# classification tasks: one temperature each (forward returns logits / T)
+CALIBRATED_TASKS: tuple[str, ...] = tuple(t for t in ALL_TASKS if TASK_KINDS[t] in ("softmax", "sigmoid"))
 # per-token bottleneck width h = max(1, round(d_d / TOKEN_DIM_DIVISOR)): 8 dims per token at the
 # paper's d_d = 128, which leaves a hidden width of ~90 inside a 193K budget
 TOKEN_DIM_DIVISOR = 16
@@ -81,6 +95,11 @@ TOKEN_DIM_DIVISOR = 16
 def token_dim_for(d_d: int) -> int:
     """Per-token bottleneck width h for decoder width ``d_d``."""
     return max(1, round(d_d / TOKEN_DIM_DIVISOR))
+
+
+def temperature_key(task: str) -> str:
+    """Name of ``task``'s temperature buffer (and state-dict key, without a prefix): ``temperature_<task>``."""
+    return f"temperature_{task}"
 
 
 def factorized_head_params(d_d: int, token_dim: int, num_tokens: int, hidden: int, out_dim: int) -> int:
@@ -207,6 +226,9 @@ class ReadoutHeads(nn.Module):
             )
         self.register_buffer("force_mean", torch.zeros(()))
         self.register_buffer("force_std", torch.ones(()))
+        self._calibrated = tuple(t for t in tasks if t in CALIBRATED_TASKS)
+        for t in self._calibrated:
+            self.register_buffer(temperature_key(t), torch.ones(()))
 
     def _out_shape(self, task: str) -> tuple[int, ...]:
         hands = len(HANDS)
@@ -246,7 +268,75 @@ class ReadoutHeads(nn.Module):
             "phase_classes": list(PHASE_CLASSES),
             "wrist_classes": list(WRIST_CLASSES),
             "force_units": "N",
+            "temperatures": self.temperatures(),
         }
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def calibrated_tasks(self) -> tuple[str, ...]:
+        """The classification tasks of these heads (each has a temperature), in output order."""
+        return self._calibrated
+
+    def temperatures(self) -> dict[str, float]:
+        """task -> temperature T (outputs are ``logits / T``; 1.0 = uncalibrated)."""
+        return {t: float(getattr(self, temperature_key(t))) for t in self._calibrated}
+
+    @torch.no_grad()
+    def set_temperatures(self, temperatures: Mapping[str, float]) -> None:
+        """Set the temperature of some or all classification tasks (tasks not named keep theirs).
+
+        Raises:
+            ValueError: a task these heads do not have, a regression task, or a T that is not a
+                finite number > 0 (nothing is changed then).
+        """
+        values: dict[str, float] = {}
+        for task, value in temperatures.items():
+            if task not in self._calibrated:
+                why = ("a regression output has no temperature" if TASK_KINDS.get(task) == "regression"
+                       else "not a task of these heads")
+                raise ValueError(
+                    f"set_temperatures: task {task!r}: {why}; tasks with a temperature: {', '.join(self._calibrated)}"
+                )
+            v = float(value)
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(
+                    f"set_temperatures: task {task!r}: temperature must be a finite number > 0, got {value}"
+                )
+            values[task] = v
+        for task, v in values.items():
+            getattr(self, temperature_key(task)).fill_(v)
+
+    def reset_temperatures(self) -> None:
+        """All temperatures back to 1.0 (uncalibrated logits)."""
+        self.set_temperatures({t: 1.0 for t in self._calibrated})
+
+    def optional_state_keys(self) -> tuple[str, ...]:
+        """State-dict keys that an older file may lack (filled with their defaults on load).
+
+        Only the temperatures (default 1.0): checkpoints and head files written before calibration
+        existed load as uncalibrated heads. :func:`biview_touch_ros.model.checkpoint._load_strict`
+        and :meth:`load_state_dict` (``strict=True``) still reject any other missing, unexpected or
+        mis-shaped key.
+        """
+        return tuple(temperature_key(t) for t in self._calibrated)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs) -> None:  # noqa: ANN001 - torch's signature
+        absent = [t for t in self._calibrated if prefix + temperature_key(t) not in state_dict]
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+        with torch.no_grad():
+            for t in absent:  # a file from before calibration: uncalibrated, T = 1
+                key = prefix + temperature_key(t)
+                if key in missing_keys:
+                    missing_keys.remove(key)
+                getattr(self, temperature_key(t)).fill_(1.0)
+        for t in self._calibrated:
+            v = state_dict.get(prefix + temperature_key(t))
+            if isinstance(v, Tensor) and v.numel() == 1 and not (bool(torch.isfinite(v).all()) and float(v) > 0):
+                error_msgs.append(
+                    f"{prefix}{temperature_key(t)}: temperature must be a finite number > 0, got {float(v)}"
+                )
 
     @torch.no_grad()
     def set_force_normalization(self, mean: float, std: float) -> None:
@@ -261,7 +351,8 @@ class ReadoutHeads(nn.Module):
             r_rl: (B, P, K, d_d) R^{R<-L}.
 
         Returns:
-            task -> logits (or newtons for ``force``) of shape (B, *:meth:`output_shape`).
+            task -> logits (or newtons for ``force``) of shape (B, *:meth:`output_shape`); the
+            logits of classification tasks are divided by their temperature (:meth:`temperatures`).
         """
         want = (self.num_patches, self.num_regions, self.d_d)
         for name, r in (("r_lr", r_lr), ("r_rl", r_rl)):
@@ -275,6 +366,8 @@ class ReadoutHeads(nn.Module):
             y = self.heads[t](tokens).view(tokens.shape[0], *self._out_shapes[t])
             if t == "force":
                 y = self.force_mean + self.force_std * y
+            elif t in self._calibrated:
+                y = y / getattr(self, temperature_key(t))
             out[t] = y
         return out
 
