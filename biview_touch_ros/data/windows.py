@@ -58,7 +58,7 @@ import yaml
 
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, GloveStreams, TopicStream, read_glove_streams
-from biview_touch_ros.data.budgets import BudgetError, session_budget
+from biview_touch_ros.data.budgets import BudgetError, ordered_budget, session_budget
 from biview_touch_ros.layout import HandLayout, LayoutError
 from biview_touch_ros.resources import config_path
 from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
@@ -902,17 +902,27 @@ class WindowCache:
                  for s in self.sessions if s["session_id"] in wanted]
         return np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
 
-    def budget_sessions(self, fraction: float, seed: int | None = None) -> set[str]:
-        """Session ids of the ``fraction`` label budget (train split, nested across fractions)."""
-        seed = int(self.meta["config"]["budget_seed"]) if seed is None else int(seed)
+    def budget_seed(self, seed: int | None = None) -> int:
+        """``seed``, or the cache's budget seed (``config/windows.yaml`` budgets.seed) when None."""
+        return int(self.meta["config"]["budget_seed"]) if seed is None else int(seed)
+
+    def budget_sessions(self, fraction: float, seed: int | None = None, draw: int = 0) -> set[str]:
+        """Session ids of the ``fraction`` label budget of ``draw`` (train split, nested across fractions)."""
         try:
-            return session_budget(self.sessions, [fraction], seed)[float(fraction)]
+            return session_budget(self.sessions, [fraction], self.budget_seed(seed), draw=draw)[float(fraction)]
         except BudgetError as exc:
             raise WindowsError(f"window cache {self.path}: {exc}") from None
 
-    def budget_indices(self, fraction: float, seed: int | None = None) -> np.ndarray:
-        """(n,) int64 window indices of the train sessions in the ``fraction`` label budget."""
-        return self.session_indices(self.budget_sessions(fraction, seed))
+    def ordered_budget(self, fraction: float, seed: int | None = None, draw: int = 0) -> list[str]:
+        """The ``fraction`` budget's session ids of ``draw`` in budget order (see ``data/budgets.py``)."""
+        try:
+            return ordered_budget(self.sessions, fraction, self.budget_seed(seed), draw=draw)
+        except BudgetError as exc:
+            raise WindowsError(f"window cache {self.path}: {exc}") from None
+
+    def budget_indices(self, fraction: float, seed: int | None = None, draw: int = 0) -> np.ndarray:
+        """(n,) int64 window indices of the train sessions in the ``fraction`` label budget of ``draw``."""
+        return self.session_indices(self.budget_sessions(fraction, seed, draw))
 
 
 # ============================================================================= CLI

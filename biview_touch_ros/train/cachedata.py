@@ -96,17 +96,34 @@ class CacheView:
         ids = np.array([s["session_id"] for s in self.sessions], dtype=object)
         return ids[self.session_code[index]]
 
-    def budget_indices(self, fraction: float, seed: int | None = None) -> np.ndarray:
-        """Train-split windows of the ``fraction`` session-level label budget (nested across fractions)."""
+    def budget_indices(self, fraction: float, seed: int | None = None, draw: int = 0) -> np.ndarray:
+        """Train-split windows of the ``fraction`` session-level label budget of ``draw`` (nested across fractions)."""
         if fraction >= 1.0:
             return self.split_indices("train")
-        return self.cache.budget_indices(fraction, seed)
+        return self.cache.budget_indices(fraction, seed, draw)
 
-    def budget_sessions(self, fraction: float, seed: int | None = None) -> list[str]:
-        """Sorted session ids of the ``fraction`` budget."""
+    def budget_sessions(self, fraction: float, seed: int | None = None, draw: int = 0) -> list[str]:
+        """Sorted session ids of the ``fraction`` budget of ``draw``."""
         if fraction >= 1.0:
             return sorted(s["session_id"] for s in self.sessions if s["split"] == "train")
-        return sorted(self.cache.budget_sessions(fraction, seed))
+        return sorted(self.cache.budget_sessions(fraction, seed, draw))
+
+    def ordered_budget(self, fraction: float, seed: int | None = None, draw: int = 0) -> list[str]:
+        """Session ids of the ``fraction`` budget of ``draw`` in budget order (fraction 1: every train session)."""
+        return self.cache.ordered_budget(fraction, seed, draw)
+
+    def session_index(self, session_ids) -> np.ndarray:
+        """(n,) ascending window indices of the given sessions."""
+        return self.cache.session_indices(session_ids)
+
+    @cached_property
+    def task_coupled(self) -> dict[str, bool]:
+        """Task name -> whether its sessions carry any non-zero ground-truth cross-hand coupling."""
+        out: dict[str, bool] = {}
+        for s in self.sessions:
+            mats = _coupling_mats(s.get("coupling") or {})
+            out[s["task"]] = out.get(s["task"], False) or any(bool(np.abs(m).sum() > 0) for m in mats.values())
+        return out
 
     # ------------------------------------------------------------------ labels
     def labels(self, index: np.ndarray) -> dict[str, np.ndarray]:

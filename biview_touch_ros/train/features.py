@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["bimanual_features", "encode_split_features", "source_pathway_disabled"]
+__all__ = ["bimanual_features", "encode_sample_features", "source_pathway_disabled"]
 
 
 @contextlib.contextmanager
@@ -99,41 +99,61 @@ def bimanual_features(
 
 
 @torch.no_grad()
-def encode_split_features(
+def encode_sample_features(
     model: nn.Module,
     left: np.ndarray,
     right: np.ndarray,
-    index: np.ndarray,
+    windows: np.ndarray,
+    targets: np.ndarray,
+    masks: np.ndarray | None,
     out: np.ndarray,
     batch_size: int = 32,
     dtype: torch.dtype = torch.float32,
     progress: bool = False,
     desc: str = "features",
 ) -> np.ndarray:
-    """Write frozen features of windows ``index`` into ``out`` (len(index), 2, P, K, d_d).
+    """Frozen features of (window, target hand) samples under a target-visibility condition.
 
     Args:
         model: BiViewTouch in eval mode.
-        left, right: (N, T, C) raw windows (memmaps are fine).
-        index: (M,) window indices to encode, in output order.
-        out: preallocated (M, 2, P, K, d_d) array (e.g. a float16 memmap).
-        batch_size: windows per forward.
+        left, right: (N, T, C) raw windows.
+        windows: (M,) window index per sample.
+        targets: (M,) target hand per sample: -1 = full visibility (plain ``model.features``),
+            0 / 1 = left / right target with ``masks[j]`` hidden (:func:`bimanual_features`).
+        masks: (M, P, K) bool hidden target tokens (ignored where ``targets == -1``), or None.
+        out: preallocated (M, 2, P, K, d_d) array.
+        batch_size: samples per forward (a batch never mixes target hands).
         dtype: ``torch.bfloat16`` runs the forward under CPU autocast.
     """
     from biview_touch_ros.train.batches import gather_windows
 
     model.eval()
-    chunks = range(0, len(index), batch_size)
+    targets = np.asarray(targets)
+    starts = []
+    i = 0
+    while i < len(windows):  # batches of consecutive samples with one target hand
+        j = min(len(windows), i + batch_size)
+        same = np.flatnonzero(targets[i:j] != targets[i])
+        j = i + int(same[0]) if same.size else j
+        starts.append((i, j))
+        i = j
+    it = starts
     if progress:
         from tqdm import tqdm
 
-        chunks = tqdm(chunks, desc=desc, unit="batch", leave=False)
+        it = tqdm(starts, desc=desc, unit="batch", leave=False)
     dev = next(model.parameters()).device
-    for i in chunks:
-        idx = index[i:i + batch_size]
+    for i, j in it:
+        idx = windows[i:j]
         xl = torch.from_numpy(gather_windows(left, idx)).to(dev)
         xr = torch.from_numpy(gather_windows(right, idx)).to(dev)
+        t = int(targets[i])
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
-            r_lr, r_rl = model.features(xl, xr)
-        out[i:i + len(idx)] = torch.stack([r_lr, r_rl], dim=1).float().cpu().numpy().astype(out.dtype)
+            if t < 0:
+                r_lr, r_rl = model.features(xl, xr)
+            else:
+                m = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks[i:j])).to(dev)
+                r_lr, r_rl = bimanual_features(model, model.normalize(xl), model.normalize(xr), target_hand=t,
+                                               target_mask=m)
+        out[i:j] = torch.stack([r_lr, r_rl], dim=1).float().cpu().numpy().astype(out.dtype)
     return out

@@ -16,13 +16,20 @@ Multi-task loss (missing labels, -1, are skipped everywhere):
 
 Every term is a mean over its labelled entries; the total is the weighted sum over tasks with at
 least one labelled entry in the batch.
+
+Early stopping: with a validation set (sessions carved from the *labelled* budget, never from an
+evaluation split), the validation loss (the same multi-task loss, class weights of the training
+subset) is computed every ``eval_every`` steps; training stops after ``patience`` evaluations
+without improvement (relative ``min_delta``) or at ``max_steps``, and the module is restored to
+its best evaluation. :func:`fit_with_lr_choice` fits once per learning rate of a grid and keeps
+the one with the lowest best validation loss.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -31,7 +38,7 @@ from torch import Tensor, nn
 
 from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES, probabilities
 
-__all__ = ["FitSettings", "TaskLoss", "fit_module", "predict_module"]
+__all__ = ["FitSettings", "TaskLoss", "fit_module", "fit_with_lr_choice", "predict_module"]
 
 Source = Callable[[np.ndarray], tuple[Tensor, Tensor]]
 
@@ -40,13 +47,20 @@ Source = Callable[[np.ndarray], tuple[Tensor, Tensor]]
 class FitSettings:
     """Optimization settings of one supervised fit (from ``config/probe.yaml``)."""
 
-    steps: int
+    max_steps: int
     batch_size: int
     lr: float
     weight_decay: float
     class_weighting: str
     class_weight_cap: float
     loss_weights: Mapping[str, float]
+    eval_every: int = 25
+    patience: int = 4
+    min_delta: float = 1e-3
+
+    def with_lr(self, lr: float) -> FitSettings:
+        """A copy with another learning rate."""
+        return replace(self, lr=float(lr))
 
 
 def _class_weights(y: np.ndarray, num_classes: int, cap: float) -> Tensor:
@@ -138,20 +152,41 @@ def _label_batch(labels: Mapping[str, np.ndarray], rows: np.ndarray, device: tor
     return {k: torch.from_numpy(np.ascontiguousarray(v[rows])).to(device) for k, v in labels.items()}
 
 
+@torch.no_grad()
+def validation_loss(module: nn.Module, source: Source, labels: Mapping[str, np.ndarray], loss_fn: TaskLoss,
+                    batch_size: int = 256, device: torch.device | str = "cpu") -> float:
+    """Mean multi-task loss of ``module`` over every row of ``labels`` (batch-size-weighted)."""
+    dev = torch.device(device)
+    n = int(labels["wrist"].shape[0])
+    total, count = 0.0, 0
+    module.eval()
+    for i in range(0, n, batch_size):
+        rows = np.arange(i, min(n, i + batch_size))
+        a, b = source(rows)
+        loss, terms = loss_fn(module(a.to(dev), b.to(dev)), _label_batch(labels, rows, dev))
+        if terms:
+            total += float(loss) * rows.size
+            count += rows.size
+    return total / count if count else float("nan")
+
+
 def fit_module(module: nn.Module, source: Source, labels: Mapping[str, np.ndarray], tasks: Sequence[str],
-               settings: FitSettings, seed: int, device: torch.device | str = "cpu") -> dict:
-    """Train ``module`` on all rows of ``labels`` for ``settings.steps`` AdamW steps.
+               settings: FitSettings, seed: int, device: torch.device | str = "cpu",
+               val: tuple[Source, Mapping[str, np.ndarray]] | None = None) -> dict:
+    """Train ``module`` on all rows of ``labels`` with AdamW, early-stopped on ``val``.
 
     Args:
         module: a readout (``forward(a, b) -> outputs``) with ``set_force_normalization``.
         source: rows (b,) -> the module's two inputs.
         labels: training labels, row-aligned with ``source``.
         tasks: tasks to train.
-        settings: optimization settings.
+        settings: optimization settings (``max_steps``, ``eval_every``, ``patience``, ...).
         seed: batch-order seed (the module's initialisation has its own seed).
+        val: (source, labels) of the validation rows; None trains exactly ``max_steps`` steps.
 
     Returns:
-        ``{"seconds", "final_loss", "final_terms", "rows"}``.
+        ``{"seconds", "final_loss", "final_terms", "rows", "steps", "best_step", "best_val_loss",
+        "stopped", "val_curve"}``; ``stopped`` is ``"patience"``, ``"max_steps"`` or ``"no_val"``.
     """
     dev = torch.device(device)
     n = int(labels["wrist"].shape[0])
@@ -168,7 +203,12 @@ def fit_module(module: nn.Module, source: Source, labels: Mapping[str, np.ndarra
     pos = 0
     t0 = time.perf_counter()
     last, terms = float("nan"), {}
-    for _ in range(settings.steps):
+    use_val = val is not None and int(val[1]["wrist"].shape[0]) > 0
+    best, best_step, best_state, bad = float("inf"), 0, None, 0
+    curve: list[tuple[int, float]] = []
+    stopped = "max_steps" if use_val else "no_val"
+    step = 0
+    for step in range(1, settings.max_steps + 1):
         if pos + settings.batch_size > n:
             order, pos = rng.permutation(n), 0
         rows = np.sort(order[pos:pos + settings.batch_size])
@@ -180,8 +220,55 @@ def fit_module(module: nn.Module, source: Source, labels: Mapping[str, np.ndarra
         loss.backward()
         opt.step()
         last = float(loss.detach())
+        if use_val and (step % settings.eval_every == 0 or step == settings.max_steps):
+            v = validation_loss(module, val[0], val[1], loss_fn, device=dev)
+            module.train()
+            curve.append((step, round(v, 6)))
+            if np.isfinite(v) and v < best - settings.min_delta * abs(best if np.isfinite(best) else v):
+                best, best_step, bad = v, step, 0
+                best_state = {k: t.detach().clone() for k, t in module.state_dict().items()}
+            else:
+                bad += 1
+                if bad >= settings.patience:
+                    stopped = "patience"
+                    break
+    if best_state is not None:
+        module.load_state_dict(best_state)
     module.eval()
-    return {"seconds": time.perf_counter() - t0, "final_loss": last, "final_terms": terms, "rows": n}
+    return {"seconds": time.perf_counter() - t0, "final_loss": last, "final_terms": terms, "rows": n,
+            "steps": step, "best_step": best_step if use_val else step,
+            "best_val_loss": best if use_val and np.isfinite(best) else None, "stopped": stopped,
+            "val_curve": curve}
+
+
+def fit_with_lr_choice(build: Callable[[], nn.Module], source: Source, labels: Mapping[str, np.ndarray],
+                       tasks: Sequence[str], settings: FitSettings, lr_grid: Sequence[float], seed: int,
+                       val: tuple[Source, Mapping[str, np.ndarray]] | None,
+                       device: torch.device | str = "cpu") -> tuple[nn.Module, dict]:
+    """Fit a fresh ``build()`` per learning rate of ``lr_grid``; keep the lowest best validation loss.
+
+    Without validation rows the first learning rate of the grid is used (nothing to choose on).
+
+    Returns:
+        (the chosen fitted module, its :func:`fit_module` info plus ``lr`` and ``lr_candidates``
+        {lr: best validation loss}).
+    """
+    grid = [float(x) for x in lr_grid] or [settings.lr]
+    has_val = val is not None and int(val[1]["wrist"].shape[0]) > 0
+    if not has_val:
+        grid = grid[:1]
+    best_mod, best_info, cands = None, None, {}
+    for lr in grid:
+        mod = build()
+        info = fit_module(mod, source, labels, tasks, settings.with_lr(lr), seed, device, val)
+        score = info["best_val_loss"] if info["best_val_loss"] is not None else float("inf")
+        cands[f"{lr:g}"] = info["best_val_loss"]
+        if best_info is None or score < (best_info["best_val_loss"] if best_info["best_val_loss"] is not None
+                                         else float("inf")):
+            best_mod, best_info = mod, {**info, "lr": lr}
+    assert best_mod is not None and best_info is not None
+    best_info["lr_candidates"] = cands
+    return best_mod, best_info
 
 
 @torch.no_grad()

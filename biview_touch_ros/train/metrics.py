@@ -19,6 +19,8 @@ Conventions (the same as scikit-learn's where one exists, so numbers are compara
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -196,3 +198,84 @@ def classification_report(y_true: np.ndarray, y_pred: np.ndarray, num_classes: i
         "n": int(t.size),
         "confusion": confusion_matrix(t, p, num_classes).tolist(),
     }
+
+
+# ---------------------------------------------------------------------------------------- confidence intervals
+def _t_cdf(x: float, df: float) -> float:
+    """Student t CDF by Simpson integration of the density on [0, |x|] (df >= 1)."""
+    import math
+
+    if x == 0.0:
+        return 0.5
+    c = math.exp(math.lgamma((df + 1) / 2) - math.lgamma(df / 2)) / math.sqrt(df * math.pi)
+    a = abs(x)
+    n = 2000
+    h = a / n
+    s = 0.0
+    for i in range(n + 1):
+        t = i * h
+        w = 1 if i in (0, n) else (4 if i % 2 else 2)
+        s += w * c * (1 + t * t / df) ** (-(df + 1) / 2)
+    area = s * h / 3
+    return 0.5 + area if x > 0 else 0.5 - area
+
+
+@lru_cache(maxsize=256)
+def t_quantile(p: float, df: float) -> float:
+    """Quantile of Student's t with ``df`` degrees of freedom (bisection on the CDF; p in (0, 1))."""
+    if not 0.0 < p < 1.0 or df < 1:
+        raise ValueError(f"t_quantile: need 0 < p < 1 and df >= 1, got p={p}, df={df}")
+    if p < 0.5:
+        return -t_quantile(1 - p, df)
+    lo, hi = 0.0, 1.0
+    while _t_cdf(hi, df) < p:
+        hi *= 2
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _t_cdf(mid, df) < p else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def mean_ci(values: Sequence[float], clusters: Sequence[Any] | None = None, level: float = 0.95) -> dict[str, Any]:
+    """Mean and a ``level`` confidence interval over replicate runs, clustered when runs share a draw.
+
+    Without ``clusters`` (or with fewer than two distinct clusters): a t-interval over the values,
+    ``mean ± t(df = n - 1) · sd / sqrt(n)``. With clusters (the budget draw of each run, head seeds
+    nested in draws): the values are first averaged per cluster and the interval is the t-interval
+    over the G cluster means (df = G - 1), which does not pretend that seeds sharing one set of
+    labelled sessions are independent. NaN values are dropped; a single value has no interval.
+
+    Returns:
+        ``{"mean", "ci_low", "ci_high", "n", "clusters", "method"}``.
+    """
+    import math
+
+    vals = np.asarray(values, dtype=np.float64)
+    keys = list(clusters) if clusters is not None else [None] * len(vals)
+    if len(keys) != len(vals):
+        raise ValueError(f"mean_ci: {len(vals)} values but {len(keys)} cluster labels")
+    ok = np.isfinite(vals)
+    vals = vals[ok]
+    keys = [k for k, good in zip(keys, ok, strict=True) if good]
+    out: dict[str, Any] = {"mean": float("nan"), "ci_low": float("nan"), "ci_high": float("nan"),
+                           "n": int(vals.size), "clusters": 0, "method": "none"}
+    if vals.size == 0:
+        return out
+    out["mean"] = float(vals.mean())
+    groups: dict[Any, list[float]] = {}
+    for k, v in zip(keys, vals, strict=True):
+        groups.setdefault(k, []).append(float(v))
+    if clusters is not None and len(groups) >= 2:
+        units = np.asarray([np.mean(g) for g in groups.values()])
+        out["mean"] = float(units.mean())
+        out["method"] = f"t-interval over {len(units)} draw means (df={len(units) - 1})"
+    else:
+        units = vals
+        out["method"] = f"t-interval over {units.size} runs (df={units.size - 1})"
+    out["clusters"] = int(len(groups))
+    if units.size < 2:
+        out["method"] = "single run: no interval"
+        return out
+    half = t_quantile(0.5 + level / 2, units.size - 1) * float(units.std(ddof=1)) / math.sqrt(units.size)
+    out["ci_low"], out["ci_high"] = out["mean"] - half, out["mean"] + half
+    return out

@@ -1,26 +1,41 @@
 """``biview-touch probe``: frozen-backbone readouts and raw baselines on identical label subsets.
 
-For every method, every label budget (session-level, nested 5/10/25 % of the train sessions by
-default) and every head seed, a readout is trained on exactly the same windows and scored on the
-evaluation splits:
+Protocol (every number of it in ``config/probe.yaml``):
 
-* frozen methods: one per ``--backbone NAME=CHECKPOINT`` and readout protocol (``config/probe.yaml``
-  ``readouts`` per decoder kind; the within-hand baseline gets ``per_hand`` and ``bilateral``).
-  The backbone's features R are computed once per split and cached as a memmap under
-  ``OUT/features/NAME/`` (reused while the checkpoint file is unchanged);
-* supervised baselines (``raw_mlp``, ``dual_cnn``) trained end to end from normalized raw windows.
+* **Budgets**: session-level, nested 5/10/25 % of the train sessions, stratified by task x role
+  (``data/budgets.py``), drawn ``budget_draws`` times independently; each draw's labelled sessions
+  are split into fit and validation sessions (``val_fraction``, the tail of the budget order).
+* **Methods**: one per ``--backbone NAME=CHECKPOINT`` and readout protocol (``readouts`` per decoder
+  kind; the within-hand baseline gets ``per_hand`` and ``bilateral``), a **random-init control**
+  (``random_init``: the first backbone's architecture and input normalization with freshly
+  initialised, never trained weights, written to ``OUT/controls/random_init.pt``), and supervised
+  baselines (``raw_mlp``, ``dual_cnn``) trained end to end from normalized raw windows.
+* **Target visibility** (``visibilities``): ``full`` (both hands visible; both hands' labels
+  scored), ``region`` (one functional group of the target hand hidden) and ``hand`` (the whole
+  target hand hidden). Under a masked visibility every window gives two samples, one per target
+  hand, labelled with the target hand's per-hand labels only; the masks depend only on (window,
+  target hand, ``visibility_seed``), so every method sees the same hidden tokens (raw baselines
+  get the hidden taxel patches zeroed, the normalized mean).
+* **Fitting**: AdamW with early stopping on the validation sessions' loss (``eval_every``,
+  ``patience``, ``max_steps``); the learning rate is chosen from ``lr_grid`` on validation with the
+  first head seed of draw 0 for each (method, visibility, budget) and reused for the other draws
+  and seeds. No test or held-out window is read before scoring.
 
-Outputs under ``OUT``: ``probe.json`` (settings, methods, budget sessions, one record per trained
-readout), ``heads/<method>/b<pct>_s<seed>.pt`` (weights, ``weights_only``-loadable) and
-``predictions/<method>/b<pct>_s<seed>_<split>.npz`` (probabilities / newtons per window + window
-index). ``--export FILE`` writes a Predictor-ready checkpoint: a backbone plus its bilateral heads.
-Metrics are computed by ``biview-touch evaluate``.
+Frozen features are computed once per (backbone, visibility, sample set) and cached as memmaps
+under ``OUT/features/NAME/``. Outputs under ``OUT``: ``probe.json`` (settings, methods, every
+draw's budget sessions, one record per trained readout with steps used, best step and chosen lr),
+``heads/<method>/<vis>_d<draw>_b<pct>_s<seed>.pt`` (``weights_only``-loadable) and
+``predictions/<method>/<same>_<split>.npz`` (probabilities / newtons per sample + window index +
+target hand). ``--export FILE`` writes a Predictor-ready checkpoint: a backbone plus its bilateral
+heads (full visibility, draw 0), temperature-calibrated on the validation sessions. Metrics are
+computed by ``biview-touch evaluate``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import sys
 import time
@@ -47,15 +62,17 @@ from biview_touch_ros.train.config import (
     check_keys,
     read_yaml,
 )
-from biview_touch_ros.train.features import encode_split_features
-from biview_touch_ros.train.fit import FitSettings, fit_module, predict_module
+from biview_touch_ros.train.features import encode_sample_features
+from biview_touch_ros.train.fit import FitSettings, fit_module, fit_with_lr_choice, predict_module
 from biview_touch_ros.train.readouts import READOUTS, make_readout
 from biview_touch_ros.train.runlog import provenance, write_json
 
 PROBE_FILE = "probe.json"
-_KEYS = ("budgets", "budget_seed", "head_seeds", "tasks", "eval_splits", "max_eval_windows", "steps", "batch_size",
-         "lr", "weight_decay", "class_weighting", "class_weight_cap", "loss_weights", "feature_dtype",
-         "feature_batch", "compute_dtype", "readouts", "baselines", "export")
+RANDOM_INIT = "random_init"
+_KEYS = ("budgets", "budget_seed", "budget_draws", "head_seeds", "tasks", "eval_splits", "max_eval_windows",
+         "visibilities", "visibility_seed", "val_fraction", "max_steps", "eval_every", "patience", "lr_grid",
+         "batch_size", "weight_decay", "class_weighting", "class_weight_cap", "loss_weights", "feature_dtype",
+         "feature_batch", "compute_dtype", "readouts", "baselines", "random_init", "export")
 
 
 class ProbeError(RuntimeError):
@@ -69,16 +86,22 @@ class ProbeSettings:
 
     budgets: tuple[float, ...]
     budget_seed: int | None
+    budget_draws: int
     head_seeds: tuple[int, ...]
     tasks: tuple[str, ...]
     eval_splits: tuple[str, ...]
     max_eval_windows: int
+    visibilities: tuple[str, ...]
+    visibility_seed: int
+    val_fraction: float
+    lr_grid: tuple[float, ...]
     fit: FitSettings
     feature_dtype: str
     feature_batch: int
     compute_dtype: str
     readouts: dict[str, tuple[str, ...]]
     baselines: dict[str, dict]
+    random_init_seed: int | None
     export_budget: float
     export_seed: int
     source: str = "<dict>"
@@ -92,6 +115,8 @@ class ProbeSettings:
     @classmethod
     def from_dict(cls, doc: dict, source: str = "probe settings") -> ProbeSettings:
         """Validate every key; raises :class:`SettingsError`."""
+        from biview_touch_ros.train.interventions import VISIBILITIES
+
         check_keys(doc, _KEYS, source)
         budgets = doc["budgets"]
         if (not isinstance(budgets, list) or not budgets
@@ -106,6 +131,16 @@ class ProbeSettings:
         splits = doc["eval_splits"]
         if not isinstance(splits, list) or not splits or not all(isinstance(s, str) for s in splits):
             raise SettingsError(f"{source}: 'eval_splits' must be a non-empty list of split names, got {splits!r}")
+        vis = doc["visibilities"]
+        if (not isinstance(vis, list) or not vis or any(v not in VISIBILITIES for v in vis)
+                or len(set(vis)) != len(vis)):
+            raise SettingsError(f"{source}: 'visibilities' must be a non-empty list of distinct entries of"
+                                f" {list(VISIBILITIES)}, got {vis!r}")
+        grid = doc["lr_grid"]
+        if (not isinstance(grid, list) or not grid
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x <= 1 for x in grid)):
+            raise SettingsError(f"{source}: 'lr_grid' must be a non-empty list of learning rates in (0, 1],"
+                                f" got {grid!r}")
         lw = doc["loss_weights"]
         if not isinstance(lw, dict) or set(lw) - set(ALL_TASKS):
             raise SettingsError(f"{source}: 'loss_weights' must map task names {list(ALL_TASKS)} to numbers,"
@@ -127,6 +162,13 @@ class ProbeSettings:
             as_int(bl["raw_mlp"], "token_dim", f"{source}: baselines.raw_mlp", 1)
         if "dual_cnn" in bl:
             check_keys(bl["dual_cnn"], ("channels", "kernel", "fusion_hidden"), f"{source}: baselines.dual_cnn")
+        ri = doc["random_init"]
+        if not isinstance(ri, dict):
+            raise SettingsError(f"{source}: 'random_init' must be a mapping with 'enabled' and 'seed'")
+        check_keys(ri, ("enabled", "seed"), f"{source}: random_init")
+        if not isinstance(ri["enabled"], bool):
+            raise SettingsError(f"{source}: random_init.enabled must be true or false, got {ri['enabled']!r}")
+        ri_seed = as_int(ri, "seed", f"{source}: random_init", 0)
         ex = doc["export"]
         if not isinstance(ex, dict):
             raise SettingsError(f"{source}: 'export' must be a mapping with budget and seed")
@@ -135,21 +177,26 @@ class ProbeSettings:
         if bseed is not None and (isinstance(bseed, bool) or not isinstance(bseed, int) or bseed < 0):
             raise SettingsError(f"{source}: 'budget_seed' must be null or an integer >= 0, got {bseed!r}")
         fit = FitSettings(
-            steps=as_int(doc, "steps", source, 1), batch_size=as_int(doc, "batch_size", source, 1),
-            lr=as_float(doc, "lr", source, 0.0, 1.0, low_open=True),
-            weight_decay=as_float(doc, "weight_decay", source, 0.0, 10.0),
+            max_steps=as_int(doc, "max_steps", source, 1), batch_size=as_int(doc, "batch_size", source, 1),
+            lr=float(grid[0]), weight_decay=as_float(doc, "weight_decay", source, 0.0, 10.0),
             class_weighting=as_choice(doc, "class_weighting", source, ("balanced", "none")),
             class_weight_cap=as_float(doc, "class_weight_cap", source, 1.0),
             loss_weights={t: float(lw.get(t, 1.0)) for t in ALL_TASKS},
+            eval_every=as_int(doc, "eval_every", source, 1), patience=as_int(doc, "patience", source, 1),
         )
         return cls(
             budgets=tuple(sorted(float(b) for b in budgets)), budget_seed=bseed,
+            budget_draws=as_int(doc, "budget_draws", source, 1),
             head_seeds=tuple(int(s) for s in seeds), tasks=tuple(tasks), eval_splits=tuple(splits),
-            max_eval_windows=as_int(doc, "max_eval_windows", source, 0), fit=fit,
+            max_eval_windows=as_int(doc, "max_eval_windows", source, 0), visibilities=tuple(vis),
+            visibility_seed=as_int(doc, "visibility_seed", source, 0),
+            val_fraction=as_float(doc, "val_fraction", source, 0.0, 0.9),
+            lr_grid=tuple(float(x) for x in grid), fit=fit,
             feature_dtype=as_choice(doc, "feature_dtype", source, ("float16", "float32")),
             feature_batch=as_int(doc, "feature_batch", source, 1),
             compute_dtype=as_choice(doc, "compute_dtype", source, ("float32", "bfloat16")),
             readouts={k: tuple(v) for k, v in ro.items()}, baselines={k: dict(v) for k, v in bl.items()},
+            random_init_seed=ri_seed if ri["enabled"] else None,
             export_budget=as_float(ex, "budget", f"{source}: export", 0.0, 1.0, low_open=True),
             export_seed=as_int(ex, "seed", f"{source}: export", 0), source=source,
         )
@@ -157,11 +204,14 @@ class ProbeSettings:
     def to_dict(self) -> dict[str, Any]:
         """JSON record of the settings (stored in ``probe.json``)."""
         return {
-            "budgets": list(self.budgets), "budget_seed": self.budget_seed, "head_seeds": list(self.head_seeds),
-            "tasks": list(self.tasks), "eval_splits": list(self.eval_splits),
-            "max_eval_windows": self.max_eval_windows, "fit": dict(self.fit.__dict__),
+            "budgets": list(self.budgets), "budget_seed": self.budget_seed, "budget_draws": self.budget_draws,
+            "head_seeds": list(self.head_seeds), "tasks": list(self.tasks), "eval_splits": list(self.eval_splits),
+            "max_eval_windows": self.max_eval_windows, "visibilities": list(self.visibilities),
+            "visibility_seed": self.visibility_seed, "val_fraction": self.val_fraction,
+            "lr_grid": list(self.lr_grid), "fit": dict(self.fit.__dict__),
             "feature_dtype": self.feature_dtype, "compute_dtype": self.compute_dtype,
             "readouts": {k: list(v) for k, v in self.readouts.items()}, "baselines": self.baselines,
+            "random_init": {"enabled": self.random_init_seed is not None, "seed": self.random_init_seed},
             "export": {"budget": self.export_budget, "seed": self.export_seed}, "source": self.source,
         }
 
@@ -210,12 +260,88 @@ def budget_tag(fraction: float) -> str:
     return f"b{int(pct)}" if pct == int(pct) else f"b{pct}"
 
 
+# ---------------------------------------------------------------------------------------- samples
+@dataclass(frozen=True)
+class SampleSet:
+    """(window, target hand) samples under one target-visibility condition.
+
+    Attributes:
+        visibility: ``full`` | ``region`` | ``hand``.
+        window: (M,) int64 window index per sample.
+        target: (M,) int8 target hand (-1 = full visibility, both hands scored; 0 left, 1 right).
+        mask: (M, P, K) bool hidden target tokens, or None (full visibility).
+    """
+
+    visibility: str
+    window: np.ndarray
+    target: np.ndarray
+    mask: np.ndarray | None
+
+    def __len__(self) -> int:
+        return int(self.window.size)
+
+    @property
+    def key(self) -> np.ndarray:
+        """(M,) int64 identity of each sample (for feature-cache checks)."""
+        return self.window.astype(np.int64) * 3 + (self.target.astype(np.int64) + 1)
+
+    def rows_of(self, windows: np.ndarray) -> np.ndarray:
+        """Sample rows whose window is in ``windows`` (ascending rows)."""
+        return np.flatnonzero(np.isin(self.window, windows))
+
+
+class VisibilityMasks:
+    """Deterministic target masks per (window, target hand): the same hidden tokens for every method.
+
+    ``region``: one functional group hidden over the whole window (``interventions.visibility_mask``
+    drawn once for all 2N (window, hand) slots of the cache from ``seed``); ``hand``: everything.
+    """
+
+    def __init__(self, layout: HandLayout, num_windows: int, num_patches: int, seed: int) -> None:
+        from biview_touch_ros.train.interventions import visibility_mask
+
+        self.num_patches, self.num_regions = num_patches, layout.num_regions
+        region = visibility_mask("region", layout, 2 * num_windows, num_patches, seed)
+        self._region = region.numpy().reshape(num_windows, 2, num_patches, layout.num_regions)
+
+    def samples(self, index: np.ndarray, visibility: str) -> SampleSet:
+        """Samples of windows ``index`` under ``visibility`` (masked: all left targets, then all right)."""
+        index = np.asarray(index, dtype=np.int64)
+        if visibility == "full":
+            return SampleSet("full", index, np.full(index.size, -1, np.int8), None)
+        win = np.concatenate([index, index])
+        tgt = np.concatenate([np.zeros(index.size, np.int8), np.ones(index.size, np.int8)])
+        if visibility == "hand":
+            mask = np.ones((win.size, self.num_patches, self.num_regions), dtype=bool)
+        elif visibility == "region":
+            mask = self._region[win, tgt]
+        else:
+            raise ProbeError(f"unknown target visibility {visibility!r}")
+        return SampleSet(visibility, win, tgt, mask)
+
+
+def sample_labels(view: CacheView, samples: SampleSet) -> dict[str, np.ndarray]:
+    """Labels of ``samples``: the target hand's per-hand labels only (the other hand's set to -1)."""
+    lab = view.labels(samples.window)
+    for t in (0, 1):
+        rows = samples.target == t
+        if rows.any():
+            for k in ("phase", "contact", "transition", "force"):
+                lab[k][rows, 1 - t] = -1
+    return lab
+
+
+def _subset_labels(labels: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[rows] for k, v in labels.items()}
+
+
 # ---------------------------------------------------------------------------------------- features
 class FeatureStore:
-    """Frozen features of one backbone, cached per key (split / training subset) as memmaps.
+    """Frozen features of one backbone, cached per key (visibility x sample set) as memmaps.
 
-    Files: ``DIR/<key>.npy`` (M, 2, P, K, d_d) + ``DIR/<key>.index.npy`` (M,); a cache entry is
-    reused only when its index equals the requested one and the checkpoint's size / mtime match.
+    Files: ``DIR/<key>.npy`` (M, 2, P, K, d_d) + ``DIR/<key>.index.npy`` (M,) sample keys; a cache
+    entry is reused only when its samples equal the requested ones and the checkpoint's size /
+    mtime match.
     """
 
     def __init__(self, root: Path, model: nn.Module, view: CacheView, ckpt_path: Path, settings: ProbeSettings,
@@ -225,24 +351,25 @@ class FeatureStore:
         self.stamp = np.array([st.st_size, st.st_mtime_ns], dtype=np.int64)
         root.mkdir(parents=True, exist_ok=True)
 
-    def get(self, key: str, index: np.ndarray) -> np.ndarray:
-        """Features of windows ``index`` (computed on first use)."""
+    def get(self, key: str, samples: SampleSet) -> np.ndarray:
+        """Features of ``samples`` (computed on first use)."""
         f, fi, fs = self.root / f"{key}.npy", self.root / f"{key}.index.npy", self.root / f"{key}.stamp.npy"
+        ident = samples.key
         if f.exists() and fi.exists() and fs.exists():
-            if np.array_equal(np.load(fi), index) and np.array_equal(np.load(fs), self.stamp):
+            if np.array_equal(np.load(fi), ident) and np.array_equal(np.load(fs), self.stamp):
                 return np.load(f, mmap_mode="r")
         cfg = self.model.cfg
-        shape = (len(index), 2, cfg.num_patches, self.model.num_regions, cfg.d_d)
+        shape = (len(samples), 2, cfg.num_patches, self.model.num_regions, cfg.d_d)
         tmp = f.with_name(f.name + ".tmp.npy")
         out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.dtype(self.settings.feature_dtype), shape=shape)
         dtype = torch.bfloat16 if self.settings.compute_dtype == "bfloat16" else torch.float32
-        encode_split_features(self.model, self.view.left, self.view.right, index, out,
-                              batch_size=self.settings.feature_batch, dtype=dtype, progress=self.progress,
-                              desc=f"features {self.root.name}/{key}")
+        encode_sample_features(self.model, self.view.left, self.view.right, samples.window, samples.target,
+                               samples.mask, out, batch_size=self.settings.feature_batch, dtype=dtype,
+                               progress=self.progress, desc=f"features {self.root.name}/{key}")
         out.flush()
         del out
         os.replace(tmp, f)
-        np.save(fi, index)
+        np.save(fi, ident)
         np.save(fs, self.stamp)
         return np.load(f, mmap_mode="r")
 
@@ -258,19 +385,42 @@ def feature_source(feats: np.ndarray, rows_map: np.ndarray | None = None):
     return src
 
 
-def raw_source(view: CacheView, index: np.ndarray, mean: np.ndarray, std: np.ndarray,
-               preload: bool = False):
-    """Source: rows -> normalized raw (left_n, right_n) of windows ``index[rows]``."""
-    cached = None
-    if preload:
-        cached = ((gather_windows(view.left, index) - mean) / std, (gather_windows(view.right, index) - mean) / std)
+def taxel_time_mask(mask: np.ndarray, layout: HandLayout, window: int) -> np.ndarray:
+    """(M, P, K) hidden tokens -> (M, T, C) hidden taxel-frames (patch p = frames [p T/P, (p+1) T/P))."""
+    P = mask.shape[1]
+    frame_patch = np.arange(window) * P // window
+    return mask[:, frame_patch][:, :, layout.region_of_taxel]
+
+
+def raw_source(view: CacheView, samples: SampleSet | np.ndarray, mean: np.ndarray, std: np.ndarray,
+               preload: bool = False, layout: HandLayout | None = None):
+    """Source: rows -> normalized raw (left_n, right_n) of the samples, hidden target taxels zeroed.
+
+    ``samples`` may be a plain window index (full visibility). Zero is the training mean after
+    normalization, i.e. a hidden taxel carries no information.
+    """
+    if not isinstance(samples, SampleSet):
+        samples = SampleSet("full", np.asarray(samples, np.int64), np.full(len(samples), -1, np.int8), None)
+    lay = layout or HandLayout.default()
+
+    def load(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = samples.window[rows]
+        xl = (gather_windows(view.left, idx) - mean) / std
+        xr = (gather_windows(view.right, idx) - mean) / std
+        if samples.mask is not None:
+            hide = taxel_time_mask(samples.mask[rows], lay, view.window)
+            tgt = samples.target[rows]
+            xl[(tgt == 0)[:, None, None] & hide] = 0.0
+            xr[(tgt == 1)[:, None, None] & hide] = 0.0
+        return xl.astype(np.float32), xr.astype(np.float32)
+
+    cached = load(np.arange(len(samples))) if preload else None
 
     def src(rows: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         if cached is not None:
             return torch.from_numpy(cached[0][rows]), torch.from_numpy(cached[1][rows])
-        idx = index[rows]
-        return (torch.from_numpy((gather_windows(view.left, idx) - mean) / std),
-                torch.from_numpy((gather_windows(view.right, idx) - mean) / std))
+        a, b = load(rows)
+        return torch.from_numpy(a), torch.from_numpy(b)
 
     return src
 
@@ -283,9 +433,9 @@ def eval_index(view: CacheView, split: str, cap: int) -> np.ndarray:
     return idx
 
 
-def _save_predictions(path: Path, index: np.ndarray, preds: Mapping[str, np.ndarray]) -> None:
+def _save_predictions(path: Path, samples: SampleSet, preds: Mapping[str, np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, index=index, **preds)
+    np.savez_compressed(path, index=samples.window, target=samples.target, **preds)
 
 
 def _raw_stats(view: CacheView, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -301,100 +451,237 @@ def _raw_stats(view: CacheView, index: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return mean.astype(np.float32), np.maximum(std, max(1e-6, 0.01 * float(np.median(std)))).astype(np.float32)
 
 
+# ---------------------------------------------------------------------------------------- budgets
+def budget_plan(view: CacheView, settings: ProbeSettings) -> dict[int, dict[float, dict[str, Any]]]:
+    """Per draw and budget: the labelled sessions (budget order), their fit / validation parts, windows.
+
+    Returns:
+        draw -> budget -> {"sessions", "fit_sessions", "val_sessions", "fit_index", "val_index",
+        "strata", "strata_covered"} (indices are ascending window indices).
+    """
+    from biview_touch_ros.data.budgets import carve_validation, num_strata, stratum_of
+
+    strata_all = num_strata(view.sessions)
+    by_id = {s["session_id"]: s for s in view.sessions}
+    plan: dict[int, dict[float, dict[str, Any]]] = {}
+    for d in range(settings.budget_draws):
+        plan[d] = {}
+        for b in settings.budgets:
+            ordered = view.ordered_budget(b, settings.budget_seed, d)
+            fit_s, val_s = carve_validation(ordered, settings.val_fraction)
+            fit_idx, val_idx = view.session_index(fit_s), view.session_index(val_s)
+            if fit_idx.size == 0:
+                raise ProbeError(f"label budget {b:g} (draw {d}) selects no windows to fit on")
+            plan[d][b] = {"sessions": sorted(ordered), "fit_sessions": sorted(fit_s), "val_sessions": sorted(val_s),
+                          "fit_index": fit_idx, "val_index": val_idx, "strata": strata_all,
+                          "strata_covered": len({stratum_of(by_id[s]) for s in ordered})}
+    return plan
+
+
+def random_init_checkpoint(reference: Path, out: Path, layout: HandLayout, seed: int) -> Path:
+    """The random-init control: ``reference``'s architecture and input normalization, fresh weights.
+
+    Written as a regular checkpoint (``provenance.variant = "random_init"``) so probing, evaluation
+    and the interventions treat it like any backbone.
+    """
+    from biview_touch_ros.model.biview import BiViewTouch
+
+    ckpt = load_checkpoint(reference)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        model = BiViewTouch(ckpt.config, layout)
+    model.set_input_stats(ckpt.model_state["input_mean"], ckpt.model_state["input_std"])
+    prov = {"variant": RANDOM_INIT, "kind": "random-init control (never trained)", "init_seed": int(seed),
+            "reference_backbone": str(reference), "objective": ckpt.provenance.get("objective"),
+            "train_config": {"steps": 0}}
+    return save_checkpoint(out, model, layout, provenance=prov)
+
+
 # ---------------------------------------------------------------------------------------- probe run
 def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path], baselines: Sequence[str],
               settings: ProbeSettings, layout: HandLayout | None = None, progress: bool = True,
-              log=print) -> dict[str, Any]:
-    """Train and score every (method, budget, seed); returns the ``probe.json`` record."""
+              log=print, part: str | None = None, random_init: bool = True) -> dict[str, Any]:
+    """Train and score every (method, visibility, draw, budget, seed); returns the ``probe.json`` record.
+
+    ``part``: write ``probe.part-<part>.json`` instead of ``probe.json`` (one shard of methods, run
+    in its own process on the same OUT; :func:`merge_parts` joins the shards). ``random_init=False``
+    leaves the random-init control to another shard.
+    """
+    record_file = PROBE_FILE if part is None else part_file(part)
     layout = layout or HandLayout.default()
     view = open_cache(cache, layout)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    bseed = settings.budget_seed
-    budget_index = {b: view.budget_indices(b, bseed) for b in settings.budgets}
-    for b, idx in budget_index.items():
-        if idx.size == 0:
-            raise ProbeError(f"label budget {b:g} selects no windows in {cache}")
-    largest = budget_index[max(settings.budgets)]
+    backbones = dict(backbones)
+    if settings.random_init_seed is not None and backbones and random_init:
+        ref = next(iter(backbones.values()))
+        backbones[RANDOM_INIT] = random_init_checkpoint(Path(ref), out / "controls" / f"{RANDOM_INIT}.pt", layout,
+                                                        settings.random_init_seed)
+    plan = budget_plan(view, settings)
+    labelled = np.unique(np.concatenate([np.concatenate([p["fit_index"], p["val_index"]])
+                                         for per in plan.values() for p in per.values()]))
     evals = {s: eval_index(view, s, settings.max_eval_windows) for s in settings.eval_splits}
-    missing = [s for s, i in evals.items() if i.size == 0]
-    for s in missing:
+    for s in [s for s, i in evals.items() if i.size == 0]:
         log(f"probe: eval split {s!r} has no windows in this cache; skipped")
         evals.pop(s)
+    cfg0 = _baseline_model_config(backbones)
+    masks = VisibilityMasks(layout, len(view), cfg0.num_patches, settings.visibility_seed)
+    lab_samples = {v: masks.samples(labelled, v) for v in settings.visibilities}
+    eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
+    lab_labels = {v: sample_labels(view, smp) for v, smp in lab_samples.items()}
     record: dict[str, Any] = {
         "cache": view.identity(), "settings": settings.to_dict(), "methods": {}, "runs": [],
-        "budgets": {str(b): {"sessions": view.budget_sessions(b, bseed), "windows": int(budget_index[b].size)}
-                    for b in settings.budgets},
+        "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
+                             | {"fit_windows": int(p["fit_index"].size), "val_windows": int(p["val_index"].size)}
+                             for b, p in per.items()} for d, per in plan.items()},
         "eval_splits": {s: int(i.size) for s, i in evals.items()},
         "provenance": provenance(),
     }
     tasks = settings.tasks
+    chosen_lr: dict[tuple[str, str, float], float] = {}
+
+    def train_cells(m: Method, build, source_for, feats_desc: str) -> None:
+        """Every (visibility, draw, budget, seed) of method ``m``; ``source_for(vis, rows)`` -> source."""
+        for vis in settings.visibilities:
+            smp, labs = lab_samples[vis], lab_labels[vis]
+            evs = {s: (smp_e, source_for(vis, None, smp_e)) for s, smp_e in eval_samples[vis].items()}
+            for d, per in plan.items():
+                for b, p in per.items():
+                    fit_rows, val_rows = smp.rows_of(p["fit_index"]), smp.rows_of(p["val_index"])
+                    train = (source_for(vis, fit_rows, smp), _subset_labels(labs, fit_rows))
+                    val = (source_for(vis, val_rows, smp), _subset_labels(labs, val_rows)) if val_rows.size else None
+                    for k, seed in enumerate(settings.head_seeds):
+                        cell = (m.name, vis, b)
+                        if cell not in chosen_lr and k == 0:
+                            module, info = fit_with_lr_choice(lambda s=seed: build(s), *train, tasks, settings.fit,
+                                                              settings.lr_grid, seed, val)
+                            chosen_lr[cell] = info["lr"]
+                        else:
+                            lr = chosen_lr.get(cell, settings.lr_grid[0])
+                            module = build(seed)
+                            info = fit_module(module, *train, tasks, settings.fit.with_lr(lr), seed, val=val)
+                            info["lr"] = lr
+                        val_eval = None
+                        if val is not None:
+                            val_eval = (SampleSet(vis, smp.window[val_rows], smp.target[val_rows], None), val[0])
+                        rec = _finish_run(out, m, vis, d, b, seed, module, info, feats_desc, evs, val_eval)
+                        rec.update(fit_sessions=len(p["fit_sessions"]), val_sessions=len(p["val_sessions"]),
+                                   val_windows=int(val_rows.size))
+                        record["runs"].append(rec)
+                        log(f"probe {m.name} {vis} d{d} {budget_tag(b)} s{seed}: {info['rows']} samples, "
+                            f"lr {info['lr']:g}, {info['steps']} steps (best {info['best_step']}, {info['stopped']}),"
+                            f" val {_fmt_loss(info['best_val_loss'])} ({info['seconds']:.1f} s)")
+                write_json(out / record_file, record)
+
     for name, ckpt_path in backbones.items():
         try:
             ckpt = load_checkpoint(ckpt_path)
         except CheckpointError as exc:
             raise ProbeError(f"--backbone {name}: {exc}") from exc
         model = build_model(ckpt, layout).eval()
-        for p in model.parameters():
-            p.requires_grad_(False)
+        for p_ in model.parameters():
+            p_.requires_grad_(False)
         cfg = ckpt.config
+        if cfg.num_patches != cfg0.num_patches:
+            raise ProbeError(f"--backbone {name}: {cfg.num_patches} patches per window, the first backbone has"
+                             f" {cfg0.num_patches}; probe backbones of one patch layout together")
         store = FeatureStore(out / "features" / name, model, view, Path(ckpt_path), settings, progress)
         t0 = time.perf_counter()
-        train_feats = store.get("train_budget", largest)
-        eval_feats = {s: store.get(s, idx) for s, idx in evals.items()}
+        feats = {v: store.get(f"labelled_{v}", lab_samples[v]) for v in settings.visibilities}
+        efeats = {v: {s: store.get(f"{s}_{v}", smp) for s, smp in eval_samples[v].items()}
+                  for v in settings.visibilities}
         feat_seconds = time.perf_counter() - t0
+
+        def source_for(vis, rows, smp, feats=feats, efeats=efeats):
+            if rows is None:  # an eval sample set
+                split = next(s for s, e in eval_samples[vis].items() if e is smp)
+                return feature_source(efeats[vis][split])
+            return feature_source(feats[vis], rows)
+
         for readout in settings.readouts[cfg.decoder]:
             multi = len(settings.readouts[cfg.decoder]) > 1
             m = Method(f"{name}/{readout}" if multi else name, "frozen", name, readout)
             record["methods"][m.name] = {
                 "kind": "frozen", "backbone": str(ckpt_path), "decoder": cfg.decoder, "readout": readout,
                 "variant": ckpt.provenance.get("variant"), "model_config": cfg.name,
-                "backbone_parameters": int(sum(p.numel() for p in model.parameters())),
+                "control": name == RANDOM_INIT,
+                "backbone_parameters": int(sum(p_.numel() for p_ in model.parameters())),
                 "feature_seconds": round(feat_seconds, 2),
                 "readout_parameters": make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks,
                                                    0).param_counts(),
             }
-            for b in settings.budgets:
-                rows = np.searchsorted(largest, budget_index[b])
-                labels = view.labels(budget_index[b])
-                for seed in settings.head_seeds:
-                    head = make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
-                    info = fit_module(head, feature_source(train_feats, rows), labels, tasks, settings.fit, seed)
-                    rec = _finish_run(out, m, b, seed, head, info, {"readout": readout, "tasks": list(tasks),
-                                                                    "model_config": cfg.to_dict()},
-                                      {s: (evals[s], feature_source(f)) for s, f in eval_feats.items()})
-                    record["runs"].append(rec)
-                    log(f"probe {m.name} {budget_tag(b)} seed {seed}: {info['rows']} windows, "
-                        f"loss {info['final_loss']:.3f} ({info['seconds']:.1f} s)")
-        write_json(out / PROBE_FILE, record)
+
+            def build(seed, readout=readout, cfg=cfg, model=model):
+                return make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
+
+            train_cells(m, build, source_for, {"readout": readout, "tasks": list(tasks),
+                                               "model_config": cfg.to_dict()})
     for bname in baselines:
         if bname not in settings.baselines:
             raise ProbeError(f"baseline {bname!r} has no settings block in {settings.source}")
-        cfg = _baseline_model_config(backbones)
         m = Method(bname, "supervised", None, bname)
-        proto = build_baseline(bname, cfg, view.num_taxels, settings.baselines[bname], tasks, 0)
+        proto = build_baseline(bname, cfg0, view.num_taxels, settings.baselines[bname], tasks, 0)
         record["methods"][m.name] = {"kind": "supervised", "baseline": bname, "settings": settings.baselines[bname],
-                                     "parameters": int(sum(p.numel() for p in proto.parameters())),
+                                     "parameters": int(sum(p_.numel() for p_ in proto.parameters())),
                                      "param_counts": proto.param_counts()}
-        for b in settings.budgets:
-            idx = budget_index[b]
-            mean, std = _raw_stats(view, idx)
-            labels = view.labels(idx)
-            src = raw_source(view, idx, mean, std, preload=True)
-            for seed in settings.head_seeds:
-                net = build_baseline(bname, cfg, view.num_taxels, settings.baselines[bname], tasks, seed)
-                info = fit_module(net, src, labels, tasks, settings.fit, seed)
-                rec = _finish_run(out, m, b, seed, net, info,
-                                  {"baseline": bname, "settings": settings.baselines[bname],
-                                   "tasks": list(tasks), "input_mean": mean.tolist(),
-                                   "input_std": std.tolist(), "model_config": cfg.to_dict()},
-                                  {s: (i, raw_source(view, i, mean, std)) for s, i in evals.items()})
-                record["runs"].append(rec)
-                log(f"probe {m.name} {budget_tag(b)} seed {seed}: {info['rows']} windows, "
-                    f"loss {info['final_loss']:.3f} ({info['seconds']:.1f} s)")
-        write_json(out / PROBE_FILE, record)
-    write_json(out / PROBE_FILE, record)
+        mean, std = _raw_stats(view, labelled)  # statistics of the labelled windows only
+
+        def raw_for(vis, rows, smp, mean=mean, std=std):
+            if rows is None:
+                return raw_source(view, smp, mean, std, layout=layout)
+            sub = SampleSet(smp.visibility, smp.window[rows], smp.target[rows],
+                            None if smp.mask is None else smp.mask[rows])
+            return raw_source(view, sub, mean, std, preload=True, layout=layout)
+
+        def build(seed, bname=bname):
+            return build_baseline(bname, cfg0, view.num_taxels, settings.baselines[bname], tasks, seed)
+
+        train_cells(m, build, raw_for, {"baseline": bname, "settings": settings.baselines[bname],
+                                        "tasks": list(tasks), "input_mean": mean.tolist(),
+                                        "input_std": std.tolist(), "model_config": cfg0.to_dict()})
+    write_json(out / record_file, record)
     return record
+
+
+def part_file(part: str) -> str:
+    """Record file name of probe shard ``part``."""
+    if not part or not all(c.isalnum() or c in "_-" for c in part):
+        raise ProbeError(f"--part {part!r}: use letters, digits, '_' and '-' only")
+    return f"probe.part-{part}.json"
+
+
+def merge_parts(out: str | Path, log=print) -> dict[str, Any]:
+    """Join the ``probe.part-*.json`` shards of ``out`` into ``probe.json``.
+
+    The shards must share the cache, the settings and the budget draws (they were run with one
+    settings file on one cache); a method trained by two shards is an error.
+    """
+    out = Path(out)
+    parts = sorted(out.glob("probe.part-*.json"))
+    if not parts:
+        raise ProbeError(f"{out}: no probe.part-*.json shards to merge")
+    recs = [(p, json.loads(p.read_text())) for p in parts]
+    first_path, merged = recs[0]
+    merged = {**merged, "methods": dict(merged["methods"]), "runs": list(merged["runs"]),
+              "parts": [p.name for p, _ in recs]}
+    for p, r in recs[1:]:
+        for key in ("cache", "settings", "budgets", "eval_splits"):
+            if r[key] != merged[key]:
+                raise ProbeError(f"{p.name} and {first_path.name} differ in {key!r}: shards of one probe run must"
+                                 " use the same cache and settings")
+        clash = sorted(set(r["methods"]) & set(merged["methods"]))
+        if clash:
+            raise ProbeError(f"{p.name}: method(s) {clash} were also trained by another shard")
+        merged["methods"].update(r["methods"])
+        merged["runs"] += r["runs"]
+    write_json(out / PROBE_FILE, merged)
+    log(f"probe: merged {len(parts)} shards ({len(merged['methods'])} methods, {len(merged['runs'])} runs) into"
+        f" {out / PROBE_FILE}")
+    return merged
+
+
+def _fmt_loss(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
 
 
 def _baseline_model_config(backbones: Mapping[str, Path]):
@@ -406,21 +693,35 @@ def _baseline_model_config(backbones: Mapping[str, Path]):
     return ModelConfig.load("small")
 
 
-def _finish_run(out: Path, m: Method, budget: float, seed: int, module: nn.Module, info: dict, extra: dict,
-                evals: Mapping[str, tuple[np.ndarray, Any]]) -> dict[str, Any]:
-    tag = f"{budget_tag(budget)}_s{seed}"
+def run_tag(visibility: str, draw: int, budget: float, seed: int) -> str:
+    """File tag of one trained readout: ``<vis>_d<draw>_b<pct>_s<seed>``."""
+    return f"{visibility}_d{draw}_{budget_tag(budget)}_s{seed}"
+
+
+def _finish_run(out: Path, m: Method, visibility: str, draw: int, budget: float, seed: int, module: nn.Module,
+                info: dict, extra: dict, evals: Mapping[str, tuple[SampleSet, Any]],
+                val_eval: tuple[SampleSet, Any] | None = None) -> dict[str, Any]:
+    tag = run_tag(visibility, draw, budget, seed)
     head_file = out / "heads" / m.slug / f"{tag}.pt"
     head_file.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"method": m.name, "kind": m.kind, "budget": budget, "seed": seed, **extra,
+    torch.save({"method": m.name, "kind": m.kind, "budget": budget, "seed": seed, "draw": draw,
+                "visibility": visibility, **extra,
                 "state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()}}, head_file)
     preds = {}
-    for split, (idx, src) in evals.items():
+    for split, (smp, src) in evals.items():
         p = out / "predictions" / m.slug / f"{tag}_{split}.npz"
-        _save_predictions(p, idx, predict_module(module, src, len(idx)))
+        _save_predictions(p, smp, predict_module(module, src, len(smp)))
         preds[split] = str(p.relative_to(out))
-    return {"method": m.name, "kind": m.kind, "budget": budget, "seed": seed,
-            "heads": str(head_file.relative_to(out)), "predictions": preds,
+    val_rel = None
+    if val_eval is not None:  # validation-session predictions: what calibration is fitted on (never test)
+        p = out / "predictions" / m.slug / f"{tag}_val.npz"
+        _save_predictions(p, val_eval[0], predict_module(module, val_eval[1], len(val_eval[0])))
+        val_rel = str(p.relative_to(out))
+    return {"method": m.name, "val_predictions": val_rel, "kind": m.kind, "visibility": visibility, "draw": draw,
+            "budget": budget, "seed": seed, "heads": str(head_file.relative_to(out)), "predictions": preds,
             "train_windows": info["rows"], "train_seconds": round(info["seconds"], 2),
+            "steps": info["steps"], "best_step": info["best_step"], "stopped": info["stopped"],
+            "best_val_loss": info["best_val_loss"], "lr": info["lr"], "lr_candidates": info.get("lr_candidates"),
             "final_loss": info["final_loss"], "final_terms": info["final_terms"]}
 
 
@@ -444,41 +745,63 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
                       layout: HandLayout, record: Mapping[str, Any], name: str | None = None, log=print) -> Path:
     """Backbone + bilateral ReadoutHeads (all five tasks) of the export budget / seed -> Predictor checkpoint.
 
-    If the probe run already trained exactly those heads for backbone ``name`` (bilateral readout,
-    all five tasks, export budget and seed), they are reused as they are; otherwise they are trained
-    now (on the probe's cached features when the export budget is one of the probed subsets).
+    The heads are the probe's full-visibility, draw-0 heads of backbone ``name`` at the export budget
+    and seed when the run trained exactly those (bilateral readout, all five tasks); otherwise they
+    are trained now with the same protocol (early stopping and lr choice on the budget's validation
+    sessions). Then one temperature per classification head is fitted on the validation sessions
+    (``train/calibration.py``) and stored in the heads, so the node publishes calibrated
+    probabilities; the before / after NLL and ECE on those sessions go into the provenance.
     """
+    from biview_touch_ros.data.budgets import carve_validation
     from biview_touch_ros.model.heads import ReadoutHeads
+    from biview_touch_ros.train.calibration import calibrate
 
     ckpt = load_checkpoint(backbone)
     model = build_model(ckpt, layout).eval()
     if model.cfg.decoder == "within":
         raise ProbeError("--export needs a cross-hand backbone (cross or dense decoder), not the within-hand baseline")
-    heads = ReadoutHeads(ckpt.config, ckpt.config.num_patches, model.num_regions, tasks=ALL_TASKS,
-                         seed=settings.export_seed)
+    cfg = ckpt.config
+
+    def fresh(seed: int = settings.export_seed) -> ReadoutHeads:
+        return ReadoutHeads(cfg, cfg.num_patches, model.num_regions, tasks=ALL_TASKS, seed=seed)
+
+    ordered = view.ordered_budget(settings.export_budget, settings.budget_seed, 0)
+    fit_s, val_s = carve_validation(ordered, settings.val_fraction)
+    fit_idx, val_idx = view.session_index(fit_s), view.session_index(val_s)
+    masks = VisibilityMasks(layout, len(view), cfg.num_patches, settings.visibility_seed)
+    store = FeatureStore(probe_dir / "features" / (name or "export"), model, view, Path(backbone), settings,
+                         progress=False)
+    tag = budget_tag(settings.export_budget)
+    val_smp = masks.samples(val_idx, "full")
+    val = ((feature_source(store.get(f"export_val_{tag}", val_smp)), view.labels(val_idx))
+           if val_idx.size else None)
     methods = {name, f"{name}/bilateral"} if name else set()
-    done = [r for r in record.get("runs", []) if r["method"] in methods and abs(r["budget"] - settings.export_budget)
-            < 1e-9 and r["seed"] == settings.export_seed]
-    idx = view.budget_indices(settings.export_budget, settings.budget_seed)
+    done = [r for r in record.get("runs", []) if r["method"] in methods and r.get("visibility", "full") == "full"
+            and r.get("draw", 0) == 0 and abs(r["budget"] - settings.export_budget) < 1e-9
+            and r["seed"] == settings.export_seed]
     blob = torch.load(probe_dir / done[0]["heads"], map_location="cpu", weights_only=True) if done else None
+    heads = fresh()
     if blob is not None and blob.get("readout") == "bilateral" and tuple(blob.get("tasks", ())) == ALL_TASKS:
         heads.load_state_dict(blob["state_dict"], strict=True)
-        rows, how = len(idx), f"reused {done[0]['heads']}"
+        rows, how = int(done[0]["train_windows"]), f"reused {done[0]['heads']} (lr {done[0].get('lr')})"
     else:
-        root = probe_dir / "features" / (name or "export")
-        store = FeatureStore(root, model, view, Path(backbone), settings, progress=False)
-        largest = view.budget_indices(max(settings.budgets), settings.budget_seed)
-        if settings.export_budget <= max(settings.budgets) and np.isin(idx, largest).all():
-            src = feature_source(store.get("train_budget", largest), np.searchsorted(largest, idx))
-        else:
-            src = feature_source(store.get(f"export_{budget_tag(settings.export_budget)}", idx))
-        info = fit_module(heads, src, view.labels(idx), ALL_TASKS, settings.fit, settings.export_seed)
-        rows, how = info["rows"], f"trained in {info['seconds']:.1f} s, loss {info['final_loss']:.3f}"
-    log(f"export heads: {rows} windows ({budget_tag(settings.export_budget)}, seed {settings.export_seed}): {how}")
+        src = feature_source(store.get(f"export_fit_{tag}", masks.samples(fit_idx, "full")))
+        heads, info = fit_with_lr_choice(fresh, src, view.labels(fit_idx), ALL_TASKS, settings.fit, settings.lr_grid,
+                                         settings.export_seed, val)
+        rows = info["rows"]
+        how = (f"trained in {info['seconds']:.1f} s, lr {info['lr']:g}, {info['steps']} steps"
+               f" (best {info['best_step']}), val loss {_fmt_loss(info['best_val_loss'])}")
+    log(f"export heads: {rows} windows ({tag}, seed {settings.export_seed}): {how}")
+    calib: dict[str, Any] = {"fitted_on": "none: the export budget has no validation sessions"}
+    if val is not None:
+        calib = {"fitted_on": f"{len(val_s)} validation sessions of the {tag} budget ({val_idx.size} windows)",
+                 "tasks": calibrate(heads, val[0], val[1], int(val_idx.size))}
+        log("export calibration: " + ", ".join(f"{t} T={c['temperature']:.2f} ECE {c['ece_before']:.3f}->"
+                                               f"{c['ece_after']:.3f}" for t, c in calib["tasks"].items()))
     prov = dict(ckpt.provenance)
     prov.update(kind="backbone + readout heads", backbone=str(backbone), heads_budget=settings.export_budget,
                 heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
-                heads_sessions=view.budget_sessions(settings.export_budget, settings.budget_seed),
+                heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
                 probe=provenance(cache=view.identity()))
     return save_checkpoint(path, model, layout, heads=heads, provenance=prov)
 
@@ -497,6 +820,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write a Predictor checkpoint (backbone + heads) to FILE")
     parser.add_argument("--export-backbone", default=None, metavar="NAME",
                         help="backbone to export (default: the first --backbone)")
+    parser.add_argument("--part", default=None, metavar="NAME",
+                        help="run a shard of the methods in its own process: write probe.part-NAME.json")
+    parser.add_argument("--no-random-init", action="store_true",
+                        help="leave the random-init control out of this run (another --part trains it)")
+    parser.add_argument("--merge-parts", action="store_true",
+                        help="only join OUT/probe.part-*.json into OUT/probe.json (no training)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -506,6 +835,9 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
+        if args.merge_parts:
+            merge_parts(args.out)
+            return 0
         settings = ProbeSettings.load(args.config)
         backbones = parse_backbones(args.backbone)
         baselines = list(settings.baselines) if args.baselines is None else list(args.baselines)
@@ -515,7 +847,8 @@ def main(args: argparse.Namespace) -> int:
         if not backbones and not baselines:
             raise ProbeError("nothing to probe: give --backbone NAME=CHECKPOINT and/or --baselines")
         layout = HandLayout.default()
-        record = run_probe(args.cache, args.out, backbones, baselines, settings, layout, progress=not args.no_progress)
+        record = run_probe(args.cache, args.out, backbones, baselines, settings, layout, progress=not args.no_progress,
+                           part=args.part, random_init=not args.no_random_init)
         if args.export:
             name = args.export_backbone or next(iter(backbones), None)
             if name not in backbones:
@@ -527,5 +860,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"biview-touch probe: {exc}", file=sys.stderr)
         return 2
     with contextlib.suppress(Exception):
-        print(f"probe: {len(record['runs'])} readouts trained; results in {Path(args.out) / PROBE_FILE}")
+        where = Path(args.out) / (PROBE_FILE if args.part is None else part_file(args.part))
+        print(f"probe: {len(record['runs'])} readouts trained; results in {where}")
     return 0
