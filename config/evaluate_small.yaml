@@ -33,3 +33,15 @@ dependence:                   # per-region dependence maps vs the corpus's groun
   repeats: 20                 # split-half repeats
   batch_size: 8
   seed: 0
+calibration:                  # temperature per head, fitted on each probe run's validation sessions, scored here
+  split: test
+  budget: 0.25
+  methods: []                 # backbone names ([] = every frozen method)
+claims:                       # claims.json (train/claims.py): holds is computed from the 95 % CI
+  split: test
+  visibility: region          # target visibility of the label-efficiency claims (the seed's masked condition)
+  budget: 0.05
+  random_init: random_init    # the control row written by `probe` (random_init.enabled)
+  coupling_metric: phase.bacc
+  no_gain_margin: 2.0         # pp: "no gain on uncoupled tasks" holds when the CI's upper end is below this
+  calibration_tasks: [phase, contact, transition, wrist]

@@ -49,12 +49,13 @@ from biview_touch_ros.train.interventions import (
 )
 from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
 from biview_touch_ros.train.runlog import provenance, write_json
-from biview_touch_ros.train.scoring import aggregate, confusions, score, score_target_hands
+from biview_touch_ros.train.scoring import aggregate, aggregate_ci, confusions, score, score_target_hands
 
 EVAL_FILE = "evaluation.json"
-STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence")
+STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence", "calibration")
+CLAIMS_FILE = "claims.json"
 _TOP = ("main_method", "reference_methods", "sync_ablation", "layout_ablation", "compute_dtype", "batch_size",
-        "interventions", "transitions", "force", "dependence")
+        "interventions", "transitions", "force", "dependence", "calibration", "claims")
 
 
 class EvaluateError(RuntimeError):
@@ -127,6 +128,25 @@ class EvaluateSettings:
         for k in ("controls", "repeats", "seed"):
             as_int(de, k, s, 0)
         as_int(de, "batch_size", s, 1)
+        ca = doc["calibration"]
+        s = f"{source}: calibration"
+        check_keys(ca, ("split", "budget", "methods"), s)
+        _names(ca, "methods", s)
+        if not isinstance(ca["budget"], (int, float)) or not 0 < ca["budget"] <= 1:
+            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {ca['budget']!r}")
+        cl = doc["claims"]
+        s = f"{source}: claims"
+        check_keys(cl, ("split", "visibility", "budget", "random_init", "coupling_metric", "no_gain_margin",
+                        "calibration_tasks"), s)
+        if cl["visibility"] not in VISIBILITIES:
+            raise SettingsError(f"{s}: 'visibility' must be one of {list(VISIBILITIES)}, got {cl['visibility']!r}")
+        if not isinstance(cl["budget"], (int, float)) or not 0 < cl["budget"] <= 1:
+            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {cl['budget']!r}")
+        if cl["coupling_metric"] not in RUN_METRICS:
+            raise SettingsError(f"{s}: 'coupling_metric' must be one of {list(RUN_METRICS)}")
+        if not isinstance(cl["no_gain_margin"], (int, float)) or cl["no_gain_margin"] < 0:
+            raise SettingsError(f"{s}: 'no_gain_margin' must be a number of percentage points >= 0")
+        _names(cl, "calibration_tasks", s, ("phase", "contact", "transition", "wrist"))
         return cls(doc=doc, source=source)
 
     def __getitem__(self, key: str) -> Any:
@@ -164,56 +184,140 @@ def load_backbone(path: str | Path, layout: HandLayout) -> tuple[nn.Module, EMAT
 
 
 def _method_heads(probe_dir: Path, record: Mapping, method: str, budget: float, view: CacheView,
-                  model: nn.Module) -> list[nn.Module]:
-    runs = [r for r in record["runs"] if r["method"] == method and abs(r["budget"] - budget) < 1e-9]
+                  model: nn.Module, visibility: str = "full", draw: int = 0) -> list[nn.Module]:
+    """The trained heads of ``method`` at (visibility, draw, budget), one per head seed (seed order)."""
+    runs = [r for r in record["runs"] if r["method"] == method and abs(r["budget"] - budget) < 1e-9
+            and r.get("visibility", "full") == visibility and r.get("draw", 0) == draw]
     if not runs:
-        raise EvaluateError(f"probe run has no heads for method {method!r} at budget {budget:g}"
-                            f" (budgets probed: {sorted({r['budget'] for r in record['runs']})})")
+        raise EvaluateError(f"probe run has no heads for method {method!r} at budget {budget:g}, visibility"
+                            f" {visibility!r}, draw {draw} (budgets probed: "
+                            f"{sorted({r['budget'] for r in record['runs']})}, visibilities: "
+                            f"{sorted({r.get('visibility', 'full') for r in record['runs']})})")
     return [load_head(probe_dir, r, model.num_patches, model.num_regions, view.num_taxels)
             for r in sorted(runs, key=lambda r: r["seed"])]
 
 
-# ---------------------------------------------------------------------------------------- stages
-def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> tuple[dict, dict]:
-    """Scores of every probe run's saved predictions; (results, confusion matrices)."""
+#: metrics kept per run for the per-task tables and the paired claims
+RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae")
+
+
+def _prediction_labels(view: CacheView, z: Mapping[str, np.ndarray]) -> tuple[dict, dict, np.ndarray]:
+    """(predictions, target-hand labels, window index) of one saved prediction file."""
+    preds = {k: z[k] for k in z if k not in ("index", "target")}
+    index = z["index"]
+    target = z["target"] if "target" in z else np.full(index.size, -1, np.int8)
+    labels = view.labels(index)
+    for t in (0, 1):
+        rows = target == t
+        if rows.any():
+            for k in ("phase", "contact", "transition", "force"):
+                labels[k][rows, 1 - t] = -1
+    return preds, labels, index
+
+
+def _rows(d: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: v[rows] for k, v in d.items()}
+
+
+def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> dict[str, Any]:
+    """Scores of every probe run's saved predictions, with 95 % CIs over draws x head seeds.
+
+    Returns:
+        ``{"label_efficiency": method -> split -> budget -> metrics (full visibility),
+        "by_visibility": method -> split -> visibility -> budget -> metrics,
+        "by_task": method -> split -> visibility -> budget -> group -> metrics (group = a task name,
+        ``coupled`` or ``uncoupled``), "run_values": method -> split -> visibility -> budget -> list of
+        {"draw", "seed", group -> {metric: value}} (for paired comparisons), "confusion", "fit"}``;
+        each metrics entry is ``{"mean", "std", "min", "max", "n", "ci_low", "ci_high", "ci_method"}``.
+    """
     horizons = view.horizons_ms
-    results: dict = {}
-    conf: dict = {}
     largest = max(record["settings"]["budgets"])
-    by_key: dict[tuple[str, str, float], list[dict]] = {}
+    task_of = np.asarray(view.task_names, dtype=object)[view.task_code]
+    coupled = view.task_coupled
+    groups: dict[tuple, list[tuple[int, dict]]] = {}
+    run_values: dict = {}
+    conf: dict = {}
+    fit: dict = {}
     for run in record["runs"]:
+        vis, draw, b = run.get("visibility", "full"), int(run.get("draw", 0)), run["budget"]
+        f = fit.setdefault(run["method"], {}).setdefault(vis, {}).setdefault(f"{b:g}", [])
+        f.append({k: run.get(k) for k in ("draw", "seed", "steps", "best_step", "stopped", "lr", "train_windows")})
         for split, rel in run["predictions"].items():
             with np.load(probe_dir / rel) as z:
-                preds = {k: z[k] for k in z.files if k != "index"}
-                index = z["index"]
-            labels = view.labels(index)
-            by_key.setdefault((run["method"], split, run["budget"]), []).append(score(preds, labels, horizons))
-            if abs(run["budget"] - largest) < 1e-9:
+                preds, labels, index = _prediction_labels(view, dict(z))
+            rec = score(preds, labels, horizons)
+            groups.setdefault((run["method"], split, vis, b, "all"), []).append((draw, rec))
+            per_run: dict[str, Any] = {"draw": draw, "seed": run["seed"],
+                                       "all": {k: rec[k] for k in RUN_METRICS if k in rec}}
+            tasks_here = task_of[index]
+            subsets = {t: tasks_here == t for t in np.unique(tasks_here)}
+            subsets["coupled"] = np.array([coupled.get(t, False) for t in tasks_here], dtype=bool)
+            subsets["uncoupled"] = ~subsets["coupled"]
+            for g, rows in subsets.items():
+                if not rows.any():
+                    continue
+                r = score(_rows(preds, rows), _rows(labels, rows), horizons)
+                r = {k: r[k] for k in RUN_METRICS if k in r}
+                groups.setdefault((run["method"], split, vis, b, str(g)), []).append((draw, r))
+                per_run[str(g)] = r
+            run_values.setdefault(run["method"], {}).setdefault(split, {}).setdefault(vis, {}).setdefault(
+                f"{b:g}", []).append(per_run)
+            if abs(b - largest) < 1e-9 and vis == "full":
                 c = confusions(preds, labels)
                 slot = conf.setdefault(run["method"], {}).setdefault(split, {})
                 for k, v in c.items():
                     slot[k] = (np.asarray(slot[k]) + np.asarray(v)).tolist() if k in slot else v
-    for (method, split, budget), recs in by_key.items():
-        results.setdefault(method, {}).setdefault(split, {})[f"{budget:g}"] = aggregate(recs)
-    return results, conf
+    full: dict = {}
+    by_vis: dict = {}
+    by_task: dict = {}
+    for (method, split, vis, b, g), recs in groups.items():
+        agg = aggregate_ci([r for _, r in recs], [d for d, _ in recs])
+        if g == "all":
+            by_vis.setdefault(method, {}).setdefault(split, {}).setdefault(vis, {})[f"{b:g}"] = agg
+            if vis == "full":
+                full.setdefault(method, {}).setdefault(split, {})[f"{b:g}"] = agg
+        else:
+            by_task.setdefault(method, {}).setdefault(split, {}).setdefault(vis, {}).setdefault(
+                f"{b:g}", {})[g] = agg
+    fit_summary = {m: {v: {b: _fit_summary(rs) for b, rs in per_b.items()} for v, per_b in per_v.items()}
+                   for m, per_v in fit.items()}
+    return {"label_efficiency": full, "by_visibility": by_vis, "by_task": by_task, "run_values": run_values,
+            "confusion": conf, "fit": fit_summary}
 
 
-def run_conditions(model: nn.Module, heads: Sequence[nn.Module], view: CacheView, layout: HandLayout,
+def _fit_summary(runs: Sequence[Mapping]) -> dict[str, Any]:
+    steps = [int(r["steps"]) for r in runs if r.get("steps") is not None]
+    best = [int(r["best_step"]) for r in runs if r.get("best_step") is not None]
+    return {"runs": len(runs), "steps_mean": float(np.mean(steps)) if steps else None,
+            "steps_max": max(steps) if steps else None, "best_step_mean": float(np.mean(best)) if best else None,
+            "stopped": {k: sum(1 for r in runs if r.get("stopped") == k) for k in
+                        sorted({str(r.get("stopped")) for r in runs})},
+            "lr": sorted({r["lr"] for r in runs if r.get("lr") is not None}),
+            "train_windows": sorted({int(r["train_windows"]) for r in runs if r.get("train_windows") is not None})}
+
+
+def run_conditions(model: nn.Module, heads, view: CacheView, layout: HandLayout,
                    index: np.ndarray, pool: np.ndarray, names: Sequence[str], visibilities: Sequence[str],
                    iv: Mapping, batch_size: int, dtype: torch.dtype) -> dict:
-    """{intervention: {visibility: {"metrics": aggregated over heads, "donor_found", "shift_frames", "same_task"}}}."""
+    """{intervention: {visibility: {"metrics", "values", "donor_found", "shift_frames", "same_task", "heads"}}}.
+
+    ``heads``: a list of heads used at every visibility, or a callable visibility -> (heads, note)
+    (the heads trained under that visibility). ``metrics`` is aggregated over the heads (seeds);
+    ``values`` keeps each head's :data:`RUN_METRICS` for paired comparisons.
+    """
     horizons = view.horizons_ms
     labels = view.labels(index)
     out: dict = {}
     for vis in visibilities:
+        hs, note = heads(vis) if callable(heads) else (heads, "fixed heads")
         mask = visibility_mask(vis, layout, index.size, model.num_patches, int(iv["seed"]) + 17)
         for name in names:
-            per_head: list[dict[int, dict]] = [{} for _ in heads]
+            per_head: list[dict[int, dict]] = [{} for _ in hs]
             found, shift, same = [], [], []
             for hand in (0, 1):
                 plan = plan_intervention(view, index, hand, name, pool, int(iv["seed"]), model.num_regions,
                                          same_task=bool(iv["same_task"]), shift_frames=int(iv["shift_frames"]))
-                outs = intervened_outputs(model, heads, view, plan, mask, batch_size, dtype)
+                outs = intervened_outputs(model, hs, view, plan, mask, batch_size, dtype)
                 for slot, o in zip(per_head, outs, strict=True):
                     slot[hand] = o
                 found.append(plan.donor_found.mean())
@@ -221,8 +325,9 @@ def run_conditions(model: nn.Module, heads: Sequence[nn.Module], view: CacheView
                 same.append(plan.same_task.mean())
             recs = [score_target_hands(ph, labels, horizons) for ph in per_head]
             out.setdefault(name, {})[vis] = {"metrics": aggregate(recs), "donor_found": float(np.mean(found)),
+                                             "values": {k: [r.get(k, float("nan")) for r in recs] for k in RUN_METRICS},
                                              "shift_frames": float(np.mean(shift)), "same_task": float(np.mean(same)),
-                                             "windows": int(index.size)}
+                                             "windows": int(index.size), "heads": note}
     return out
 
 
@@ -252,7 +357,13 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
                                "timing_s": {}, "notes": []}
     t0 = time.perf_counter()
     if "label_efficiency" not in skip:
-        results["label_efficiency"], results["confusion"] = label_efficiency(probe_dir, record, view)
+        le = label_efficiency(probe_dir, record, view)
+        results["label_efficiency"], results["confusion"] = le.pop("label_efficiency"), le.pop("confusion")
+        results["label_efficiency_by_visibility"] = le["by_visibility"]
+        results["label_efficiency_by_task"] = le["by_task"]
+        results["run_values"] = le["run_values"]
+        results["probe_fit"] = le["fit"]
+        results["task_coupled"] = view.task_coupled
         results["timing_s"]["label_efficiency"] = round(time.perf_counter() - t0, 1)
         log(f"evaluate: label efficiency of {len(results['label_efficiency'])} methods")
     loaded: dict[str, tuple] = {}
@@ -269,6 +380,15 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
 
     iv = settings["interventions"]
     dtype, bs = settings.dtype, int(settings["batch_size"])
+    probed_vis = set(record["settings"].get("visibilities", ["full"]))
+
+    def heads_at(name: str, method: str, model: nn.Module):
+        """visibility -> (heads trained under it, note); full-visibility heads where it was not probed."""
+        def get(vis: str):
+            v = vis if vis in probed_vis else "full"
+            note = f"heads trained at {v} visibility (draw 0, budget {float(iv['budget']):g})"
+            return _method_heads(probe_dir, record, method, float(iv["budget"]), view, model, visibility=v), note
+        return get
     if "interventions" not in skip:
         t = time.perf_counter()
         index, pool = _subset(view, iv["split"], int(iv["max_windows"]))
@@ -284,9 +404,8 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         results["interventions"] = {}
         for m, (names, vis) in plan.items():
             model, _, _ = backbone(m)
-            heads = _method_heads(probe_dir, record, readout_name(m), float(iv["budget"]), view, model)
-            results["interventions"][m] = {iv["split"]: run_conditions(model, heads, view, layout, index, pool, names,
-                                                                       vis, iv, bs, dtype)}
+            results["interventions"][m] = {iv["split"]: run_conditions(
+                model, heads_at(m, readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
             log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
         results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
     main = settings["main_method"]
@@ -296,9 +415,9 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         index, pool = _subset(view, tr["split"], int(iv["max_windows"]))
         if index.size:
             model, _, _ = backbone(main)
-            heads = _method_heads(probe_dir, record, readout_name(main), float(iv["budget"]), view, model)
-            results["transitions"] = {main: {tr["split"]: run_conditions(model, heads, view, layout, index, pool,
-                                                                         list(tr["names"]), ["full"], iv, bs, dtype)}}
+            results["transitions"] = {main: {tr["split"]: run_conditions(
+                model, heads_at(main, readout_name(main), model), view, layout, index, pool, list(tr["names"]),
+                ["full"], iv, bs, dtype)}}
         else:
             results["notes"].append(f"transitions: split {tr['split']!r} has no windows")
         results["timing_s"]["transitions"] = round(time.perf_counter() - t, 1)
@@ -311,9 +430,9 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
             if methods[m]["kind"] != "frozen":
                 continue
             model, _, _ = backbone(m.split("/")[0])
-            heads = _method_heads(probe_dir, record, m, float(iv["budget"]), view, model)
-            results["force"][m] = {fo["split"]: run_conditions(model, heads, view, layout, index, pool, ["paired"],
-                                                               ["full", *fo["visibilities"]], iv, bs, dtype)}
+            results["force"][m] = {fo["split"]: run_conditions(model, heads_at(m, m, model), view, layout, index, pool,
+                                                               ["paired"], ["full", *fo["visibilities"]], iv, bs,
+                                                               dtype)}
         results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
     if "dependence" not in skip:
         t = time.perf_counter()
@@ -344,8 +463,24 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         if not groups:
             results["notes"].append("dependence: the cache's sessions carry no ground-truth coupling metadata")
         results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
+    if "calibration" not in skip:
+        from biview_touch_ros.train.calibration_eval import calibration_stage
+
+        t = time.perf_counter()
+        ca = settings["calibration"]
+        wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca["methods"]
+                  or m.split("/")[0] in ca["methods"])]
+        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, float(ca["budget"]), ca["split"],
+                                                   _prediction_labels)
+        results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
+        log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca['split']})")
     results["provenance"] = provenance()
+    from biview_touch_ros.train.claims import build_claims
+
+    results["claims"] = build_claims(results, settings.doc)
     write_json(out_dir / EVAL_FILE, results)
+    write_json(out_dir / CLAIMS_FILE, {"claims": results["claims"], "evaluation": str(out_dir / EVAL_FILE),
+                                       "rules": "holds is computed from the 95 % CI (train/claims.py), never typed"})
     if report_dir is not None:
         from biview_touch_ros.train.report import write_report
 

@@ -73,7 +73,7 @@ def plot_label_efficiency(
     """Balanced accuracy vs label budget, one panel per task, one line per method.
 
     Args:
-        curves: task -> method -> [(budget fraction, mean, std), ...].
+        curves: task -> method -> [(budget fraction, mean, error-bar half-width), ...] (fractions).
     """
     tasks = list(curves)
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.2 * max(1, len(tasks)), 3.6), squeeze=False)

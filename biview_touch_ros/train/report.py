@@ -4,11 +4,14 @@ Tables follow the seed's shapes: label efficiency (bAcc % at each budget for pha
 wrist), the L_sync ablation (bAcc at 5 % / 25 % and the whole-source temporal-shift drop), the
 L_layout ablation (region-permutation drop), the intervention grid (bAcc drop vs correct pairing
 per target visibility), future transitions on the held-out task, force regression under target
-masking, and region dependence maps against the ground truth. A "findings" section answers the
-questions the evaluation must answer, computed from the same numbers (yes / no with the value).
+masking, and region dependence maps against the ground truth. The "findings" section is rendered
+from the record's claims (``claims.json``: value, 95 % CI, holds, computed by ``train/claims.py``);
+label efficiency is shown per target visibility and per task / coupled vs uncoupled tasks, with the
+probe's steps used and chosen learning rates, and calibration before / after temperature scaling.
 
-Cells show ``mean ± std`` over head seeds in percent (bAcc, AUPRC) or newtons (force); ``n/a``
-where a method or condition was not run.
+Label-efficiency cells show ``mean [95 % CI]`` over budget draws x head seeds (CI clustered by
+draw, see ``metrics.mean_ci``); intervention cells ``mean ± std`` over head seeds; percent (bAcc,
+AUPRC) or newtons (force); ``n/a`` where a method or condition was not run.
 """
 
 from __future__ import annotations
@@ -42,10 +45,13 @@ def _get(d: Any, *path: Any) -> Any:
 
 
 def _ms(stat: Mapping | None, scale: float = 100.0, digits: int = 2) -> str:
-    """``mean ± std`` cell from a mean_spread record."""
+    """``mean [ci_low, ci_high]`` cell when the record has a CI, else ``mean ± std``."""
     if not stat or stat.get("mean") is None or not math.isfinite(stat["mean"]):
         return NA
     m = stat["mean"] * scale
+    lo, hi = stat.get("ci_low"), stat.get("ci_high")
+    if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
+        return f"{m:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
     s = (stat.get("std") or 0.0) * scale
     return f"{m:.{digits}f} ± {s:.{digits}f}" if stat.get("n", 0) > 1 else f"{m:.{digits}f}"
 
@@ -98,6 +104,73 @@ def label_efficiency_table(res: Mapping, split: str) -> str:
         le = _get(res, "label_efficiency", m, split) or {}
         rows.append([_label(res, m)] + [_ms(_get(le, b, f"{t}.bacc")) for t, _ in tasks for b in budgets])
     return _table(header, rows)
+
+
+def visibility_table(res: Mapping, split: str) -> str:
+    """bAcc % per method x (task, visibility, budget) under full / region / hand target visibility."""
+    budgets = _budget_keys(res)
+    byv = res.get("label_efficiency_by_visibility", {})
+    vis = [v for v in ("full", "region", "hand") if any(v in (_get(byv, m, split) or {}) for m in byv)]
+    tasks = (("phase", "Phase"), ("contact", "Contact"), ("wrist", "Wrist"))
+    header = ["Method"] + [f"{t[1]} {v} {_pct(b)}" for t in tasks for v in vis for b in budgets]
+    rows = [[_label(res, m)] + [_ms(_get(byv, m, split, v, b, f"{t}.bacc")) for t, _ in tasks for v in vis
+                                for b in budgets] for m in _method_order(res)]
+    return _table(header, rows)
+
+
+def task_table(res: Mapping, split: str, visibility: str, budget: str, metric: str = "phase.bacc") -> str:
+    """``metric`` per method x (coupled, uncoupled, each task) at one visibility and budget."""
+    bt = res.get("label_efficiency_by_task", {})
+    coupled = res.get("task_coupled", {})
+    groups = ["coupled", "uncoupled"] + sorted({g for m in bt for g in (_get(bt, m, split, visibility, budget) or {})
+                                                if g not in ("coupled", "uncoupled")})
+    header = ["Method"] + [g if g in ("coupled", "uncoupled") else f"{g} ({'c' if coupled.get(g) else 'u'})"
+                           for g in groups]
+    rows = [[_label(res, m)] + [_ms(_get(bt, m, split, visibility, budget, g, metric)) for g in groups]
+            for m in _method_order(res)]
+    return _table(header, rows)
+
+
+def fit_table(res: Mapping) -> str:
+    """Probe protocol as run: steps used / best step / stop reason / chosen lr per method x visibility x budget."""
+    rows = []
+    for m in _method_order(res):
+        for v, per_b in (_get(res, "probe_fit", m) or {}).items():
+            for b, f in per_b.items():
+                rows.append([m, v, _pct(b), str(f["runs"]), _num(f["steps_mean"], 0), str(f["steps_max"]),
+                             _num(f["best_step_mean"], 0), ", ".join(f"{k} {n}" for k, n in f["stopped"].items()),
+                             ", ".join(f"{x:g}" for x in f["lr"]), ", ".join(map(str, f["train_windows"]))])
+    return _table(["Method", "Visibility", "Budget", "Runs", "Steps (mean)", "Steps (max)", "Best step (mean)",
+                   "Stopped", "lr chosen", "Fit samples per draw"], rows)
+
+
+def calibration_table(res: Mapping) -> str:
+    """ECE / NLL before and after temperature scaling (fitted on validation sessions), mean [95 % CI]."""
+    rows = []
+    for m, per in (res.get("calibration") or {}).items():
+        for t, st in per.items():
+            rows.append([m, t, _ms(st["temperature"], 1.0, 2), _ms(st["ece_before"], 1.0, 4),
+                         _ms(st["ece_after"], 1.0, 4), _ms(st["nll_before"], 1.0, 3), _ms(st["nll_after"], 1.0, 3),
+                         str(st["runs"])])
+    return _table(["Method", "Head", "Temperature", "ECE before", "ECE after", "NLL before", "NLL after", "Runs"], rows)
+
+
+def claims_section(res: Mapping) -> list[str]:
+    """Findings rendered from the claims (value, 95 % CI, holds)."""
+    from biview_touch_ros.train.claims import claims_table
+
+    claims = res.get("claims") or []
+    if not claims:
+        return ["No claims in this record (run `biview-touch evaluate`)."]
+    out = [_table(["Claim", "Method vs reference", "Metric", "Value [95 % CI]", "n", "Holds"], claims_table(claims)),
+           ""]
+    for c in claims:
+        verdict = {True: "holds", False: "does not hold", None: "not computable"}[c["holds"]]
+        ci = (f"[{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]" if math.isfinite(c["ci_low"]) and math.isfinite(c["ci_high"])
+              else "no interval")
+        out.append(f"- **{c['id']}**: {c['question']} {c['metric']}: {_fmt(c['value'], 3)} {ci} ({c['ci_method']}, "
+                   f"rule {c['rule']}) -> {verdict}." + (f" {c['detail']}" if c.get("detail") else ""))
+    return out
 
 
 def _drop(res: Mapping, m: str, split: str, name: str, vis: str, key: str) -> float:
@@ -214,73 +287,29 @@ def _num(x: Any, digits: int = 2) -> str:
     return NA if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
 
 
-# ---------------------------------------------------------------------------------------- findings
-def findings(res: Mapping, split: str) -> list[str]:
-    """The questions the evaluation must answer, answered from the numbers."""
-    out = []
-    main = res["settings"]["main_method"]
-    refs = [r for r in res["settings"]["reference_methods"] if r in res.get("methods", {})]
-    budgets = _budget_keys(res)
-    low = budgets[0] if budgets else None
-    le = res.get("label_efficiency", {})
-    main_m = main if main in le else f"{main}/bilateral"
-    if low and refs and main_m in le:
-        for task, seed_gain in (("wrist", 7.1), ("phase", 14.1)):
-            ours = _mean(_get(le, main_m, split, low, f"{task}.bacc"))
-            best_ref = max((_mean(_get(le, r, split, low, f"{task}.bacc")) for r in refs), default=float("nan"))
-            gain = 100 * (ours / best_ref - 1) if best_ref > 0 else float("nan")
-            verdict = "yes" if gain > 0 else "no"
-            out.append(f"**{task} at {_pct(low)} labels**: {main_m} {100 * ours:.2f} % vs best within-hand "
-                       f"reference {100 * best_ref:.2f} % -> relative gain {_fmt(gain, 1)} % ({verdict}; the seed "
-                       f"reports +{seed_gain} %).")
-        for sup in [m for m in res["methods"] if res["methods"][m]["kind"] == "supervised"]:
-            ours = _mean(_get(le, main_m, split, low, "phase.bacc"))
-            theirs = _mean(_get(le, sup, split, low, "phase.bacc"))
-            out.append(f"**vs {sup} at {_pct(low)}** (phase bAcc): {100 * ours:.2f} % vs {100 * theirs:.2f} % "
-                       f"({'better' if ours > theirs else 'not better'}).")
-    isplit = res["settings"]["interventions"]["split"]
-    pair = res["settings"]["sync_ablation"]
-    w = [_drop(res, pair["with"], isplit, "temporal_shift", "full", f"{t}.bacc") for t in ("phase", "wrist")]
-    wo = [_drop(res, pair["without"], isplit, "temporal_shift", "full", f"{t}.bacc") for t in ("phase", "wrist")]
-    if all(math.isfinite(x) for x in w + wo):
-        removes = (wo[0] < w[0]) and (wo[1] < w[1])
-        out.append(f"**Does removing L_sync remove temporal-shift sensitivity?** drop with L_sync phase "
-                   f"{w[0]:+.2f} / wrist {w[1]:+.2f} pp, without {wo[0]:+.2f} / {wo[1]:+.2f} pp -> "
-                   f"{'yes, smaller without L_sync' if removes else 'no, not smaller without L_sync'}.")
-    perm = [_drop(res, main, isplit, "region_permutation", v, "wrist.bacc") for v in ("full", "region", "hand")]
-    cs = [_drop(res, main, isplit, "cross_session_matched_phase", v, "wrist.bacc") for v in ("full", "region", "hand")]
-    pairs = [(p, c) for p, c in zip(perm, cs, strict=True) if math.isfinite(p) and math.isfinite(c)]
-    if pairs:
-        more = sum(p > c for p, c in pairs)
-        out.append(f"**Does region permutation hurt more than matched-phase cross-session substitution?** wrist drops "
-                   f"(full/region/hand) permutation {', '.join(_fmt(p) for p, _ in pairs)} pp vs substitution "
-                   f"{', '.join(_fmt(c) for _, c in pairs)} pp -> {'yes' if more == len(pairs) else 'not always'} "
-                   f"({more}/{len(pairs)} visibilities).")
-    dep = (res.get("dependence") or {}).get(main, [])
-    if dep:
-        coupled = [d["rho"] for d in dep if d["coupled"] and d["rho"] is not None and math.isfinite(d["rho"])]
-        rep_c = [d["split_half"]["mean"] for d in dep if d["coupled"] and d["split_half"].get("mean") is not None]
-        rep_u = [d["split_half"]["mean"] for d in dep if not d["coupled"] and d["split_half"].get("mean") is not None]
-        if coupled:
-            out.append(f"**Do the dependence maps recover the ground-truth coupling?** mean Spearman rho over "
-                       f"{len(coupled)} coupled (task, role, direction) maps = {np.mean(coupled):.2f} "
-                       f"(range {min(coupled):.2f} .. {max(coupled):.2f}); split-half reproducibility coupled "
-                       f"{_num(float(np.mean(rep_c)) if rep_c else math.nan)} vs uncoupled "
-                       f"{_num(float(np.mean(rep_u)) if rep_u else math.nan)}.")
-    return out
-
-
 # ---------------------------------------------------------------------------------------- plots
+def _half_width(stat: Mapping | None) -> float:
+    """Half-width of the 95 % CI (symmetric t-interval), or the std where the record has no CI."""
+    if not stat:
+        return 0.0
+    lo, hi, m = stat.get("ci_low"), stat.get("ci_high"), stat.get("mean")
+    if lo is not None and hi is not None and m is not None and math.isfinite(lo) and math.isfinite(hi):
+        return float(hi - m)
+    return float(stat.get("std") or 0.0)
+
+
+
 def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
     made: list[tuple[str, str]] = []
     le = res.get("label_efficiency", {})
     if le:
         curves = {}
         for task in ("phase", "contact", "wrist"):
-            curves[task] = {m: [(float(b), _mean(s.get(f"{task}.bacc")), (s.get(f"{task}.bacc") or {}).get("std") or 0)
+            curves[task] = {m: [(float(b), _mean(s.get(f"{task}.bacc")), _half_width(s.get(f"{task}.bacc")))
                                 for b, s in (le[m].get(split) or {}).items()] for m in _method_order(res) if m in le}
         p = plots.plot_label_efficiency(curves, out / "label_efficiency.png")
-        made.append(("Label efficiency (test bAcc vs budget, mean ± std over head seeds)", p.name))
+        made.append(("Label efficiency (test bAcc vs budget, full visibility; mean and 95 % CI over draws x seeds)",
+                     p.name))
     main = res["settings"]["main_method"]
     main_m = main if main in le else f"{main}/bilateral"
     conf = _get(res, "confusion", main_m, split) or {}
@@ -329,18 +358,33 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
         "# BiView-Touch evaluation report",
         "",
         "Every number below is read from `evaluation.json` of this run (no value is typed in). "
-        f"Cells: mean ± std over head seeds {res.get('head_seeds')}; bAcc / AUPRC in %, force in N. "
+        f"Label-efficiency cells: mean [95 % CI] over {len(res.get('draws', [])) or 'the'} budget draws x head seeds "
+        f"{res.get('head_seeds')} (t-interval over the draw means; see `train/metrics.py:mean_ci`); other cells "
+        "mean ± std over head seeds; bAcc / AUPRC in %, force in N. "
         f"Cache: `{res['cache']['path']}` ({res['cache']['num_windows']} windows, eval windows per split "
         f"{res.get('eval_splits')}).",
         "",
-        "## Findings",
+        "## Findings (claims.json)",
         "",
-        *[f"- {f}" for f in findings(res, split)],
+        *claims_section(res),
         "",
-        f"## Label efficiency ({split} split, balanced accuracy %)",
+        f"## Label efficiency ({split} split, full visibility, balanced accuracy %)",
         "",
         label_efficiency_table(res, split),
     ]
+    if res.get("label_efficiency_by_visibility"):
+        cl = res["settings"].get("claims", {})
+        cvis, cb = cl.get("visibility", "region"), f"{float(cl.get('budget', 0.05)):g}"
+        parts += ["", f"## Label efficiency by target visibility ({split}, bAcc %)", "", visibility_table(res, split),
+                  "", f"## Phase bAcc by task ({split}, {cvis} visibility, {_pct(cb)} labels; c = coupled, "
+                      "u = uncoupled)", "", task_table(res, split, cvis, cb),
+                  "", f"## Phase bAcc by task ({split}, hand visibility, {_pct(cb)} labels)", "",
+                  task_table(res, split, "hand", cb),
+                  "", "## Probe fitting as run (early stopping on the budget's validation sessions)", "",
+                  fit_table(res)]
+    if res.get("calibration"):
+        parts += ["", "## Calibration (temperature per head fitted on validation sessions; scored on "
+                      f"{res['settings']['calibration']['split']})", "", calibration_table(res)]
     for other in res.get("eval_splits", {}):
         if other != split:
             parts += ["", f"### Label efficiency ({other} split)", "", label_efficiency_table(res, other)]

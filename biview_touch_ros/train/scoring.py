@@ -15,6 +15,7 @@ Aggregated records map each key to :func:`~biview_touch_ros.train.metrics.mean_s
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -26,11 +27,12 @@ from biview_touch_ros.train.metrics import (
     confusion_matrix,
     macro_f1,
     mae,
+    mean_ci,
     mean_spread,
     rmse,
 )
 
-__all__ = ["aggregate", "confusions", "score", "score_target_hands"]
+__all__ = ["aggregate", "aggregate_ci", "confusions", "score", "score_target_hands"]
 
 
 def _cls(prefix: str, y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
@@ -114,3 +116,23 @@ def aggregate(records: Sequence[Mapping[str, float]]) -> dict[str, dict[str, flo
     """Per key, mean / std / min / max / n over the records (one per head seed)."""
     keys = sorted({k for r in records for k in r})
     return {k: mean_spread([r[k] for r in records if k in r]) for k in keys}
+
+
+def aggregate_ci(records: Sequence[Mapping[str, float]], clusters: Sequence[int] | None = None,
+                 level: float = 0.95) -> dict[str, dict[str, Any]]:
+    """:func:`aggregate` plus a ``level`` CI per key (:func:`~biview_touch_ros.train.metrics.mean_ci`).
+
+    ``clusters``: the budget draw of each record (head seeds nested in draws); the CI is then a
+    t-interval over the draw means. Keys: mean, std, min, max, n, ci_low, ci_high, ci_method.
+    """
+    keys = sorted({k for r in records for k in r})
+    cl = list(clusters) if clusters is not None else None
+    out: dict[str, dict[str, Any]] = {}
+    for k in keys:
+        vals = [r.get(k, float("nan")) for r in records]
+        stat: dict[str, Any] = dict(mean_spread([v for v in vals if np.isfinite(v)]))
+        ci = mean_ci(vals, cl, level)
+        stat.update(mean=ci["mean"] if np.isfinite(ci["mean"]) else stat["mean"], ci_low=ci["ci_low"],
+                    ci_high=ci["ci_high"], ci_method=ci["method"])
+        out[k] = stat
+    return out

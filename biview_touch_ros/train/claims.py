@@ -1,0 +1,187 @@
+"""``claims.json``: the method's claims as numbers with 95 % CIs against a control, computed, never typed.
+
+Each claim is ``{"id", "question", "method", "reference", "metric", "value", "ci_low", "ci_high",
+"holds", "n", "ci_method", "detail"}``. ``value`` is a paired difference (method - reference) over
+runs that share their labelled sessions and head seed (same draw, same seed), or a statistic of
+its own (a Spearman rho, an ECE change); ``holds`` follows from the interval only:
+
+* ``"greater"`` claims hold when ``ci_low > 0``;
+* ``"less"`` claims hold when ``ci_high < 0``;
+* ``"no_gain"`` claims (no gain where there is no coupling) hold when ``ci_high < margin`` (the gain
+  is bounded above by a practically irrelevant margin, ``claims.no_gain_margin`` in
+  ``config/evaluate.yaml``).
+
+A claim whose inputs are missing (method not probed, stage skipped) is reported with
+``holds: null`` and the reason in ``detail``; it is never dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from biview_touch_ros.train.metrics import mean_ci
+
+__all__ = ["CLAIM_IDS", "build_claims"]
+
+CLAIM_IDS = ("pretrained_beats_random_init", "cross_beats_within_on_coupled", "no_gain_on_uncoupled",
+             "l_sync_gives_shift_sensitivity", "permutation_hurts_more_than_substitution",
+             "dependence_maps_recover_coupling", "calibration_ece")
+
+
+def _claim(cid: str, question: str, method: str, reference: str, metric: str, stat: Mapping | None, rule: str,
+           margin: float = 0.0, detail: str = "") -> dict[str, Any]:
+    value = lo = hi = float("nan")
+    n, how = 0, "none"
+    if stat is not None:
+        value, lo, hi, n, how = stat["mean"], stat["ci_low"], stat["ci_high"], stat["n"], stat["method"]
+    holds: bool | None
+    if stat is None or not all(math.isfinite(x) for x in (value, lo, hi)):
+        holds = None
+        detail = detail or "not computable from this run (missing inputs or a single run: no interval)"
+    elif rule == "greater":
+        holds = bool(lo > 0)
+    elif rule == "less":
+        holds = bool(hi < 0)
+    elif rule == "no_gain":
+        holds = bool(hi < margin)
+    else:
+        raise ValueError(f"unknown claim rule {rule!r}")
+    return {"id": cid, "question": question, "method": method, "reference": reference, "metric": metric,
+            "value": value, "ci_low": lo, "ci_high": hi, "holds": holds, "rule": rule, "margin": margin,
+            "n": n, "ci_method": how, "detail": detail}
+
+
+def _pick(res: Mapping, name: str) -> str | None:
+    """The method row of backbone ``name`` (``name`` or ``name/bilateral``)."""
+    methods = res.get("methods", {})
+    for cand in (name, f"{name}/bilateral"):
+        if cand in methods:
+            return cand
+    return None
+
+
+def paired_difference(res: Mapping, method: str, reference: str, split: str, visibility: str, budget: str,
+                      metric: str, group: str = "all", scale: float = 100.0) -> dict | None:
+    """``mean_ci`` of (method - reference) over runs paired by (draw, seed), clustered by draw."""
+    rv = res.get("run_values", {})
+    a = rv.get(method, {}).get(split, {}).get(visibility, {}).get(budget)
+    b = rv.get(reference, {}).get(split, {}).get(visibility, {}).get(budget)
+    if not a or not b:
+        return None
+    ref = {(r["draw"], r["seed"]): r for r in b}
+    diffs, draws = [], []
+    for r in a:
+        other = ref.get((r["draw"], r["seed"]))
+        if other is None:
+            continue
+        x, y = r.get(group, {}).get(metric), other.get(group, {}).get(metric)
+        if x is None or y is None or not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        diffs.append(scale * (x - y))
+        draws.append(r["draw"])
+    return mean_ci(diffs, draws) if diffs else None
+
+
+def _intervention_drop(res: Mapping, m: str, split: str, name: str, vis: str, metric: str) -> list[float] | None:
+    """Per head seed: bAcc(paired) - bAcc(name), in pp."""
+    cond = res.get("interventions", {}).get(m, {}).get(split, {})
+    p, x = cond.get("paired", {}).get(vis), cond.get(name, {}).get(vis)
+    if not p or not x or "values" not in p or "values" not in x:
+        return None
+    return [100 * (a - b) for a, b in zip(p["values"][metric], x["values"][metric], strict=True)]
+
+
+def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
+    """Every claim of :data:`CLAIM_IDS` from an evaluation record (``evaluation.json``)."""
+    cs = settings["claims"]
+    split, vis, budget = cs["split"], cs["visibility"], f"{float(cs['budget']):g}"
+    main_name = settings["main_method"]
+    main = _pick(res, main_name) or main_name
+    claims: list[dict[str, Any]] = []
+    ctrl = _pick(res, cs["random_init"]) or cs["random_init"]
+    for metric in ("phase.bacc", "contact.bacc"):
+        claims.append(_claim(
+            "pretrained_beats_random_init",
+            f"Do the pretrained frozen features beat a random-init frozen backbone of the same architecture "
+            f"({metric.split('.')[0]}, {float(budget) * 100:g} % labels, {vis}-masked target)?",
+            main, ctrl, f"{metric} difference (pp), {split}, {vis}, budget {budget}",
+            paired_difference(res, main, ctrl, split, vis, budget, metric), "greater"))
+    refs = [r for r in settings["reference_methods"] if r in res.get("methods", {})]
+    metric = cs["coupling_metric"]
+    best_ref, best_mean = None, -math.inf
+    for r in refs:  # the strongest within-hand reference on coupled tasks
+        st = res.get("label_efficiency_by_task", {}).get(r, {}).get(split, {}).get(vis, {}).get(budget, {})
+        mu = st.get("coupled", {}).get(metric, {}).get("mean", float("nan"))
+        if math.isfinite(mu) and mu > best_mean:
+            best_ref, best_mean = r, mu
+    best_ref = best_ref or (refs[0] if refs else "within")
+    claims.append(_claim(
+        "cross_beats_within_on_coupled",
+        f"On tasks with cross-hand coupling, do cross-hand features beat the best within-hand reference "
+        f"({metric}, {float(budget) * 100:g} % labels, {vis}-masked target)?",
+        main, best_ref, f"{metric} difference (pp) on coupled tasks, {split}, {vis}, budget {budget}",
+        paired_difference(res, main, best_ref, split, vis, budget, metric, "coupled"), "greater"))
+    claims.append(_claim(
+        "no_gain_on_uncoupled",
+        f"On tasks without coupling, is the gain over the within-hand reference below {cs['no_gain_margin']:g} pp "
+        f"(a cross-hand model must not invent a benefit where there is nothing to complete from)?",
+        main, best_ref, f"{metric} difference (pp) on uncoupled tasks, {split}, {vis}, budget {budget}",
+        paired_difference(res, main, best_ref, split, vis, budget, metric, "uncoupled"), "no_gain",
+        margin=float(cs["no_gain_margin"])))
+    isplit = settings["interventions"]["split"]
+    pair = settings["sync_ablation"]
+    w = _intervention_drop(res, pair["with"], isplit, "temporal_shift", "full", metric)
+    wo = _intervention_drop(res, pair["without"], isplit, "temporal_shift", "full", metric)
+    stat = mean_ci([a - b for a, b in zip(w, wo, strict=False)]) if w and wo else None
+    claims.append(_claim(
+        "l_sync_gives_shift_sensitivity",
+        "Does L_sync make the features sensitive to temporal misalignment of the source (a larger drop under a "
+        "temporal shift with L_sync than without)?",
+        pair["with"], pair["without"], f"({metric} drop under temporal_shift) with - without (pp), {isplit}, full",
+        stat, "greater", detail="paired by head seed (heads of the interventions budget, draw 0)"))
+    for v in settings["interventions"]["visibilities"]:
+        p = _intervention_drop(res, main_name, isplit, "region_permutation", v, metric)
+        c = _intervention_drop(res, main_name, isplit, "cross_session_matched_phase", v, metric)
+        stat = mean_ci([a - b for a, b in zip(p, c, strict=False)]) if p and c else None
+        claims.append(_claim(
+            "permutation_hurts_more_than_substitution",
+            f"Does permuting the source's regions hurt more than a matched-phase cross-session source ({v} "
+            f"visibility)?", main_name, "cross_session_matched_phase",
+            f"{metric} drop(region_permutation) - drop(cross_session_matched_phase) (pp), {isplit}, {v}", stat,
+            "greater", detail="paired by head seed"))
+    dep = (res.get("dependence") or {}).get(main_name, [])
+    rhos = [d["rho"] for d in dep if d.get("coupled") and d.get("rho") is not None and math.isfinite(d["rho"])]
+    claims.append(_claim(
+        "dependence_maps_recover_coupling",
+        "Do the region dependence maps recover the corpus's ground-truth coupling (Spearman rho > 0)?",
+        main_name, "ground-truth coupling matrices", "Spearman rho over coupled (task, role, direction) maps",
+        mean_ci(rhos) if rhos else None, "greater"))
+    cal = (res.get("calibration") or {}).get(main, {})
+    for task in cs["calibration_tasks"]:
+        st = cal.get(task)
+        detail = ""
+        if st:
+            detail = (f"ECE {st['ece_before']['mean']:.4f} -> {st['ece_after']['mean']:.4f}, temperature "
+                      f"{st['temperature']['mean']:.2f} (fitted on validation sessions, scored on {cs['split']})")
+        claims.append(_claim(
+            "calibration_ece",
+            f"Does temperature scaling fitted on validation lower the test expected calibration error ({task})?",
+            main, "uncalibrated (T = 1)", f"{task} ECE after - before", st.get("ece_change") if st else None,
+            "less", detail=detail))
+    return claims
+
+
+def claims_table(claims: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """Rows (id, metric, value [CI], holds) for the report."""
+    rows = []
+    for c in claims:
+        v = "n/a" if not np.isfinite(c["value"]) else f"{c['value']:+.3f}"
+        ci = ("" if not (np.isfinite(c["ci_low"]) and np.isfinite(c["ci_high"]))
+              else f" [{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]")
+        holds = {True: "**yes**", False: "no", None: "n/a"}[c["holds"]]
+        rows.append([c["id"], f"{c['method']} vs {c['reference']}", c["metric"], v + ci, str(c["n"]), holds])
+    return rows
