@@ -11,7 +11,7 @@ interventions:
   methods: [biview]           # backbones that get the full grid (absent ones are skipped); the sync / layout
                               # ablation partners always get paired + temporal_shift / region_permutation (full)
   split: test
-  budget: 0.25                # heads of this label budget (all head seeds) stay fixed
+  budget: 0.25                # heads of this label budget (every draw x head seed, per visibility) stay fixed
   max_windows: 64             # evenly spaced subset of the split (0 = all); cost ~ windows x names x visibilities
   visibilities: [full, region, hand]
   names: [paired, cross_session_matched_phase, cross_session_mismatched_phase, cross_session_matched_motion,

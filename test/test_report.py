@@ -72,6 +72,12 @@ def test_every_stage_produces_results(evaluated):
                                   "no_gain": c["ci_high"] < c["margin"]}[c["rule"]]
     rirc = next(c for c in claims if c["id"] == "pretrained_beats_random_init")
     assert rirc["reference"] == "random_init" and rirc["n"] == 4
+    # interventions use every draw x seed of the heads trained at their visibility, CIs clustered by draw
+    paired = on_disk["interventions"]["biview"]["test"]["paired"]
+    assert all(paired[v]["draws"] == [0, 0, 1, 1] for v in ("full", "region", "hand"))
+    assert "hand visibility" in paired["hand"]["heads"] and "full visibility" in paired["region"]["heads"]
+    sync = next(c for c in claims if c["id"] == "l_sync_gives_shift_sensitivity")
+    assert sync["n"] == 4 and "2 draw means" in sync["ci_method"]
     cal = on_disk["calibration"]["biview"]
     assert set(cal) <= {"phase", "contact", "transition", "wrist"} and cal
     assert all(st["runs"] == 4 and st["temperature"]["mean"] > 0 for st in cal.values())

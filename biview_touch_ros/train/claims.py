@@ -86,13 +86,22 @@ def paired_difference(res: Mapping, method: str, reference: str, split: str, vis
     return mean_ci(diffs, draws) if diffs else None
 
 
-def _intervention_drop(res: Mapping, m: str, split: str, name: str, vis: str, metric: str) -> list[float] | None:
-    """Per head seed: bAcc(paired) - bAcc(name), in pp."""
+def _intervention_drop(res: Mapping, m: str, split: str, name: str, vis: str, metric: str
+                       ) -> tuple[list[float], list[int]] | None:
+    """Per head (draws x seeds, in (draw, seed) order): bAcc(paired) - bAcc(name) in pp, and the heads' draws."""
     cond = res.get("interventions", {}).get(m, {}).get(split, {})
     p, x = cond.get("paired", {}).get(vis), cond.get(name, {}).get(vis)
     if not p or not x or "values" not in p or "values" not in x:
         return None
-    return [100 * (a - b) for a, b in zip(p["values"][metric], x["values"][metric], strict=True)]
+    drops = [100 * (a - b) for a, b in zip(p["values"][metric], x["values"][metric], strict=True)]
+    return drops, list(p.get("draws", [0] * len(drops)))
+
+
+def _paired_drops(a: tuple[list[float], list[int]] | None, b: tuple[list[float], list[int]] | None) -> dict | None:
+    """``mean_ci`` of a - b over heads paired by position ((draw, seed) order), clustered by draw."""
+    if not a or not b or len(a[0]) != len(b[0]) or a[1] != b[1]:
+        return None
+    return mean_ci([x - y for x, y in zip(a[0], b[0], strict=True)], a[1])
 
 
 def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
@@ -136,23 +145,23 @@ def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
     pair = settings["sync_ablation"]
     w = _intervention_drop(res, pair["with"], isplit, "temporal_shift", "full", metric)
     wo = _intervention_drop(res, pair["without"], isplit, "temporal_shift", "full", metric)
-    stat = mean_ci([a - b for a, b in zip(w, wo, strict=False)]) if w and wo else None
+    stat = _paired_drops(w, wo)
     claims.append(_claim(
         "l_sync_gives_shift_sensitivity",
         "Does L_sync make the features sensitive to temporal misalignment of the source (a larger drop under a "
         "temporal shift with L_sync than without)?",
         pair["with"], pair["without"], f"({metric} drop under temporal_shift) with - without (pp), {isplit}, full",
-        stat, "greater", detail="paired by head seed (heads of the interventions budget, draw 0)"))
+        stat, "greater", detail="paired by (draw, head seed) of the interventions budget's heads"))
     for v in settings["interventions"]["visibilities"]:
         p = _intervention_drop(res, main_name, isplit, "region_permutation", v, metric)
         c = _intervention_drop(res, main_name, isplit, "cross_session_matched_phase", v, metric)
-        stat = mean_ci([a - b for a, b in zip(p, c, strict=False)]) if p and c else None
+        stat = _paired_drops(p, c)
         claims.append(_claim(
             "permutation_hurts_more_than_substitution",
             f"Does permuting the source's regions hurt more than a matched-phase cross-session source ({v} "
             f"visibility)?", main_name, "cross_session_matched_phase",
             f"{metric} drop(region_permutation) - drop(cross_session_matched_phase) (pp), {isplit}, {v}", stat,
-            "greater", detail="paired by head seed"))
+            "greater", detail="paired by (draw, head seed)"))
     dep = (res.get("dependence") or {}).get(main_name, [])
     rhos = [d["rho"] for d in dep if d.get("coupled") and d.get("rho") is not None and math.isfinite(d["rho"])]
     claims.append(_claim(

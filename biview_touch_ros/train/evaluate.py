@@ -5,9 +5,10 @@ trained heads and their predictions). Stages (each can be skipped with ``--skip`
 
 * ``label_efficiency``: balanced accuracy / accuracy / macro-F1 (phase, contact, wrist), AUPRC +
   prevalence + bAcc per transition horizon, MAE / RMSE of force, per method x eval split x label
-  budget, mean +- spread over head seeds; confusion matrices.
+  budget, visibility and task group, mean with a 95 % CI over draws x head seeds; confusion matrices.
 * ``interventions``: the source-context interventions (``train/interventions.py``) x target
-  visibility (full / region / hand) with the heads of one budget fixed (all seeds); the L_sync /
+  visibility (full / region / hand) with the heads of one budget trained at that visibility (every
+  draw x head seed; CIs clustered by draw); the L_sync /
   L_layout ablation partners get the temporal-shift / region-permutation conditions.
 * ``transitions``: future contact transitions on the held-out task under paired / zero-source /
   no-cross-attention context.
@@ -49,7 +50,7 @@ from biview_touch_ros.train.interventions import (
 )
 from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
 from biview_touch_ros.train.runlog import provenance, write_json
-from biview_touch_ros.train.scoring import aggregate, aggregate_ci, confusions, score, score_target_hands
+from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, score_target_hands
 
 EVAL_FILE = "evaluation.json"
 STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence", "calibration")
@@ -184,17 +185,22 @@ def load_backbone(path: str | Path, layout: HandLayout) -> tuple[nn.Module, EMAT
 
 
 def _method_heads(probe_dir: Path, record: Mapping, method: str, budget: float, view: CacheView,
-                  model: nn.Module, visibility: str = "full", draw: int = 0) -> list[nn.Module]:
-    """The trained heads of ``method`` at (visibility, draw, budget), one per head seed (seed order)."""
+                  model: nn.Module, visibility: str = "full", draw: int | None = 0
+                  ) -> tuple[list[nn.Module], list[int]]:
+    """The trained heads of ``method`` at (visibility, draw, budget) in (draw, seed) order, and their draws.
+
+    ``draw=None`` takes the heads of every budget draw (head seeds nested in draws).
+    """
     runs = [r for r in record["runs"] if r["method"] == method and abs(r["budget"] - budget) < 1e-9
-            and r.get("visibility", "full") == visibility and r.get("draw", 0) == draw]
+            and r.get("visibility", "full") == visibility and (draw is None or r.get("draw", 0) == draw)]
     if not runs:
         raise EvaluateError(f"probe run has no heads for method {method!r} at budget {budget:g}, visibility"
-                            f" {visibility!r}, draw {draw} (budgets probed: "
+                            f" {visibility!r}, draw {'any' if draw is None else draw} (budgets probed: "
                             f"{sorted({r['budget'] for r in record['runs']})}, visibilities: "
                             f"{sorted({r.get('visibility', 'full') for r in record['runs']})})")
-    return [load_head(probe_dir, r, model.num_patches, model.num_regions, view.num_taxels)
-            for r in sorted(runs, key=lambda r: r["seed"])]
+    runs = sorted(runs, key=lambda r: (r.get("draw", 0), r["seed"]))
+    return ([load_head(probe_dir, r, model.num_patches, model.num_regions, view.num_taxels) for r in runs],
+            [int(r.get("draw", 0)) for r in runs])
 
 
 #: metrics kept per run for the per-task tables and the paired claims
@@ -301,15 +307,16 @@ def run_conditions(model: nn.Module, heads, view: CacheView, layout: HandLayout,
                    iv: Mapping, batch_size: int, dtype: torch.dtype) -> dict:
     """{intervention: {visibility: {"metrics", "values", "donor_found", "shift_frames", "same_task", "heads"}}}.
 
-    ``heads``: a list of heads used at every visibility, or a callable visibility -> (heads, note)
-    (the heads trained under that visibility). ``metrics`` is aggregated over the heads (seeds);
-    ``values`` keeps each head's :data:`RUN_METRICS` for paired comparisons.
+    ``heads``: a list of heads used at every visibility, or a callable visibility -> (heads, note,
+    draws) (the heads trained under that visibility, every budget draw x head seed). ``metrics`` is
+    aggregated over the heads with a 95 % CI clustered by draw; ``values`` keeps each head's
+    :data:`RUN_METRICS` (and ``draws`` their draw) for paired comparisons.
     """
     horizons = view.horizons_ms
     labels = view.labels(index)
     out: dict = {}
     for vis in visibilities:
-        hs, note = heads(vis) if callable(heads) else (heads, "fixed heads")
+        hs, note, draws = heads(vis) if callable(heads) else (heads, "fixed heads", [0] * len(heads))
         mask = visibility_mask(vis, layout, index.size, model.num_patches, int(iv["seed"]) + 17)
         for name in names:
             per_head: list[dict[int, dict]] = [{} for _ in hs]
@@ -324,8 +331,9 @@ def run_conditions(model: nn.Module, heads, view: CacheView, layout: HandLayout,
                 shift.append(plan.shift_frames.mean())
                 same.append(plan.same_task.mean())
             recs = [score_target_hands(ph, labels, horizons) for ph in per_head]
-            out.setdefault(name, {})[vis] = {"metrics": aggregate(recs), "donor_found": float(np.mean(found)),
+            out.setdefault(name, {})[vis] = {"metrics": aggregate_ci(recs, draws), "donor_found": float(np.mean(found)),
                                              "values": {k: [r.get(k, float("nan")) for r in recs] for k in RUN_METRICS},
+                                             "draws": list(draws),
                                              "shift_frames": float(np.mean(shift)), "same_task": float(np.mean(same)),
                                              "windows": int(index.size), "heads": note}
     return out
@@ -383,11 +391,16 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     probed_vis = set(record["settings"].get("visibilities", ["full"]))
 
     def heads_at(name: str, method: str, model: nn.Module):
-        """visibility -> (heads trained under it, note); full-visibility heads where it was not probed."""
+        """visibility -> (heads trained under it, note, draws): every draw x seed of the interventions budget.
+
+        Full-visibility heads stand in where a visibility was not probed (said in the note).
+        """
         def get(vis: str):
             v = vis if vis in probed_vis else "full"
-            note = f"heads trained at {v} visibility (draw 0, budget {float(iv['budget']):g})"
-            return _method_heads(probe_dir, record, method, float(iv["budget"]), view, model, visibility=v), note
+            hs, draws = _method_heads(probe_dir, record, method, float(iv["budget"]), view, model, visibility=v,
+                                      draw=None)
+            note = (f"heads trained at {v} visibility ({len(hs)} = draws x seeds, budget {float(iv['budget']):g})")
+            return hs, note, draws
         return get
     if "interventions" not in skip:
         t = time.perf_counter()
