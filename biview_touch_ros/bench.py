@@ -18,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from torch.utils.flop_counter import FlopCounterMode
 
 from biview_touch_ros.inference import Predictor, resolve_dtype
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_settings
 
 
 @dataclass
@@ -170,7 +169,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print the table."""
-    opts = yaml.safe_load(config_path("bench.yaml", args.bench_config).read_text())
+    opts = load_settings(config_path("bench.yaml", args.bench_config))
     for key in ("configs", "dtypes", "batch_sizes", "max_seconds"):
         if getattr(args, key) is not None:
             opts[key] = getattr(args, key)

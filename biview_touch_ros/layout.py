@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_yaml
 
 
 class LayoutError(ValueError):
@@ -89,11 +88,7 @@ class HandLayout:
         p = Path(path)
         if not p.exists():
             raise LayoutError(f"hand layout file not found: {p}")
-        try:
-            doc = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as exc:
-            raise LayoutError(f"{p}: not valid YAML: {exc}") from exc
-        return cls.from_dict(doc, source=str(p))
+        return cls.from_dict(load_yaml(p, LayoutError), source=str(p))
 
     @classmethod
     def from_dict(cls, doc: Any, source: str = "<dict>") -> "HandLayout":

@@ -25,9 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_settings
 from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
 from biview_touch_ros.sync import SIDES
 
@@ -52,8 +51,7 @@ class ReplayConfig:
     def from_node_config(cls, path: str | os.PathLike | None = None, **overrides: Any) -> ReplayConfig:
         """Read the inference node's defaults (no ROS needed); keyword overrides win when not None."""
         p = config_path("node.yaml", path)
-        with open(p, encoding="utf-8") as fh:
-            doc = yaml.safe_load(fh) or {}
+        doc = load_settings(p, ReplayError)
         try:
             prm = doc["inference_node"]["ros__parameters"]
             values = {

@@ -87,6 +87,48 @@ def load_yaml(path: str | os.PathLike, error: type[Exception] = ValueError) -> A
         raise error(f"{p}: not valid YAML: {exc}") from exc
 
 
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Recursive merge: mappings merge key by key, everything else in ``over`` replaces ``base``."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_settings(path: str | os.PathLike, error: type[Exception] = ValueError,
+                  _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Read a settings file: a YAML mapping, with ``extends: BASE`` resolved (the one loader of settings).
+
+    ``BASE`` is a file next to ``path`` or a shipped ``config/`` file; it is read first (recursively)
+    and this file is deep-merged over it (:func:`deep_merge`: mappings merge key by key, lists and
+    scalars replace). An empty file is an empty mapping. Every failure (unreadable YAML, not a
+    mapping, unknown base, an ``extends`` cycle) raises ``error`` naming the file.
+    """
+    p = Path(path).resolve()
+    if p in _chain:
+        raise error(f"{p}: 'extends' cycle: {' -> '.join(str(c) for c in (*_chain, p))}")
+    doc = load_yaml(p, error)
+    if doc is None:
+        doc = {}
+    if not isinstance(doc, dict):
+        raise error(f"{p}: expected a mapping at top level, got {type(doc).__name__}")
+    base = doc.pop("extends", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str) or not base:
+        raise error(f"{p}: extends: expected a file name, got {base!r}")
+    parent = p.parent / base
+    if not parent.is_file():
+        try:
+            parent = config_path(Path(base).name)
+        except FileNotFoundError as exc:
+            raise error(f"{p}: extends: base settings {base!r} not found ({exc})") from exc
+    return deep_merge(load_settings(parent, error, (*_chain, p)), doc)
+
+
 def resolve_named_config(name_or_path: str | os.PathLike, pattern: str, error: type[Exception] = ValueError,
                          what: str = "config") -> Path:
     """A shipped config by short name (``"small"`` -> ``config/<pattern with {name}>``) or a YAML path.

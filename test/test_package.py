@@ -93,3 +93,28 @@ def test_cli_help_and_unknown_command() -> None:
         assert name in out
     bad = subprocess.run([exe, "no-such-command"], capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown command 'no-such-command'" in bad.stderr
+
+
+def test_settings_overlays_extend_a_base_through_the_one_loader(tmp_path):
+    """``extends`` works for every settings file through resources.load_settings (deep merge, child wins)."""
+    from biview_touch_ros.resources import load_settings
+    from biview_touch_ros.train.config import SettingsError
+    from biview_touch_ros.train.probe import ProbeSettings
+
+    (tmp_path / "base.yaml").write_text("a: 1\nnested: {x: 1, y: 2}\nlist: [1, 2]\n")
+    (tmp_path / "child.yaml").write_text("extends: base.yaml\nnested: {y: 3}\nlist: [9]\n")
+    assert load_settings(tmp_path / "child.yaml") == {"a": 1, "nested": {"x": 1, "y": 3}, "list": [9]}
+    (tmp_path / "loop.yaml").write_text("extends: loop2.yaml\n")
+    (tmp_path / "loop2.yaml").write_text("extends: loop.yaml\n")
+    with pytest.raises(SettingsError, match="'extends' cycle"):
+        load_settings(tmp_path / "loop.yaml", SettingsError)
+    (tmp_path / "orphan.yaml").write_text("extends: no_such_base.yaml\n")
+    with pytest.raises(SettingsError, match="no_such_base.yaml"):
+        load_settings(tmp_path / "orphan.yaml", SettingsError)
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    with pytest.raises(SettingsError, match="expected a mapping"):
+        load_settings(tmp_path / "list.yaml", SettingsError)
+    # a shipped overlay: probe_small.yaml extends probe.yaml
+    small, full = ProbeSettings.load("config/probe_small.yaml"), ProbeSettings.load()
+    assert small.budgets == (0.05, 0.25) and small.lr_grid == (1e-3, 3e-3)
+    assert small.visibilities == full.visibilities and small.baselines == full.baselines

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.resources import config_path, load_yaml
+from biview_touch_ros.resources import config_path, load_settings
 
 PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
 WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
@@ -87,7 +87,7 @@ class LabelConfig:
     def from_file(cls, path: str | os.PathLike | None = None) -> LabelConfig:
         """Load ``path`` (default: the shipped ``config/labels.yaml``)."""
         p = config_path("labels.yaml", path)
-        doc = load_yaml(p, LabelError)
+        doc = load_settings(p, LabelError)
         return cls.from_dict(doc, source=str(p))
 
     @classmethod

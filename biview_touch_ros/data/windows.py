@@ -54,13 +54,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, GloveStreams, TopicStream, read_glove_streams
 from biview_touch_ros.data.budgets import BudgetError, ordered_budget, session_budget
 from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_settings
 from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
 
 CACHE_FORMAT = "biview_touch_window_cache"
@@ -140,12 +139,7 @@ def load_windows_config(path: str | os.PathLike | None = None, *, stride: int | 
     """
     p = config_path("windows.yaml", path)
     where = str(p)
-    try:
-        doc = yaml.safe_load(Path(p).read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise WindowsError(f"{where}: not valid YAML ({exc})") from None
-    if not isinstance(doc, dict):
-        raise WindowsError(f"{where}: expected a mapping at top level")
+    doc = load_settings(p, WindowsError)
     unknown = sorted(set(doc) - _TOP_KEYS)
     if unknown:
         raise WindowsError(f"{where}: unknown key(s) {unknown} (expected some of {sorted(_TOP_KEYS)})")
@@ -153,14 +147,13 @@ def load_windows_config(path: str | os.PathLike | None = None, *, stride: int | 
     if window is None:
         window = doc.get("window")
     if window is None:
+        from biview_touch_ros.model.config import ConfigError, ModelConfig
+
         mpath = Path(model_cfg) if Path(model_cfg).is_absolute() else config_path(model_cfg)
-        try:
-            mdoc = yaml.safe_load(Path(mpath).read_text(encoding="utf-8")) or {}
-        except yaml.YAMLError as exc:
-            raise WindowsError(f"{where}: model_config {mpath} is not valid YAML ({exc})") from None
-        if not isinstance(mdoc, dict) or "window" not in mdoc:
-            raise WindowsError(f"{where}: window is null and model config {mpath} has no 'window' key")
-        window = mdoc["window"]
+        try:  # the model config's own loader owns its `window`
+            window = ModelConfig.load(mpath).window
+        except ConfigError as exc:
+            raise WindowsError(f"{where}: window is null and model config {mpath} gives none: {exc}") from None
     resolved = dict(doc, window=window)
     if stride is not None:
         resolved["stride"] = stride

@@ -15,7 +15,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from biview_touch_ros.resources import load_yaml, resolve_named_config
+from biview_touch_ros.resources import load_settings, resolve_named_config
 
 CROSS_TAXEL_KINDS = ("full", "router")
 DECODER_KINDS = ("cross", "dense", "within")
@@ -250,7 +250,7 @@ class ModelConfig:
         A value containing a path separator or ending in ``.yaml``/``.yml`` is treated as a path.
         """
         path = resolve_named_config(name_or_path, "model_{name}.yaml", ConfigError, "model config")
-        doc = load_yaml(path, ConfigError)
+        doc = load_settings(path, ConfigError)
         return cls.from_dict(doc, source=str(path))
 
     # ------------------------------------------------------------------ views

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from biview_touch_ros.resources import config_path, load_yaml
+from biview_touch_ros.resources import config_path, load_settings
 
 __all__ = ["ObjectiveConfig", "biview_objective", "branch_error", "collapse_stats"]
 
@@ -61,7 +61,7 @@ class ObjectiveConfig:
     def load(cls, path: str | os.PathLike | None = None) -> ObjectiveConfig:
         """Load ``path`` or, if ``None``, the shipped ``config/objective.yaml``."""
         p = config_path("objective.yaml", path)
-        doc = load_yaml(p, ValueError)
+        doc = load_settings(p, ValueError)
         return cls.from_dict(doc, source=str(p))
 
     @classmethod

@@ -20,10 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from biview_touch_ros.data.labels import PHASE_CLASSES
-from biview_touch_ros.resources import config_path, model_path
+from biview_touch_ros.resources import config_path, load_settings, model_path
 from biview_touch_ros.ros.probe import GraphProbe, Received
 from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
 
@@ -46,7 +44,7 @@ class NoModelError(DemoError):
 def load_demo_config(path: str | os.PathLike | None = None) -> dict[str, Any]:
     """``config/demo.yaml`` (or ``path``), checked for unknown / missing keys."""
     p = config_path("demo.yaml", path)
-    doc = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    doc = load_settings(p, DemoError)
     unknown, missing = sorted(set(doc) - _KEYS), sorted(_KEYS - set(doc))
     if unknown or missing:
         raise DemoError(f"{p}: unknown key(s) {unknown}, missing key(s) {missing}")

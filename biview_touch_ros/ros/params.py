@@ -23,13 +23,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.resources import config_path, load_settings
 
 NODE_CONFIG = "node.yaml"
 INFERENCE_NODE = "inference_node"
@@ -245,8 +244,7 @@ def load_defaults(node_key: str, specs: Sequence[ParamSpec], path: str | os.Path
         ParamError: missing section, unknown key, missing key or an invalid default (naming the file).
     """
     p = config_path(NODE_CONFIG, path)
-    with open(p, encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh) or {}
+    doc = load_settings(p, ParamError)
     section = doc.get(node_key, {}).get("ros__parameters") if isinstance(doc.get(node_key), Mapping) else None
     if not isinstance(section, Mapping):
         raise ParamError(f"{p}: no '{node_key}: ros__parameters:' section (found top-level keys {sorted(doc)})")

@@ -139,6 +139,23 @@ class CacheView:
             "force": np.stack([lab["force_left"][idx], lab["force_right"][idx]], axis=1).astype(np.float32),
         }
 
+    def target_labels(self, index: np.ndarray, target: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Labels of windows ``index`` where each sample scores only its target hand.
+
+        ``target`` (n,): -1 = both hands (full visibility), 0 / 1 = left / right target (the other
+        hand's per-hand labels are set to -1, missing); None = all -1. Wrist motion is kept.
+        """
+        lab = self.labels(index)
+        if target is None:
+            return lab
+        target = np.asarray(target)
+        for t in (0, 1):
+            rows = target == t
+            if rows.any():
+                for k in ("phase", "contact", "transition", "force"):
+                    lab[k][rows, 1 - t] = -1
+        return lab
+
     # ------------------------------------------------------------------ ground truth
     def coupling_groups(self) -> dict[str, dict[str, Any]]:
         """Ground-truth cross-hand region coupling per (task, active hand) group of sessions.

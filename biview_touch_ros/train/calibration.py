@@ -41,6 +41,8 @@ __all__ = [
     "brier",
     "calibrate",
     "calibration_metrics",
+    "logits_from_probabilities",
+    "rescale_probabilities",
     "expected_calibration_error",
     "fit_temperature",
     "nll",
@@ -114,6 +116,26 @@ def _probs_from_logits(z: np.ndarray, kind: str) -> np.ndarray:
         e = np.exp(z - z.max(axis=1, keepdims=True))
         return e / e.sum(axis=1, keepdims=True)
     return 0.5 * (1.0 + np.tanh(0.5 * z))  # stable sigmoid
+
+
+def logits_from_probabilities(probs: np.ndarray, kind: str, eps: float = 1e-7) -> np.ndarray:
+    """Logits of saved probabilities, exact up to a per-sample constant (all temperature scaling needs).
+
+    softmax: ``log p`` over the last axis; sigmoid: ``logit(p)``; ``p`` is clipped to [eps, 1 - eps].
+    """
+    if kind not in KINDS:
+        raise ValueError(f"logits_from_probabilities: unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
+    q = np.clip(np.asarray(probs, np.float64), eps, 1.0 - eps)
+    return np.log(q) if kind == "softmax" else np.log(q) - np.log1p(-q)
+
+
+def rescale_probabilities(probs: np.ndarray, kind: str, temperature: float) -> np.ndarray:
+    """Saved probabilities ``probs`` (any leading axes) as the head would give them at temperature T."""
+    p = np.asarray(probs)
+    z = logits_from_probabilities(p, kind) / float(temperature)
+    if kind == "softmax":
+        return _probs_from_logits(z.reshape(-1, p.shape[-1]), kind).reshape(p.shape)
+    return _probs_from_logits(z, kind)
 
 
 # ---------------------------------------------------------------------------------------- metrics

@@ -1,7 +1,7 @@
 """YAML settings of the training / evaluation tools, validated field by field.
 
 ``config/train_*.yaml`` -> :class:`TrainConfig`; ``config/probe.yaml`` and ``config/evaluate.yaml`` are
-loaded with :func:`load_yaml_section` by their modules. Every loader rejects unknown and missing keys
+loaded with :func:`read_yaml` by their modules. Every loader rejects unknown and missing keys
 and names the file, the field, the value and what was expected.
 """
 
@@ -11,10 +11,9 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-from biview_touch_ros.resources import load_yaml, resolve_named_config
+from biview_touch_ros.resources import load_settings, resolve_named_config
 
 VARIANTS = ("cross", "dense", "within", "no_sync", "no_layout")
 DTYPES = ("float32", "bfloat16")
@@ -32,33 +31,14 @@ def read_yaml(name_or_path: str | os.PathLike, default_name: str) -> tuple[dict,
             with {name}>``), or ``""`` for the default.
         default_name: file-name pattern with ``{name}``, e.g. ``"train_{name}.yaml"``.
 
-    A top-level ``extends: BASE`` (a file next to this one, or a shipped config file name) is an
-    overlay: the base is read first (recursively) and this file's top-level keys replace its keys.
+    A top-level ``extends: BASE`` is resolved by :func:`~biview_touch_ros.resources.load_settings`
+    (the base is read first, this file is deep-merged over it).
 
     Returns:
         (mapping, source path as a string).
     """
     path = resolve_named_config(name_or_path, default_name, SettingsError, "settings")
-    return _read_overlay(Path(path), ()), str(path)
-
-
-def _read_overlay(path: Path, seen: tuple[Path, ...]) -> dict:
-    doc = load_yaml(path, SettingsError)
-    if not isinstance(doc, dict):
-        raise SettingsError(f"{path}: expected a mapping of settings, got {type(doc).__name__}")
-    base_name = doc.pop("extends", None)
-    if base_name is None:
-        return doc
-    if not isinstance(base_name, str) or not base_name:
-        raise SettingsError(f"{path}: 'extends' must name a settings file, got {base_name!r}")
-    base = path.parent / base_name
-    if not base.is_file():
-        base = Path(resolve_named_config(base_name, "{name}", SettingsError, "settings"))
-    if base.resolve() in seen or base.resolve() == path.resolve():
-        raise SettingsError(f"{path}: 'extends: {base_name}' forms a cycle")
-    merged = _read_overlay(base, (*seen, path.resolve()))
-    merged.update(doc)
-    return merged
+    return load_settings(path, SettingsError), str(path)
 
 
 def check_keys(doc: dict, expected: tuple[str, ...], source: str) -> None:

@@ -48,6 +48,7 @@ from biview_touch_ros.train.interventions import (
     plan_intervention,
     visibility_mask,
 )
+from biview_touch_ros.train.metrics import mean_ci
 from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
 from biview_touch_ros.train.runlog import provenance, write_json
 from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, score_target_hands
@@ -211,14 +212,7 @@ def _prediction_labels(view: CacheView, z: Mapping[str, np.ndarray]) -> tuple[di
     """(predictions, target-hand labels, window index) of one saved prediction file."""
     preds = {k: z[k] for k in z if k not in ("index", "target")}
     index = z["index"]
-    target = z["target"] if "target" in z else np.full(index.size, -1, np.int8)
-    labels = view.labels(index)
-    for t in (0, 1):
-        rows = target == t
-        if rows.any():
-            for k in ("phase", "contact", "transition", "force"):
-                labels[k][rows, 1 - t] = -1
-    return preds, labels, index
+    return preds, view.target_labels(index, z.get("target")), index
 
 
 def _rows(d: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -289,6 +283,58 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> dict[
                    for m, per_v in fit.items()}
     return {"label_efficiency": full, "by_visibility": by_vis, "by_task": by_task, "run_values": run_values,
             "confusion": conf, "fit": fit_summary}
+
+
+def calibration_stage(probe_dir: Path, record: Mapping, view: CacheView, methods: Sequence[str], budget: float,
+                      split: str) -> dict[str, Any]:
+    """Calibration of probed heads from saved predictions: fit on validation sessions, score on ``split``.
+
+    For every run of a method at full visibility and ``budget``, one temperature per classification
+    task is fitted on that run's validation-session predictions (``probe`` saves them as
+    ``*_val.npz``; pooled over hands and horizons) and applied to its ``split`` predictions.
+
+    Returns:
+        method -> task -> {"temperature", "ece_before", "ece_after", "nll_before", "nll_after",
+        "ece_change": ``mean_ci`` over the runs clustered by draw, "runs": count}.
+    """
+    from biview_touch_ros.model.heads import CALIBRATED_TASKS, TASK_KINDS
+    from biview_touch_ros.train.calibration import (
+        expected_calibration_error,
+        fit_temperature,
+        logits_from_probabilities,
+        nll,
+        rescale_probabilities,
+    )
+
+    keys = ("temperature", "ece_before", "ece_after", "nll_before", "nll_after", "ece_change")
+    out: dict[str, Any] = {}
+    for method in methods:
+        runs = [r for r in record["runs"] if r["method"] == method and r.get("visibility", "full") == "full"
+                and abs(r["budget"] - budget) < 1e-9 and r.get("val_predictions") and split in r["predictions"]]
+        vals: dict[str, dict[str, list[float]]] = {}
+        draws: dict[str, list[int]] = {}
+        for r in runs:
+            with np.load(probe_dir / r["val_predictions"]) as z:
+                pv, yv, _ = _prediction_labels(view, dict(z))
+            with np.load(probe_dir / r["predictions"][split]) as z:
+                pt, yt, _ = _prediction_labels(view, dict(z))
+            for task in (t for t in CALIBRATED_TASKS if t in pv and t in pt and (yt[t] >= 0).any()):
+                kind = TASK_KINDS[task]
+                T = fit_temperature(logits_from_probabilities(pv[task], kind), yv[task], kind, task=task)
+                after = rescale_probabilities(pt[task], kind, T)
+                row = {"temperature": T,
+                       "ece_before": expected_calibration_error(pt[task], yt[task], kind, task=task),
+                       "ece_after": expected_calibration_error(after, yt[task], kind, task=task),
+                       "nll_before": nll(pt[task], yt[task], kind, task=task),
+                       "nll_after": nll(after, yt[task], kind, task=task)}
+                row["ece_change"] = row["ece_after"] - row["ece_before"]
+                slot = vals.setdefault(task, {k: [] for k in keys})
+                for k in keys:
+                    slot[k].append(row[k])
+                draws.setdefault(task, []).append(int(r.get("draw", 0)))
+        out[method] = {t: {k: mean_ci(v[k], draws[t]) for k in keys} | {"runs": len(draws[t])}
+                       for t, v in vals.items()}
+    return out
 
 
 def _fit_summary(runs: Sequence[Mapping]) -> dict[str, Any]:
@@ -390,7 +436,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     dtype, bs = settings.dtype, int(settings["batch_size"])
     probed_vis = set(record["settings"].get("visibilities", ["full"]))
 
-    def heads_at(name: str, method: str, model: nn.Module):
+    def heads_at(method: str, model: nn.Module):
         """visibility -> (heads trained under it, note, draws): every draw x seed of the interventions budget.
 
         Full-visibility heads stand in where a visibility was not probed (said in the note).
@@ -418,7 +464,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         for m, (names, vis) in plan.items():
             model, _, _ = backbone(m)
             results["interventions"][m] = {iv["split"]: run_conditions(
-                model, heads_at(m, readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
+                model, heads_at(readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
             log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
         results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
     main = settings["main_method"]
@@ -429,7 +475,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         if index.size:
             model, _, _ = backbone(main)
             results["transitions"] = {main: {tr["split"]: run_conditions(
-                model, heads_at(main, readout_name(main), model), view, layout, index, pool, list(tr["names"]),
+                model, heads_at(readout_name(main), model), view, layout, index, pool, list(tr["names"]),
                 ["full"], iv, bs, dtype)}}
         else:
             results["notes"].append(f"transitions: split {tr['split']!r} has no windows")
@@ -443,7 +489,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
             if methods[m]["kind"] != "frozen":
                 continue
             model, _, _ = backbone(m.split("/")[0])
-            results["force"][m] = {fo["split"]: run_conditions(model, heads_at(m, m, model), view, layout, index, pool,
+            results["force"][m] = {fo["split"]: run_conditions(model, heads_at(m, model), view, layout, index, pool,
                                                                ["paired"], ["full", *fo["visibilities"]], iv, bs,
                                                                dtype)}
         results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
@@ -477,14 +523,11 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
             results["notes"].append("dependence: the cache's sessions carry no ground-truth coupling metadata")
         results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
     if "calibration" not in skip:
-        from biview_touch_ros.train.calibration_eval import calibration_stage
-
         t = time.perf_counter()
         ca = settings["calibration"]
         wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca["methods"]
                   or m.split("/")[0] in ca["methods"])]
-        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, float(ca["budget"]), ca["split"],
-                                                   _prediction_labels)
+        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, float(ca["budget"]), ca["split"])
         results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
         log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca['split']})")
     results["provenance"] = provenance()

@@ -27,6 +27,7 @@ the one with the lowest best validation loss.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -257,16 +258,14 @@ def fit_with_lr_choice(build: Callable[[], nn.Module], source: Source, labels: M
     has_val = val is not None and int(val[1]["wrist"].shape[0]) > 0
     if not has_val:
         grid = grid[:1]
-    best_mod, best_info, cands = None, None, {}
+    fits, cands = [], {}
     for lr in grid:
         mod = build()
         info = fit_module(mod, source, labels, tasks, settings.with_lr(lr), seed, device, val)
-        score = info["best_val_loss"] if info["best_val_loss"] is not None else float("inf")
         cands[f"{lr:g}"] = info["best_val_loss"]
-        if best_info is None or score < (best_info["best_val_loss"] if best_info["best_val_loss"] is not None
-                                         else float("inf")):
-            best_mod, best_info = mod, {**info, "lr": lr}
-    assert best_mod is not None and best_info is not None
+        fits.append((info["best_val_loss"] if info["best_val_loss"] is not None else math.inf, len(fits), mod,
+                     {**info, "lr": lr}))
+    _, _, best_mod, best_info = min(fits, key=lambda f: f[:2])  # lowest loss; ties: the earlier lr
     best_info["lr_candidates"] = cands
     return best_mod, best_info
 

@@ -285,6 +285,11 @@ class SampleSet:
         """(M,) int64 identity of each sample (for feature-cache checks)."""
         return self.window.astype(np.int64) * 3 + (self.target.astype(np.int64) + 1)
 
+    def subset(self, rows: np.ndarray) -> SampleSet:
+        """The samples at ``rows``."""
+        return SampleSet(self.visibility, self.window[rows], self.target[rows],
+                         None if self.mask is None else self.mask[rows])
+
     def rows_of(self, windows: np.ndarray) -> np.ndarray:
         """Sample rows whose window is in ``windows`` (ascending rows)."""
         return np.flatnonzero(np.isin(self.window, windows))
@@ -318,17 +323,6 @@ class VisibilityMasks:
         else:
             raise ProbeError(f"unknown target visibility {visibility!r}")
         return SampleSet(visibility, win, tgt, mask)
-
-
-def sample_labels(view: CacheView, samples: SampleSet) -> dict[str, np.ndarray]:
-    """Labels of ``samples``: the target hand's per-hand labels only (the other hand's set to -1)."""
-    lab = view.labels(samples.window)
-    for t in (0, 1):
-        rows = samples.target == t
-        if rows.any():
-            for k in ("phase", "contact", "transition", "force"):
-                lab[k][rows, 1 - t] = -1
-    return lab
 
 
 def _subset_labels(labels: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -528,7 +522,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
     masks = VisibilityMasks(layout, len(view), cfg0.num_patches, settings.visibility_seed)
     lab_samples = {v: masks.samples(labelled, v) for v in settings.visibilities}
     eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
-    lab_labels = {v: sample_labels(view, smp) for v, smp in lab_samples.items()}
+    lab_labels = {v: view.target_labels(smp.window, smp.target) for v, smp in lab_samples.items()}
     record: dict[str, Any] = {
         "cache": view.identity(), "settings": settings.to_dict(), "methods": {}, "runs": [],
         "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
@@ -540,16 +534,20 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
     tasks = settings.tasks
     chosen_lr: dict[tuple[str, str, float], float] = {}
 
-    def train_cells(m: Method, build, source_for, feats_desc: str) -> None:
-        """Every (visibility, draw, budget, seed) of method ``m``; ``source_for(vis, rows)`` -> source."""
+    def train_cells(m: Method, build, fit_source, eval_source, feats_desc: dict) -> None:
+        """Every (visibility, draw, budget, seed) of method ``m``.
+
+        ``fit_source(vis, rows)``: source of rows of the labelled samples; ``eval_source(vis, split)``:
+        source of an eval split's samples; ``build(seed)``: a fresh readout / baseline.
+        """
         for vis in settings.visibilities:
             smp, labs = lab_samples[vis], lab_labels[vis]
-            evs = {s: (smp_e, source_for(vis, None, smp_e)) for s, smp_e in eval_samples[vis].items()}
+            evs = {s: (smp_e, eval_source(vis, s)) for s, smp_e in eval_samples[vis].items()}
             for d, per in plan.items():
                 for b, p in per.items():
                     fit_rows, val_rows = smp.rows_of(p["fit_index"]), smp.rows_of(p["val_index"])
-                    train = (source_for(vis, fit_rows, smp), _subset_labels(labs, fit_rows))
-                    val = (source_for(vis, val_rows, smp), _subset_labels(labs, val_rows)) if val_rows.size else None
+                    train = (fit_source(vis, fit_rows), _subset_labels(labs, fit_rows))
+                    val = (fit_source(vis, val_rows), _subset_labels(labs, val_rows)) if val_rows.size else None
                     for k, seed in enumerate(settings.head_seeds):
                         cell = (m.name, vis, b)
                         if cell not in chosen_lr and k == 0:
@@ -561,9 +559,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
                             module = build(seed)
                             info = fit_module(module, *train, tasks, settings.fit.with_lr(lr), seed, val=val)
                             info["lr"] = lr
-                        val_eval = None
-                        if val is not None:
-                            val_eval = (SampleSet(vis, smp.window[val_rows], smp.target[val_rows], None), val[0])
+                        val_eval = (smp.subset(val_rows), val[0]) if val is not None else None
                         rec = _finish_run(out, m, vis, d, b, seed, module, info, feats_desc, evs, val_eval)
                         rec.update(fit_sessions=len(p["fit_sessions"]), val_sessions=len(p["val_sessions"]),
                                    val_windows=int(val_rows.size))
@@ -592,11 +588,11 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
                   for v in settings.visibilities}
         feat_seconds = time.perf_counter() - t0
 
-        def source_for(vis, rows, smp, feats=feats, efeats=efeats):
-            if rows is None:  # an eval sample set
-                split = next(s for s, e in eval_samples[vis].items() if e is smp)
-                return feature_source(efeats[vis][split])
+        def fit_source(vis, rows, feats=feats):
             return feature_source(feats[vis], rows)
+
+        def eval_source(vis, split, efeats=efeats):
+            return feature_source(efeats[vis][split])
 
         for readout in settings.readouts[cfg.decoder]:
             multi = len(settings.readouts[cfg.decoder]) > 1
@@ -614,7 +610,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
             def build(seed, readout=readout, cfg=cfg, model=model):
                 return make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
 
-            train_cells(m, build, source_for, {"readout": readout, "tasks": list(tasks),
+            train_cells(m, build, fit_source, eval_source, {"readout": readout, "tasks": list(tasks),
                                                "model_config": cfg.to_dict()})
     for bname in baselines:
         if bname not in settings.baselines:
@@ -626,17 +622,16 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
                                      "param_counts": proto.param_counts()}
         mean, std = _raw_stats(view, labelled)  # statistics of the labelled windows only
 
-        def raw_for(vis, rows, smp, mean=mean, std=std):
-            if rows is None:
-                return raw_source(view, smp, mean, std, layout=layout)
-            sub = SampleSet(smp.visibility, smp.window[rows], smp.target[rows],
-                            None if smp.mask is None else smp.mask[rows])
-            return raw_source(view, sub, mean, std, preload=True, layout=layout)
+        def raw_fit(vis, rows, mean=mean, std=std):
+            return raw_source(view, lab_samples[vis].subset(rows), mean, std, preload=True, layout=layout)
+
+        def raw_eval(vis, split, mean=mean, std=std):
+            return raw_source(view, eval_samples[vis][split], mean, std, layout=layout)
 
         def build(seed, bname=bname):
             return build_baseline(bname, cfg0, view.num_taxels, settings.baselines[bname], tasks, seed)
 
-        train_cells(m, build, raw_for, {"baseline": bname, "settings": settings.baselines[bname],
+        train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": settings.baselines[bname],
                                         "tasks": list(tasks), "input_mean": mean.tolist(),
                                         "input_std": std.tolist(), "model_config": cfg0.to_dict()})
     write_json(out / record_file, record)

@@ -14,10 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from biview_touch_ros.data.corpus.schema import CorpusConfigError, Field, check_map, deep_merge
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.data.corpus.schema import CorpusConfigError, Field, check_map
+from biview_touch_ros.resources import config_path, load_settings
 
 F = Field
 
@@ -156,16 +154,6 @@ OVERRIDE_KEYS: dict[str, str] = {
 }
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise CorpusConfigError(f"{path}: not valid YAML: {exc}") from exc
-    if not isinstance(doc, dict):
-        raise CorpusConfigError(f"{path}: expected a mapping at top level, got {type(doc).__name__}")
-    return doc
-
-
 def _resolve(name: str | os.PathLike, relative_to: Path | None = None) -> Path:
     p = Path(name).expanduser()
     if p.exists():
@@ -178,19 +166,9 @@ def _resolve(name: str | os.PathLike, relative_to: Path | None = None) -> Path:
         raise CorpusConfigError(f"corpus config {str(name)!r} not found ({exc})") from exc
 
 
-def load_raw(path: str | os.PathLike, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+def load_raw(path: str | os.PathLike) -> dict[str, Any]:
     """Read a corpus YAML and everything it ``extends`` (deep-merged, child wins); unvalidated."""
-    p = _resolve(path).resolve()
-    if p in _chain:
-        raise CorpusConfigError(f"{p}: 'extends' cycle: {' -> '.join(str(c) for c in (*_chain, p))}")
-    doc = _read_yaml(p)
-    base = doc.pop("extends", None)
-    if base is None:
-        return doc
-    if not isinstance(base, str):
-        raise CorpusConfigError(f"{p}: extends: expected a file name, got {base!r}")
-    parent = load_raw(_resolve(base, p.parent), (*_chain, p))
-    return deep_merge(parent, doc)
+    return load_settings(_resolve(path), CorpusConfigError)
 
 
 def apply_overrides(doc: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:

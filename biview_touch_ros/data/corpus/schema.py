@@ -148,14 +148,3 @@ def check_map(doc: Any, spec: dict[str, Field], path: str) -> dict[str, Any]:
             raise CorpusConfigError(f"{sub}: missing required key ({f.doc or f.kind})")
         out[key] = check(doc[key], f, sub)
     return out
-
-
-def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """Recursive merge: mappings merge key by key, everything else in ``over`` replaces ``base``."""
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = v
-    return out
