@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -165,11 +166,57 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="bench this checkpoint instead of random-init configs")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     parser.add_argument("--json", default=None, help="also write the result as JSON to this path")
+    parser.add_argument("--train", default=None, metavar="CACHE",
+                        help="benchmark pretraining throughput on this window cache instead (bench.yaml 'train:')")
+    parser.add_argument("--train-config", default=None, metavar="NAME",
+                        help="with --train: train settings the candidates run (overrides bench.yaml train.config)")
+    parser.add_argument("--rounds", type=int, default=None, help="with --train: interleaved rounds")
+    parser.add_argument("--candidates", nargs="+", default=None, metavar="NAME",
+                        help="with --train: only these candidates (names from bench.yaml; the first is the baseline)")
+
+
+def _train_main(args: argparse.Namespace, opts: dict) -> int:
+    """``bench --train CACHE``: pretraining throughput per candidate (train/trainbench.py)."""
+    from biview_touch_ros.train.trainbench import (
+        TrainBenchError,
+        TrainBenchSettings,
+        format_train_table,
+        run_train_bench,
+    )
+
+    try:
+        doc = dict(opts.get("train") or {})
+        if args.train_config:
+            doc["config"] = args.train_config
+        if args.rounds:
+            doc["rounds"] = args.rounds
+        settings = TrainBenchSettings.from_dict(doc)
+        if args.candidates:
+            by_name = {c.name: c for c in settings.candidates}
+            unknown = [n for n in args.candidates if n not in by_name]
+            if unknown:
+                raise TrainBenchError(f"--candidates: unknown {unknown}; bench.yaml has {list(by_name)}")
+            settings = TrainBenchSettings(**{**settings.__dict__,
+                                             "candidates": tuple(by_name[n] for n in args.candidates)})
+        result = run_train_bench(args.train, settings)
+    except TrainBenchError as exc:
+        print(f"biview-touch bench --train: {exc}", file=sys.stderr)
+        return 2
+    print()
+    print(format_train_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print the table."""
     opts = load_settings(config_path("bench.yaml", args.bench_config))
+    if args.train:
+        return _train_main(args, opts)
+    opts.pop("train", None)
     for key in ("configs", "dtypes", "batch_sizes", "max_seconds"):
         if getattr(args, key) is not None:
             opts[key] = getattr(args, key)

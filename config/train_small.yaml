@@ -6,8 +6,8 @@ objective: null           # objective YAML path; null = the shipped config/objec
 variant: cross            # cross | dense | within | no_sync | no_layout (see TrainConfig.variant)
 seed: 0                   # model init, data order, masks, Delta sources and permutations derive from it
 split: train              # window-cache split the backbone is pretrained on
-steps: 250                # optimizer steps (length of the LR and EMA-momentum schedules); 250 x 16 windows
-                          # = 4000 windows: the shipped run took 7.5-15 min per backbone on 2 busy cores (fp32)
+steps: null               # optimizer steps (length of the LR and EMA-momentum schedules), or null and:
+epochs: 20                # run length in epochs of the split: steps = ceil(epochs * windows / batch_size)
 batch_size: 16            # global batch in windows (split evenly over DDP ranks); one direction per window
 lr: 2.0e-4                # AdamW peak learning rate (seed)
 weight_decay: 0.05        # AdamW weight decay on weight matrices (seed); biases / norms / embeddings: 0
@@ -19,5 +19,10 @@ delta_min_shift_frames: 60    # Delta source: same session, window end at least 
 stats_windows: 512        # training windows used for the per-taxel input mean / std
 std_floor_ratio: 0.01      # per-taxel std floor = this * median taxel std (dead taxels never divide by ~0)
 log_every: 5              # steps between metrics-log lines
-checkpoint_every: 100     # steps between resumable training-state snapshots (always at the end)
-dtype: float32            # float32 | bfloat16 (CPU autocast for the forward pass)
+checkpoint_every: 100     # steps between resumable training-state saves (always at the end)
+snapshot_every: 1000      # steps between kept backbone snapshots RUN/snapshots/step_NNNNNN.pt (0 = none)
+dtype: bfloat16           # float32 | bfloat16 (bf16 compute copies, fp32 master weights: train/precision.py)
+probe_every: 250          # steps between online probes (linear heads on frozen features; 0 = off)
+probe_windows: 384        # fixed windows of probe_split the online probe uses (train / score by session halves)
+probe_split: val          # cache split of the online probe (never the test split)
+plateau_patience: 0       # stop after this many online probes without a better phase score (0 = never)

@@ -6,6 +6,7 @@ variant: cross
 seed: 0
 split: train
 steps: 40
+epochs: null
 batch_size: 4
 lr: 2.0e-3
 weight_decay: 0.05
@@ -18,4 +19,9 @@ stats_windows: 64
 std_floor_ratio: 0.01
 log_every: 2
 checkpoint_every: 10
+snapshot_every: 0
 dtype: float32
+probe_every: 0
+probe_windows: 32
+probe_split: val
+plateau_patience: 0

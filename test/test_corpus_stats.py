@@ -222,3 +222,25 @@ def test_stats_settings_do_not_change_the_bag_digest(tmp_path: Path) -> None:
     assert corpus_config.config_digest(a) == corpus_config.config_digest(b)
     b["wrist_load"]["gravity_m_s2"] = 9.0
     assert corpus_config.config_digest(a) != corpus_config.config_digest(b)
+
+
+def test_mask_incentive_draws_pretraining_masks_and_measures_the_other_hands_gain(tiny: dict) -> None:
+    from biview_touch_ros.data.corpus.mask_stats import format_markdown, masking_incentive, sample_masks
+
+    groups = LAYOUT.group_region_mask()
+    rng = np.random.default_rng(0)
+    masks = sample_masks(groups, 0.5, 400, rng)
+    for primary, hidden in masks:
+        assert primary.any() and (hidden >= primary).all() and not hidden.all()
+        assert any((primary == g).all() for g in groups)
+    extra = np.mean([(h & ~p).sum() / (~p).sum() for p, h in masks])
+    assert 0.45 < extra < 0.55  # distractors at p = 0.5 outside the primary group
+    assert all(h.sum() == K - 1 for _, h in sample_masks(groups, 1.0, 20, rng))  # one region kept visible
+    res = masking_incentive(tiny["out"], [0.0, 1.0], draws=6, log=lambda *_: None)
+    assert set(res["per_task"]) == set(TASKS)
+    coupled = res["per_task"]["supported_box"]
+    assert coupled["coupled"] and coupled["1"]["n"] > 0
+    # the less of its own hand stays visible, the more the other hand adds on the coupled task
+    assert coupled["1"]["gain"] > coupled["0"]["gain"]
+    assert coupled["1"]["r2_own"] < coupled["0"]["r2_own"]
+    assert "| supported_box | yes |" in format_markdown(res)

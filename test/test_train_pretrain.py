@@ -62,9 +62,10 @@ def _states(tr: P.Pretrainer) -> dict[str, torch.Tensor]:
     return out
 
 
-def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(cache, tmp_path):
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(cache, tmp_path, dtype):
     torch.set_num_threads(1)
-    cfg = tiny(steps=8, batch_size=2, log_every=1, checkpoint_every=3)
+    cfg = tiny(steps=8, batch_size=2, log_every=1, checkpoint_every=3, dtype=dtype)
     straight = P.Pretrainer(cache, tmp_path / "a", cfg, progress=False)
     straight.run()
     first = P.Pretrainer(cache, tmp_path / "b", cfg, progress=False)
@@ -78,12 +79,18 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(ca
     diff = [k for k in a if not torch.equal(a[k], b[k])]
     assert not diff, diff[:5]
     assert straight.teacher.last_step == resumed.teacher.last_step == 7
-    la = [{k: v for k, v in r.items() if k != "windows_per_s"} for r in read_jsonl(tmp_path / "a" / P.METRICS_FILE)]
-    lb = [{k: v for k, v in r.items() if k != "windows_per_s"} for r in read_jsonl(tmp_path / "b" / P.METRICS_FILE)]
+    def steps(run):
+        return [{k: v for k, v in r.items() if k != "windows_per_s"}
+                for r in read_jsonl(tmp_path / run / P.METRICS_FILE) if "loss" in r]
+
+    la, lb = steps("a"), steps("b")
     assert la == lb and len(la) == 8
+    starts = [r["step"] for r in read_jsonl(tmp_path / "b" / P.METRICS_FILE) if r.get("event") == "schedule"]
+    assert starts == [0, 5]  # each segment records the run's schedule when it starts
+    before = read_jsonl(tmp_path / "b" / P.METRICS_FILE)
     again = P.Pretrainer(cache, tmp_path / "b", cfg, resume=True, progress=False).run()
     assert again.start_step == again.end_step == 8 and again.finished
-    assert read_jsonl(tmp_path / "b" / P.METRICS_FILE) == read_jsonl(tmp_path / "b" / P.METRICS_FILE)[:8]
+    assert read_jsonl(tmp_path / "b" / P.METRICS_FILE) == before
 
 
 def test_resume_refuses_other_settings_and_missing_state(cache, tmp_path):
@@ -108,11 +115,17 @@ def test_variants_use_their_own_objective_terms(cache, tmp_path, variant):
     assert ("gap_layout" in m) == cfg.uses_layout
 
 
-def test_bfloat16_autocast_option_trains(cache, tmp_path):
+def test_bfloat16_compute_copies_train_fp32_masters(cache, tmp_path):
     cfg = tiny(steps=2, batch_size=4, dtype="bfloat16")
     tr = P.Pretrainer(cache, tmp_path / "bf16", cfg, progress=False)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
     m = tr.train_step()
-    assert np.isfinite(m["loss"]) and tr.autocast.fast_dtype == torch.bfloat16
+    assert np.isfinite(m["loss"])
+    assert all(p.dtype == torch.float32 for p in tr.model.parameters())
+    assert all(p.dtype == torch.bfloat16 for p in tr.step_module.model.parameters())
+    assert tr.step_module.model is not tr.model
+    moved = [k for k, v in tr.model.state_dict().items() if v.is_floating_point() and not torch.equal(v, before[k])]
+    assert len(moved) > 10  # the optimizer stepped the fp32 masters from the bf16 gradients
 
 
 def test_collapse_is_reported_in_the_log(cache, tmp_path):
@@ -155,8 +168,8 @@ def test_train_settings_errors_name_the_field(tmp_path):
     with pytest.raises(SettingsError, match="'lr'"):
         TrainConfig.from_dict(doc, "x.yaml")
     doc = TrainConfig.load("tiny").to_dict()
-    doc["epochs"] = 3
-    with pytest.raises(SettingsError, match="unknown key.*epochs"):
+    doc["epoch"] = 3
+    with pytest.raises(SettingsError, match="unknown key.*epoch"):
         TrainConfig.from_dict(doc, "x.yaml")
     doc = TrainConfig.load("tiny").to_dict()
     doc["variant"] = "crossattn"
@@ -176,7 +189,7 @@ def test_cli_reports_bad_input_without_a_traceback(tmp_path, capsys):
 
 def test_lr_schedule_warms_up_then_decays_to_the_floor():
     cfg = tiny(steps=20, warmup_steps=4, lr=1e-3, min_lr_ratio=0.1)
-    lrs = [P.lr_at(s, cfg) for s in range(20)]
+    lrs = [P.lr_at(s, cfg, cfg.steps) for s in range(20)]
     assert lrs[0] == pytest.approx(1e-3 / 5) and lrs[3] == pytest.approx(1e-3 * 4 / 5)
     assert lrs[4] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4)
     assert all(a >= b for a, b in zip(lrs[4:], lrs[5:], strict=False))

@@ -236,3 +236,26 @@ def test_probe_shards_merge_into_one_record(setup, tmp_path):
         PR.merge_parts(out, log=lambda *_: None)
     with pytest.raises(PR.ProbeError, match="--part"):
         PR.part_file("../x")
+
+
+def test_a_controls_shard_can_run_before_the_backbones_and_must_share_their_input_stats(setup, tmp_path):
+    cache, root, backbones, _, _ = setup
+    cheap = tiny_probe_settings(head_seeds=[0], budgets=[0.5], visibilities=["full"], budget_draws=1, lr_grid=[1e-3])
+    out = tmp_path / "controls_first"
+    ctl = PR.run_probe(cache, out, {}, ["raw_mlp"], cheap, progress=False, log=lambda *_: None, part="controls",
+                       random_init_from=backbones["biview"])
+    assert set(ctl["methods"]) == {"random_init", "raw_mlp"} and ctl["methods"]["random_init"]["control"]
+    PR.run_probe(cache, out, {"biview": backbones["biview"]}, [], cheap, progress=False, log=lambda *_: None,
+                 part="backbones", random_init=False)
+    merged = PR.merge_parts(out, log=lambda *_: None)
+    assert {"random_init", "raw_mlp", "biview"} == set(merged["methods"])
+    # a backbone trained with other input statistics cannot be compared with that control
+    other = pretrain_tiny(cache, tmp_path / "other_stats", "cross")
+    ck = torch.load(other, weights_only=True)
+    ck["model"]["input_std"] = ck["model"]["input_std"] * 2.0
+    torch.save(ck, other)
+    (out / "probe.part-backbones.json").unlink()
+    PR.run_probe(cache, out, {"biview": other}, [], cheap, progress=False, log=lambda *_: None,
+                 part="backbones", random_init=False)
+    with pytest.raises(PR.ProbeError, match="another input_std"):
+        PR.merge_parts(out, log=lambda *_: None)

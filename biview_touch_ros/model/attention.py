@@ -1,13 +1,35 @@
-"""Transformer building blocks: multi-head attention through SDPA, feed-forward MLP, init.
+"""Transformer building blocks: multi-head attention, feed-forward MLP, init.
 
-All attention in the model goes through :func:`torch.nn.functional.scaled_dot_product_attention`.
+Every attention in the model goes through :func:`attend`: fp32 uses
+:func:`torch.nn.functional.scaled_dot_product_attention`; bf16 uses two matmuls with an fp32
+softmax, because the CPU flash kernel is slow on the model's many tiny sequences in bf16 (measured
+on the small config's shapes, 1 thread, forward + backward: 210 ms SDPA vs 83 ms matmul for
+13,920 sequences of length 6; 278 ms vs 45 ms for the router read-back).
 Shapes: N independent sequences, Lq query tokens, Lk key/value tokens, width d, H heads, E = d / H.
 """
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+
+def attend(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None = None, dropout_p: float = 0.0) -> Tensor:
+    """Scaled dot-product attention: q (..., Lq, E), k / v (..., Lk, E) -> (..., Lq, E).
+
+    ``attn_mask``: bool, True = may attend (broadcastable to (..., Lq, Lk)). fp32 (and anything but
+    bf16) goes to SDPA; bf16 to matmuls with the softmax in fp32 (same result to bf16 rounding).
+    """
+    if q.dtype != torch.bfloat16:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+    scores = torch.matmul(q, k.transpose(-1, -2)).float() * (q.shape[-1] ** -0.5)
+    if attn_mask is not None:
+        scores = scores.masked_fill(~attn_mask, float("-inf"))
+    probs = scores.softmax(dim=-1)
+    if dropout_p > 0.0:
+        probs = F.dropout(probs, dropout_p)
+    return torch.matmul(probs.to(v.dtype), v)
 
 
 class MultiHeadAttention(nn.Module):
@@ -68,7 +90,7 @@ class MultiHeadAttention(nn.Module):
         if q.dtype != k.dtype:  # e.g. fp32 learned queries against bf16 keys under autocast
             q = q.to(k.dtype)
         drop = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop)
+        out = attend(q, k, v, attn_mask=attn_mask, dropout_p=drop)
         return self.out_proj(out.transpose(-2, -3).flatten(-2))
 
 

@@ -128,7 +128,7 @@ def check_permutation(perm: Tensor, batch: int, num_regions: int) -> Tensor:
                          f"got {tuple(perm.shape)}")
     perm = perm.to(torch.long)
     ident = torch.arange(num_regions, device=perm.device)
-    if not bool((perm.sort(dim=-1).values == ident).all()):
+    if not torch.compiler.is_compiling() and not bool((perm.sort(dim=-1).values == ident).all()):
         raise ValueError(f"source_perm rows must each be a permutation of 0..{num_regions - 1}, got {perm.tolist()}")
     return perm
 
@@ -141,7 +141,7 @@ def check_hand(hand_t: Tensor, batch: int) -> Tensor:
     if tuple(hand_t.shape) != (batch,):
         raise ValueError(f"hand_t must have shape (B={batch},), got {tuple(hand_t.shape)}")
     hand_t = hand_t.to(torch.long)
-    if bool(((hand_t < 0) | (hand_t > 1)).any()):
+    if not torch.compiler.is_compiling() and bool(((hand_t < 0) | (hand_t > 1)).any()):
         raise ValueError(f"hand_t values must be 0 (left) or 1 (right), got {hand_t.tolist()}")
     return hand_t
 

@@ -79,7 +79,7 @@ class GeometryEmbedding(nn.Module):
 
     def table(self) -> Tensor:
         """(2, P, K, d): geometry for hand 0 (left) and hand 1 (right) at every patch and region."""
-        u = self.centroids
+        u = self.centroids.to(self.time.dtype)  # the buffer stays fp32 under a bf16 compute copy
         region = self.centroid_mlp(torch.cat([u, fourier_features(u, self.bands)], dim=-1))  # (K, d)
         g = self.time[None, :, None, :] + self.hand[:, None, None, :] + region[None, None, :, :]
         return self.norm(g)

@@ -152,7 +152,7 @@ def branch_error(z_hat: Tensor, z_t: Tensor, primary: Tensor) -> Tensor:
     if primary.dtype != torch.bool:
         raise ValueError(f"branch_error: primary must be a bool mask, got dtype {primary.dtype}")
     counts = primary.sum(dim=(1, 2))  # (B,)
-    if bool((counts == 0).any()):
+    if not torch.compiler.is_compiling() and bool((counts == 0).any()):
         empty = torch.nonzero(counts == 0).flatten()[:10].tolist()
         raise ValueError(f"branch_error: sample(s) {empty} have no primary masked token (|Omega_b| = 0)")
     cos = (z_hat.float() * z_t.detach().float()).sum(dim=-1)  # (B, P, K)

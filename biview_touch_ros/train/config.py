@@ -104,7 +104,8 @@ class TrainConfig:
     variant: str
     seed: int
     split: str
-    steps: int
+    steps: int | None
+    epochs: float | None
     batch_size: int
     lr: float
     weight_decay: float
@@ -117,7 +118,12 @@ class TrainConfig:
     std_floor_ratio: float
     log_every: int
     checkpoint_every: int
+    snapshot_every: int
     dtype: str
+    probe_every: int
+    probe_windows: int
+    probe_split: str
+    plateau_patience: int
 
     @classmethod
     def fields(cls) -> tuple[str, ...]:
@@ -134,7 +140,7 @@ class TrainConfig:
     def from_dict(cls, doc: dict, source: str = "train settings") -> TrainConfig:
         """Validate every key; raises :class:`SettingsError`."""
         check_keys(doc, cls.fields(), source)
-        for key in ("model", "split"):
+        for key in ("model", "split", "probe_split"):
             if not isinstance(doc[key], str) or not doc[key].strip():
                 raise SettingsError(f"{source}: '{key}' must be a non-empty string, got {doc[key]!r}")
         if doc["objective"] is not None and not isinstance(doc["objective"], str):
@@ -149,7 +155,8 @@ class TrainConfig:
             variant=as_choice(doc, "variant", source, VARIANTS),
             seed=as_int(doc, "seed", source, 0),
             split=doc["split"],
-            steps=as_int(doc, "steps", source, 1),
+            steps=None if doc["steps"] is None else as_int(doc, "steps", source, 1),
+            epochs=None if doc["epochs"] is None else as_float(doc, "epochs", source, 0.0, 1e6, low_open=True),
             batch_size=as_int(doc, "batch_size", source, 2),
             lr=as_float(doc, "lr", source, 0.0, 1.0, low_open=True),
             weight_decay=as_float(doc, "weight_decay", source, 0.0, 10.0),
@@ -162,11 +169,37 @@ class TrainConfig:
             std_floor_ratio=as_float(doc, "std_floor_ratio", source, 0.0, 1.0),
             log_every=as_int(doc, "log_every", source, 1),
             checkpoint_every=as_int(doc, "checkpoint_every", source, 1),
+            snapshot_every=as_int(doc, "snapshot_every", source, 0),
             dtype=as_choice(doc, "dtype", source, DTYPES),
+            probe_every=as_int(doc, "probe_every", source, 0),
+            probe_windows=as_int(doc, "probe_windows", source, 8),
+            probe_split=doc["probe_split"],
+            plateau_patience=as_int(doc, "plateau_patience", source, 0),
         )
-        if cfg.warmup_steps >= cfg.steps:
+        if cfg.steps is None and cfg.epochs is None:
+            raise SettingsError(f"{source}: give the run length as 'steps' or as 'epochs' (both are null)")
+        if cfg.steps is not None and cfg.warmup_steps >= cfg.steps:
             raise SettingsError(f"{source}: 'warmup_steps' ({cfg.warmup_steps}) must be < 'steps' ({cfg.steps})")
+        if cfg.plateau_patience and not cfg.probe_every:
+            raise SettingsError(f"{source}: 'plateau_patience' needs the online probe ('probe_every' > 0)")
         return cfg
+
+    def total_steps(self, train_windows: int) -> int:
+        """Optimizer steps of the run (the length of the LR and EMA schedules).
+
+        ``steps`` when given; otherwise ``ceil(epochs * train_windows / batch_size)``. When both
+        are given (a run resolved from ``epochs``, as recorded in its state), they must agree.
+        """
+        if self.epochs is None:
+            return int(self.steps)
+        derived = max(1, math.ceil(self.epochs * train_windows / self.batch_size))
+        if self.steps is not None and self.steps != derived:
+            raise SettingsError(f"'steps' ({self.steps}) and 'epochs' ({self.epochs:g} x {train_windows} windows /"
+                                f" batch {self.batch_size} = {derived} steps) disagree; set one of them to null")
+        if self.warmup_steps >= derived:
+            raise SettingsError(f"'warmup_steps' ({self.warmup_steps}) must be < the run's {derived} steps"
+                                f" ({self.epochs:g} epochs of {train_windows} windows)")
+        return derived
 
     def to_dict(self) -> dict[str, Any]:
         """Plain mapping that :meth:`from_dict` accepts."""
@@ -178,6 +211,10 @@ class TrainConfig:
         """A validated copy with some keys changed (``None`` values are ignored)."""
         d = self.to_dict()
         d.update({k: v for k, v in changes.items() if v is not None})
+        if changes.get("steps") is not None and changes.get("epochs") is None:
+            d["epochs"] = None  # an explicit step count replaces an epoch-stated length (and vice versa)
+        if changes.get("epochs") is not None and changes.get("steps") is None:
+            d["steps"] = None
         return TrainConfig.from_dict(d, source="train settings (overridden)")
 
     @property

@@ -50,7 +50,7 @@ from biview_touch_ros.train.interventions import (
 )
 from biview_touch_ros.train.metrics import mean_ci
 from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
-from biview_touch_ros.train.runlog import provenance, write_json
+from biview_touch_ros.train.runlog import provenance, read_jsonl, write_json
 from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, score_target_hands
 
 EVAL_FILE = "evaluation.json"
@@ -390,6 +390,41 @@ def _subset(view: CacheView, split: str, cap: int) -> tuple[np.ndarray, np.ndarr
     return eval_index(view, split, cap), pool
 
 
+def pretraining_summaries(backbones: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    """What each pretrained backbone's run did, from its run directory (``run.json``, ``metrics.jsonl``).
+
+    Per backbone: epochs seen, steps, the teacher's remaining init weight, windows/s, and the last
+    logged sync / layout gaps, target spread and online probe (with its random-init control).
+    Backbones without a run directory (controls, foreign checkpoints) are left out.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for name, path in backbones.items():
+        run_dir = Path(path).parent
+        if not (run_dir / "run.json").is_file():
+            continue
+        run = json.loads((run_dir / "run.json").read_text())
+        recs = read_jsonl(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").is_file() else []
+        steps = [r for r in recs if "loss" in r]
+        tail = steps[-max(1, len(steps) // 10):] if steps else []
+
+        def avg(key: str, rows=tail) -> float | None:
+            vals = [r[key] for r in rows if r.get(key) is not None]
+            return float(np.mean(vals)) if vals else None
+
+        seg = run.get("last_segment", {})
+        out[name] = {"variant": run.get("variant"), "epochs_seen": run.get("epochs_seen"),
+                     "steps": seg.get("end_step"), "total_steps": (run.get("schedule") or {}).get("total_steps"),
+                     "teacher_init_fraction": run.get("teacher_init_fraction"),
+                     "windows_per_s": seg.get("windows_per_s"), "dtype": seg.get("dtype"),
+                     "stop_reason": seg.get("stop_reason"),
+                     "last_10pct": {k: avg(k) for k in ("loss", "comp", "gap_sync", "gap_layout", "zt_std_ratio",
+                                                        "zhat_std_ratio")},
+                     "first_10pct": {k: avg(k, steps[:max(1, len(steps) // 10)]) for k in
+                                     ("loss", "comp", "gap_sync", "gap_layout", "zt_std_ratio")} if steps else {},
+                     "online_probe": run.get("online_probe", [])}
+    return out
+
+
 def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: EvaluateSettings,
                  cache: str | Path | None = None, skip: Sequence[str] = (), report_dir: str | Path | None = None,
                  log=print) -> dict:
@@ -409,6 +444,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
                                "head_seeds": record["settings"]["head_seeds"], "eval_splits": record["eval_splits"],
                                "horizons_ms": list(view.horizons_ms), "region_names": list(layout.region_names),
                                "timing_s": {}, "notes": []}
+    results["pretraining"] = pretraining_summaries(by_name)
     t0 = time.perf_counter()
     if "label_efficiency" not in skip:
         le = label_efficiency(probe_dir, record, view)

@@ -19,6 +19,7 @@ from matplotlib.colors import SymLogNorm  # noqa: E402
 
 __all__ = [
     "plot_confusion",
+    "plot_convergence",
     "plot_dependence_maps",
     "plot_intervention_drops",
     "plot_label_efficiency",
@@ -64,6 +65,74 @@ def plot_loss_curve(records: Sequence[Mapping], path: str | os.PathLike, title: 
     ax2.set_ylabel("batch std x sqrt(d)")
     ax2.set_title("collapse diagnostics")
     ax2.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _smooth(ys: Sequence[float], width: int) -> np.ndarray:
+    """Trailing moving average (NaN-aware) over ``width`` log points."""
+    y = np.asarray([np.nan if v is None else v for v in ys], dtype=float)
+    if width <= 1 or y.size == 0:
+        return y
+    out = np.empty_like(y)
+    for i in range(y.size):
+        seg = y[max(0, i - width + 1):i + 1]
+        out[i] = np.nanmean(seg) if np.isfinite(seg).any() else np.nan
+    return out
+
+
+def plot_convergence(records: Sequence[Mapping], path: str | os.PathLike, title: str = "convergence") -> Path:
+    """Four panels against the epoch: ranking gaps, target spread + teacher init weight, online probe.
+
+    Args:
+        records: metrics-log records: step lines with ``epoch``, ``gap_sync`` (E^Delta - E^+),
+            ``gap_layout`` (E^pi - E^+), ``zt_std_ratio``, ``zhat_std_ratio``,
+            ``teacher_init_fraction``; ``online_probe`` events with ``probe_<task>`` and
+            ``probe_<task>_random_init``.
+        path: output PNG.
+    """
+    rows = [r for r in records if "loss" in r and "step" in r]
+    probes = [r for r in records if r.get("event") == "online_probe"]
+    x = [r.get("epoch", r["step"]) for r in rows]
+    width = max(1, len(rows) // 60)
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    ax = axes[0]
+    for key, label in (("gap_sync", "sync gap E^Δ − E^+"), ("gap_layout", "layout gap E^π − E^+")):
+        ys = [r.get(key) for r in rows]
+        if any(v is not None for v in ys):
+            ax.plot(x, _smooth(ys, width), label=label)
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_title("counterfactual gaps (smoothed)")
+    ax.set_xlabel("epoch")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    ax = axes[1]
+    for key, label in (("zt_std_ratio", "target Z_T"), ("zhat_std_ratio", "prediction Z_hat")):
+        ys = [r.get(key) for r in rows]
+        if any(v is not None for v in ys):
+            ax.plot(x, _smooth(ys, width), label=label)
+    ax.set_title("spread across windows (collapse -> 0)")
+    ax.set_xlabel("epoch")
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    ys = [r.get("teacher_init_fraction") for r in rows]
+    if any(v is not None for v in ys):
+        ax.semilogy(x, [np.nan if v is None else max(v, 1e-12) for v in ys])
+    ax.set_title("teacher weight on its random init")
+    ax.set_xlabel("epoch")
+    ax = axes[3]
+    px = [r.get("epoch", r["step"]) for r in probes]
+    tasks = sorted({k[len("probe_"):] for r in probes for k in r if k.startswith("probe_")
+                    and not k.endswith("_random_init")})
+    for i, task in enumerate(tasks):
+        color = f"C{i}"
+        ax.plot(px, [r.get(f"probe_{task}", np.nan) for r in probes], "o-", color=color, ms=3, label=task)
+        ax.plot(px, [r.get(f"probe_{task}_random_init", np.nan) for r in probes], "--", color=color, lw=1,
+                label=f"{task}, random init")
+    ax.set_title("online probe (balanced acc., val subset)")
+    ax.set_xlabel("epoch")
+    if tasks:
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
     return _save(fig, path)
 
 

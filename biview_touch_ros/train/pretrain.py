@@ -16,7 +16,16 @@ Run directory (``--out RUN``):
   could drift, and a DDP run draws what the single-process run with the same global batch draws.
 * ``checkpoint.pt``: the backbone for probing (``model.checkpoint`` format, no heads).
 * ``metrics.jsonl``: one line per ``log_every`` steps (loss terms, ranking gaps, lr, momentum,
-  collapse diagnostics, windows/s) plus ``collapse_warning`` events; ``loss_curve.png``; ``run.json``.
+  ``teacher_init_fraction`` = the product of the EMA momenta so far, collapse diagnostics,
+  windows/s) plus events: ``schedule`` (run length, the teacher's init weight at the end of the
+  schedule; a ``schedule_warning`` when that exceeds :data:`TEACHER_INIT_LIMIT`),
+  ``online_probe`` (``train/online_probe.py``, against a random-init control), ``collapse_warning``
+  and ``stop`` (plateau / wall-time budget); ``loss_curve.png``, ``convergence.png``; ``run.json``.
+* ``snapshots/step_NNNNNN.pt``: the backbone every ``snapshot_every`` steps.
+
+Run length: ``steps`` or ``epochs`` of the split (the LR and EMA cosines span it). Precision:
+``dtype: bfloat16`` computes forward and backward on bf16 copies of the student and the teacher,
+with the optimizer, clipping and EMA on fp32 masters (``train/precision.py``).
 
 Multi-process: ``torchrun --nproc-per-node N -m biview_touch_ros.cli pretrain ...`` (or the
 ``biview-touch`` script under torchrun) uses DistributedDataParallel over the step module; the global
@@ -57,7 +66,9 @@ from biview_touch_ros.train.batches import (
 )
 from biview_touch_ros.train.cachedata import CacheView, open_cache
 from biview_touch_ros.train.config import SettingsError, TrainConfig
-from biview_touch_ros.train.plots import plot_loss_curve
+from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
+from biview_touch_ros.train.plots import plot_convergence, plot_loss_curve
+from biview_touch_ros.train.precision import ComputeCopy, resolve_dtype
 from biview_touch_ros.train.runlog import MetricsLog, provenance, read_jsonl, write_json
 from biview_touch_ros.train.step import PretrainStep, random_derangements
 
@@ -67,6 +78,7 @@ STATE_FILE = "train_state.pt"
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.jsonl"
 STATE_FORMAT = "biview_touch_train_state"
+TEACHER_INIT_LIMIT = 0.01  # a run whose EMA keeps more of the teacher's random init than this is "too short"
 
 
 class PretrainError(RuntimeError):
@@ -74,14 +86,27 @@ class PretrainError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------- pieces
-def lr_at(step: int, cfg: TrainConfig) -> float:
-    """Learning rate of optimizer step ``step`` (0-based): linear warm-up, then cosine to min_lr_ratio * lr."""
+def lr_at(step: int, cfg: TrainConfig, total_steps: int) -> float:
+    """Learning rate of optimizer step ``step`` (0-based) of a ``total_steps`` run: linear warm-up, then
+    cosine to min_lr_ratio * lr."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / (cfg.warmup_steps + 1)
-    span = max(1, cfg.steps - cfg.warmup_steps - 1)
+    span = max(1, total_steps - cfg.warmup_steps - 1)
     t = min(1.0, (step - cfg.warmup_steps) / span)
     floor = cfg.lr * cfg.min_lr_ratio
     return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def momentum_product(teacher: EMATeacher, updates: int) -> float:
+    """prod_{s=0}^{updates-1} m(s): the weight the EMA teacher still gives its step-0 (random) weights
+    after ``updates`` updates with its cosine schedule (exact: the same m(s) the updates use)."""
+    log_p = 0.0
+    for s in range(int(updates)):
+        m = teacher.momentum(s)
+        if m <= 0.0:
+            return 0.0
+        log_p += math.log(m)
+    return math.exp(log_p)
 
 
 def input_stats(view: CacheView, index: np.ndarray, n: int, seed: int, floor_ratio: float) -> tuple[np.ndarray,
@@ -135,6 +160,7 @@ class PretrainResult:
     windows_per_s: float
     final: dict[str, float]
     collapse_warnings: int
+    stop_reason: str = "finished"
 
     @property
     def finished(self) -> bool:
@@ -154,10 +180,13 @@ class Pretrainer:
         resume: continue from ``run_dir/train_state.pt`` (error if missing or incompatible).
         ctx: distributed context (default: from the torchrun environment).
         progress: show a tqdm progress bar on rank 0.
+        compile: run the student step and the teacher through ``torch.compile`` (measured by
+            ``bench --train``: not faster on this CPU, so off by default).
     """
 
     def __init__(self, cache: str | Path, run_dir: str | Path, cfg: TrainConfig, layout: HandLayout | None = None,
-                 resume: bool = False, ctx: dist_glue.DistContext | None = None, progress: bool = True) -> None:
+                 resume: bool = False, ctx: dist_glue.DistContext | None = None, progress: bool = True,
+                 compile: bool = False) -> None:
         self.cfg = cfg
         self.ctx = ctx or dist_glue.init_distributed("cpu")
         self.layout = layout or HandLayout.default()
@@ -176,25 +205,49 @@ class Pretrainer:
             raise PretrainError(f"model config {base.name!r} expects T={base.window} frames but the cache windows"
                                 f" have T={self.view.window}")
         self.model_cfg = base.replace(decoder=cfg.decoder)
+        try:
+            self.total_steps = cfg.total_steps(int(self.train_index.size))
+        except SettingsError as exc:
+            raise PretrainError(str(exc)) from exc
         torch.manual_seed(cfg.seed)
         self.model = BiViewTouch(self.model_cfg, self.layout).to(self.ctx.device)
         mean, std = input_stats(self.view, self.train_index, cfg.stats_windows, cfg.seed, cfg.std_floor_ratio)
         self.model.set_input_stats(torch.from_numpy(mean), torch.from_numpy(std))
-        self.step_module = PretrainStep(self.model, self.objective, cfg.uses_sync, cfg.uses_layout)
-        # DDP broadcasts rank 0's weights here; the teacher is copied from the synchronized student
-        self.ddp = dist_glue.wrap_ddp(self.step_module, self.ctx, find_unused_parameters=False)
         self.teacher = EMATeacher(self.model.encoder, self.model_cfg.d_e, self.model_cfg.d_d,
                                   self.objective.momentum_start, self.objective.momentum_end,
-                                  total_steps=cfg.steps, projection_seed=self.objective.projection_seed)
+                                  total_steps=self.total_steps, projection_seed=self.objective.projection_seed)
         self.teacher.to(self.ctx.device)
+        # bf16: forward / backward on compute copies, optimizer and EMA on the fp32 masters
+        self.compute_dtype = resolve_dtype(cfg.dtype)
+        self.student_copy = self.teacher_copy = None
+        compute_model, self.teacher_fn = self.model, self.teacher.targets
+        if self.compute_dtype != torch.float32:
+            self.student_copy = ComputeCopy(self.model, self.compute_dtype)
+            self.teacher_copy = ComputeCopy(self.teacher, self.compute_dtype)
+            compute_model, self.teacher_fn = self.student_copy.module, self.teacher_copy.module.targets
+        self.step_module = PretrainStep(compute_model, self.objective, cfg.uses_sync, cfg.uses_layout)
+        self.ddp = dist_glue.wrap_ddp(self.step_module, self.ctx, find_unused_parameters=False)
+        if compile:
+            self.ddp = torch.compile(self.ddp)
+            self.teacher_fn = torch.compile(self.teacher_fn)
         self.optimizer = build_optimizer(self.model, cfg)
         self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
                                          cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
                                          self.ctx.rank, self.ctx.world_size)
         self.step = 0
+        self.probe_history: list[dict[str, Any]] = []
         if resume:
             self._load_state()
-        self.autocast = torch.autocast(self.ctx.device.type, dtype=torch.bfloat16, enabled=cfg.dtype == "bfloat16")
+        self.online_probe = self.random_init_scores = None
+        if cfg.probe_every and self.ctx.is_main:
+            try:
+                self.online_probe = OnlineProbe(self.view, probe_indices(self.view, cfg.probe_split, cfg.probe_windows))
+            except ValueError as exc:
+                raise PretrainError(f"{cache}: {exc}") from exc
+            control = BiViewTouch(self.model_cfg, self.layout).to(self.ctx.device)  # fresh weights, same stats
+            control.load_state_dict({k: v for k, v in self.model.state_dict().items()
+                                     if k in ("input_mean", "input_std")}, strict=False)
+            self.random_init_scores = self.online_probe.score(control)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
@@ -202,6 +255,8 @@ class Pretrainer:
         return {
             "format": STATE_FORMAT,
             "step": self.step,
+            "total_steps": self.total_steps,
+            "probe_history": self.probe_history,
             "train_config": self.cfg.to_dict(),
             "model_config": self.model_cfg.to_dict(),
             "objective": self.objective.to_dict(),
@@ -243,6 +298,7 @@ class Pretrainer:
         self.teacher.load_state_dict(st["teacher"])
         self.optimizer.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
+        self.probe_history = list(st.get("probe_history", []))
 
     def save(self) -> None:
         """Write ``train_state.pt`` and ``checkpoint.pt`` atomically (rank 0 only)."""
@@ -253,9 +309,34 @@ class Pretrainer:
         torch.save(self.state_dict(), tmp)
         tmp.replace(self.run_dir / STATE_FILE)
         save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=provenance(
-            kind="pretrained backbone", variant=self.cfg.variant, step=self.step, total_steps=self.cfg.steps,
+            kind="pretrained backbone", variant=self.cfg.variant, step=self.step, total_steps=self.total_steps,
+            epochs_seen=round(self.sampler.epoch_of(self.step), 4), teacher_init_fraction=self.teacher_init_fraction(),
             train_config=self.cfg.to_dict(), objective=self.objective.to_dict(), cache=self.view.identity(),
         ))
+
+    def save_snapshot(self) -> Path | None:
+        """Keep a copy of the backbone at this step as ``RUN/snapshots/step_NNNNNN.pt`` (rank 0)."""
+        if not self.ctx.is_main:
+            return None
+        path = self.run_dir / "snapshots" / f"step_{self.step:06d}.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return save_checkpoint(path, self.model, self.layout, provenance=provenance(
+            kind="pretrained backbone snapshot", variant=self.cfg.variant, step=self.step,
+            total_steps=self.total_steps, epochs_seen=round(self.sampler.epoch_of(self.step), 4),
+            train_config=self.cfg.to_dict(), objective=self.objective.to_dict(), cache=self.view.identity()))
+
+    # ------------------------------------------------------------------ schedule accounting
+    def teacher_init_fraction(self, upto: int | None = None) -> float:
+        """Weight of the teacher's random initialisation after ``upto`` EMA updates (default: so far).
+
+        The EMA keeps prod_{s < upto} m(s) of its step-0 weights (each update multiplies them by m);
+        see :func:`momentum_product`.
+        """
+        if not hasattr(self, "_log_m_cum"):
+            logs = [math.log(max(self.teacher.momentum(i), 1e-300)) for i in range(self.total_steps)]
+            self._log_m_cum = np.concatenate([[0.0], np.cumsum(logs)])
+        n = min(max(int(self.step if upto is None else upto), 0), self.total_steps)
+        return float(math.exp(self._log_m_cum[n]))
 
     # ------------------------------------------------------------------ one step
     def _tensors(self, batch) -> dict[str, torch.Tensor]:
@@ -297,16 +378,17 @@ class Pretrainer:
         batch = self.sampler.batch(s)
         t = self._tensors(batch)
         masks, perm = self._draws(s, batch.index.size)
-        lr = lr_at(s, cfg)
+        lr = lr_at(s, cfg, self.total_steps)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        self.model.train()
-        with self.autocast:
-            z_t = self.teacher.targets(t["target"]).float()
-            out = self.ddp(t["target"], t["source"], t.get("shifted"), t["hand"], masks.masked, masks.primary,
-                           z_t, perm)
+        self.step_module.train()
+        z_t, out = self._forward(t, masks, perm)
         self.optimizer.zero_grad(set_to_none=True)
+        if self.student_copy is not None:
+            self.student_copy.zero_grad()
         out["loss"].backward()
+        if self.student_copy is not None:
+            self.student_copy.push_grads()
         params = [p for p in self.model.parameters() if p.requires_grad]
         if cfg.grad_clip > 0:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
@@ -318,10 +400,22 @@ class Pretrainer:
         self.step = s + 1
         zt_stats, zh_stats = collapse_stats(z_t), collapse_stats(out["z_hat"])
         metrics = {k: float(v.detach()) for k, v in out.items() if k not in ("z_hat", "e_plus") and v.dim() == 0}
-        metrics.update(lr=lr, momentum=momentum, grad_norm=grad_norm, delta_fallback=batch.delta_fallback,
+        metrics.update(lr=lr, momentum=momentum, teacher_init_fraction=self.teacher_init_fraction(),
+                       grad_norm=grad_norm, delta_fallback=batch.delta_fallback,
                        zt_std_ratio=zt_stats["batch_std_ratio"], zhat_std_ratio=zh_stats["batch_std_ratio"],
                        zt_mean_norm=zt_stats["mean_norm"])
         return metrics
+
+    def _forward(self, t: dict[str, torch.Tensor], masks: FunctionalMask, perm: torch.Tensor | None):
+        """EMA targets and the student's loss terms of one batch, in the compute dtype."""
+        cast = (lambda x: x) if self.student_copy is None else self.student_copy.cast
+        if self.student_copy is not None:
+            self.student_copy.pull()
+            self.teacher_copy.pull()
+        z_t = self.teacher_fn(cast(t["target"])).float()
+        out = self.ddp(cast(t["target"]), cast(t["source"]), cast(t.get("shifted")), t["hand"], masks.masked,
+                       masks.primary, z_t, perm)
+        return z_t, out
 
     @torch.no_grad()
     def probe_loss(self, probe_step: int = 0, batches: int = 2) -> dict[str, float]:
@@ -335,17 +429,14 @@ class Pretrainer:
         """
         saved = self.step
         acc: dict[str, float] = {}
-        self.model.eval()
+        self.step_module.eval()
         try:
             for i in range(batches):
                 self.step = probe_step + i
                 batch = self.sampler.batch(self.step)
                 t = self._tensors(batch)
                 masks, perm = self._draws(self.step, batch.index.size)
-                with self.autocast:
-                    z_t = self.teacher.targets(t["target"]).float()
-                    out = self.step_module(t["target"], t["source"], t.get("shifted"), t["hand"], masks.masked,
-                                           masks.primary, z_t, perm)
+                z_t, out = self._forward(t, masks, perm)
                 vals = {k: float(out[k]) for k in ("loss", "comp", "sync", "layout")}
                 vals["zt_std_ratio"] = collapse_stats(z_t)["batch_std_ratio"]
                 for k, v in vals.items():
@@ -355,26 +446,64 @@ class Pretrainer:
         return acc
 
     # ------------------------------------------------------------------ loop
-    def run(self, stop_after: int | None = None) -> PretrainResult:
-        """Train from the current step to ``cfg.steps`` (or to ``stop_after``), logging and checkpointing.
+    def schedule_report(self) -> dict[str, Any]:
+        """Length of the run and what its EMA schedule leaves of the teacher's random initialisation."""
+        end_fraction = self.teacher_init_fraction(self.total_steps)
+        return {"total_steps": self.total_steps, "epochs": round(self.sampler.epoch_of(self.total_steps), 4),
+                "train_windows": int(self.train_index.size), "teacher_init_fraction_at_end": end_fraction,
+                "too_short": end_fraction > TEACHER_INIT_LIMIT}
+
+    def _probe(self, mlog: MetricsLog, bar: Any) -> bool:
+        """Online probe at this step (rank 0): log it; True when the plateau rule says stop."""
+        scores = self.online_probe.score(self.model)
+        rec = {"step": self.step, "epoch": round(self.sampler.epoch_of(self.step), 4),
+               **{f"probe_{k}": v for k, v in scores.items()},
+               **{f"probe_{k}_random_init": v for k, v in self.random_init_scores.items()}}
+        self.probe_history.append(rec)
+        mlog.write({"event": "online_probe", **rec})
+        _write_line(bar, f"online probe step {self.step}: " + ", ".join(
+            f"{k} {scores[k]:.3f} (random init {self.random_init_scores[k]:.3f})" for k in scores))
+        patience = self.cfg.plateau_patience
+        if not patience or len(self.probe_history) <= patience:
+            return False
+        best_before = max(r["probe_phase"] for r in self.probe_history[:-patience])
+        return all(r["probe_phase"] <= best_before for r in self.probe_history[-patience:])
+
+    def run(self, stop_after: int | None = None, budget_s: float | None = None) -> PretrainResult:
+        """Train from the current step to the run's total steps (or to ``stop_after``), logging and checkpointing.
 
         Args:
             stop_after: stop once this absolute step count is reached (an "interruption"; the
-                schedules still span ``cfg.steps``).
+                schedules still span the whole run).
+            budget_s: stop (resumably) once this much wall time has passed in this call.
         """
         cfg, main = self.cfg, self.ctx.is_main
-        end = cfg.steps if stop_after is None else min(cfg.steps, int(stop_after))
+        total = self.total_steps
+        end = total if stop_after is None else min(total, int(stop_after))
         start = self.step
         if start >= end:
-            log.info("pretrain: already at step %d of %d; nothing to do", start, cfg.steps)
-            return PretrainResult(self.run_dir, start, start, cfg.steps, 0.0, 0.0, {}, 0)
+            log.info("pretrain: already at step %d of %d; nothing to do", start, total)
+            return PretrainResult(self.run_dir, start, start, total, 0.0, 0.0, {}, 0)
         mlog = MetricsLog(self.run_dir / METRICS_FILE, resume_step=start if start > 0 else None, enabled=main)
-        bar = _progress(total=cfg.steps, initial=start, enabled=main and self.progress)
+        bar = _progress(total=total, initial=start, enabled=main and self.progress)
+        sched = self.schedule_report()
+        if main:
+            mlog.write({"event": "schedule", "step": start, **sched})
+            if sched["too_short"]:
+                msg = (f"run too short for its EMA schedule: after {total} steps ({sched['epochs']:g} epochs)"
+                       f" {100 * sched['teacher_init_fraction_at_end']:.1f} % of the teacher is still its random"
+                       f" initialisation (limit {100 * TEACHER_INIT_LIMIT:g} %); train longer or lower"
+                       " momentum_start")
+                mlog.write({"event": "schedule_warning", "step": start, "message": msg})
+                _write_line(bar, "WARNING " + msg)
         warnings = 0
         final: dict[str, float] = {}
+        stop_reason = "finished" if end == total else "stop_after"
         t0 = time.perf_counter()
         t_last, steps_last = t0, start
         try:
+            if self.online_probe is not None and start == 0:
+                self._probe(mlog, bar)
             while self.step < end:
                 m = self.train_step()
                 s = self.step
@@ -397,22 +526,43 @@ class Pretrainer:
                     final = m
                     bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "comp", "sync", "layout") if k in m})
                 bar.update(1)
-                if s % cfg.checkpoint_every == 0 or s == end:
+                plateau = (self.online_probe is not None and (s % cfg.probe_every == 0 or s == end)
+                           and self._probe(mlog, bar))
+                out_of_time = budget_s is not None and time.perf_counter() - t0 >= budget_s
+                if self.ctx.distributed and (budget_s is not None or cfg.plateau_patience):
+                    # every rank must stop at the same step: rank 0 alone probes, clocks differ
+                    flags = dist_glue.all_reduce_mean({"plateau": float(plateau), "time": float(out_of_time)},
+                                                      self.ctx)
+                    plateau, out_of_time = flags["plateau"] > 0, flags["time"] > 0
+                if cfg.snapshot_every and (s % cfg.snapshot_every == 0 or s == end):
+                    self.save_snapshot()
+                if s % cfg.checkpoint_every == 0 or s == end or plateau or out_of_time:
                     self.save()
+                if plateau or out_of_time:
+                    stop_reason = "plateau" if plateau else "wall-time budget"
+                    if main:
+                        mlog.write({"event": "stop", "step": s, "reason": stop_reason})
+                        _write_line(bar, f"stopping at step {s}: {stop_reason}")
+                    break
         finally:
             bar.close()
         seconds = time.perf_counter() - t0
         done = self.step - start
-        result = PretrainResult(self.run_dir, start, self.step, cfg.steps, seconds,
-                                done * cfg.batch_size / max(seconds, 1e-9), final, warnings)
+        result = PretrainResult(self.run_dir, start, self.step, total, seconds,
+                                done * cfg.batch_size / max(seconds, 1e-9), final, warnings,
+                                stop_reason if self.step < total else "finished")
         if main:
             records = read_jsonl(self.run_dir / METRICS_FILE)
             plot_loss_curve(records, self.run_dir / "loss_curve.png", title=f"pretraining ({cfg.variant})")
+            plot_convergence(records, self.run_dir / "convergence.png", title=f"convergence ({cfg.variant})")
             write_json(self.run_dir / "run.json", {
                 "variant": cfg.variant, "train_config": cfg.to_dict(), "model_config": self.model_cfg.to_dict(),
                 "objective": self.objective.to_dict(), "cache": self.view.identity(),
                 "parameters": self.model.num_parameters(), "world_size": self.ctx.world_size,
+                "schedule": sched, "teacher_init_fraction": self.teacher_init_fraction(),
+                "epochs_seen": round(self.sampler.epoch_of(self.step), 4), "online_probe": self.probe_history,
                 "last_segment": {"start_step": start, "end_step": self.step, "seconds": round(seconds, 2),
+                                 "stop_reason": result.stop_reason,
                                  "windows_per_s": round(result.windows_per_s, 3), "dtype": cfg.dtype,
                                  "torch_threads": torch.get_num_threads()},
                 "final_metrics": final, "collapse_warnings": warnings,
@@ -455,13 +605,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="small", help="train settings: name (config/train_<name>.yaml) or path")
     parser.add_argument("--variant", choices=("cross", "dense", "within", "no_sync", "no_layout"),
                         help="override the settings' variant")
-    parser.add_argument("--steps", type=int, help="override the number of optimizer steps")
+    parser.add_argument("--steps", type=int, help="override the run length in optimizer steps")
+    parser.add_argument("--epochs", type=float, help="override the run length in epochs of the split")
     parser.add_argument("--batch-size", type=int, help="override the global batch size")
     parser.add_argument("--seed", type=int, help="override the seed")
     parser.add_argument("--dtype", choices=("float32", "bfloat16"), help="override the compute dtype")
     parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
     parser.add_argument("--stop-after", type=int, metavar="STEP",
-                        help="stop at this step (schedules still span --steps; continue later with --resume)")
+                        help="stop at this step (schedules still span the run; continue later with --resume)")
+    parser.add_argument("--budget-minutes", type=float, metavar="MIN",
+                        help="stop resumably after this much wall time (continue later with --resume)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads per process (0 = default)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -473,7 +626,7 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        cfg = TrainConfig.load(args.config).replace(variant=args.variant, steps=args.steps,
+        cfg = TrainConfig.load(args.config).replace(variant=args.variant, steps=args.steps, epochs=args.epochs,
                                                     batch_size=args.batch_size, seed=args.seed, dtype=args.dtype)
     except SettingsError as exc:
         print(f"biview-touch pretrain: {exc}", file=sys.stderr)
@@ -481,7 +634,8 @@ def main(args: argparse.Namespace) -> int:
     ctx = dist_glue.init_distributed(args.device)
     try:
         trainer = Pretrainer(args.cache, args.out, cfg, resume=args.resume, ctx=ctx, progress=not args.no_progress)
-        result = trainer.run(stop_after=args.stop_after)
+        budget = None if args.budget_minutes is None else 60.0 * args.budget_minutes
+        result = trainer.run(stop_after=args.stop_after, budget_s=budget)
     except (PretrainError, ValueError, FileNotFoundError) as exc:
         print(f"biview-touch pretrain: {exc}", file=sys.stderr)
         return 2
@@ -489,7 +643,8 @@ def main(args: argparse.Namespace) -> int:
         with contextlib.suppress(Exception):
             dist_glue.shutdown(ctx)
     if ctx.is_main:
-        state = "finished" if result.finished else f"stopped at step {result.end_step}/{result.total_steps}"
+        state = ("finished" if result.finished else
+                 f"stopped at step {result.end_step}/{result.total_steps} ({result.stop_reason})")
         print(f"pretrain {cfg.variant}: {state}; steps {result.start_step}->{result.end_step} in "
               f"{result.seconds:.1f} s ({result.windows_per_s:.2f} windows/s); loss "
               f"{result.final.get('loss', float('nan')):.4f}; collapse warnings {result.collapse_warnings};"

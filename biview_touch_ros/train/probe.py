@@ -494,12 +494,16 @@ def random_init_checkpoint(reference: Path, out: Path, layout: HandLayout, seed:
 # ---------------------------------------------------------------------------------------- probe run
 def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path], baselines: Sequence[str],
               settings: ProbeSettings, layout: HandLayout | None = None, progress: bool = True,
-              log=print, part: str | None = None, random_init: bool = True) -> dict[str, Any]:
+              log=print, part: str | None = None, random_init: bool = True,
+              random_init_from: Path | None = None) -> dict[str, Any]:
     """Train and score every (method, visibility, draw, budget, seed); returns the ``probe.json`` record.
 
     ``part``: write ``probe.part-<part>.json`` instead of ``probe.json`` (one shard of methods, run
     in its own process on the same OUT; :func:`merge_parts` joins the shards). ``random_init=False``
-    leaves the random-init control to another shard.
+    leaves the random-init control to another shard. ``random_init_from``: build the control from
+    this checkpoint's architecture and input statistics instead of the first backbone's (so a
+    controls shard can run before the backbones it controls for are trained; :func:`merge_parts`
+    checks that the statistics agree).
     """
     record_file = PROBE_FILE if part is None else part_file(part)
     layout = layout or HandLayout.default()
@@ -507,8 +511,8 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     backbones = dict(backbones)
-    if settings.random_init_seed is not None and backbones and random_init:
-        ref = next(iter(backbones.values()))
+    if settings.random_init_seed is not None and (backbones or random_init_from is not None) and random_init:
+        ref = random_init_from if random_init_from is not None else next(iter(backbones.values()))
         backbones[RANDOM_INIT] = random_init_checkpoint(Path(ref), out / "controls" / f"{RANDOM_INIT}.pt", layout,
                                                         settings.random_init_seed)
     plan = budget_plan(view, settings)
@@ -669,10 +673,31 @@ def merge_parts(out: str | Path, log=print) -> dict[str, Any]:
             raise ProbeError(f"{p.name}: method(s) {clash} were also trained by another shard")
         merged["methods"].update(r["methods"])
         merged["runs"] += r["runs"]
+    _check_control_stats(merged["methods"])
     write_json(out / PROBE_FILE, merged)
     log(f"probe: merged {len(parts)} shards ({len(merged['methods'])} methods, {len(merged['runs'])} runs) into"
         f" {out / PROBE_FILE}")
     return merged
+
+
+def _check_control_stats(methods: Mapping[str, Any]) -> None:
+    """The random-init control must share the input statistics of every frozen backbone of its config.
+
+    (A controls shard may have built it from another checkpoint: ``--random-init-from``.)
+    """
+    control = [m for m in methods.values() if m.get("kind") == "frozen" and m.get("control")]
+    if not control:
+        return
+    ref = load_checkpoint(control[0]["backbone"])
+    for name, m in methods.items():
+        if m.get("kind") != "frozen" or m.get("control") or m.get("model_config") != ref.config.name:
+            continue
+        other = load_checkpoint(m["backbone"])
+        for key in ("input_mean", "input_std"):
+            if not torch.equal(ref.model_state[key], other.model_state[key]):
+                raise ProbeError(f"the random-init control ({control[0]['backbone']}) has another {key} than"
+                                 f" backbone {name!r} ({m['backbone']}): build the control from a checkpoint"
+                                 " trained on the same cache split, seed and stats_windows")
 
 
 def _fmt_loss(x: float | None) -> str:
@@ -819,6 +844,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run a shard of the methods in its own process: write probe.part-NAME.json")
     parser.add_argument("--no-random-init", action="store_true",
                         help="leave the random-init control out of this run (another --part trains it)")
+    parser.add_argument("--random-init-from", default=None, metavar="CHECKPOINT",
+                        help="architecture and input statistics of the random-init control (default: the first"
+                             " --backbone); lets a controls shard run before the backbones are trained")
     parser.add_argument("--merge-parts", action="store_true",
                         help="only join OUT/probe.part-*.json into OUT/probe.json (no training)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
@@ -839,11 +867,12 @@ def main(args: argparse.Namespace) -> int:
         unknown = [b for b in baselines if b not in BASELINES]
         if unknown:
             raise ProbeError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
-        if not backbones and not baselines:
+        if not backbones and not baselines and not args.random_init_from:
             raise ProbeError("nothing to probe: give --backbone NAME=CHECKPOINT and/or --baselines")
         layout = HandLayout.default()
         record = run_probe(args.cache, args.out, backbones, baselines, settings, layout, progress=not args.no_progress,
-                           part=args.part, random_init=not args.no_random_init)
+                           part=args.part, random_init=not args.no_random_init,
+                           random_init_from=Path(args.random_init_from) if args.random_init_from else None)
         if args.export:
             name = args.export_backbone or next(iter(backbones), None)
             if name not in backbones:

@@ -184,6 +184,27 @@ def _fmt(x: float, digits: int = 2) -> str:
     return NA if not math.isfinite(x) else f"{x:+.{digits}f}"
 
 
+def pretraining_table(res: Mapping) -> str:
+    """One row per pretrained backbone: length, teacher init weight, speed, first vs last 10 % of the log,
+    and the last online probe against its random-init control."""
+    rows = []
+    for m, p in res.get("pretraining", {}).items():
+        first, last = p.get("first_10pct", {}), p.get("last_10pct", {})
+        probe = (p.get("online_probe") or [{}])[-1]
+
+        def fl(key: str, digits: int = 3, first=first, last=last) -> str:
+            return f"{_num(first.get(key), digits)} → {_num(last.get(key), digits)}"
+
+        init = p.get("teacher_init_fraction")
+        rows.append([m, p.get("variant") or "", _num(p.get("epochs_seen"), 2),
+                     f"{p.get('steps')}/{p.get('total_steps')}", NA if init is None else f"{init:.1e}",
+                     f"{_num(p.get('windows_per_s'), 1)} ({p.get('dtype')})", fl("comp"), fl("gap_sync"),
+                     fl("gap_layout"), fl("zt_std_ratio", 2),
+                     f"{_num(probe.get('probe_phase'), 3)} / {_num(probe.get('probe_phase_random_init'), 3)}"])
+    return _table(["backbone", "variant", "epochs", "steps", "teacher init weight", "windows/s", "L_comp first → last",
+                   "sync gap", "layout gap", "target spread", "online phase bAcc / random init"], rows)
+
+
 def sync_ablation_table(res: Mapping, split: str) -> str:
     """Seed Table "Ablation of the synchronization objective" + temporal-shift drop."""
     pair = res["settings"]["sync_ablation"]
@@ -346,6 +367,9 @@ def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
         if recs:
             p = plots.plot_loss_curve(recs, out / f"loss_{m.split('/')[0]}.png", title=f"pretraining {m}")
             made.append((f"Pretraining loss: {m.split('/')[0]}", p.name))
+            p = plots.plot_convergence(recs, out / f"convergence_{m.split('/')[0]}.png",
+                                       title=f"convergence {m.split('/')[0]}")
+            made.append((f"Pretraining convergence: {m.split('/')[0]}", p.name))
     return made
 
 
@@ -367,6 +391,10 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
         "## Findings (claims.json)",
         "",
         *claims_section(res),
+        "",
+        "## Pretraining runs (first vs last 10 % of each run's log; online probe at the last step)",
+        "",
+        pretraining_table(res) if res.get("pretraining") else "No pretraining run directories were found.",
         "",
         f"## Label efficiency ({split} split, full visibility, balanced accuracy %)",
         "",

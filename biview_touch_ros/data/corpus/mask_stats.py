@@ -1,0 +1,196 @@
+"""Does the pretraining mask leave the other hand anything to add? A corpus statistic per mask rate.
+
+``corpus_stats.json`` shows that a single masked region is predicted from the rest of its own
+hand almost perfectly (R^2 gain from the other hand <= 0.013), while the coupling-target regions
+masked *together* gain up to 0.4 on coupled tasks. The completion objective only rewards reading
+the other hand where the own hand's visible context falls short, so this module measures that
+incentive directly for the functional masks pretraining draws (``model/masking.py``): a primary
+functional group of the layout (uniform) plus distractor regions masked independently with
+probability ``p``, at least one region left visible, for several ``p``.
+
+For each task, role (active / support as the target hand) and mask draw, a ridge regression
+predicts the primary group's summed region signal (lag 0) from the target hand's *visible*
+regions (own) or those plus every region of the other hand (own + other), at the lags of
+``stats.ridge_lag_s`` (same signals, standardization, penalty and session halves as
+``data/corpus/stats.py``'s ``completion``). Reported per task and p: mean R^2 (own), R^2
+(own + other) and their gain over the draws, and the means over coupled / uncoupled tasks.
+A gain near 0 at the pretraining p says the objective is satisfiable from the target hand alone.
+
+Shapes: K regions, G functional groups, L lags, n samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from biview_touch_ros.data.corpus.stats import ROLES, _lagged, _layout_of, _prepare, _Prepared, load_corpus_signals
+
+__all__ = ["format_markdown", "masking_incentive", "sample_masks"]
+
+
+def sample_masks(group_regions: np.ndarray, p: float, draws: int, rng: np.random.Generator) -> list[tuple[np.ndarray,
+                                                                                                        np.ndarray]]:
+    """``draws`` (primary (K,) bool, hidden (K,) bool) masks like ``sample_functional_mask`` draws per window.
+
+    Args:
+        group_regions: (G, K) bool functional groups (``HandLayout.group_region_mask()``).
+        p: distractor probability per region outside the primary group.
+    """
+    G, K = group_regions.shape
+    out = []
+    for _ in range(draws):
+        primary = group_regions[rng.integers(G)]
+        u = rng.random(K)
+        hidden = primary | ((u < p) & ~primary)
+        if hidden.all():  # keep one region visible: the distractor closest to staying visible
+            cand = np.flatnonzero(~primary)
+            hidden[cand[np.argmax(u[cand])]] = False
+        out.append((primary.copy(), hidden))
+    return out
+
+
+def _halves(sessions: list[_Prepared]) -> dict[str, list[_Prepared]]:
+    groups: dict[str, list[_Prepared]] = {}
+    for p in sorted(sessions, key=lambda q: q.index):
+        groups.setdefault(p.active, []).append(p)
+    ordered = [p for key in sorted(groups) for p in groups[key]]
+    return {"fit": ordered[0::2], "score": ordered[1::2]}
+
+
+def _task_incentive(sessions: list[_Prepared], sc: dict[str, Any], rate: float, masks: list[tuple[np.ndarray,
+                    np.ndarray]], K: int) -> dict[str, float] | None:
+    lo, hi = sc["ridge_lag_s"]
+    st = sc["ridge_lag_step_s"]
+    lags = sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
+    m = max(abs(v) for v in lags)
+    halves = _halves(sessions)
+    if not halves["fit"] or not halves["score"]:
+        return None
+    L = len(lags)
+    own_cols = np.arange(L * K).reshape(L, K)
+    other_cols = L * K + np.arange(L * K)
+    r2s: dict[str, list[float]] = {"own": [], "own_other": []}
+    for role in ROLES:
+        other = "support" if role == "active" else "active"
+        mats, targets = {}, {}
+        for half, ps in halves.items():
+            blocks, ys = [], []
+            for p in ps:
+                T = len(p.region[role])
+                rows = np.arange(m, T - m, sc["frame_step"])
+                if len(rows) == 0:
+                    continue
+                blocks.append(np.concatenate([_lagged(p.region[role], lags, rows),
+                                              _lagged(p.region[other], lags, rows)], axis=1))
+                ys.append(p.region[role][rows])  # (n, K) lag-0 own regions: the targets
+            if not blocks:
+                return None
+            mats[half], targets[half] = np.concatenate(blocks), np.concatenate(ys)
+        Xf, Xs = mats["fit"], mats["score"]
+        mu, sd = Xf.mean(axis=0), Xf.std(axis=0)
+        sd = np.where(sd > 1e-12, sd, 1.0)
+        Zf, Zs = (Xf - mu) / sd, (Xs - mu) / sd
+        Gram = Zf.T @ Zf / len(Zf)
+        for primary, hidden in masks:
+            yf, ys = targets["fit"][:, primary].sum(axis=1), targets["score"][:, primary].sum(axis=1)
+            if ys.std() < sc["min_target_std"]:
+                continue
+            own = own_cols[:, ~hidden].ravel()
+            for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols]))):
+                A = Gram[np.ix_(cols, cols)] + sc["ridge_alpha"] * np.eye(len(cols))
+                w = np.linalg.solve(A, Zf[:, cols].T @ (yf - yf.mean()) / len(Zf))
+                pred = yf.mean() + Zs[:, cols] @ w
+                r2s[name].append(1.0 - float(((ys - pred) ** 2).sum() / ((ys - ys.mean()) ** 2).sum()))
+    if not r2s["own"]:
+        return None
+    own, both = float(np.mean(r2s["own"])), float(np.mean(r2s["own_other"]))
+    return {"r2_own": round(own, 4), "r2_own_other": round(both, 4), "gain": round(both - own, 4),
+            "n": len(r2s["own"])}
+
+
+def masking_incentive(corpus_dir: str | Path, p_values: list[float], draws: int = 40, seed: int = 0,
+                      log=print) -> dict[str, Any]:
+    """The statistic of the module docstring for every task of a written corpus and every ``p``."""
+    man, signals = load_corpus_signals(corpus_dir)
+    full = man["config"]  # the validated corpus config the bags were written with
+    sc, rate = full["stats"], float(full["glove"]["rate_hz"])
+    layout = _layout_of(man)
+    wl = full["wrist_load"]
+    prepared: dict[str, list[_Prepared]] = {}
+    for sig in signals:
+        pr = _prepare(sig, sc, rate, full["tracker"]["home"], np.asarray(wl["normal"], dtype=np.float64),
+                      wl["gravity_m_s2"])
+        if pr is not None:
+            prepared.setdefault(sig.task, []).append(pr)
+    groups = layout.group_region_mask()
+    tasks = man.get("tasks", {})
+    out: dict[str, Any] = {"format": "biview_touch_mask_incentive", "corpus": str(corpus_dir), "draws": draws,
+                           "seed": seed, "p_values": list(p_values), "groups": list(layout.group_names),
+                           "per_task": {}, "summary": {}}
+    for p in p_values:
+        masks = sample_masks(groups, p, draws, np.random.default_rng([seed, int(round(p * 1000))]))
+        key = f"{p:g}"
+        for task, ps in sorted(prepared.items()):
+            res = _task_incentive(ps, sc, rate, masks, layout.num_regions)
+            out["per_task"].setdefault(task, {"coupled": bool(tasks.get(task, {}).get("coupled", False))})[key] = res
+        for label, coupled in (("coupled", True), ("uncoupled", False)):
+            rows = [v[key] for v in out["per_task"].values() if v["coupled"] == coupled and v.get(key)]
+            if rows:
+                out["summary"].setdefault(label, {})[key] = {
+                    k: round(float(np.mean([r[k] for r in rows])), 4) for k in ("r2_own", "r2_own_other", "gain")}
+        log(f"mask incentive p={key}: " + ", ".join(
+            f"{lab} gain {out['summary'].get(lab, {}).get(key, {}).get('gain', float('nan')):+.3f}"
+            for lab in ("coupled", "uncoupled")))
+    return out
+
+
+def format_markdown(res: dict[str, Any]) -> str:
+    """Markdown tables of :func:`masking_incentive`'s result: gain per task and p, then the summary."""
+    ps = [f"{p:g}" for p in res["p_values"]]
+    lines = [f"Other-hand R² gain for the primary group (ridge, own visible regions vs + other hand), "
+             f"{res['draws']} mask draws per p; corpus `{res['corpus']}`.", "",
+             "| task | coupled | " + " | ".join(f"p = {p}" for p in ps) + " |",
+             "|---|---|" + "---|" * len(ps)]
+    for task, row in res["per_task"].items():
+        cells = []
+        for p in ps:
+            r = row.get(p)
+            cells.append("n/a" if not r else f"{r['gain']:+.3f} ({r['r2_own']:.2f} → {r['r2_own_other']:.2f})")
+        lines.append(f"| {task} | {'yes' if row['coupled'] else 'no'} | " + " | ".join(cells) + " |")
+    for label, by_p in res["summary"].items():
+        cells = [f"{by_p[p]['gain']:+.3f} ({by_p[p]['r2_own']:.2f} → {by_p[p]['r2_own_other']:.2f})"
+                 if p in by_p else "n/a" for p in ps]
+        lines.append(f"| **mean, {label}** | | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m biview_touch_ros.data.corpus.mask_stats CORPUS --p 0.25 0.5 0.75 0.9 --out JSON``."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("corpus", help="a written corpus directory (biview-touch corpus)")
+    ap.add_argument("--p", nargs="+", type=float, default=[0.0, 0.25, 0.5, 0.75, 0.9], help="distractor rates")
+    ap.add_argument("--draws", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True, help="JSON output path (a .md table is written beside it)")
+    args = ap.parse_args(argv)
+    bad = [p for p in args.p if not 0.0 <= p <= 1.0]
+    if bad:
+        print(f"mask_stats: --p values must be in [0, 1], got {bad}")
+        return 2
+    res = masking_incentive(args.corpus, args.p, args.draws, args.seed)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    table = format_markdown(res)
+    Path(args.out).with_suffix(".md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,238 @@
+"""``biview-touch bench --train``: pretraining throughput of each execution path, side by side, in one run.
+
+Every candidate (compute dtype, intra-op threads, DDP ranks, ``torch.compile``) runs in a fresh
+process (so thread pools and compiled kernels never leak between candidates) on the same cache,
+config and seed: the same initial weights and the same batches. Candidates are interleaved over
+``rounds`` (the machine is shared and noisy: compare ratios measured in one run), and each reports
+
+* training windows/s over ``steps`` timed optimizer steps after ``warmup_steps`` untimed ones
+  (median over rounds; ratio to the first candidate, the eager fp32 baseline);
+* the loss after ``warmup_steps + steps`` steps and its difference to the baseline's (all
+  candidates train on identical batches, so the losses agree up to floating-point effects).
+
+Settings: the ``train:`` section of ``config/bench.yaml``. Pure torch, no ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Candidate", "TrainBenchSettings", "format_train_table", "run_train_bench"]
+
+CANDIDATE_KEYS = ("name", "dtype", "threads", "ranks", "compile")
+SETTING_KEYS = ("config", "batch_size", "warmup_steps", "steps", "rounds", "timeout_s", "candidates")
+
+
+class TrainBenchError(ValueError):
+    """Bad ``train:`` bench settings, or a candidate process failed."""
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One execution path: ``dtype`` float32 | bfloat16, ``threads`` per process, ``ranks`` DDP processes."""
+
+    name: str
+    dtype: str
+    threads: int
+    ranks: int
+    compile: bool
+
+
+@dataclass(frozen=True)
+class TrainBenchSettings:
+    """The ``train:`` section of ``config/bench.yaml`` (see the file for each key)."""
+
+    config: str
+    batch_size: int
+    warmup_steps: int
+    steps: int
+    rounds: int
+    timeout_s: float
+    candidates: tuple[Candidate, ...]
+
+    @classmethod
+    def from_dict(cls, doc: Any, source: str = "bench.yaml: train") -> TrainBenchSettings:
+        """Validate; raises :class:`TrainBenchError` naming the key."""
+        if not isinstance(doc, dict):
+            raise TrainBenchError(f"{source}: expected a mapping, got {type(doc).__name__}")
+        _keys(doc, SETTING_KEYS, source)
+
+        def pos_int(d: dict, key: str, where: str, low: int = 1) -> int:
+            v = d[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise TrainBenchError(f"{where}: '{key}' must be an integer >= {low}, got {v!r}")
+            return v
+
+        cands = doc["candidates"]
+        if not isinstance(cands, list) or not cands:
+            raise TrainBenchError(f"{source}: 'candidates' must be a non-empty list")
+        out = []
+        for i, c in enumerate(cands):
+            where = f"{source}: candidates[{i}]"
+            if not isinstance(c, dict):
+                raise TrainBenchError(f"{where}: expected a mapping, got {type(c).__name__}")
+            _keys(c, CANDIDATE_KEYS, where)
+            if c["dtype"] not in ("float32", "bfloat16"):
+                raise TrainBenchError(f"{where}: 'dtype' must be float32 or bfloat16, got {c['dtype']!r}")
+            if not isinstance(c["compile"], bool):
+                raise TrainBenchError(f"{where}: 'compile' must be true or false, got {c['compile']!r}")
+            if not isinstance(c["name"], str) or not c["name"]:
+                raise TrainBenchError(f"{where}: 'name' must be a non-empty string")
+            out.append(Candidate(c["name"], c["dtype"], pos_int(c, "threads", where), pos_int(c, "ranks", where),
+                                 c["compile"]))
+        if len({c.name for c in out}) != len(out):
+            raise TrainBenchError(f"{source}: candidate names must be unique")
+        timeout = doc["timeout_s"]
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or timeout <= 0:
+            raise TrainBenchError(f"{source}: 'timeout_s' must be a positive number, got {timeout!r}")
+        if not isinstance(doc["config"], str):
+            raise TrainBenchError(f"{source}: 'config' must be a train settings name or path")
+        return cls(doc["config"], pos_int(doc, "batch_size", source, 2), pos_int(doc, "warmup_steps", source, 0),
+                   pos_int(doc, "steps", source), pos_int(doc, "rounds", source), float(timeout), tuple(out))
+
+
+def _keys(doc: dict, expected: tuple[str, ...], where: str) -> None:
+    unknown = sorted(set(doc) - set(expected))
+    missing = [k for k in expected if k not in doc]
+    if unknown or missing:
+        raise TrainBenchError(f"{where}: unknown key(s) {unknown}, missing key(s) {missing} (expected:"
+                              f" {', '.join(expected)})")
+
+
+# ---------------------------------------------------------------------------------------- worker
+def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
+    """Run in a fresh process (or each torchrun rank): warm up, time, write JSON (rank 0)."""
+    import torch
+
+    from biview_touch_ros.train import distributed as dist_glue
+    from biview_touch_ros.train.config import TrainConfig
+    from biview_touch_ros.train.pretrain import Pretrainer
+
+    cand = Candidate(**spec["candidate"])
+    torch.set_num_threads(cand.threads)
+    total = spec["warmup_steps"] + spec["steps"]
+    cfg = TrainConfig.load(spec["config"]).replace(
+        batch_size=spec["batch_size"], dtype=cand.dtype, probe_every=0, snapshot_every=0, plateau_patience=0,
+        steps=max(total, TrainConfig.load(spec["config"]).warmup_steps + 1))
+    ctx = dist_glue.init_distributed("cpu")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            tr = Pretrainer(cache, tmp, cfg, ctx=ctx, progress=False, compile=cand.compile)
+            t_first = time.perf_counter()
+            losses = []
+            for _ in range(spec["warmup_steps"]):
+                losses.append(tr.train_step()["loss"])
+            warm_s = time.perf_counter() - t_first
+            dist_glue.barrier(ctx)
+            t0 = time.perf_counter()
+            for _ in range(spec["steps"]):
+                losses.append(tr.train_step()["loss"])
+            dist_glue.barrier(ctx)
+            seconds = time.perf_counter() - t0
+        mean_loss = dist_glue.all_reduce_mean({"loss": losses[-1]}, ctx)["loss"]
+        if ctx.is_main:
+            Path(result).write_text(json.dumps({
+                "windows_per_s": spec["steps"] * cfg.batch_size / seconds, "seconds": seconds,
+                "warmup_seconds": warm_s, "final_loss": mean_loss, "losses_rank0": losses,
+                "threads": torch.get_num_threads(), "world_size": ctx.world_size}))
+    finally:
+        dist_glue.shutdown(ctx)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _launch(cache: str, settings: TrainBenchSettings, cand: Candidate) -> dict[str, Any]:
+    spec = {"candidate": asdict(cand), "config": settings.config, "batch_size": settings.batch_size,
+            "warmup_steps": settings.warmup_steps, "steps": settings.steps}
+    with tempfile.TemporaryDirectory() as tmp:
+        result = Path(tmp) / "result.json"
+        worker = ["-m", "biview_touch_ros.train.trainbench", cache, "--worker", json.dumps(spec),
+                  "--result", str(result)]
+        if cand.ranks > 1:
+            cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(cand.ranks),
+                   "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), *worker]
+        else:
+            cmd = [sys.executable, *worker]
+        env = dict(os.environ, OMP_NUM_THREADS=str(cand.threads))
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        try:
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=settings.timeout_s)
+        except subprocess.TimeoutExpired as exc:
+            raise TrainBenchError(f"candidate {cand.name!r} ran past timeout_s={settings.timeout_s:g} s") from exc
+        if proc.returncode != 0 or not result.is_file():
+            tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-12:])
+            raise TrainBenchError(f"candidate {cand.name!r} failed (exit {proc.returncode}):\n{tail}")
+        return json.loads(result.read_text())
+
+
+# ---------------------------------------------------------------------------------------- driver
+def run_train_bench(cache: str | os.PathLike, settings: TrainBenchSettings, log=print) -> dict[str, Any]:
+    """Every candidate ``rounds`` times, interleaved; returns rows with medians, ratios and loss deltas."""
+    cache = str(cache)
+    runs: dict[str, list[dict[str, Any]]] = {c.name: [] for c in settings.candidates}
+    for r in range(settings.rounds):
+        for cand in settings.candidates:
+            res = _launch(cache, settings, cand)
+            runs[cand.name].append(res)
+            log(f"bench --train round {r + 1}/{settings.rounds} {cand.name}: {res['windows_per_s']:.2f} windows/s,"
+                f" loss after {settings.warmup_steps + settings.steps} steps {res['final_loss']:.5f}")
+    base = settings.candidates[0]
+    base_wps = statistics.median(x["windows_per_s"] for x in runs[base.name])
+    base_loss = runs[base.name][0]["final_loss"]
+    rows = []
+    for cand in settings.candidates:
+        wps = [x["windows_per_s"] for x in runs[cand.name]]
+        med = statistics.median(wps)
+        loss = runs[cand.name][0]["final_loss"]
+        rows.append({**asdict(cand), "windows_per_s": med, "windows_per_s_runs": wps, "ratio": med / base_wps,
+                     "final_loss": loss, "loss_diff": loss - base_loss,
+                     "loss_rel_diff": abs(loss - base_loss) / max(abs(base_loss), 1e-12),
+                     "warmup_seconds": statistics.median(x["warmup_seconds"] for x in runs[cand.name])})
+    return {"settings": {**asdict(settings), "candidates": [asdict(c) for c in settings.candidates]},
+            "cache": cache, "baseline": base.name, "rows": rows, "cpu_count": os.cpu_count()}
+
+
+def format_train_table(result: dict[str, Any]) -> str:
+    """Markdown table of :func:`run_train_bench`'s result."""
+    s = result["settings"]
+    lines = [f"pretraining throughput, train config {s['config']!r}, batch {s['batch_size']}, "
+             f"{s['steps']} timed steps after {s['warmup_steps']} warm-up steps, median of {s['rounds']} "
+             f"interleaved rounds; loss after {s['warmup_steps'] + s['steps']} steps vs {result['baseline']}",
+             "",
+             "| candidate | dtype | threads x ranks | compile | windows/s | vs baseline | loss | loss diff |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['name']} | {r['dtype']} | {r['threads']} x {r['ranks']} | {'yes' if r['compile'] else 'no'}"
+                     f" | {r['windows_per_s']:.2f} | {r['ratio']:.2f}x | {r['final_loss']:.4f} |"
+                     f" {r['loss_diff']:+.2e} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Worker entry point (``python -m biview_touch_ros.train.trainbench CACHE --worker SPEC --result FILE``)."""
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("cache")
+    p.add_argument("--worker", required=True, help="JSON candidate spec (internal)")
+    p.add_argument("--result", required=True)
+    args = p.parse_args(argv)
+    _worker(args.cache, json.loads(args.worker), args.result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
