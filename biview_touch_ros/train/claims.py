@@ -38,6 +38,7 @@ def _claim(cid: str, question: str, method: str, reference: str, metric: str, st
     n, how = 0, "none"
     if stat is not None:
         value, lo, hi, n, how = stat["mean"], stat["ci_low"], stat["ci_high"], stat["n"], stat["method"]
+        value, lo, hi = (float("nan") if x is None else float(x) for x in (value, lo, hi))  # e.g. no runs at all
     holds: bool | None
     if stat is None or not all(math.isfinite(x) for x in (value, lo, hi)):
         holds = None
@@ -187,9 +188,12 @@ def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
 def claims_table(claims: Sequence[Mapping[str, Any]]) -> list[list[str]]:
     """Rows (id, metric, value [CI], holds) for the report."""
     rows = []
+    def finite(x: Any) -> bool:
+        return x is not None and bool(np.isfinite(x))
+
     for c in claims:
-        v = "n/a" if not np.isfinite(c["value"]) else f"{c['value']:+.3f}"
-        ci = ("" if not (np.isfinite(c["ci_low"]) and np.isfinite(c["ci_high"]))
+        v = "n/a" if not finite(c["value"]) else f"{c['value']:+.3f}"
+        ci = ("" if not (finite(c["ci_low"]) and finite(c["ci_high"]))
               else f" [{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]")
         holds = {True: "**yes**", False: "no", None: "n/a"}[c["holds"]]
         rows.append([c["id"], f"{c['method']} vs {c['reference']}", c["metric"], v + ci, str(c["n"]), holds])

@@ -174,7 +174,8 @@ def load_backbone(path: str | Path, layout: HandLayout) -> tuple[nn.Module, EMAT
     obj = ckpt.provenance.get("objective")
     objective = ObjectiveConfig.from_dict(obj) if isinstance(obj, dict) else ObjectiveConfig.load()
     state = Path(path).with_name("train_state.pt")
-    steps = int((ckpt.provenance.get("train_config") or {}).get("steps", 1))
+    # the run's schedule length (recorded since runs may be stated in epochs), else the configured steps
+    steps = int(ckpt.provenance.get("total_steps") or (ckpt.provenance.get("train_config") or {}).get("steps") or 1)
     teacher = EMATeacher(model.encoder, model.cfg.d_e, model.cfg.d_d, objective.momentum_start,
                          objective.momentum_end, total_steps=max(1, steps), projection_seed=objective.projection_seed)
     note = "student encoder (no train_state.pt next to the checkpoint)"

@@ -180,8 +180,8 @@ class Pretrainer:
         resume: continue from ``run_dir/train_state.pt`` (error if missing or incompatible).
         ctx: distributed context (default: from the torchrun environment).
         progress: show a tqdm progress bar on rank 0.
-        compile: run the student step and the teacher through ``torch.compile`` (measured by
-            ``bench --train``: not faster on this CPU, so off by default).
+        compile: run the student step and the teacher through ``torch.compile`` (``--compile``;
+            ``bench --train`` measures it; off by default: minutes of compilation per process).
     """
 
     def __init__(self, cache: str | Path, run_dir: str | Path, cfg: TrainConfig, layout: HandLayout | None = None,
@@ -616,6 +616,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-minutes", type=float, metavar="MIN",
                         help="stop resumably after this much wall time (continue later with --resume)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads per process (0 = default)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the student step and the teacher (see `biview-touch bench --train`)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -633,7 +635,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     ctx = dist_glue.init_distributed(args.device)
     try:
-        trainer = Pretrainer(args.cache, args.out, cfg, resume=args.resume, ctx=ctx, progress=not args.no_progress)
+        trainer = Pretrainer(args.cache, args.out, cfg, resume=args.resume, ctx=ctx, progress=not args.no_progress,
+                             compile=args.compile)
         budget = None if args.budget_minutes is None else 60.0 * args.budget_minutes
         result = trainer.run(stop_after=args.stop_after, budget_s=budget)
     except (PretrainError, ValueError, FileNotFoundError) as exc:

@@ -166,7 +166,8 @@ def claims_section(res: Mapping) -> list[str]:
            ""]
     for c in claims:
         verdict = {True: "holds", False: "does not hold", None: "not computable"}[c["holds"]]
-        ci = (f"[{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]" if math.isfinite(c["ci_low"]) and math.isfinite(c["ci_high"])
+        lo, hi = c["ci_low"], c["ci_high"]  # NaN comes back from JSON as null
+        ci = (f"[{lo:+.3f}, {hi:+.3f}]" if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi)
               else "no interval")
         out.append(f"- **{c['id']}**: {c['question']} {c['metric']}: {_fmt(c['value'], 3)} {ci} ({c['ci_method']}, "
                    f"rule {c['rule']}) -> {verdict}." + (f" {c['detail']}" if c.get("detail") else ""))
@@ -180,8 +181,8 @@ def _drop(res: Mapping, m: str, split: str, name: str, vis: str, key: str) -> fl
     return 100 * (base - val)
 
 
-def _fmt(x: float, digits: int = 2) -> str:
-    return NA if not math.isfinite(x) else f"{x:+.{digits}f}"
+def _fmt(x: float | None, digits: int = 2) -> str:
+    return NA if x is None or not math.isfinite(x) else f"{x:+.{digits}f}"
 
 
 def pretraining_table(res: Mapping) -> str:
