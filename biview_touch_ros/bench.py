@@ -175,6 +175,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --train: only these candidates (names from bench.yaml; the first is the baseline)")
 
 
+def _emit(table: str, result: dict, json_path: str | None) -> int:
+    """Print a benchmark's table and, if asked, write its result as JSON; exit code 0."""
+    print()
+    print(table)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2))
+        print(f"wrote {json_path}")
+    return 0
+
+
 def _train_main(args: argparse.Namespace, opts: dict) -> int:
     """``bench --train CACHE``: pretraining throughput per candidate (train/trainbench.py)."""
     from biview_touch_ros.train.trainbench import (
@@ -202,13 +213,7 @@ def _train_main(args: argparse.Namespace, opts: dict) -> int:
     except TrainBenchError as exc:
         print(f"biview-touch bench --train: {exc}", file=sys.stderr)
         return 2
-    print()
-    print(format_train_table(result))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
-    return 0
+    return _emit(format_train_table(result), result, args.json)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -224,10 +229,4 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     print(f"biview-touch bench: configs {opts['configs']}, dtypes {opts['dtypes']}, batches {opts['batch_sizes']}")
     result = run_bench(opts, checkpoint=args.checkpoint)
-    print()
-    print(format_table(result))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
-    return 0
+    return _emit(format_table(result), result, args.json)

@@ -15,6 +15,7 @@ import pytest
 
 from biview_touch_ros.data.corpus.generate import generate_corpus
 from biview_touch_ros.data.windows import WindowCache, build_cache, load_windows_config
+from biview_touch_ros.train.config import TrainConfig
 
 TINY_STRIDE = 30
 
@@ -30,6 +31,12 @@ def tiny_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
             generate_corpus("corpus_small.yaml", root / "corpus", progress=False)
             build_cache([root / "corpus"], cache, load_windows_config(stride=TINY_STRIDE), overwrite=True)
     return cache
+
+
+def tiny_train_config(**kw) -> TrainConfig:
+    """``config/train_tiny.yaml`` with overrides (one warm-up step unless given)."""
+    kw.setdefault("warmup_steps", 1)
+    return TrainConfig.load("tiny").replace(**kw)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from test_train_helpers import tiny_cache
+from test_train_helpers import tiny_cache, tiny_train_config
 
 from biview_touch_ros.model.checkpoint import build_model, load_checkpoint
 from biview_touch_ros.model.losses import ObjectiveConfig
@@ -25,9 +25,7 @@ def cache(tmp_path_factory):
     return tiny_cache(tmp_path_factory)
 
 
-def tiny(**kw) -> TrainConfig:
-    kw.setdefault("warmup_steps", 1)
-    return TrainConfig.load("tiny").replace(**kw)
+tiny = tiny_train_config
 
 
 @pytest.mark.slow

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_train_helpers import tiny_cache
+from test_train_helpers import tiny_cache, tiny_train_config
 
 from biview_touch_ros import bench
 from biview_touch_ros.model.teacher import EMATeacher
@@ -29,9 +29,7 @@ def cache(tmp_path_factory):
     return tiny_cache(tmp_path_factory)
 
 
-def tiny(**kw) -> TrainConfig:
-    kw.setdefault("warmup_steps", 1)
-    return TrainConfig.load("tiny").replace(**kw)
+tiny = tiny_train_config
 
 
 def _losses(cache, tmp_path, name, steps=6, compile=False, **kw):

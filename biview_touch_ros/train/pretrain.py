@@ -97,16 +97,16 @@ def lr_at(step: int, cfg: TrainConfig, total_steps: int) -> float:
     return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
+def momentum_log_prefix(teacher: EMATeacher, updates: int) -> np.ndarray:
+    """(updates + 1,) cumulative sums of log m(s) for s < updates (entry n: log of the product after n updates)."""
+    logs = [math.log(max(teacher.momentum(s), 1e-300)) for s in range(int(updates))]
+    return np.concatenate([[0.0], np.cumsum(logs)])
+
+
 def momentum_product(teacher: EMATeacher, updates: int) -> float:
     """prod_{s=0}^{updates-1} m(s): the weight the EMA teacher still gives its step-0 (random) weights
     after ``updates`` updates with its cosine schedule (exact: the same m(s) the updates use)."""
-    log_p = 0.0
-    for s in range(int(updates)):
-        m = teacher.momentum(s)
-        if m <= 0.0:
-            return 0.0
-        log_p += math.log(m)
-    return math.exp(log_p)
+    return float(math.exp(momentum_log_prefix(teacher, updates)[-1]))
 
 
 def input_stats(view: CacheView, index: np.ndarray, n: int, seed: int, floor_ratio: float) -> tuple[np.ndarray,
@@ -332,9 +332,8 @@ class Pretrainer:
         The EMA keeps prod_{s < upto} m(s) of its step-0 weights (each update multiplies them by m);
         see :func:`momentum_product`.
         """
-        if not hasattr(self, "_log_m_cum"):
-            logs = [math.log(max(self.teacher.momentum(i), 1e-300)) for i in range(self.total_steps)]
-            self._log_m_cum = np.concatenate([[0.0], np.cumsum(logs)])
+        if not hasattr(self, "_log_m_cum"):  # the schedule is fixed: one table for the whole run
+            self._log_m_cum = momentum_log_prefix(self.teacher, self.total_steps)
         n = min(max(int(self.step if upto is None else upto), 0), self.total_steps)
         return float(math.exp(self._log_m_cum[n]))
 

@@ -23,13 +23,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.data.corpus.stats import ROLES, _lagged, _layout_of, _prepare, _Prepared, load_corpus_signals
+from biview_touch_ros.data.corpus.stats import (
+    ROLES,
+    _layout_of,
+    _prepare,
+    _Prepared,
+    load_corpus_signals,
+    ridge_lags,
+    ridge_r2,
+    role_design,
+    session_halves,
+)
 
 __all__ = ["format_markdown", "masking_incentive", "sample_masks"]
 
@@ -55,58 +64,28 @@ def sample_masks(group_regions: np.ndarray, p: float, draws: int, rng: np.random
     return out
 
 
-def _halves(sessions: list[_Prepared]) -> dict[str, list[_Prepared]]:
-    groups: dict[str, list[_Prepared]] = {}
-    for p in sorted(sessions, key=lambda q: q.index):
-        groups.setdefault(p.active, []).append(p)
-    ordered = [p for key in sorted(groups) for p in groups[key]]
-    return {"fit": ordered[0::2], "score": ordered[1::2]}
-
-
 def _task_incentive(sessions: list[_Prepared], sc: dict[str, Any], rate: float, masks: list[tuple[np.ndarray,
                     np.ndarray]], K: int) -> dict[str, float] | None:
-    lo, hi = sc["ridge_lag_s"]
-    st = sc["ridge_lag_step_s"]
-    lags = sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
-    m = max(abs(v) for v in lags)
-    halves = _halves(sessions)
+    lags = ridge_lags(sc, rate)
+    halves = session_halves(sessions)
     if not halves["fit"] or not halves["score"]:
         return None
     L = len(lags)
-    own_cols = np.arange(L * K).reshape(L, K)
+    own_cols = np.arange(L * K).reshape(L, K)  # [lag, region]
     other_cols = L * K + np.arange(L * K)
+    y_col = own_cols[lags.index(0)]  # lag-0 own regions: the targets
     r2s: dict[str, list[float]] = {"own": [], "own_other": []}
     for role in ROLES:
-        other = "support" if role == "active" else "active"
-        mats, targets = {}, {}
-        for half, ps in halves.items():
-            blocks, ys = [], []
-            for p in ps:
-                T = len(p.region[role])
-                rows = np.arange(m, T - m, sc["frame_step"])
-                if len(rows) == 0:
-                    continue
-                blocks.append(np.concatenate([_lagged(p.region[role], lags, rows),
-                                              _lagged(p.region[other], lags, rows)], axis=1))
-                ys.append(p.region[role][rows])  # (n, K) lag-0 own regions: the targets
-            if not blocks:
-                return None
-            mats[half], targets[half] = np.concatenate(blocks), np.concatenate(ys)
-        Xf, Xs = mats["fit"], mats["score"]
-        mu, sd = Xf.mean(axis=0), Xf.std(axis=0)
-        sd = np.where(sd > 1e-12, sd, 1.0)
-        Zf, Zs = (Xf - mu) / sd, (Xs - mu) / sd
-        Gram = Zf.T @ Zf / len(Zf)
+        d = role_design(halves, role, lags, sc["frame_step"])
+        if d is None:
+            return None
         for primary, hidden in masks:
-            yf, ys = targets["fit"][:, primary].sum(axis=1), targets["score"][:, primary].sum(axis=1)
+            yf, ys = d.x_fit[:, y_col[primary]].sum(axis=1), d.x_score[:, y_col[primary]].sum(axis=1)
             if ys.std() < sc["min_target_std"]:
                 continue
             own = own_cols[:, ~hidden].ravel()
             for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols]))):
-                A = Gram[np.ix_(cols, cols)] + sc["ridge_alpha"] * np.eye(len(cols))
-                w = np.linalg.solve(A, Zf[:, cols].T @ (yf - yf.mean()) / len(Zf))
-                pred = yf.mean() + Zs[:, cols] @ w
-                r2s[name].append(1.0 - float(((ys - pred) ** 2).sum() / ((ys - ys.mean()) ** 2).sum()))
+                r2s[name].append(ridge_r2(d, cols, yf, ys, sc["ridge_alpha"]))
     if not r2s["own"]:
         return None
     own, both = float(np.mean(r2s["own"])), float(np.mean(r2s["own_other"]))

@@ -253,44 +253,78 @@ def _lagged(x: np.ndarray, lags: list[int], rows: np.ndarray) -> np.ndarray:
     return np.concatenate([x[rows - lag] for lag in lags], axis=1)
 
 
-def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targets: dict[str, set[int]],
-                K: int) -> dict[str, Any]:
-    """Ridge masked-region completion R^2, own vs own+other (module docstring)."""
+def ridge_lags(sc: dict[str, Any], rate: float) -> list[int]:
+    """Feature lags in frames: ``ridge_lag_s`` in steps of ``ridge_lag_step_s`` (0 included by config)."""
     lo, hi = sc["ridge_lag_s"]
     st = sc["ridge_lag_step_s"]
-    lags = sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
-    m = max(abs(v) for v in lags)
+    return sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
+
+
+def session_halves(sessions: list[_Prepared]) -> dict[str, list[_Prepared]]:
+    """Fit / score halves: sessions of each (task, active side) group alternately, groups one after the other."""
     groups: dict[str, list[_Prepared]] = {}
     for p in sorted(sessions, key=lambda q: q.index):
         groups.setdefault(p.active, []).append(p)
-    halves: dict[str, list[_Prepared]] = {"fit": [], "score": []}
     ordered = [p for key in sorted(groups) for p in groups[key]]
-    for i, p in enumerate(ordered):  # alternate along the groups one after the other
-        halves["fit" if i % 2 == 0 else "score"].append(p)
+    return {"fit": ordered[0::2], "score": ordered[1::2]}
+
+
+@dataclass
+class RoleDesign:
+    """Lagged ridge features of one target role: raw ``x_fit`` / ``x_score`` (n, 2 L K) [own lags; other
+    lags], their fit-standardized ``z_fit`` / ``z_score`` and the fit Gram matrix ``gram`` (2 L K, 2 L K)."""
+
+    x_fit: np.ndarray
+    x_score: np.ndarray
+    z_fit: np.ndarray
+    z_score: np.ndarray
+    gram: np.ndarray
+
+
+def role_design(halves: dict[str, list[_Prepared]], role: str, lags: list[int], frame_step: int) -> RoleDesign | None:
+    """Own-hand then other-hand region signals at ``lags``, every ``frame_step``-th frame; None if a half is empty."""
+    other = "support" if role == "active" else "active"
+    m = max(abs(v) for v in lags)
+    mats = {}
+    for half, ps in halves.items():
+        blocks = []
+        for p in ps:
+            rows = np.arange(m, len(p.region[role]) - m, frame_step)
+            if len(rows):
+                blocks.append(np.concatenate([_lagged(p.region[role], lags, rows),
+                                              _lagged(p.region[other], lags, rows)], axis=1))
+        if not blocks:
+            return None
+        mats[half] = np.concatenate(blocks)
+    xf, xs = mats["fit"], mats["score"]
+    mu, sd = xf.mean(axis=0), xf.std(axis=0)
+    sd = np.where(sd > 1e-12, sd, 1.0)
+    zf, zs = (xf - mu) / sd, (xs - mu) / sd
+    return RoleDesign(xf, xs, zf, zs, zf.T @ zf / len(zf))
+
+
+def ridge_r2(d: RoleDesign, cols: np.ndarray, y_fit: np.ndarray, y_score: np.ndarray, alpha: float) -> float:
+    """Score-half R^2 of a ridge fit of ``y_fit`` on the standardized feature columns ``cols``."""
+    A = d.gram[np.ix_(cols, cols)] + alpha * np.eye(len(cols))
+    w = np.linalg.solve(A, d.z_fit[:, cols].T @ (y_fit - y_fit.mean()) / len(d.z_fit))
+    pred = y_fit.mean() + d.z_score[:, cols] @ w
+    return 1.0 - float(((y_score - pred) ** 2).sum() / ((y_score - y_score.mean()) ** 2).sum())
+
+
+def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targets: dict[str, set[int]],
+                K: int) -> dict[str, Any]:
+    """Ridge masked-region completion R^2, own vs own+other (module docstring)."""
+    lags = ridge_lags(sc, rate)
+    halves = session_halves(sessions)
     if not halves["fit"] or not halves["score"]:
         return {"scored_targets": 0}
     L = len(lags)
     per: list[dict[str, Any]] = []
     for role in ROLES:
-        other = "support" if role == "active" else "active"
-        mats = {}
-        for half, ps in halves.items():
-            blocks = []
-            for p in ps:
-                T = len(p.region[role])
-                rows = np.arange(m, T - m, sc["frame_step"])
-                if len(rows) == 0:
-                    continue
-                blocks.append(np.concatenate([_lagged(p.region[role], lags, rows),
-                                              _lagged(p.region[other], lags, rows)], axis=1))
-            if not blocks:
-                return {"scored_targets": 0}
-            mats[half] = np.concatenate(blocks)
-        Xf, Xs = mats["fit"], mats["score"]
-        mu, sd = Xf.mean(axis=0), Xf.std(axis=0)
-        sd = np.where(sd > 1e-12, sd, 1.0)
-        Zf, Zs = (Xf - mu) / sd, (Xs - mu) / sd
-        G = Zf.T @ Zf / len(Zf)
+        d = role_design(halves, role, lags, sc["frame_step"])
+        if d is None:
+            return {"scored_targets": 0}
+        Xf, Xs = d.x_fit, d.x_score
         own_cols = np.arange(L * K).reshape(L, K)  # [lag, region]
         other_cols = L * K + np.arange(L * K)
         y_col = own_cols[lags.index(0)]  # the lag-0 own columns are the targets (0 is a lag, see config)
@@ -301,13 +335,8 @@ def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targ
                 if ys.std() < sc["min_target_std"]:
                     continue
                 own = own_cols[:, [j for j in range(K) if j not in regions]].ravel()  # masked at every lag
-                r2 = {}
-                for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols]))):
-                    A = G[np.ix_(cols, cols)] + sc["ridge_alpha"] * np.eye(len(cols))
-                    b = Zf[:, cols].T @ (yk - yk.mean()) / len(Zf)
-                    w = np.linalg.solve(A, b)
-                    pred = yk.mean() + Zs[:, cols] @ w
-                    r2[name] = 1.0 - float(((ys - pred) ** 2).sum() / ((ys - ys.mean()) ** 2).sum())
+                r2 = {name: ridge_r2(d, cols, yk, ys, sc["ridge_alpha"])
+                      for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols])))}
                 per.append({"role": role, "region": k, "mask": mask_name, **r2})
     out: dict[str, Any] = {"scored_targets": len(per), "fit_sessions": len(halves["fit"]),
                            "score_sessions": len(halves["score"])}
