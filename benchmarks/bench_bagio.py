@@ -4,7 +4,7 @@ Writes one synthetic bimanual session (taxels + force as sensor_msgs/Image 32FC1
 PoseStamped at 90 Hz) per storage format into a temporary directory, then times
 
 * ``read``:    :func:`biview_touch_ros.data.bagio.read_glove_streams` (bag -> numpy frames),
-* ``windows``: :func:`biview_touch_ros.data.windows.build_cache` (bag -> synced windows + labels on disk),
+* ``windows``: :func:`biview_touch_ros.data.cache_writer.build_cache` (bag -> synced windows + labels on disk),
 * ``decode``:  the batch CDR decoder alone on one taxel topic's payloads (already in memory),
 * ``typestore``: for reference, the same payloads deserialized message by message with rosbags.
 
@@ -26,7 +26,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, open_bag, read_glove_streams
-from biview_touch_ros.data.windows import build_cache, load_windows_config
+from biview_touch_ros.data.cache_writer import build_cache
+from biview_touch_ros.data.windows_config import load_windows_config
 from biview_touch_ros.layout import HandLayout
 
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -29,8 +29,8 @@ def main() -> None:
     args = ap.parse_args()
 
     cfg, source = _load_config(args.config, {"storage": args.storage})
-    layout = _layout(cfg["corpus"]["layout"])
-    plans, _ = plan_corpus(cfg, parse_tasks(cfg["tasks"], layout))
+    layout = _layout(cfg.corpus.layout)
+    plans, _ = plan_corpus(cfg, parse_tasks(cfg.tasks, layout))
     plans = plans[: args.sessions]
     sim = SessionSimulator(cfg, layout)
     t_sim = t_write = recorded = 0.0

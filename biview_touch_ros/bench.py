@@ -5,6 +5,7 @@ For each model config × dtype × batch size it measures p50/p99 latency (ms) an
 (``torch.utils.flop_counter``), achieved GFLOP/s against the machine's measured matmul roofline
 for that dtype, and the speed-up over the eager fp32 figure of the same config and batch size.
 Models are freshly initialized (timing does not depend on the weights) unless ``--checkpoint``.
+Settings: ``config/bench.yaml`` (:class:`~biview_touch_ros.bench_settings.BenchSettings`).
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from biview_touch_ros.bench_settings import BenchSettings
 from biview_touch_ros.inference import Predictor, resolve_dtype
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.resources import config_path, load_settings
+from biview_touch_ros.schema import ConfigError
 
 
 @dataclass
@@ -95,24 +97,22 @@ def time_cell(pred: Predictor, batch: int, warmup: int, min_iters: int, max_seco
     return lat
 
 
-def run_bench(opts: dict, checkpoint: str | None = None, progress: bool = True) -> dict:
-    """Measure every cell; returns ``{"machine": ..., "roofline": ..., "rows": [BenchRow...]}``."""
+def run_bench(opts: BenchSettings, checkpoint: str | None = None, progress: bool = True) -> dict:
+    """Measure every cell of ``opts``; returns ``{"machine": ..., "roofline": ..., "rows": [BenchRow...]}``."""
     layout = HandLayout.default()
-    roof = {d: matmul_roofline(resolve_dtype(d), int(opts["roofline_matmul_n"]), float(opts["roofline_seconds"]))
-            for d in opts["dtypes"]}
+    roof = {d: matmul_roofline(resolve_dtype(d), opts.roofline_matmul_n, opts.roofline_seconds) for d in opts.dtypes}
     rows: list[BenchRow] = []
-    for name in opts["configs"]:
-        for dt in opts["dtypes"]:
+    for name in opts.configs:
+        for dt in opts.dtypes:
             if checkpoint:
                 pred = Predictor.from_checkpoint(checkpoint, dtype=dt, layout=layout)
             else:
                 pred = build_predictor(ModelConfig.load(name), layout, dt)
             cfg = pred.cfg
             params = sum(p.numel() for p in pred.model.parameters()) / 1e6
-            for b in opts["batch_sizes"]:
+            for b in opts.batch_sizes:
                 flops = count_flops(pred, b) / b
-                lat = np.asarray(time_cell(pred, b, int(opts["warmup_iters"]), int(opts["min_iters"]),
-                                           float(opts["max_seconds"])))
+                lat = np.asarray(time_cell(pred, b, opts.warmup_iters, opts.min_iters, opts.max_seconds))
                 p50 = float(np.percentile(lat, 50))
                 achieved = flops * b / p50 / 1e9
                 base = next((r for r in rows if r.config == cfg.name and r.batch == b and r.dtype == "float32"), None)
@@ -186,31 +186,30 @@ def _emit(table: str, result: dict, json_path: str | None) -> int:
     return 0
 
 
-def _train_main(args: argparse.Namespace, opts: dict) -> int:
+def _train_main(args: argparse.Namespace, opts: BenchSettings) -> int:
     """``bench --train CACHE``: pretraining throughput per candidate (train/trainbench.py)."""
-    from biview_touch_ros.train.trainbench import (
-        TrainBenchError,
-        TrainBenchSettings,
-        format_train_table,
-        run_train_bench,
-    )
+    from biview_touch_ros.train.trainbench import TrainBenchError, format_train_table, run_train_bench
 
     try:
-        doc = dict(opts.get("train") or {})
+        settings = opts.train
+        if settings is None:
+            raise ConfigError(f"{args.bench_config or 'config/bench.yaml'}: train: missing (bench --train needs"
+                              " the train: section)")
+        changes: dict[str, object] = {}
         if args.train_config:
-            doc["config"] = args.train_config
+            changes["config"] = args.train_config
         if args.rounds:
-            doc["rounds"] = args.rounds
-        settings = TrainBenchSettings.from_dict(doc)
+            changes["rounds"] = args.rounds
         if args.candidates:
             by_name = {c.name: c for c in settings.candidates}
             unknown = [n for n in args.candidates if n not in by_name]
             if unknown:
-                raise TrainBenchError(f"--candidates: unknown {unknown}; bench.yaml has {list(by_name)}")
-            settings = TrainBenchSettings(**{**settings.__dict__,
-                                             "candidates": tuple(by_name[n] for n in args.candidates)})
+                raise ConfigError(f"--candidates: unknown {unknown}; bench.yaml has {list(by_name)}")
+            changes["candidates"] = [by_name[n] for n in args.candidates]
+        if changes:
+            settings = settings.replace("bench --train options", **changes)
         result = run_train_bench(args.train, settings)
-    except TrainBenchError as exc:
+    except (TrainBenchError, ConfigError) as exc:
         print(f"biview-touch bench --train: {exc}", file=sys.stderr)
         return 2
     return _emit(format_train_table(result), result, args.json)
@@ -218,15 +217,20 @@ def _train_main(args: argparse.Namespace, opts: dict) -> int:
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print the table."""
-    opts = load_settings(config_path("bench.yaml", args.bench_config))
-    if args.train:
-        return _train_main(args, opts)
-    opts.pop("train", None)
-    for key in ("configs", "dtypes", "batch_sizes", "max_seconds"):
-        if getattr(args, key) is not None:
-            opts[key] = getattr(args, key)
+    try:
+        opts = BenchSettings.load(args.bench_config)
+        if args.train:
+            return _train_main(args, opts)
+        changes = {k: getattr(args, k) for k in ("configs", "dtypes", "batch_sizes", "max_seconds")
+                   if getattr(args, k) is not None}
+        if changes:
+            opts = opts.replace("bench options", **changes)
+    except ConfigError as exc:
+        print(f"biview-touch bench: {exc}", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(f"biview-touch bench: configs {opts['configs']}, dtypes {opts['dtypes']}, batches {opts['batch_sizes']}")
+    print(f"biview-touch bench: configs {list(opts.configs)}, dtypes {list(opts.dtypes)}, batches"
+          f" {list(opts.batch_sizes)}")
     result = run_bench(opts, checkpoint=args.checkpoint)
     return _emit(format_table(result), result, args.json)

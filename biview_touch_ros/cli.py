@@ -15,7 +15,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("biview_touch_ros.bench", "inference latency / throughput benchmark"),
     "corpus": ("biview_touch_ros.data.corpus.generate", "write a synthetic bimanual glove corpus as rosbag2 bags"),
-    "windows": ("biview_touch_ros.data.windows", "bags -> memory-mappable window cache with labels"),
+    "windows": ("biview_touch_ros.data.windows_cli", "bags -> memory-mappable window cache with labels"),
     "pretrain": ("biview_touch_ros.train.pretrain", "self-supervised BiView-Touch pretraining from a window cache"),
     "probe": ("biview_touch_ros.train.probe", "frozen-feature readouts + raw baselines on label budgets"),
     "evaluate": ("biview_touch_ros.train.evaluate", "metrics, context interventions, dependence maps, report"),

@@ -1,13 +1,16 @@
 """Offline replay (``biview-touch replay BAG --out DIR``): the node's pipeline and Predictor over a bag.
 
 The bag's frames are fed to :class:`~biview_touch_ros.stream.StreamPipeline` (the one frame ->
-pair -> window path, shared with the live node and the window cache) in live arrival order
-(:func:`~biview_touch_ros.stream.merged_frames`: by stamp, each stream keeping its recording order),
-which (the synchronizer's documented property) produces the same pairs as any in-order live
+pair -> window path, shared with the live node and the window cache), configured by the node's
+:class:`~biview_touch_ros.stream_settings.StreamSettings` (``config/node.yaml``), in live arrival
+order (:func:`~biview_touch_ros.stream.merged_frames`: by stamp, each stream keeping its recording
+order), which (the synchronizer's documented property) produces the same pairs as any in-order live
 arrival, so online and offline predictions on one bag agree. Labels, when the bag has force / pose
 topics, come from the window cache's label functions
-(:func:`~biview_touch_ros.data.windows.session_label_inputs`,
-:func:`~biview_touch_ros.data.windows.window_labels`), so replay metrics and cache labels agree.
+(:func:`~biview_touch_ros.data.label_alignment.session_label_inputs`,
+:func:`~biview_touch_ros.data.label_alignment.window_labels`), so replay metrics and cache labels
+agree; the metrics are the evaluation's (:func:`biview_touch_ros.train.scoring.score`, its key
+vocabulary).
 
 No ROS import here: this module is part of the ML core.
 """
@@ -17,58 +20,19 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.resources import config_path, load_settings
 from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
+from biview_touch_ros.stream_settings import StreamSettings, ms_to_ns
 from biview_touch_ros.sync import SIDES
-
-
-@dataclass(frozen=True)
-class ReplayConfig:
-    """The node's stream settings (``config/node.yaml``, section ``inference_node``) used offline.
-
-    Attributes:
-        stride: S; slop_ns, queue_size, regression_tolerance_ns: synchronizer; stale_gap_ns: window
-        restart gap (the node's ``stale.timeout_s``); window: T.
-    """
-
-    window: int
-    stride: int
-    slop_ns: int
-    queue_size: int
-    regression_tolerance_ns: int
-    stale_gap_ns: int
-
-    @classmethod
-    def from_node_config(cls, path: str | os.PathLike | None = None, **overrides: Any) -> ReplayConfig:
-        """Read the inference node's defaults (no ROS needed); keyword overrides win when not None."""
-        p = config_path("node.yaml", path)
-        doc = load_settings(p, ReplayError)
-        try:
-            prm = doc["inference_node"]["ros__parameters"]
-            values = {
-                "window": int(prm["window"]),
-                "stride": int(prm["stride"]),
-                "slop_ns": int(round(float(prm["sync"]["slop_ms"]) * 1e6)),
-                "queue_size": int(prm["sync"]["queue_size"]),
-                "regression_tolerance_ns": int(round(float(prm["sync"]["regression_tolerance_ms"]) * 1e6)),
-                "stale_gap_ns": int(round(float(prm["stale"]["timeout_s"]) * 1e9)),
-            }
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ReplayError(f"{p}: inference_node parameters incomplete or malformed ({exc!r})") from None
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        for k in ("window", "stride", "queue_size"):
-            if values[k] < 1:
-                raise ReplayError(f"{k} must be >= 1, got {values[k]}")
-        return cls(**values)
 
 
 class ReplayError(ValueError):
@@ -77,7 +41,7 @@ class ReplayError(ValueError):
 
 @dataclass
 class ReplayResult:
-    """What :func:`replay_bag` produced."""
+    """What :func:`replay_bag` produced (``metrics``: :func:`replay_metrics`, or None without labels)."""
 
     out_dir: Path
     windows: int
@@ -88,67 +52,60 @@ class ReplayResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-def evaluate_windows(labels: dict[str, np.ndarray], batch: dict[str, np.ndarray],
-                     horizons_ms: Sequence[int]) -> dict[str, Any]:
-    """Metrics of predictions against labels (missing labels, -1, are left out by the metric functions).
+#: the Predictor's batch arrays (``BatchPrediction``) -> the scorer's prediction keys
+SCORER_KEYS = {"phase_probs": "phase", "contact_prob": "contact", "transition_probs": "transition",
+               "force": "force", "wrist_motion_probs": "wrist"}
 
-    Per hand: phase accuracy / balanced accuracy / macro-F1, contact accuracy and average precision,
-    transition average precision per horizon, force MAE / RMSE (N); wrist motion accuracy /
-    balanced accuracy. Each entry also reports its number of labelled windows ``n``.
+
+def replay_metrics(labels: dict[str, np.ndarray], batch: dict[str, np.ndarray],
+                   horizons_ms: Sequence[int]) -> dict[str, dict[str, float | int | None]]:
+    """Metrics of predictions against labels: :func:`biview_touch_ros.train.scoring.score_by_hand`.
+
+    Args:
+        labels: the windows' labels by :func:`~biview_touch_ros.data.label_alignment.window_labels`
+            (``phase_left`` ... (M,), ``transition_*`` (M, H)); -1 = missing, left out by the metrics.
+        batch: the Predictor's arrays of the same windows (:data:`HEAD_ARRAYS`: ``phase_probs``
+            (M, 2, 6), ``contact_prob`` (M, 2), ``transition_probs`` (M, 2, H), ``force`` (M, 2) N,
+            ``wrist_motion_probs`` (M, 4)).
+        horizons_ms: transition horizons (H; key names).
+
+    Returns:
+        ``{"both" | "left" | "right": {key: value}}`` in the scorer's key vocabulary
+        (``phase.bacc``, ``contact.acc``, ``transition.500ms.auprc``, ``force.mae``, ``phase.n`` ...);
+        a metric without labelled windows (or undefined, e.g. AUPRC without a positive) is None.
     """
-    from biview_touch_ros.train import metrics as M
+    from biview_touch_ros.data.label_alignment import stack_hands
+    from biview_touch_ros.train.scoring import score_by_hand
 
-    def guarded(fn: Any, *a: Any) -> float | None:
-        try:
-            return float(fn(*a))
-        except ValueError:
-            return None  # no labelled window, or one class only where the metric needs both
+    preds = {SCORER_KEYS[k]: np.asarray(v) for k, v in batch.items() if k in SCORER_KEYS}
+    scored = score_by_hand(preds, stack_hands(labels), horizons_ms)
+    return {group: {k: _finite_or_none(v) for k, v in rec.items()} for group, rec in scored.items()}
 
-    out: dict[str, Any] = {}
-    for h, hand in enumerate(SIDES):
-        phase = labels[f"phase_{hand}"].astype(np.int64)
-        pred_phase = batch["phase_probs"][:, h].argmax(axis=1)
-        contact = labels[f"contact_{hand}"].astype(np.int64)
-        force = labels[f"force_{hand}"].astype(np.float64)
-        ok_force = force >= 0
-        trans = labels[f"transition_{hand}"].astype(np.int64)
-        out[hand] = {
-            "phase": {"n": int((phase >= 0).sum()), "accuracy": guarded(M.accuracy, phase, pred_phase),
-                      "balanced_accuracy": guarded(M.balanced_accuracy, phase, pred_phase),
-                      "macro_f1": guarded(M.macro_f1, phase, pred_phase)},
-            "contact": {"n": int((contact >= 0).sum()),
-                        "accuracy": guarded(M.accuracy, contact, (batch["contact_prob"][:, h] >= 0.5).astype(int)),
-                        "average_precision": guarded(M.average_precision, contact, batch["contact_prob"][:, h])},
-            "transition_ap": {f"{int(ms)}ms": guarded(M.average_precision, trans[:, k],
-                                                      batch["transition_probs"][:, h, k])
-                              for k, ms in enumerate(horizons_ms)},
-            "force": {"n": int(ok_force.sum()),
-                      "mae_n": guarded(M.mae, force[ok_force], batch["force"][ok_force, h]),
-                      "rmse_n": guarded(M.rmse, force[ok_force], batch["force"][ok_force, h])},
-        }
-    wrist = labels["wrist"].astype(np.int64)
-    pred_wrist = batch["wrist_motion_probs"].argmax(axis=1)
-    out["wrist"] = {"n": int((wrist >= 0).sum()), "accuracy": guarded(M.accuracy, wrist, pred_wrist),
-                    "balanced_accuracy": guarded(M.balanced_accuracy, wrist, pred_wrist)}
-    return out
+
+def _finite_or_none(v: float | int) -> float | int | None:
+    if isinstance(v, int):
+        return v
+    return float(v) if math.isfinite(v) else None
 
 
 def replay_bag(
     bag: str | os.PathLike,
     out_dir: str | os.PathLike,
     predictor: Any,
-    config: ReplayConfig,
+    config: StreamSettings,
     left_topic: str | None = None,
     right_topic: str | None = None,
     batch_size: int = 64,
 ) -> ReplayResult:
     """Run the node's pipeline and the Predictor over a bag without ROS transport; write the results.
 
+    ``config``: the node's stream settings (:meth:`StreamSettings.from_node_config`, ``config/node.yaml``).
     Writes ``out_dir``/``predictions.csv`` (``window, generation, stamp_ns`` then one column per
     ``prediction_names`` entry), ``predictions.npz`` (stamps, names, values (N, F) and the per-head
     arrays phase_probs (N,2,6), contact_prob (N,2), transition_probs (N,2,H), force (N,2),
     wrist_motion_probs (N,4), plus the labels when derivable), ``metrics.json`` (when the bag has
-    force / pose topics) and ``summary.json``. Deterministic: same bag, model and config -> same files.
+    force / pose topics; :func:`replay_metrics`) and ``summary.json``. Deterministic: same bag, model
+    and config -> same files.
     """
     from biview_touch_ros.data.bagio import DEFAULT_TOPICS, read_glove_streams
     from biview_touch_ros.inference import prediction_names
@@ -159,8 +116,7 @@ def replay_bag(
         raise ReplayError(f"model window T={predictor.window} but the replay config has window={config.window}")
     streams = read_glove_streams(bag_path, left_topic or DEFAULT_TOPICS["left"], right_topic or DEFAULT_TOPICS["right"],
                                  num_taxels=predictor.num_taxels)
-    pipe = StreamPipeline(predictor.num_taxels, config.window, config.stride, config.slop_ns, config.queue_size,
-                          config.regression_tolerance_ns, config.stale_gap_ns, keep_pairs=True)
+    pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True)
     names = prediction_names(predictor.horizons_ms)
     heads: dict[str, list[np.ndarray]] = {k: [] for k in HEAD_ARRAYS}
     meta: dict[str, list[Any]] = {"index": [], "generation": [], "stamp_ns": [], "pair_index": []}
@@ -196,7 +152,7 @@ def replay_bag(
     values = _flat_values(arrays)
     pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
     labels = _labels(streams, pipe.pair_stamps(), pair_index, predictor.horizons_ms, bag_path) if n else None
-    metrics = evaluate_windows(labels, arrays, predictor.horizons_ms) if labels is not None else None
+    metrics = replay_metrics(labels, arrays, predictor.horizons_ms) if labels is not None else None
 
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "predictions.csv", "w", newline="", encoding="utf-8") as fh:
@@ -211,7 +167,7 @@ def replay_bag(
         npz.update({f"label_{k}": v for k, v in labels.items()})
     np.savez(out / "predictions.npz", **npz)
     summary = {
-        "bag": str(bag_path), "model_id": predictor.model_id, "config": asdict(config), "windows": n,
+        "bag": str(bag_path), "model_id": predictor.model_id, "config": config.to_dict(), "windows": n,
         "pairs": pipe.pairs_pushed, "pipeline_resets": pipe.resets, "sync": pipe.sync.stats.as_dict(),
         "streams": streams.stats(), "session": streams.info.session and {
             k: streams.info.session.get(k) for k in ("session_id", "task", "participant", "split", "roles")},
@@ -237,13 +193,14 @@ def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms
         horizons_ms: transition horizons of the model (H).
     """
     from biview_touch_ros.data import labels as L
-    from biview_touch_ros.data import windows as W
+    from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
+    from biview_touch_ros.data.windows_config import WindowsConfig
 
     if all(getattr(streams, r) is None for r in ("left_force", "right_force", "left_pose", "right_pose")):
         return None
-    wcfg = W.load_windows_config()
-    hands = W.session_label_inputs(streams, pairs, wcfg, bag)
-    return W.window_labels(pair_index, hands, wcfg, L.horizon_frames(horizons_ms, wcfg.rate_hz), L.default_config())
+    wcfg = WindowsConfig.load()
+    hands = session_label_inputs(streams, pairs, wcfg, bag)
+    return window_labels(pair_index, hands, wcfg, L.horizon_frames(horizons_ms, wcfg.rate_hz), L.default_config())
 
 
 def _flat_values(a: dict[str, np.ndarray]) -> np.ndarray:
@@ -283,24 +240,27 @@ def main(args: argparse.Namespace) -> int:
     from biview_touch_ros.inference import Predictor
     from biview_touch_ros.layout import HandLayout, LayoutError
     from biview_touch_ros.model.checkpoint import CheckpointError
+    from biview_touch_ros.schema import ConfigError
 
     try:
-        cfg = ReplayConfig.from_node_config(
+        cfg = StreamSettings.from_node_config(
             args.node_config, stride=args.stride, window=args.window,
-            slop_ns=None if args.slop_ms is None else int(round(args.slop_ms * 1e6)))
+            slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms))
         layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
         predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout)
         res = replay_bag(args.bag, args.out, predictor, cfg, args.left_topic, args.right_topic, args.batch_size)
-    except (ReplayError, BagError, CheckpointError, LayoutError, FileNotFoundError) as exc:
+    except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError) as exc:
         print(f"biview-touch replay: {exc}", file=sys.stderr)
         return 2
     print(f"{res.windows} windows from {res.summary['pairs']} paired frames -> {res.out_dir}/predictions.csv")
     if res.metrics is not None:
         for hand in SIDES:
             m = res.metrics[hand]
-            print(f"  {hand}: phase acc {_fmt(m['phase']['accuracy'])} (n={m['phase']['n']}), contact AP "
-                  f"{_fmt(m['contact']['average_precision'])}, force MAE {_fmt(m['force']['mae_n'])} N")
-        print(f"  wrist: acc {_fmt(res.metrics['wrist']['accuracy'])} (n={res.metrics['wrist']['n']})")
+            print(f"  {hand}: phase acc {_fmt(m['phase.acc'])} bacc {_fmt(m['phase.bacc'])} (n={m['phase.n']}), "
+                  f"contact bacc {_fmt(m['contact.bacc'])} auprc {_fmt(m['contact.auprc'])}, "
+                  f"force mae {_fmt(m['force.mae'])} N")
+        w = res.metrics["both"]
+        print(f"  wrist: acc {_fmt(w['wrist.acc'])} bacc {_fmt(w['wrist.bacc'])} (n={w['wrist.n']})")
         print(f"  metrics -> {res.out_dir}/metrics.json")
     else:
         print("  no force / pose topics in the bag: no labels, no metrics")

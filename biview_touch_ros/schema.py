@@ -8,7 +8,9 @@ read-only mappings.
 
 Field kinds:
 
-- ``float`` / ``int`` / ``bool`` / ``str``: scalars. Floats must be finite.
+- ``float`` / ``int`` / ``bool`` / ``str``: scalars. Floats must be finite. Strings are non-empty
+  unless ``empty_ok`` (then ``""`` is a value, e.g. "the shipped file"); ``pattern``: a regular
+  expression the whole string must match.
 - ``range``: ``[lo, hi]`` floats with ``lo <= hi`` (a uniform range); a scalar ``x`` means
   ``[x, x]``. ``int_range``: the same with integers.
 - ``vec``: exactly ``n`` floats.
@@ -18,25 +20,29 @@ Field kinds:
 - ``str_map``: free keys (strings), each value checked against ``item``.
 - ``list``: entries checked against ``item``; ``n`` = exact length, ``min_len`` = least length,
   ``unique`` = no repeats.
-- ``any_map``: a mapping passed on unchecked, for a section whose owner validates it later.
+- ``any_map``: a mapping passed on unchecked, for a section whose owner validates it later
+  (frozen deeply: nested mappings become read-only mappings, lists tuples).
 
 **The bound convention** (one for every file): ``lo`` / ``hi`` are inclusive unless ``lo_open`` /
 ``hi_open`` make them exclusive, and every message writes them as an interval, ``[0, 1)``.
 A key that is missing or ``null`` is an error unless the field is ``optional`` (then ``default``
-is used). Every error names the file, the dotted key path (``glove.drop_rate``,
-``budgets[2]``), the value found and what was expected.
+is used) or ``nullable`` (the key must be written, but ``null`` is a value: ``None``). Every error
+names the file, the dotted key path (``glove.drop_rate``, ``budgets[2]``), the value found and what
+was expected.
 """
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import math
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
-from biview_touch_ros.resources import load_settings, resolve_named_config
+from biview_touch_ros.resources import config_path, load_settings, resolve_named_config
 
 
 class ConfigError(ValueError):
@@ -67,6 +73,9 @@ class Field:
     record: type | None = None
     optional: bool = False
     default: Any = None
+    nullable: bool = False
+    empty_ok: bool = False
+    pattern: str | None = None
     doc: str = ""
 
     def __post_init__(self) -> None:
@@ -145,8 +154,10 @@ def check(value: Any, f: Field, path: str) -> Any:
             raise ConfigError(f"{path}: expected true or false, got {value!r}")
         return value
     if k == "str":
-        if not isinstance(value, str) or not value.strip():
-            raise ConfigError(f"{path}: expected a non-empty string, got {value!r}")
+        if not isinstance(value, str) or (not value.strip() and not (f.empty_ok and value == "")):
+            raise ConfigError(f"{path}: expected a {'' if f.empty_ok else 'non-empty '}string, got {value!r}")
+        if f.pattern is not None and not (f.empty_ok and value == "") and re.fullmatch(f.pattern, value) is None:
+            raise ConfigError(f"{path}: expected a string matching {f.pattern!r}, got {value!r}")
         return value
     if k == "choice":
         if isinstance(value, bool) or value not in f.choices:
@@ -220,10 +231,14 @@ def check_map(doc: Any, spec: Mapping[str, Field], path: str = "") -> dict[str, 
     for key, f in spec.items():
         sub = f"{path}.{key}" if path else key
         if key not in doc or doc[key] is None:
+            if f.nullable and key in doc:
+                out[key] = None
+                continue
             if f.optional:
                 out[key] = f.default
                 continue
-            raise ConfigError(f"{sub}: missing required key ({f.doc or f.kind})")
+            null_ok = "; null is allowed" if f.nullable else ""
+            raise ConfigError(f"{sub}: missing required key ({f.doc or f.kind}{null_ok})")
         out[key] = check(doc[key], f, sub)
     return out
 
@@ -259,7 +274,16 @@ def freeze(value: Any, f: Field, name: str = "Section") -> Any:
     if f.kind in ("range", "int_range", "vec"):
         return tuple(value)
     if f.kind == "any_map":
-        return FrozenMap(value)
+        return freeze_plain(value)
+    return value
+
+
+def freeze_plain(value: Any) -> Any:
+    """Unchecked plain data (YAML/JSON) deep-frozen: mappings -> :class:`FrozenMap`, lists -> tuples."""
+    if isinstance(value, Mapping):
+        return FrozenMap({k: freeze_plain(v) for k, v in value.items()})
+    if isinstance(value, (list, tuple)):
+        return tuple(freeze_plain(v) for v in value)
     return value
 
 
@@ -320,6 +344,9 @@ class Record:
 
 S = TypeVar("S", bound="Settings")
 
+#: set while :meth:`Settings.from_dict` builds its (already checked) values: skips ``CHECK_ON_INIT``
+_CHECKED: contextvars.ContextVar[bool] = contextvars.ContextVar("schema_checked", default=False)
+
 
 class Settings(Record):
     """A settings file's frozen dataclass: subclasses declare ``TABLE`` and the dataclass fields.
@@ -327,10 +354,38 @@ class Settings(Record):
     Subclasses are ``@dataclass(frozen=True)`` with one field per ``TABLE`` key (same names) and may
     override :meth:`validate` for cross-field rules; ``PATTERN`` (``"train_{name}.yaml"``) lets
     :meth:`load` take a shipped short name.
+
+    Optional class settings:
+
+    - ``FILE``: the one shipped file of this kind (``"objective.yaml"``): :meth:`load` takes an
+      explicit path or ``None`` for the shipped file (no short names); a missing explicit path is
+      ``FileNotFoundError``, as :func:`~biview_touch_ros.resources.find_share_file` raises.
+    - ``SECTIONS``: the file groups values into sections (``TABLE`` is a table of ``map`` fields)
+      but the dataclass keeps them as flat attributes: ``{section: {file key: attribute}}``.
+      :meth:`from_dict` reads and :meth:`to_dict` writes the file's layout (errors name the file's
+      key paths, ``phase.delta``); :meth:`replace` and :meth:`fields` use the attribute names.
+    - ``CHECK_ON_INIT``: direct construction (``Cls(...)``, ``dataclasses.replace``) is validated
+      like :meth:`from_dict` (source ``"Cls(...)"``; lists become tuples; a nested section must
+      already be its record).
     """
 
     PATTERN: ClassVar[str] = "{name}.yaml"
     WHAT: ClassVar[str] = "settings"
+    FILE: ClassVar[str | None] = None
+    SECTIONS: ClassVar[Mapping[str, Mapping[str, str]] | None] = None
+    CHECK_ON_INIT: ClassVar[bool] = False
+
+    @classmethod
+    def attributes(cls) -> dict[str, Field]:
+        """Attribute name -> its field (``TABLE`` itself unless ``SECTIONS`` spreads sections over attributes)."""
+        if cls.SECTIONS is None:
+            return dict(cls.TABLE)
+        return {attr: cls.TABLE[sec].table[key] for sec, keys in cls.SECTIONS.items() for key, attr in keys.items()}
+
+    @classmethod
+    def fields(cls) -> tuple[str, ...]:
+        """Attribute names of the settings in declaration order."""
+        return tuple(cls.attributes())
 
     @classmethod
     def from_dict(cls: type[S], doc: Any, source: str = "<settings>") -> S:
@@ -340,16 +395,48 @@ class Settings(Record):
             ConfigError: ``"<source>: <key path>: <problem>, expected <...>"``.
         """
         values = parse(doc, cls.TABLE, source)
-        obj = cls(**{k: freeze(v, cls.TABLE[k], _camel(k)) for k, v in values.items()})
+        if cls.SECTIONS is not None:
+            values = {attr: values[sec][key] for sec, keys in cls.SECTIONS.items() for key, attr in keys.items()}
+        fields = cls.attributes()
+        token = _CHECKED.set(True)
+        try:
+            obj = cls(**{k: freeze(v, fields[k], _camel(k)) for k, v in values.items()})
+        finally:
+            _CHECKED.reset(token)
         obj.validate(source)
         return obj
 
     @classmethod
     def load(cls: type[S], name_or_path: str | os.PathLike | None = None) -> S:
-        """Read a shipped short name (``PATTERN``) or a YAML path; ``extends`` is resolved (every file)."""
-        path = resolve_named_config(name_or_path if name_or_path not in (None, "") else cls.default_name(),
-                                    cls.PATTERN, ConfigError, cls.WHAT)
+        """Read a shipped short name (``PATTERN``) or a YAML path; ``extends`` is resolved (every file).
+
+        With ``FILE`` set: an explicit path, or ``None`` / ``""`` for the shipped ``config/<FILE>``.
+        """
+        if cls.FILE is not None:
+            path = config_path(cls.FILE, name_or_path)
+        else:
+            path = resolve_named_config(name_or_path if name_or_path not in (None, "") else cls.default_name(),
+                                        cls.PATTERN, ConfigError, cls.WHAT)
         return cls.from_dict(load_settings(path, ConfigError), str(path))
+
+    def __post_init__(self) -> None:
+        """With ``CHECK_ON_INIT``: validate a directly constructed instance (see the class docstring)."""
+        if not self.CHECK_ON_INIT or _CHECKED.get():
+            return
+        source = f"{type(self).__name__}(...)"
+        for key, f in self.attributes().items():
+            value = getattr(self, key)
+            if f.kind == "map" and value is not None:
+                want = f.record or Record
+                if not isinstance(value, want):
+                    raise fail(source, key, f"expected a {want.__name__}, got {type(value).__name__}")
+                continue
+            try:
+                checked = check_map({key: thaw(value)}, {key: f})[key]
+            except ConfigError as exc:
+                raise ConfigError(f"{source}: {exc}") from None
+            object.__setattr__(self, key, freeze(checked, f, _camel(key)))
+        self.validate(source)
 
     @classmethod
     def default_name(cls) -> str:
@@ -359,14 +446,26 @@ class Settings(Record):
     def validate(self, source: str) -> None:
         """Cross-field rules; raise :func:`fail` errors. Default: none."""
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain mapping that :meth:`from_dict` accepts again (round-trips exactly; the file's layout)."""
+        return self._layout({k: thaw(getattr(self, k)) for k in self.attributes()})
+
+    @classmethod
+    def _layout(cls, flat: dict[str, Any]) -> dict[str, Any]:
+        """Attribute values in the file's layout (grouped into ``SECTIONS`` when the class has them)."""
+        if cls.SECTIONS is None:
+            return flat
+        return {sec: {key: flat[attr] for key, attr in keys.items()} for sec, keys in cls.SECTIONS.items()}
+
     def replace(self: S, source: str = "<settings> (replaced)", **changes: Any) -> S:
-        """A copy with some keys changed, validated like :meth:`from_dict`."""
-        unknown = sorted(set(changes) - set(self.TABLE))
+        """A copy with some keys (attribute names) changed, validated like :meth:`from_dict`."""
+        known = self.attributes()
+        unknown = sorted(set(changes) - set(known))
         if unknown:
-            raise ConfigError(f"{source}: replace(): unknown key(s) {unknown} (known keys: {', '.join(self.TABLE)})")
-        d = self.to_dict()
-        d.update({k: thaw(v) for k, v in changes.items()})
-        return type(self).from_dict(d, source)
+            raise ConfigError(f"{source}: replace(): unknown key(s) {unknown} (known keys: {', '.join(known)})")
+        flat = {k: thaw(getattr(self, k)) for k in known}
+        flat.update({k: thaw(v) for k, v in changes.items()})
+        return type(self).from_dict(self._layout(flat), source)
 
 
 def parse(doc: Any, spec: Mapping[str, Field], source: str, path: str = "") -> dict[str, Any]:
@@ -383,4 +482,4 @@ def fail(source: str, path: str, message: str) -> ConfigError:
 
 
 __all__ = ["ConfigError", "Field", "FrozenMap", "Record", "Settings", "check", "check_map", "fail", "freeze",
-           "in_bounds", "interval", "parse", "record_type", "thaw"]
+           "freeze_plain", "in_bounds", "interval", "parse", "record_type", "thaw"]

@@ -2,7 +2,9 @@
 
 Used by the live inference node (frames arrive over DDS), the offline replay
 (:func:`biview_touch_ros.replay.replay_bag`) and the window-cache builder
-(:func:`biview_touch_ros.data.windows.build_cache`), so all three form exactly the same windows.
+(:func:`biview_touch_ros.data.cache_writer.build_cache`), so all three form exactly the same windows;
+all three configure it with one :class:`~biview_touch_ros.stream_settings.StreamSettings`
+(:meth:`StreamPipeline.from_settings`), built from ``config/node.yaml``.
 
 Shapes: C taxels per frame, T frames per window, S stride (pairs between two emitted windows),
 P pairs pushed so far, N_L / N_R frames of a recorded left / right stream. Stamps are int64 ns.
@@ -42,6 +44,7 @@ from typing import Literal
 
 import numpy as np
 
+from biview_touch_ros.stream_settings import StreamSettings
 from biview_touch_ros.sync import (
     DEFAULT_QUEUE_SIZE,
     DEFAULT_REGRESSION_TOLERANCE_NS,
@@ -130,6 +133,21 @@ class StreamPipeline:
         self._clears = 0  # _clear_windows calls (each also counts in the rings' own reset counters)
         self._clears_nonempty = 0
         self._held_pairs = 0
+
+    @classmethod
+    def from_settings(cls, settings: StreamSettings, num_taxels: int, *, queue_size: int | None = None,
+                      keep_pairs: bool = False) -> StreamPipeline:
+        """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap; ns).
+
+        Args:
+            settings: the stream settings.
+            num_taxels: C.
+            queue_size: replaces ``settings.queue_size`` (offline: the whole recording, i.e. no bound).
+            keep_pairs: remember every pair's stamps (:meth:`pair_stamps`).
+        """
+        return cls(num_taxels, settings.window, settings.stride, settings.slop_ns,
+                   settings.queue_size if queue_size is None else queue_size, settings.regression_tolerance_ns,
+                   settings.stale_gap_ns, keep_pairs=keep_pairs)
 
     # ------------------------------------------------------------------ state
     @property

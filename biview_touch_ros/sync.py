@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.stream_settings import ms_to_ns
+
 SIDES: tuple[str, str] = ("left", "right")
 _OTHER = {"left": "right", "right": "left"}
 
@@ -239,19 +241,19 @@ class TimeSynchronizer:
         if "slop_ms" not in cfg:
             raise ValueError("TimeSynchronizer.from_config: missing required key 'slop_ms'")
 
-        def ms_to_ns(key: str) -> int:
+        def checked_ns(key: str) -> int:
             v = cfg[key]
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"TimeSynchronizer.from_config: '{key}' must be a finite number >= 0 (ms), got {v!r}")
-            return int(round(float(v) * 1e6))
+            return ms_to_ns(v)
 
-        kwargs: dict[str, Any] = {"slop_ns": ms_to_ns("slop_ms")}
+        kwargs: dict[str, Any] = {"slop_ns": checked_ns("slop_ms")}
         if "queue_size" in cfg:
             kwargs["queue_size"] = cfg["queue_size"]
         if "regression_tolerance_ms" in cfg:
-            kwargs["regression_tolerance_ns"] = ms_to_ns("regression_tolerance_ms")
+            kwargs["regression_tolerance_ns"] = checked_ns("regression_tolerance_ms")
         if "reorder_ms" in cfg:
-            kwargs["reorder_ns"] = ms_to_ns("reorder_ms")
+            kwargs["reorder_ns"] = checked_ns("reorder_ms")
         return cls(on_pair=on_pair, on_reset=on_reset, **kwargs)
 
     # ------------------------------------------------------------------ public API

@@ -1,47 +1,10 @@
 # Evaluation settings of the shipped small model (models/MODEL_CARD.md): config/evaluate.yaml with
-# smaller intervention / dependence-map samples to fit the 2-core CPU budget.
+# smaller intervention / dependence-map samples to fit the 2-core CPU budget. An overlay: keys here
+# are deep-merged over evaluate.yaml.
 # Loaded by biview_touch_ros.train.evaluate.EvaluateSettings; unknown or missing keys are errors.
-main_method: biview           # backbone name (from `probe --backbone NAME=...`) the report headlines
-reference_methods: [within/per_hand, within/bilateral]   # frozen SSL baselines for the relative-gain claim
-sync_ablation: {with: biview, without: no_sync}           # backbone names of the L_sync ablation pair
-layout_ablation: {with: biview, without: no_layout}       # and of the L_layout pair
-compute_dtype: float32        # float32 | bfloat16 (CPU autocast) for intervention forwards
-batch_size: 32                # windows per forward
+extends: evaluate.yaml
 interventions:
-  methods: [biview]           # backbones that get the full grid (absent ones are skipped); the sync / layout
-                              # ablation partners always get paired + temporal_shift / region_permutation (full)
-  split: test
-  budget: 0.25                # heads of this label budget (every draw x head seed, per visibility) stay fixed
-  max_windows: 48              # evenly spaced subset of the split (CPU budget of the shipped run)
-  visibilities: [full, region, hand]
-  names: [paired, cross_session_matched_phase, cross_session_mismatched_phase, cross_session_matched_motion,
-          cross_session_mismatched_motion, temporal_shift, region_permutation, zero_source, no_cross_attention]
-  same_task: true             # cross-session donors come from the same task (falls back to any task)
-  shift_frames: 120           # whole-source temporal shift (frames; the seed uses 120)
-  seed: 0
-transitions:                  # future contact transition on the held-out task (seed Table "future transition")
-  split: heldout_task
-  names: [paired, zero_source, no_cross_attention]
-force:                        # force regression under target masking (seed Table "force")
-  split: test
-  visibilities: [region, hand]
-dependence:                   # per-region dependence maps vs the corpus's ground-truth coupling
-  methods: [biview]
-  tasks: [block_handover, peg_insertion, dual_inserts]   # [] = every task
+  max_windows: 48             # evenly spaced subset of the split (CPU budget of the shipped run)
+dependence:
   windows_per_group: 8        # windows per (task, active hand) group
-  controls: 2                 # random-initialisation control models
   repeats: 20                 # split-half repeats
-  batch_size: 8
-  seed: 0
-calibration:                  # temperature per head, fitted on each probe run's validation sessions, scored here
-  split: test
-  budget: 0.25
-  methods: []                 # backbone names ([] = every frozen method)
-claims:                       # claims.json (train/claims.py): holds is computed from the 95 % CI
-  split: test
-  visibility: region          # target visibility of the label-efficiency claims (the seed's masked condition)
-  budget: 0.05
-  random_init: random_init    # the control row written by `probe` (random_init.enabled)
-  coupling_metric: phase.bacc
-  no_gain_margin: 2.0         # pp: "no gain on uncoupled tasks" holds when the CI's upper end is below this
-  calibration_tasks: [phase, contact, transition, wrist]

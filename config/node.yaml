@@ -1,7 +1,9 @@
 # ROS parameters of the package's nodes (`--ros-args --params-file config/node.yaml`).
 # These are also the defaults the nodes declare: every parameter is listed here, none is
-# hard-coded. Meaning, units and constraints: biview_touch_ros/ros/params.py (also shown by
+# hard-coded. Meaning, units and constraints: biview_touch_ros/stream_settings.py (also shown by
 # `ros2 param describe`). Topics are remapped with `-r`, e.g. `-r left/taxels:=/my_glove/left`.
+# The inference node's window, stride, sync.* and stale.timeout_s are its StreamSettings, shared
+# with `biview-touch replay` and the window cache (config/windows.yaml node_config).
 inference_node:
   ros__parameters:
     model_path: ""            # "" = the shipped models/biview_small.pt; runtime change = hot swap

@@ -1,7 +1,13 @@
-# Bags -> window cache (`biview-touch windows`), biview_touch_ros.data.windows.
-# Times in ms, rates in Hz. Label rules themselves live in config/labels.yaml.
+# Bags -> window cache (`biview-touch windows`): keys read by biview_touch_ros.data.windows_config,
+# the build in biview_touch_ros.data.cache_writer. Times in ms, rates in Hz. Label rules live in
+# config/labels.yaml.
 
 model_config: model_small.yaml   # window length T comes from its `window` key (the model consumes T frames)
+node_config: node.yaml           # TimeSynchronizer (biview_touch_ros.sync) and window restart gap, shared with
+                                 # the node: sync.slop_ms (8 ms, half a 60 Hz period), sync.regression_tolerance_ms
+                                 # (500 ms: a stamp this much older than its side's newest is a regression, a
+                                 # reset) and stale.timeout_s (0.5 s: a gap between consecutive paired frames
+                                 # larger than this restarts the windows), so replay and training pair alike
 window: null                     # override T here (null: take it from model_config)
 stride: 10                       # S, paired frames between consecutive windows (CLI --stride overrides)
 rate_hz: 60.0                    # nominal glove frame rate: frame <-> ms conversion for horizons and wrist motion
@@ -15,13 +21,6 @@ topics:                          # CLI --left-topic / --right-topic / ... overri
   left_pose: /wrist/left/pose     # geometry_msgs/PoseStamped (wrist-motion labels); null: none
   right_pose: /wrist/right/pose
 
-sync:                            # TimeSynchronizer (biview_touch_ros.sync), shared with the node
-  slop_ms: 8.0                   # largest |left - right| stamp difference that pairs (inclusive): half a
-                                 # 60 Hz period, as config/node.yaml, so replay and training pair alike
-  regression_tolerance_ms: 500.0 # a stamp this much older than its side's newest is a regression (reset)
-
-window_gap_ms: 500.0             # a gap between consecutive paired frames larger than this restarts the windows
-                                 # (= the node's stale timeout, config/node.yaml)
 force_match_ms: 1.0              # a taxel frame's force sample must be stamped within this (else: label missing)
 pose_max_gap_ms: 50.0            # wrist poses are interpolated only between samples at most this far apart
 

@@ -6,6 +6,8 @@ through the ``biview-touch corpus`` CLI and read back with ``rosbags.rosbag2.Rea
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -20,16 +22,16 @@ from biview_touch_ros.data.corpus import config as corpus_config
 from biview_touch_ros.data.corpus.cdr import ImageCdr, PoseStampedCdr
 from biview_touch_ros.data.corpus.generate import GENERATOR_VERSION, generate_corpus
 from biview_touch_ros.data.corpus.physics import Contact, PatternSampler, couple, envelope
-from biview_touch_ros.data.corpus.schema import CorpusConfigError
 from biview_touch_ros.data.corpus.sensor import GloveSensor, crosstalk_weights, sample_clock
 from biview_touch_ros.data.corpus.writer import SESSION_KEY, typestore
 from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.schema import ConfigError
 
 LAYOUT = HandLayout.default()
 C, K = LAYOUT.num_taxels, LAYOUT.num_regions
 SMALL = corpus_config.load_corpus_config("corpus_small.yaml")
-RATE = SMALL["glove"]["rate_hz"]
-TRACKER_RATE = SMALL["tracker"]["rate_hz"]
+RATE = SMALL.glove.rate_hz
+TRACKER_RATE = SMALL.tracker.rate_hz
 GLOVE_TOPICS = {f"/glove/{s}/{k}" for s in ("left", "right") for k in ("taxels", "force")}
 POSE_TOPICS = {"/wrist/left/pose", "/wrist/right/pose"}
 IMAGE, POSE = "sensor_msgs/msg/Image", "geometry_msgs/msg/PoseStamped"
@@ -175,7 +177,7 @@ def test_cdr_templates_match_typestore_for_odd_frame_ids() -> None:
 
 
 def test_stamps_increase_and_log_time_is_stamp_plus_transport_delay(small_corpus: dict) -> None:
-    g, tr = SMALL["glove"]["transport_delay_s"], SMALL["tracker"]["transport_delay_s"]
+    g, tr = SMALL.glove.transport_delay_s, SMALL.tracker.transport_delay_s
     for bag in small_corpus["bags"].values():
         all_logs = []
         for name, t in bag["topics"].items():
@@ -217,14 +219,14 @@ def test_session_metadata_and_manifest(small_corpus: dict) -> None:
     man = small_corpus["manifest"]
     assert man["layout"]["fingerprint"] == LAYOUT.fingerprint()
     assert man["generator_version"] == GENERATOR_VERSION
-    assert man["config"]["corpus"]["seed"] == SMALL["corpus"]["seed"]
+    assert man["config"]["corpus"]["seed"] == SMALL.corpus.seed
     assert len(man["tasks"]) >= 9
     for s in man["sessions"]:
         meta = small_corpus["bags"][s["session_id"]]["session"]
         assert SESSION_KEYS <= set(meta)
         assert meta == s
         assert meta["layout_fingerprint"] == LAYOUT.fingerprint()
-        assert meta["rate_hz"] == RATE and meta["seed"] == SMALL["corpus"]["seed"]
+        assert meta["rate_hz"] == RATE and meta["seed"] == SMALL.corpus.seed
         assert meta["roles"]["active"] in ("left", "right")
         assert {meta["roles"]["active"], meta["roles"]["support"]} == {"left", "right"}
         assert meta["split"] in ("train", "val", "test", "heldout_task")
@@ -242,7 +244,7 @@ def test_both_roles_per_task_and_split_discipline(small_corpus: dict) -> None:
     for task in man["tasks"]:
         assert {s["roles"]["active"] for s in sessions if s["task"] == task} == {"left", "right"}, task
     held_parts = {p for p, v in man["participants"].items() if v["held_out"]}
-    assert len(held_parts) == SMALL["splits"]["test_participants"]
+    assert len(held_parts) == SMALL.splits.test_participants
     by_split: dict[str, list[dict]] = {k: [s for s in sessions if s["split"] == k] for k in man["splits"]}
     assert all(by_split[k] for k in ("train", "val", "test", "heldout_task"))
     assert {s["task"] for s in by_split["heldout_task"]} == {heldout}
@@ -356,6 +358,29 @@ def test_same_seed_same_bytes_different_seed_different(tmp_path: Path, small_cor
         assert [p for _, p in a[k]] != [p for _, p in c[k]], k
 
 
+def _content_digest(out: Path) -> str:
+    """Short sha256 of what a corpus holds: each session's metadata, every message (topic, log time, bytes) in
+    bag order, and corpus_stats.json (not the storage files, whose framing belongs to rosbags)."""
+    man = json.loads((out / "corpus.json").read_text())
+    h = hashlib.sha256()
+    for s in man["sessions"]:
+        h.update(json.dumps(s, sort_keys=True).encode())
+        with Reader(out / s["bag"]) as r:
+            for conn, ts, raw in r.messages():
+                h.update(conn.topic.encode())
+                h.update(ts.to_bytes(8, "little"))
+                h.update(bytes(raw))
+    h.update((out / "corpus_stats.json").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def test_generated_content_matches_the_pre_refactor_generator(tmp_path: Path) -> None:
+    # Regression pin, measured with the generator of commit a4f0c83 (before the corpus config became
+    # CorpusSettings and the task openings one function): the same config must write the same corpus.
+    generate_corpus("corpus_small.yaml", tmp_path, tasks=["bar_lift", "dual_inserts"], progress=False)
+    assert _content_digest(tmp_path) == "5f4bd006a2f02aa7"
+
+
 def test_interrupted_write_leaves_no_bag_and_resume_keeps_complete_bags(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     from rosbags.rosbag2 import Writer
@@ -406,13 +431,13 @@ def _named(tasks: list[dict], name: str) -> dict:
     (lambda d: d["glove"].pop("qos"), r"glove\.qos: missing required key"),
     (lambda d: d["glove"].update(stamp_jitter_max_s=0.02), r"stamp_jitter_max_s.*half the sample period"),
     (lambda d: d["splits"].update(test_participants=6), r"leaves no training participant"),
-    (lambda d: d["motion"].update(reach_direction=[0, 0, 0]), r"motion\.reach_direction must not be the zero"),
+    (lambda d: d["motion"].update(reach_direction=[0, 0, 0]), r"motion\.reach_direction: .* the zero vector"),
 ])
 def test_bad_config_section_values_name_the_key(mutate, match: str) -> None:  # noqa: ANN001
     doc = _small_raw()
     mutate(doc)
-    with pytest.raises(CorpusConfigError, match=match):
-        corpus_config.validate(doc)
+    with pytest.raises(ConfigError, match=match):
+        corpus_config.CorpusSettings.from_dict(doc)
 
 
 @pytest.mark.parametrize("mutate, match", [
@@ -433,22 +458,22 @@ def test_bad_config_section_values_name_the_key(mutate, match: str) -> None:  # 
 def test_bad_task_entries_name_the_task_and_key(tmp_path: Path, mutate, match: str) -> None:  # noqa: ANN001
     doc = _small_raw()
     mutate(doc["tasks"])
-    with pytest.raises(CorpusConfigError, match=match):
+    with pytest.raises(ConfigError, match=match):
         generate_corpus(doc, tmp_path, progress=False)
     assert not list(tmp_path.iterdir())
 
 
 def test_extends_merges_and_rejects_cycles(tmp_path: Path) -> None:
     train = corpus_config.load_corpus_config("corpus_train.yaml")
-    assert SMALL["tasks"] == train["tasks"] and SMALL["sensor"] == train["sensor"]
-    assert SMALL["corpus"]["name"] != train["corpus"]["name"]
-    assert SMALL["corpus"]["storage"] == train["corpus"]["storage"]  # merged key by key, not replaced
+    assert SMALL.tasks == train.tasks and SMALL.sensor == train.sensor
+    assert SMALL.corpus.name != train.corpus.name
+    assert SMALL.corpus.storage == train.corpus.storage  # merged key by key, not replaced
     (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
     (tmp_path / "b.yaml").write_text("extends: a.yaml\n")
-    with pytest.raises(CorpusConfigError, match="'extends' cycle"):
+    with pytest.raises(ConfigError, match="'extends' cycle"):
         corpus_config.load_raw(tmp_path / "a.yaml")
     (tmp_path / "c.yaml").write_text("extends: corpus_small.yaml\ncorpus: [1, 2]\n")
-    with pytest.raises(CorpusConfigError, match="corpus: expected a mapping"):
+    with pytest.raises(ConfigError, match="corpus: expected a mapping"):
         corpus_config.load_corpus_config(tmp_path / "c.yaml")
 
 
@@ -457,9 +482,9 @@ def test_plan_scales_with_hours_and_participants() -> None:
     from biview_touch_ros.data.corpus.tasks import parse_tasks
 
     cfg = corpus_config.load_corpus_config("corpus_small.yaml", {"hours": 0.2, "participants": 8})
-    tasks = parse_tasks(cfg["tasks"], LAYOUT)
+    tasks = parse_tasks(cfg.tasks, LAYOUT)
     plans, parts = plan_corpus(cfg, tasks)
-    mean = sum(cfg["corpus"]["session_duration_s"]) / 2
+    mean = sum(cfg.corpus.session_duration_s) / 2
     assert len(plans) == int(np.ceil(0.2 * 3600 / mean)) and len(parts) == 8
     assert {p.participant.pid for p in plans} == {p.pid for p in parts}
     for t in tasks:
@@ -539,11 +564,11 @@ def test_couple_follows_the_ground_truth_equation() -> None:
 
 
 def test_sensor_response_crosstalk_dead_and_saturated_taxels() -> None:
-    cfg = dict(SMALL["sensor"], noise_std=0.0, offset=[0.0, 0.0], drift_per_min=0.0, common_drift=0.0,
-               dead_fraction=[0.02, 0.02], saturated_fraction=[0.01, 0.01], adc_bits=0, f0_spread=0.0)
-    W = crosstalk_weights(LAYOUT, cfg["crosstalk_radius_m"], cfg["crosstalk_sigma_m"])
+    cfg = dataclasses.replace(SMALL.sensor, noise_std=0.0, offset=(0.0, 0.0), drift_per_min=0.0, common_drift=0.0,
+                              dead_fraction=(0.02, 0.02), saturated_fraction=(0.01, 0.01), adc_bits=0, f0_spread=0.0)
+    W = crosstalk_weights(LAYOUT, cfg.crosstalk_radius_m, cfg.crosstalk_sigma_m)
     d = np.linalg.norm(LAYOUT.coordinates[:, None] - LAYOUT.coordinates[None], axis=2)
-    assert np.all(W[d > cfg["crosstalk_radius_m"] + 1e-9] == 0) and np.all(np.diag(W) == 0)
+    assert np.all(W[d > cfg.crosstalk_radius_m + 1e-9] == 0) and np.all(np.diag(W) == 0)
     np.testing.assert_allclose(W.sum(1)[W.sum(1) > 0], 1.0)
     sensor = GloveSensor.sample(cfg, LAYOUT, gain=1.0, rng=np.random.default_rng(0), weights=W)
     assert sensor.dead.sum() == round(0.02 * C) and sensor.saturated.sum() == round(0.01 * C)

@@ -18,10 +18,10 @@ from biview_touch_ros.data.corpus.generate import generate_corpus
 from biview_touch_ros.data.corpus.motion import Move, WristModel, rotate
 from biview_touch_ros.data.corpus.physics import PatternSampler, apply_holding_load, couple, holding_load
 from biview_touch_ros.data.corpus.plan import plan_corpus
-from biview_touch_ros.data.corpus.schema import CorpusConfigError
-from biview_touch_ros.data.corpus.stats import STATS_FILE, corpus_stats, load_corpus_signals
+from biview_touch_ros.data.corpus.stats import STATS_FILE, corpus_stats, load_corpus_signals, written_config
 from biview_touch_ros.data.corpus.tasks import parse_tasks
 from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.schema import ConfigError
 
 LAYOUT = HandLayout.default()
 C, K = LAYOUT.num_taxels, LAYOUT.num_regions
@@ -48,7 +48,7 @@ def test_stats_file_states_what_was_measured_and_matches_the_bags(tiny: dict) ->
         assert t["sessions"] >= 6
     # recomputed from the bags read back: the same numbers as from the in-memory recordings
     man, signals = load_corpus_signals(tiny["out"])
-    again = corpus_stats(signals, man["tasks"], man["config"], K)
+    again = corpus_stats(signals, man["tasks"], written_config(man), K)
     assert json.loads(json.dumps(again["tasks"])) == st["tasks"]
 
 
@@ -170,9 +170,9 @@ def test_holding_load_follows_wrist_acceleration_and_tilt_only_through_contact()
 
 def test_train_plan_covers_every_task_and_role_in_test() -> None:
     cfg = corpus_config.load_corpus_config("corpus_train.yaml")
-    tasks = parse_tasks(cfg["tasks"], LAYOUT)
+    tasks = parse_tasks(cfg.tasks, LAYOUT)
     plans, parts = plan_corpus(cfg, tasks)
-    held = cfg["splits"]["heldout_task"]
+    held = cfg.splits.heldout_task
     by = {s: [p for p in plans if p.split == s] for s in ("train", "val", "test", "heldout_task")}
     assert len(plans) >= 200 and 0.05 * len(by["train"]) >= 10, {k: len(v) for k, v in by.items()}
     names = {t.name for t in tasks} - {held}
@@ -184,7 +184,7 @@ def test_train_plan_covers_every_task_and_role_in_test() -> None:
     counts = np.bincount([parts.index(p.participant) for p in plans])
     assert counts.max() - counts.min() <= 2  # participants carry equal shares
     small = corpus_config.load_corpus_config("corpus_small.yaml")
-    sp, _ = plan_corpus(small, parse_tasks(small["tasks"], LAYOUT))
+    sp, _ = plan_corpus(small, parse_tasks(small.tasks, LAYOUT))
     assert {p.task.name for p in sp if p.split == "test"} == names
     assert all(any(p.split == s for p in sp) for s in ("train", "val", "test", "heldout_task"))
 
@@ -192,36 +192,58 @@ def test_train_plan_covers_every_task_and_role_in_test() -> None:
 def test_new_config_keys_are_validated() -> None:
     doc = corpus_config.load_raw("corpus_small.yaml")
     doc["stats"]["ridge_lag_s"] = [0.1, 0.3]
-    with pytest.raises(CorpusConfigError, match=r"stats\.ridge_lag_s .* must include 0"):
-        corpus_config.validate(doc)
+    with pytest.raises(ConfigError, match=r"stats\.ridge_lag_s: .* must include 0"):
+        corpus_config.CorpusSettings.from_dict(doc)
     doc = corpus_config.load_raw("corpus_small.yaml")
     doc["wrist_load"]["normal"] = [0.0, 0.5, 0.5]
-    with pytest.raises(CorpusConfigError, match=r"wrist_load\.normal .* unit vector"):
-        corpus_config.validate(doc)
+    with pytest.raises(ConfigError, match=r"wrist_load\.normal: .* unit vector"):
+        corpus_config.CorpusSettings.from_dict(doc)
     doc = corpus_config.load_raw("corpus_small.yaml")
     doc["splits"]["test_coverage"] = "all"
-    with pytest.raises(CorpusConfigError, match=r"splits\.test_coverage: expected one of"):
-        corpus_config.validate(doc)
+    with pytest.raises(ConfigError, match=r"splits\.test_coverage: expected one of"):
+        corpus_config.CorpusSettings.from_dict(doc)
     doc = corpus_config.load_raw("corpus_small.yaml")
     box = next(t for t in doc["tasks"] if t["name"] == "supported_box")
     box["coupling"]["support<-active"][0].update(gain=-0.3, needs_contact=False)
-    cfg = corpus_config.validate(doc)
-    with pytest.raises(CorpusConfigError, match=r"\(supported_box\)\.coupling\.support<-active\[0\]\.needs_contact"):
-        parse_tasks(cfg["tasks"], LAYOUT)
+    cfg = corpus_config.CorpusSettings.from_dict(doc)
+    with pytest.raises(ConfigError, match=r"\(supported_box\)\.coupling\.support<-active\[0\]\.needs_contact"):
+        parse_tasks(cfg.tasks, LAYOUT)
     doc = corpus_config.load_raw("corpus_small.yaml")
     doc["tasks"][0]["wrist_load"] = {"roles": ["both"]}
-    cfg = corpus_config.validate(doc)
-    with pytest.raises(CorpusConfigError, match=r"tasks\[0\]\.wrist_load\.roles\[0\]: expected one of"):
-        parse_tasks(cfg["tasks"], LAYOUT)
+    cfg = corpus_config.CorpusSettings.from_dict(doc)
+    with pytest.raises(ConfigError, match=r"tasks\[0\]\.wrist_load\.roles\[0\]: expected one of"):
+        parse_tasks(cfg.tasks, LAYOUT)
 
 
 def test_stats_settings_do_not_change_the_bag_digest(tmp_path: Path) -> None:
     a = corpus_config.load_corpus_config("corpus_small.yaml")
-    b = json.loads(json.dumps(a))
+    b = a.to_dict()
     b["stats"]["ridge_alpha"] = 5.0
     assert corpus_config.config_digest(a) == corpus_config.config_digest(b)
     b["wrist_load"]["gravity_m_s2"] = 9.0
     assert corpus_config.config_digest(a) != corpus_config.config_digest(b)
+
+
+#: Regression pin, measured with the pre-refactor loader (data/corpus/config.py + data/corpus/schema.py of
+#: commit a4f0c83, before the corpus config became CorpusSettings): config_digest of each shipped config alone,
+#: and of {config, layout fingerprint, generator version} as recorded in every bag and corpus.json. Written
+#: corpora are matched (--resume) by the second one, so neither may change with the loader.
+PRE_REFACTOR_DIGESTS = {
+    "corpus_small.yaml": ("292aa8d0583b7386", "b282f7d920272c3b"),
+    "corpus_train.yaml": ("09bfc34b7e884e25", "a9eafc22fbd57c3e"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRE_REFACTOR_DIGESTS))
+def test_shipped_config_digests_match_the_pre_refactor_loader(name: str) -> None:
+    from biview_touch_ros.data.corpus.generate import GENERATOR_VERSION, _layout
+
+    cfg = corpus_config.load_corpus_config(name)
+    layout = _layout(cfg.corpus.layout)
+    recorded = corpus_config.config_digest({"config": cfg, "layout": layout.fingerprint(),
+                                            "generator": GENERATOR_VERSION})
+    assert (corpus_config.config_digest(cfg), recorded) == PRE_REFACTOR_DIGESTS[name]
+    assert corpus_config.config_digest(cfg.to_dict()) == corpus_config.config_digest(cfg)
 
 
 def test_mask_incentive_draws_pretraining_masks_and_measures_the_other_hands_gain(tiny: dict) -> None:

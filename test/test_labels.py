@@ -25,6 +25,7 @@ from biview_touch_ros.data.labels import (
     LabelConfig,
     LabelError,
 )
+from biview_touch_ros.schema import ConfigError
 
 CFG = lb.default_config()
 C = CFG.c
@@ -62,27 +63,27 @@ def test_config_validation_errors_name_the_key(tmp_path) -> None:
     assert LabelConfig.from_dict(_doc()).horizons_ms == (100.0, 250.0)
     bad = _doc()
     del bad["wrist"]["rotation_rad"]
-    with pytest.raises(LabelError, match=r"section 'wrist': missing \['rotation_rad'\]"):
+    with pytest.raises(ConfigError, match=r"wrist.rotation_rad: missing required key"):
         LabelConfig.from_dict(bad)
     bad = _doc()
     bad["phase"]["edge_frames"] = 1.5
-    with pytest.raises(LabelError, match="phase.edge_frames must be a positive integer"):
+    with pytest.raises(ConfigError, match=r"phase.edge_frames: expected an integer in \[1, inf\), got 1.5"):
         LabelConfig.from_dict(bad)
     bad = _doc()
     bad["phase"]["delta"] = -0.1
-    with pytest.raises(LabelError, match="phase.delta must be a positive finite number"):
+    with pytest.raises(ConfigError, match=r"phase.delta: value -0.1 out of bounds, expected a value in \(0, inf\)"):
         LabelConfig.from_dict(bad)
     bad = _doc()
     bad["extra"] = {}
-    with pytest.raises(LabelError, match=r"unknown section\(s\) \['extra'\]"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['extra'\]"):
         LabelConfig.from_dict(bad)
     bad = _doc()
     bad["transition"]["horizons_ms"] = []
-    with pytest.raises(LabelError, match="horizons_ms must be a non-empty list"):
+    with pytest.raises(ConfigError, match="transition.horizons_ms: expected at least 1 entry"):
         LabelConfig.from_dict(bad)
     p = tmp_path / "labels.yaml"
     p.write_text("phase: [unclosed\n")
-    with pytest.raises(LabelError, match="not valid YAML"):
+    with pytest.raises(ConfigError, match="not valid YAML"):
         LabelConfig.from_file(p)
     with pytest.raises(FileNotFoundError):
         LabelConfig.from_file(tmp_path / "missing.yaml")

@@ -12,6 +12,7 @@ import yaml
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.losses import ObjectiveConfig, biview_objective, branch_error, collapse_stats
 from biview_touch_ros.model.masking import sample_functional_mask
+from biview_touch_ros.schema import ConfigError
 
 
 def _f(t: torch.Tensor) -> float:
@@ -179,20 +180,20 @@ def test_objective_config_errors(tmp_path: Path) -> None:
     good = ObjectiveConfig.load().to_dict()
     bad_key = tmp_path / "typo.yaml"
     bad_key.write_text(yaml.safe_dump({**good, "mu_synk": 0.1}))
-    with pytest.raises(ValueError, match=r"unknown objective key\(s\) \['mu_synk'\]"):
+    with pytest.raises(ConfigError, match=r"typo.yaml: top level: unknown key\(s\) \['mu_synk'\]"):
         ObjectiveConfig.load(bad_key)
     missing = {k: v for k, v in good.items() if k != "lambda_layout"}
-    with pytest.raises(ValueError, match="missing objective key.*lambda_layout"):
+    with pytest.raises(ConfigError, match="lambda_layout: missing required key"):
         ObjectiveConfig.from_dict(missing)
-    with pytest.raises(ValueError, match="'use_sync' must be true or false"):
+    with pytest.raises(ConfigError, match="use_sync: expected true or false, got 'yes'"):
         ObjectiveConfig.from_dict({**good, "use_sync": "yes"})
-    with pytest.raises(ValueError, match="'p_distractor' must be in"):
+    with pytest.raises(ConfigError, match=r"p_distractor: value 1.2 out of bounds, expected a value in \[0, 1\]"):
         ObjectiveConfig.from_dict({**good, "p_distractor": 1.2})
-    with pytest.raises(ValueError, match="momentum_start <= momentum_end"):
+    with pytest.raises(ConfigError, match="momentum_start <= momentum_end"):
         ObjectiveConfig.from_dict({**good, "momentum_start": 1.0, "momentum_end": 0.9})
-    with pytest.raises(ValueError, match="'mu_sync' must be >= 0"):
+    with pytest.raises(ConfigError, match=r"mu_sync: value -0.1 out of bounds, expected a value in \[0, inf\)"):
         ObjectiveConfig.from_dict({**good, "mu_sync": -0.1})
-    with pytest.raises(ValueError, match="'projection_seed' must be an integer"):
+    with pytest.raises(ConfigError, match="projection_seed: expected an integer, got 0.5"):
         ObjectiveConfig.from_dict({**good, "projection_seed": 0.5})
     with pytest.raises(FileNotFoundError):
         ObjectiveConfig.load(tmp_path / "absent.yaml")

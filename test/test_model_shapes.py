@@ -214,16 +214,16 @@ def test_config_round_trip_and_replace(tiny: ModelConfig, tmp_path) -> None:
 @pytest.mark.parametrize(
     ("change", "pattern"),
     [
-        ({"decoder": "transformer"}, r"field 'decoder' must be one of 'cross', 'dense', 'within', got 'transformer'"),
-        ({"window": 62}, r"field 'window'=62 is not divisible by patch_len=5"),
-        ({"cross_taxel": "sparse"}, r"field 'cross_taxel' must be one of"),
-        ({"d_e": 15}, r"field 'd_e'=15 is not divisible by enc_heads=2"),
-        ({"tsa_blocks": 0}, r"field 'tsa_blocks' must be an integer >= 1, got 0"),
-        ({"routers": True}, r"field 'routers' must be an integer >= 1, got True"),
-        ({"dropout": 1.0}, r"field 'dropout' must be a number in \[0.0, 1.0\), got 1.0"),
-        ({"mlp_ratio": "4"}, r"field 'mlp_ratio' must be a number"),
-        ({"fourier_extent": -0.2}, r"field 'fourier_extent' must be a number in \(0.0, inf\)"),
-        ({"name": ""}, r"field 'name' must be a non-empty string"),
+        ({"decoder": "transformer"}, r"decoder: expected one of \['cross', 'dense', 'within'\], got 'transformer'"),
+        ({"window": 62}, r"window: 62 is not divisible by patch_len=5"),
+        ({"cross_taxel": "sparse"}, r"cross_taxel: expected one of"),
+        ({"d_e": 15}, r"d_e: 15 is not divisible by enc_heads=2"),
+        ({"tsa_blocks": 0}, r"tsa_blocks: value 0 out of bounds, expected a value in \[1, inf\)"),
+        ({"routers": True}, r"routers: expected an integer in \[1, inf\), got True"),
+        ({"dropout": 1.0}, r"dropout: value 1.0 out of bounds, expected a value in \[0, 1\)"),
+        ({"mlp_ratio": "4"}, r"mlp_ratio: expected a finite number"),
+        ({"fourier_extent": -0.2}, r"fourier_extent: value -0.2 out of bounds, expected a value in \(0, inf\)"),
+        ({"name": ""}, r"name: expected a non-empty string"),
     ],
 )
 def test_config_validation_names_the_field(tiny: ModelConfig, change: dict, pattern: str) -> None:
@@ -236,32 +236,32 @@ def test_config_validation_names_the_field(tiny: ModelConfig, change: dict, patt
 def test_config_rejects_unknown_and_missing_keys(tiny: ModelConfig) -> None:
     d = tiny.to_dict()
     d["d_model"] = 64
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) 'd_model'"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['d_model'\]"):
         ModelConfig.from_dict(d)
     d = tiny.to_dict()
     del d["routers"]
-    with pytest.raises(ConfigError, match=r"missing required field\(s\) 'routers'"):
+    with pytest.raises(ConfigError, match=r"routers: missing required key"):
         ModelConfig.from_dict(d)
     d = tiny.to_dict()
     d["heads"]["horizon"] = [1]
-    with pytest.raises(ConfigError, match=r"'heads'.*unknown field\(s\) 'horizon'"):
+    with pytest.raises(ConfigError, match=r"heads: unknown key\(s\) \['horizon'\]"):
         ModelConfig.from_dict(d)
     d = tiny.to_dict()
     d["heads"]["horizons_ms"] = [250, 100]
-    with pytest.raises(ConfigError, match=r"'horizons_ms' must be strictly increasing"):
+    with pytest.raises(ConfigError, match=r"heads.horizons_ms: \[250, 100\] is not strictly increasing"):
         ModelConfig.from_dict(d)
-    with pytest.raises(ConfigError, match=r"replace\(\): unknown field\(s\) 'width'"):
+    with pytest.raises(ConfigError, match=r"replace\(\): unknown key\(s\) \['width'\]"):
         tiny.replace(width=3)
     with pytest.raises(ConfigError, match="unknown model config 'huge'"):
         ModelConfig.load("huge")
 
 
 def test_direct_construction_is_validated_too(tiny: ModelConfig) -> None:
-    with pytest.raises(ConfigError, match=r"ModelConfig\(\.\.\.\): field 'decoder' must be one of"):
+    with pytest.raises(ConfigError, match=r"ModelConfig\(\.\.\.\): decoder: expected one of"):
         dataclasses.replace(tiny, decoder="mlp")
-    with pytest.raises(ConfigError, match=r"field 'heads' must be a HeadsConfig"):
+    with pytest.raises(ConfigError, match=r"heads: expected a HeadsConfig"):
         dataclasses.replace(tiny, heads={"param_budget": 1})
-    with pytest.raises(ConfigError, match=r"field 'param_budget' must be an integer >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"param_budget: value 0 out of bounds, expected a value in \[1, inf\)"):
         HeadsConfig(param_budget=0, horizons_ms=(100,), rate_hz=60.0)
     assert HeadsConfig(param_budget=5, horizons_ms=[100, 200], rate_hz=30.0).horizons_ms == (100, 200)
 

@@ -59,7 +59,11 @@ CORE_MODULES = [
     "biview_touch_ros.stream",
     "biview_touch_ros.replay",
     "biview_touch_ros.train.pretrain",
-    "biview_touch_ros.data.windows",
+    "biview_touch_ros.data.windows_config",
+    "biview_touch_ros.data.label_alignment",
+    "biview_touch_ros.data.cache_writer",
+    "biview_touch_ros.data.cache_reader",
+    "biview_touch_ros.stream_settings",
     "biview_touch_ros.data.labels",
 ]
 
@@ -98,7 +102,7 @@ def test_cli_help_and_unknown_command() -> None:
 def test_settings_overlays_extend_a_base_through_the_one_loader(tmp_path):
     """``extends`` works for every settings file through resources.load_settings (deep merge, child wins)."""
     from biview_touch_ros.resources import load_settings
-    from biview_touch_ros.train.config import SettingsError
+    from biview_touch_ros.schema import ConfigError
     from biview_touch_ros.train.probe import ProbeSettings
 
     (tmp_path / "base.yaml").write_text("a: 1\nnested: {x: 1, y: 2}\nlist: [1, 2]\n")
@@ -106,14 +110,14 @@ def test_settings_overlays_extend_a_base_through_the_one_loader(tmp_path):
     assert load_settings(tmp_path / "child.yaml") == {"a": 1, "nested": {"x": 1, "y": 3}, "list": [9]}
     (tmp_path / "loop.yaml").write_text("extends: loop2.yaml\n")
     (tmp_path / "loop2.yaml").write_text("extends: loop.yaml\n")
-    with pytest.raises(SettingsError, match="'extends' cycle"):
-        load_settings(tmp_path / "loop.yaml", SettingsError)
+    with pytest.raises(ConfigError, match="'extends' cycle"):
+        load_settings(tmp_path / "loop.yaml", ConfigError)
     (tmp_path / "orphan.yaml").write_text("extends: no_such_base.yaml\n")
-    with pytest.raises(SettingsError, match="no_such_base.yaml"):
-        load_settings(tmp_path / "orphan.yaml", SettingsError)
+    with pytest.raises(ConfigError, match="no_such_base.yaml"):
+        load_settings(tmp_path / "orphan.yaml", ConfigError)
     (tmp_path / "list.yaml").write_text("- 1\n")
-    with pytest.raises(SettingsError, match="expected a mapping"):
-        load_settings(tmp_path / "list.yaml", SettingsError)
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        load_settings(tmp_path / "list.yaml", ConfigError)
     # a shipped overlay: probe_small.yaml extends probe.yaml
     small, full = ProbeSettings.load("config/probe_small.yaml"), ProbeSettings.load()
     assert small.budgets == (0.05, 0.25) and small.lr_grid == (1e-3, 3e-3)

@@ -12,14 +12,19 @@ import numpy as np
 import pytest
 import torch
 
+from biview_touch_ros.data.cache_reader import WindowCache
+from biview_touch_ros.data.cache_writer import build_cache
 from biview_touch_ros.data.corpus.generate import generate_corpus
-from biview_touch_ros.data.windows import WindowCache, build_cache, load_windows_config
+from biview_touch_ros.data.windows_config import load_windows_config
 from biview_touch_ros.inference import Predictor, prediction_names
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.replay import ReplayConfig, ReplayError, replay_bag
+from biview_touch_ros.replay import ReplayError, replay_bag
+from biview_touch_ros.stream_settings import StreamSettings
+from biview_touch_ros.train.cachedata import CacheView
+from biview_touch_ros.train.scoring import score
 
 C, T, S = 290, 60, 5
 
@@ -48,7 +53,7 @@ def corpus_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_replay_writes_predictions_labels_and_metrics_like_the_window_cache(
         corpus_bag: Path, tiny_ckpt: Path, tmp_path: Path) -> None:
     pred = Predictor.from_checkpoint(tiny_ckpt)
-    res = replay_bag(corpus_bag, tmp_path / "out", pred, ReplayConfig.from_node_config())
+    res = replay_bag(corpus_bag, tmp_path / "out", pred, StreamSettings.from_node_config())
     names = prediction_names(pred.horizons_ms)
     with open(tmp_path / "out" / "predictions.csv", newline="") as fh:
         rows = list(csv.reader(fh))
@@ -58,7 +63,7 @@ def test_replay_writes_predictions_labels_and_metrics_like_the_window_cache(
     assert npz["values"].shape == (res.windows, len(names)) and list(npz["names"]) == names
     np.testing.assert_allclose(np.array(rows[1][3:], float), npz["values"][0], rtol=1e-7)
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert metrics["left"]["phase"]["n"] == res.windows and 0.0 <= metrics["left"]["phase"]["accuracy"] <= 1.0
+    assert metrics["left"]["phase.n"] == res.windows and 0.0 <= metrics["left"]["phase.acc"] <= 1.0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["session"]["task"] == "bar_lift" and summary["model_id"] == pred.model_id
 
@@ -75,9 +80,37 @@ def test_replay_writes_predictions_labels_and_metrics_like_the_window_cache(
     np.testing.assert_allclose(npz["phase_probs"][:8], want.phase_probs, rtol=1e-5, atol=1e-6)
 
 
+def test_replay_metrics_are_the_scorer_s_on_the_same_windows(corpus_bag: Path, tiny_ckpt: Path, tmp_path: Path) -> None:
+    """metrics.json = train/scoring.py's score() on the same windows (cache labels, the model's outputs)."""
+    pred = Predictor.from_checkpoint(tiny_ckpt)
+    res = replay_bag(corpus_bag, tmp_path / "out", pred, StreamSettings.from_node_config())
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert res.metrics == metrics and set(metrics) == {"both", "left", "right"}
+    build_cache([corpus_bag], tmp_path / "cache", load_windows_config(stride=S))
+    view = CacheView(WindowCache(tmp_path / "cache"))
+    at = {int(s): i for i, s in enumerate(view.cache.end_stamp_ns)}
+    idx = np.array([at[int(s)] for s in res.stamps_ns])
+    out = pred.predict_batch(np.asarray(view.left[idx]), np.asarray(view.right[idx]))
+    preds = {"phase": out.phase_probs, "contact": out.contact_prob, "transition": out.transition_probs,
+             "force": out.force, "wrist": out.wrist_motion_probs}
+    labels = view.labels(idx)
+    for group, hands in (("both", (0, 1)), ("left", (0,)), ("right", (1,))):
+        want = score(preds, labels, pred.horizons_ms, hands)
+        got = metrics[group]
+        assert set(want) <= set(got), group
+        for key, value in want.items():
+            if np.isnan(value):
+                assert got[key] is None, (group, key)
+            else:
+                assert got[key] == pytest.approx(value, rel=1e-4, abs=1e-5), (group, key)
+    assert metrics["both"]["phase.n"] == int((labels["phase"] >= 0).sum())
+    assert metrics["left"]["transition.500ms.n"] == int((labels["transition"][:, 0, 2] >= 0).sum())
+    assert "phase.bacc" in metrics["both"] and "force.mae" in metrics["right"]
+
+
 def test_replay_is_deterministic(corpus_bag: Path, tiny_ckpt: Path, tmp_path: Path) -> None:
     pred = Predictor.from_checkpoint(tiny_ckpt)
-    cfg = ReplayConfig.from_node_config(stride=20)
+    cfg = StreamSettings.from_node_config(stride=20)
     replay_bag(corpus_bag, tmp_path / "a", pred, cfg)
     replay_bag(corpus_bag, tmp_path / "b", pred, cfg)
     c = replay_bag(corpus_bag, tmp_path / "c", pred, cfg, batch_size=7)
@@ -91,7 +124,8 @@ def test_replay_is_deterministic(corpus_bag: Path, tiny_ckpt: Path, tmp_path: Pa
 
 def test_replay_refuses_a_window_mismatch(corpus_bag: Path, tiny_ckpt: Path, tmp_path: Path) -> None:
     with pytest.raises(ReplayError, match="window"):
-        replay_bag(corpus_bag, tmp_path, Predictor.from_checkpoint(tiny_ckpt), ReplayConfig.from_node_config(window=30))
+        replay_bag(corpus_bag, tmp_path, Predictor.from_checkpoint(tiny_ckpt),
+                   StreamSettings.from_node_config(window=30))
 
 
 def test_replay_cli(corpus_bag: Path, tiny_ckpt: Path, tmp_path: Path) -> None:

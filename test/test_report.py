@@ -10,10 +10,10 @@ import pytest
 from test_train_helpers import tiny_cache
 from test_train_probe import pretrain_tiny, tiny_probe_settings
 
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import evaluate as EV
 from biview_touch_ros.train import probe as PR
 from biview_touch_ros.train import report as RP
-from biview_touch_ros.train.config import SettingsError
 
 TINY_EVAL = {
     "main_method": "biview", "reference_methods": ["within/per_hand", "within/bilateral"],
@@ -116,7 +116,7 @@ def test_report_tables_show_the_runs_numbers(evaluated):
 
 
 def test_evaluate_errors_are_clear(tmp_path, capsys):
-    with pytest.raises(SettingsError, match="interventions.*unknown entries"):
+    with pytest.raises(ConfigError, match=r"interventions\.names\[1\]: expected one of"):
         bad = copy.deepcopy(TINY_EVAL)
         bad["interventions"]["names"] = ["paired", "swap_everything"]
         EV.EvaluateSettings.from_dict(bad, "x")
@@ -125,4 +125,4 @@ def test_evaluate_errors_are_clear(tmp_path, capsys):
     rc = EV.main(parser.parse_args([str(tmp_path)]))
     err = capsys.readouterr().err
     assert rc == 2 and "not a probe run" in err and "Traceback" not in err
-    assert EV.EvaluateSettings.load()["main_method"] == "biview"
+    assert EV.EvaluateSettings.load().main_method == "biview"

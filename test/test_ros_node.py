@@ -146,7 +146,7 @@ def test_invalid_parameter_changes_are_refused(tiny_ckpt: Path, start_node, prob
     results = probe.set_parameters({"stride": 0})
     assert results[0][0] is False and "stride" in results[0][1]
     results = probe.set_parameters({"stale.policy": "bogus"})
-    assert results[0] == (False, "stale.policy: 'bogus' is not one of stop, flag")
+    assert results[0] == (False, "stale.policy: expected one of ['stop', 'flag'], got 'bogus'")
     results = probe.set_parameters({"model_path": "/nonexistent/model.pt"})
     assert results[0][0] is False and "file not found" in results[0][1]
     results = probe.set_parameters({"window": 30})

@@ -24,10 +24,11 @@ from test_ros_node import make_tiny_checkpoint
 from biview_touch_ros.data.bagio import open_bag
 from biview_touch_ros.data.corpus.generate import generate_corpus
 from biview_touch_ros.inference import Predictor
-from biview_touch_ros.replay import ReplayConfig, replay_bag
+from biview_touch_ros.replay import replay_bag
 from biview_touch_ros.ros.messages import stamp_to_ns
 from biview_touch_ros.ros.probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, ros_env
+from biview_touch_ros.stream_settings import StreamSettings
 
 pytestmark = pytest.mark.ros
 LEFT, RIGHT = "/glove/left/taxels", "/glove/right/taxels"
@@ -175,7 +176,7 @@ def test_online_predictions_equal_offline_replay(corpus_bag: Path, tiny_ckpt: Pa
         dropped = int(probe.status("inference").get("window_dropped_latest_only", "0"))
 
     offline = replay_bag(corpus_bag, tmp_path / "replay", Predictor.from_checkpoint(tiny_ckpt),
-                         ReplayConfig.from_node_config())
+                         StreamSettings.from_node_config())
     index = {int(s): i for i, s in enumerate(offline.stamps_ns)}
     start_ns = open_bag(corpus_bag).info.start_ns
     expected = [s for s in index if s <= start_ns + 6_000_000_000]

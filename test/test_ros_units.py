@@ -29,6 +29,7 @@ from biview_touch_ros.ros.messages import (
     stamp_to_ns,
 )
 from biview_touch_ros.ros.worker import InferenceWorker, LatestSlot, ModelLoader
+from biview_touch_ros.schema import ConfigError
 
 C = 290
 
@@ -114,8 +115,8 @@ def test_markers_show_both_hands_region_intensity_and_phase() -> None:
 
 
 def test_node_yaml_defaults_cover_every_spec() -> None:
-    inf = P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS)
-    sim = P.load_defaults(P.GLOVE_SIM_NODE, P.GLOVE_SIM_SPECS)
+    inf = P.load_defaults(P.INFERENCE_NODE)
+    sim = P.load_defaults(P.GLOVE_SIM_NODE)
     assert set(inf) == {s.name for s in P.INFERENCE_SPECS} and inf["sync.slop_ms"] == 8.0
     assert set(sim) == {s.name for s in P.GLOVE_SIM_SPECS}
 
@@ -125,31 +126,66 @@ def test_load_defaults_rejects_unknown_missing_and_bad_values(tmp_path: Path) ->
     doc["inference_node"]["ros__parameters"]["bogus"] = 1
     bad = tmp_path / "node.yaml"
     bad.write_text(yaml.safe_dump(doc))
-    with pytest.raises(P.ParamError, match=r"unknown parameter\(s\) \['bogus'\]"):
-        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+    with pytest.raises(ConfigError, match=r"inference_node.ros__parameters: unknown key\(s\) \['bogus'\]"):
+        P.load_defaults(P.INFERENCE_NODE, bad)
     del doc["inference_node"]["ros__parameters"]["bogus"]
     doc["inference_node"]["ros__parameters"]["stride"] = 0
     bad.write_text(yaml.safe_dump(doc))
-    with pytest.raises(P.ParamError, match="'stride' = 0 is invalid: 0 is below the minimum 1"):
-        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+    with pytest.raises(ConfigError, match=r"ros__parameters.stride: value 0 out of bounds, expected a value in \[1, "):
+        P.load_defaults(P.INFERENCE_NODE, bad)
     del doc["inference_node"]["ros__parameters"]["stride"]
     bad.write_text(yaml.safe_dump(doc))
-    with pytest.raises(P.ParamError, match=r"lacks default\(s\) for \['stride'\]"):
-        P.load_defaults(P.INFERENCE_NODE, P.INFERENCE_SPECS, bad)
+    with pytest.raises(ConfigError, match=r"inference_node.ros__parameters.stride: missing required key"):
+        P.load_defaults(P.INFERENCE_NODE, bad)
 
 
 def test_check_value_rules() -> None:
     specs = P.spec_table(P.INFERENCE_SPECS)
     assert P.check_value(specs["stride"], 5) is None
-    assert P.check_value(specs["stride"], True) == "expected a int, got bool True"
-    assert P.check_value(specs["dtype"], "float16") == "'float16' is not one of float32, bfloat16"
-    assert P.check_value(specs["stale.timeout_s"], 0.0) == "0.0 must be > 0"
-    assert P.check_value(specs["device"], "tpu") == "device 'tpu' is not cpu, cuda, cuda:N or mps"
-    assert "file not found" in P.check_value(specs["model_path"], "/no/such.pt")
+    assert P.check_value(specs["stride"], True) == "stride: expected an integer in [1, 100000], got True"
+    assert P.check_value(specs["dtype"], "float16") == "dtype: expected one of ['float32', 'bfloat16'], got 'float16'"
+    assert P.check_value(specs["stale.timeout_s"], 0.0) == (
+        "stale.timeout_s: value 0.0 out of bounds, expected a value in (0, inf)")
+    assert P.check_value(specs["device"], "tpu") == (
+        r"device: expected a string matching 'cpu|cuda(:\\d+)?|mps', got 'tpu'")
+    assert P.check_value(specs["device"], "cuda:1") is None
+    assert "model_path: file not found" in P.check_value(specs["model_path"], "/no/such.pt")
     assert P.check_value(specs["model_path"], "") is None
     d = specs["stride"].descriptor()
     assert d.integer_range[0].from_value == 1 and not d.read_only
     assert specs["window"].descriptor().read_only
+
+
+def test_node_replay_and_window_cache_build_one_stream_settings_from_node_yaml(ros_domain_id: int) -> None:
+    """The StreamSettings each of them builds its StreamPipeline with, from the shipped config/node.yaml."""
+    import rclpy
+    from rclpy.context import Context
+
+    from biview_touch_ros.data.cache_writer import session_pipeline
+    from biview_touch_ros.data.windows_config import load_windows_config
+    from biview_touch_ros.ros.inference_node import InferenceNode
+    from biview_touch_ros.stream_settings import StreamSettings
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    try:
+        node = InferenceNode(context=ctx)
+        try:
+            live = node.stream_settings()
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    replay = StreamSettings.from_node_config()  # what `biview-touch replay` runs with (no overrides)
+    cache = load_windows_config().stream  # the window cache: node.yaml's, with windows.yaml's T and stride
+    assert live == replay
+    assert cache == replay.replace(stride=load_windows_config().stride)
+    assert load_windows_config(stride=live.stride).stream == live
+    assert (live.slop_ns, live.regression_tolerance_ns, live.stale_gap_ns) == (8_000_000, 500_000_000, 500_000_000)
+    pipe = session_pipeline(load_windows_config(), 290, frames=1000)  # offline: the queue bound is lifted
+    assert (pipe.window, pipe.stride, pipe.sync.slop_ns, pipe.sync.regression_tolerance_ns) == (
+        cache.window, cache.stride, cache.slop_ns, cache.regression_tolerance_ns)
+    assert pipe.sync.queue_size == 1000
 
 
 # ----------------------------------------------------------------------------- diagnostics

@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from biview_touch_ros.data.cache_reader import WindowCache
+from biview_touch_ros.data.cache_writer import build_cache
 from biview_touch_ros.data.corpus.generate import generate_corpus
-from biview_touch_ros.data.windows import WindowCache, build_cache, load_windows_config
+from biview_touch_ros.data.windows_config import load_windows_config
 from biview_touch_ros.train.config import TrainConfig
 
 TINY_STRIDE = 30

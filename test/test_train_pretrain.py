@@ -13,10 +13,11 @@ from test_train_helpers import tiny_cache, tiny_train_config
 
 from biview_touch_ros.model.checkpoint import build_model, load_checkpoint
 from biview_touch_ros.model.losses import ObjectiveConfig
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.batches import WindowPairSampler
 from biview_touch_ros.train.cachedata import open_cache
-from biview_touch_ros.train.config import SettingsError, TrainConfig
+from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.runlog import read_jsonl
 
 
@@ -163,15 +164,15 @@ def test_sampler_is_a_pure_function_of_the_step_and_delta_stays_in_session(cache
 def test_train_settings_errors_name_the_field(tmp_path):
     doc = TrainConfig.load("tiny").to_dict()
     doc["lr"] = -1
-    with pytest.raises(SettingsError, match="'lr'"):
+    with pytest.raises(ConfigError, match=r"x.yaml: lr: value -1.0 out of bounds"):
         TrainConfig.from_dict(doc, "x.yaml")
     doc = TrainConfig.load("tiny").to_dict()
     doc["epoch"] = 3
-    with pytest.raises(SettingsError, match="unknown key.*epoch"):
+    with pytest.raises(ConfigError, match="unknown key.*epoch"):
         TrainConfig.from_dict(doc, "x.yaml")
     doc = TrainConfig.load("tiny").to_dict()
     doc["variant"] = "crossattn"
-    with pytest.raises(SettingsError, match="variant"):
+    with pytest.raises(ConfigError, match="x.yaml: variant: expected one of"):
         TrainConfig.from_dict(doc, "x.yaml")
 
 

@@ -14,10 +14,11 @@ from biview_touch_ros.inference import Predictor
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.checkpoint import load_checkpoint
 from biview_touch_ros.model.config import ModelConfig
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import probe as PR
 from biview_touch_ros.train.baselines import DualBranchCNN, RawMLP
 from biview_touch_ros.train.cachedata import open_cache
-from biview_touch_ros.train.config import SettingsError, TrainConfig
+from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.fit import predict_module
 from biview_touch_ros.train.pretrain import Pretrainer
 from biview_touch_ros.train.readouts import PerHandReadout
@@ -204,9 +205,9 @@ def test_raw_mlp_is_capacity_matched_to_the_heads():
 
 
 def test_settings_and_cli_errors_are_specific(tmp_path, capsys):
-    with pytest.raises(SettingsError, match="'budgets'"):
+    with pytest.raises(ConfigError, match=r"budgets\[0\]"):
         tiny_probe_settings(budgets=[0.0])
-    with pytest.raises(SettingsError, match="unknown key"):
+    with pytest.raises(ConfigError, match="unknown key"):
         PR.ProbeSettings.from_dict({**TINY_PROBE, "epochs": 3}, "x")
     with pytest.raises(PR.ProbeError, match="NAME=CHECKPOINT"):
         PR.parse_backbones(["biview"])

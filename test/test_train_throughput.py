@@ -16,12 +16,13 @@ from test_train_helpers import tiny_cache, tiny_train_config
 
 from biview_touch_ros import bench
 from biview_touch_ros.model.teacher import EMATeacher
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.cachedata import open_cache
-from biview_touch_ros.train.config import SettingsError, TrainConfig
+from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
 from biview_touch_ros.train.runlog import read_jsonl
-from biview_touch_ros.train.trainbench import TrainBenchError, TrainBenchSettings
+from biview_touch_ros.train.trainbench import TrainBenchSettings
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +84,9 @@ def test_run_length_in_epochs_and_the_logged_teacher_init_fraction(cache, tmp_pa
     assert sched["total_steps"] == tr.total_steps and sched["too_short"]  # a few steps leave most of the init
     warn = [r for r in read_jsonl(tmp_path / "e" / P.METRICS_FILE) if r.get("event") == "schedule_warning"]
     assert warn and "too short for its EMA schedule" in warn[0]["message"]
-    with pytest.raises(SettingsError, match="disagree"):
+    with pytest.raises(ConfigError, match="disagree"):
         cfg.replace(steps=tr.total_steps + 1, epochs=0.1).total_steps(n)
-    with pytest.raises(SettingsError, match="both are null"):
+    with pytest.raises(ConfigError, match="both are null"):
         TrainConfig.from_dict({**cfg.to_dict(), "epochs": None, "steps": None})
 
 
@@ -164,7 +165,7 @@ def test_bench_train_settings_are_validated():
             "candidates": [{"name": "a", "dtype": "float32", "threads": 1, "ranks": 1, "compile": False}]}
     assert TrainBenchSettings.from_dict(good).candidates[0].name == "a"
     bad_dtype = {**good, "candidates": [{**good["candidates"][0], "dtype": "float16"}]}
-    with pytest.raises(TrainBenchError, match=r"candidates\[0\]: 'dtype'"):
+    with pytest.raises(ConfigError, match=r"candidates\[0\]\.dtype: expected one of"):
         TrainBenchSettings.from_dict(bad_dtype)
-    with pytest.raises(TrainBenchError, match="unknown key"):
+    with pytest.raises(ConfigError, match="unknown key"):
         TrainBenchSettings.from_dict({**good, "stepz": 3})

@@ -22,16 +22,12 @@ from test_bagio import (
 from biview_touch_ros import cli
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.budgets import BudgetError, budget_size, session_budget
-from biview_touch_ros.data.windows import (
-    NpyStreamWriter,
-    WindowCache,
-    WindowsError,
-    build_cache,
-    load_windows_config,
-    match_stamps,
-    measured_rate_hz,
-    resample_poses,
-)
+from biview_touch_ros.data.cache_format import WindowsError
+from biview_touch_ros.data.cache_reader import WindowCache
+from biview_touch_ros.data.cache_writer import NpyStreamWriter, build_cache, measured_rate_hz
+from biview_touch_ros.data.label_alignment import match_stamps, resample_poses
+from biview_touch_ros.data.windows_config import load_windows_config
+from biview_touch_ros.schema import ConfigError
 
 T = 60
 
@@ -271,9 +267,9 @@ def test_errors_duplicate_session_existing_output_rate(tmp_path: Path, cfg) -> N
 def test_config_validation(tmp_path: Path) -> None:
     p = tmp_path / "w.yaml"
     p.write_text((Path(__file__).resolve().parents[1] / "config" / "windows.yaml").read_text() + "\nbogus: 1\n")
-    with pytest.raises(WindowsError, match=r"unknown key\(s\) \['bogus'\]"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['bogus'\]"):
         load_windows_config(p)
-    with pytest.raises(WindowsError, match="'stride' must be an integer >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"stride: value 0 out of bounds, expected a value in \[1, 100000\]"):
         load_windows_config(stride=0)
     assert load_windows_config(window=30).window == 30 and load_windows_config().window == T
 
@@ -305,9 +301,9 @@ def test_windows_match_the_live_stream_pipeline(tmp_path: Path, cfg) -> None:
     build_cache([bag], tmp_path / "c", cfg)
     c = WindowCache(tmp_path / "c")
     g = read_glove_streams(bag)
-    pipe = StreamPipeline(290, cfg.window, cfg.stride, slop_ns=int(cfg.slop_ms * 1e6),
-                          regression_tolerance_ns=int(cfg.regression_tolerance_ms * 1e6),
-                          stale_gap_ns=int(cfg.window_gap_ms * 1e6))
+    pipe = StreamPipeline(290, cfg.window, cfg.stride, slop_ns=cfg.stream.slop_ns,
+                          regression_tolerance_ns=cfg.stream.regression_tolerance_ns,
+                          stale_gap_ns=cfg.stream.stale_gap_ns)
     frames = sorted([(int(t), 0, i) for i, t in enumerate(g.left.stamps_ns)]
                     + [(int(t), 1, i) for i, t in enumerate(g.right.stamps_ns)])
     jobs = []

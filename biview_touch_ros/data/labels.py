@@ -32,12 +32,12 @@ import math
 import numbers
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
-from biview_touch_ros.resources import config_path, load_settings
+from biview_touch_ros.schema import Field, Settings
 
 PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
 WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
@@ -49,13 +49,19 @@ UNKNOWN = -1
 
 
 class LabelError(ValueError):
-    """Invalid input to a label function or an invalid labels config."""
+    """Invalid input to a label function (a malformed ``config/labels.yaml`` is a
+    :class:`~biview_touch_ros.schema.ConfigError`)."""
 
 
 # ---------------------------------------------------------------------------------------- config
+def _positive(doc: str) -> Field:
+    return Field("float", lo=0.0, lo_open=True, doc=doc)
+
+
 @dataclass(frozen=True)
-class LabelConfig:
-    """Label constants (see ``config/labels.yaml``).
+class LabelConfig(Settings):
+    """Label constants (``config/labels.yaml``): the file's sections ``phase``, ``wrist``, ``transition``
+    as flat attributes (:attr:`SECTIONS`; units and meanings in :attr:`TABLE`).
 
     Attributes:
         contact_threshold_newtons: contact threshold on the hand force, N (c = log(1 + this)).
@@ -66,7 +72,35 @@ class LabelConfig:
         wrist_rotation_rad: rotation threshold, rad.
         horizons_ms: future-transition horizons, ms.
         smoothing_frames: trailing frames averaged for the per-frame contact state.
+        source: the file the constants were read from (not a settings key; not compared).
     """
+
+    TABLE: ClassVar = {
+        "phase": Field("map", doc="phase-table constants", spec={
+            "contact_threshold_newtons": _positive("contact threshold on the hand force, N (c = log(1 + this))"),
+            "delta": _positive("stable-contact band on L - E, log(1 + N) units"),
+            "edge_frames": Field("int", lo=1, doc="frames averaged for E and L"),
+        }),
+        "wrist": Field("map", doc="wrist-motion thresholds", spec={
+            "window_ms": _positive("span over which wrist motion is measured, ms"),
+            "displacement_m": _positive("displacement threshold, m"),
+            "rotation_rad": _positive("rotation threshold, rad"),
+        }),
+        "transition": Field("map", doc="future contact transitions", spec={
+            "horizons_ms": Field("list", item=_positive("horizon, ms"), min_len=1,
+                                 doc="future-transition horizons, ms"),
+            "smoothing_frames": Field("int", lo=1, doc="trailing frames averaged for the per-frame contact state"),
+        }),
+    }
+    SECTIONS: ClassVar = {
+        "phase": {"contact_threshold_newtons": "contact_threshold_newtons", "delta": "delta",
+                  "edge_frames": "edge_frames"},
+        "wrist": {"window_ms": "wrist_window_ms", "displacement_m": "wrist_displacement_m",
+                  "rotation_rad": "wrist_rotation_rad"},
+        "transition": {"horizons_ms": "horizons_ms", "smoothing_frames": "smoothing_frames"},
+    }
+    FILE: ClassVar[str] = "labels.yaml"
+    WHAT: ClassVar[str] = "label config"
 
     contact_threshold_newtons: float
     delta: float
@@ -76,7 +110,7 @@ class LabelConfig:
     wrist_rotation_rad: float
     horizons_ms: tuple[float, ...]
     smoothing_frames: int
-    source: str = "<dict>"
+    source: str = field(default="<dict>", compare=False)
 
     @property
     def c(self) -> float:
@@ -85,63 +119,15 @@ class LabelConfig:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike | None = None) -> LabelConfig:
-        """Load ``path`` (default: the shipped ``config/labels.yaml``)."""
-        p = config_path("labels.yaml", path)
-        doc = load_settings(p, LabelError)
-        return cls.from_dict(doc, source=str(p))
+        """Load ``path`` (default: the shipped ``config/labels.yaml``; a missing path: FileNotFoundError)."""
+        return cls.load(path)
 
     @classmethod
     def from_dict(cls, doc: Any, source: str = "<dict>") -> LabelConfig:
         """Validate the parsed YAML structure ``{phase: {...}, wrist: {...}, transition: {...}}``."""
-        schema = {
-            "phase": ("contact_threshold_newtons", "delta", "edge_frames"),
-            "wrist": ("window_ms", "displacement_m", "rotation_rad"),
-            "transition": ("horizons_ms", "smoothing_frames"),
-        }
-        if not isinstance(doc, dict):
-            raise LabelError(f"{source}: expected a mapping at top level, got {type(doc).__name__}")
-        extra = sorted(set(doc) - set(schema))
-        if extra:
-            raise LabelError(f"{source}: unknown section(s) {extra} (expected {sorted(schema)})")
-        values: dict[str, Any] = {}
-        for section, keys in schema.items():
-            sec = doc.get(section)
-            if not isinstance(sec, dict):
-                raise LabelError(f"{source}: missing or malformed section '{section}' (expected keys {list(keys)})")
-            missing = [k for k in keys if k not in sec]
-            unknown = sorted(set(sec) - set(keys))
-            if missing or unknown:
-                raise LabelError(
-                    f"{source}: section '{section}': missing {missing}, unknown {unknown} (expected {list(keys)})"
-                )
-            for k in keys:
-                values[f"{section}.{k}"] = sec[k]
-
-        def positive(key: str, integer: bool = False) -> Any:
-            v = values[key]
-            ok = isinstance(v, numbers.Integral) if integer else isinstance(v, numbers.Real)
-            if isinstance(v, bool) or not ok or not math.isfinite(v) or v <= 0:
-                kind = "a positive integer" if integer else "a positive finite number"
-                raise LabelError(f"{source}: {key} must be {kind}, got {v!r}")
-            return int(v) if integer else float(v)
-
-        horizons = values["transition.horizons_ms"]
-        if not isinstance(horizons, list) or not horizons:
-            raise LabelError(f"{source}: transition.horizons_ms must be a non-empty list of ms, got {horizons!r}")
-        for h in horizons:
-            if isinstance(h, bool) or not isinstance(h, numbers.Real) or not math.isfinite(h) or h <= 0:
-                raise LabelError(f"{source}: transition.horizons_ms entries must be positive numbers, got {h!r}")
-        return cls(
-            contact_threshold_newtons=positive("phase.contact_threshold_newtons"),
-            delta=positive("phase.delta"),
-            edge_frames=positive("phase.edge_frames", integer=True),
-            wrist_window_ms=positive("wrist.window_ms"),
-            wrist_displacement_m=positive("wrist.displacement_m"),
-            wrist_rotation_rad=positive("wrist.rotation_rad"),
-            horizons_ms=tuple(float(h) for h in horizons),
-            smoothing_frames=positive("transition.smoothing_frames", integer=True),
-            source=source,
-        )
+        obj = super().from_dict(doc, source)
+        object.__setattr__(obj, "source", source)
+        return obj
 
 
 @functools.lru_cache(maxsize=1)

@@ -16,34 +16,44 @@ The hyperparameters live in ``config/objective.yaml`` (:class:`ObjectiveConfig`)
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
-from biview_touch_ros.resources import config_path, load_settings
+from biview_touch_ros.schema import Field, Settings, fail
 
 __all__ = ["ObjectiveConfig", "biview_objective", "branch_error", "collapse_stats"]
 
 
 # ---------------------------------------------------------------------------- config
 @dataclass(frozen=True)
-class ObjectiveConfig:
-    """Objective, masking and EMA hyperparameters (``config/objective.yaml``).
+class ObjectiveConfig(Settings):
+    """Objective, masking and EMA hyperparameters (``config/objective.yaml``; meanings: :attr:`TABLE`).
 
-    Attributes:
-        mu_sync, mu_layout: ranking margins (units of E, range [0, 4]).
-        lambda_sync, lambda_layout: weights of the ranking losses.
-        use_sync, use_layout: ``False`` ablates the corresponding ranking loss.
-        p_distractor: per-region distractor masking probability (whole window).
-        momentum_start, momentum_end: EMA cosine schedule endpoints.
-        projection_seed: seed of the frozen projection head A.
-        collapse_std_ratio: collapse warning threshold on ``collapse_stats()["batch_std_ratio"]``.
+    Cross-field rule: ``momentum_start <= momentum_end``.
     """
+
+    TABLE: ClassVar = {
+        "mu_sync": Field("float", lo=0.0, doc="temporal ranking margin (units of E = 2 - 2 cos, range [0, 4])"),
+        "mu_layout": Field("float", lo=0.0, doc="layout ranking margin (units of E)"),
+        "lambda_sync": Field("float", lo=0.0, doc="weight of L_sync"),
+        "lambda_layout": Field("float", lo=0.0, doc="weight of L_layout"),
+        "use_sync": Field("bool", doc="false ablates L_sync (the Delta branch is not needed)"),
+        "use_layout": Field("bool", doc="false ablates L_layout (the pi branch is not needed)"),
+        "p_distractor": Field("float", lo=0.0, hi=1.0,
+                              doc="per-region distractor masking probability (whole window)"),
+        "momentum_start": Field("float", lo=0.0, hi=1.0, doc="EMA teacher momentum at step 0 (cosine schedule)"),
+        "momentum_end": Field("float", lo=0.0, hi=1.0, doc="EMA teacher momentum at the last optimizer step"),
+        "projection_seed": Field("int", doc="seed of the frozen projection head A"),
+        "collapse_std_ratio": Field("float", lo=0.0,
+                                    doc='collapse warning threshold on collapse_stats()["batch_std_ratio"]'),
+    }
+    FILE: ClassVar[str] = "objective.yaml"
+    WHAT: ClassVar[str] = "objective settings"
 
     mu_sync: float
     mu_layout: float
@@ -59,63 +69,18 @@ class ObjectiveConfig:
 
     @classmethod
     def load(cls, path: str | os.PathLike | None = None) -> ObjectiveConfig:
-        """Load ``path`` or, if ``None``, the shipped ``config/objective.yaml``."""
-        p = config_path("objective.yaml", path)
-        doc = load_settings(p, ValueError)
-        return cls.from_dict(doc, source=str(p))
+        """Load ``path`` or, if ``None``, the shipped ``config/objective.yaml`` (a missing path: FileNotFoundError)."""
+        return super().load(path)
 
-    @classmethod
-    def from_dict(cls, doc: Any, source: str = "<dict>") -> ObjectiveConfig:
-        """Build from a mapping with exactly the dataclass's keys; validated."""
-        if not isinstance(doc, dict):
-            raise ValueError(f"{source}: expected a mapping of objective settings, got {type(doc).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(doc) - set(fields))
-        missing = sorted(set(fields) - set(doc))
-        if unknown:
-            raise ValueError(f"{source}: unknown objective key(s) {unknown} (known: {', '.join(fields)})")
-        if missing:
-            raise ValueError(f"{source}: missing objective key(s) {missing}")
-        values: dict[str, Any] = {}
-        for name, f in fields.items():
-            v = doc[name]
-            if f.type == "bool":
-                if not isinstance(v, bool):
-                    raise ValueError(f"{source}: '{name}' must be true or false, got {v!r}")
-            elif f.type == "int":
-                if isinstance(v, bool) or not isinstance(v, int):
-                    raise ValueError(f"{source}: '{name}' must be an integer, got {v!r}")
-            else:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ValueError(f"{source}: '{name}' must be a finite number, got {v!r}")
-                v = float(v)
-            values[name] = v
-        cfg = cls(**values)
-        cfg.validate(source)
-        return cfg
+    def validate(self, source: str) -> None:
+        """``momentum_start <= momentum_end``; raises :class:`ConfigError`."""
+        if self.momentum_start > self.momentum_end:
+            raise fail(source, "momentum_start", f"{self.momentum_start} > momentum_end {self.momentum_end}"
+                                                 " (expected momentum_start <= momentum_end)")
 
-    def validate(self, source: str = "<ObjectiveConfig>") -> None:
-        """Range checks; raises :class:`ValueError` naming the offending key."""
-        for name in ("mu_sync", "mu_layout", "lambda_sync", "lambda_layout"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{source}: '{name}' must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.p_distractor <= 1.0:
-            raise ValueError(f"{source}: 'p_distractor' must be in [0, 1], got {self.p_distractor}")
-        if not 0.0 <= self.momentum_start <= self.momentum_end <= 1.0:
-            raise ValueError(
-                f"{source}: need 0 <= momentum_start <= momentum_end <= 1, got"
-                f" {self.momentum_start} and {self.momentum_end}"
-            )
-        if self.collapse_std_ratio < 0:
-            raise ValueError(f"{source}: 'collapse_std_ratio' must be >= 0, got {self.collapse_std_ratio}")
-
-    def replace(self, **changes: Any) -> ObjectiveConfig:
+    def replace(self, source: str = "ObjectiveConfig.replace", **changes: Any) -> ObjectiveConfig:
         """A validated copy with some fields changed (e.g. ``use_sync=False`` for an ablation)."""
-        return ObjectiveConfig.from_dict({**self.to_dict(), **changes}, source="ObjectiveConfig.replace")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict (YAML/JSON/checkpoint friendly)."""
-        return dataclasses.asdict(self)
+        return super().replace(source, **changes)
 
     def objective_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :func:`biview_objective`."""

@@ -30,7 +30,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from biview_touch_ros.data.bagio import BagError, open_bag
-from biview_touch_ros.ros.cli import add_ros_args, rclpy_argv
+from biview_touch_ros.ros.cli import add_ros_args, run_node
 from biview_touch_ros.ros.messages import ns_to_stamp
 from biview_touch_ros.ros.params import QOS_PROFILES, make_qos
 
@@ -205,35 +205,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_ros_args(parser)
 
 
+class BagPlayerNode(Node):
+    """The ``bag_player`` node: a :class:`BagPlayer` of the command line's bag (``args``: :func:`add_arguments`)."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        super().__init__("bag_player")
+        self.args = args
+        try:
+            self.player = BagPlayer(self, args.bag, args.topics, parse_remaps(args.remap), args.rate,
+                                    args.start_offset, args.loop, args.clock, args.clock_hz, args.qos, args.qos_depth,
+                                    args.duration)
+        except BaseException:
+            self.destroy_node()
+            raise
+
+    def run(self) -> int:
+        """Wait for subscribers if asked (none in time: exit code 3), then play; exit code 0."""
+        args = self.args
+        if args.wait_for_subscribers > 0 and not self.player.wait_for_subscribers(args.wait_for_subscribers,
+                                                                                  args.wait_timeout):
+            print(f"bag_player: not every topic reached {args.wait_for_subscribers} subscriber(s) within "
+                  f"{args.wait_timeout:g} s", file=sys.stderr)
+            return 3
+        stats = self.player.play()
+        self.get_logger().info(f"played {stats.published} messages in {stats.wall_s:.2f} s ({stats.loops} loops)")
+        return 0
+
+
 def main(args: argparse.Namespace | None = None) -> int:
     """``bag_player`` console script and ``biview-touch play``; returns the exit code."""
     if args is None:
         parser = argparse.ArgumentParser(prog="bag_player", description=__doc__.splitlines()[0])
         add_arguments(parser)
         args = parser.parse_args(sys.argv[1:])
-    rclpy.init(args=rclpy_argv(args, "bag_player"))
-    node = rclpy.create_node("bag_player")
-    try:
-        try:
-            player = BagPlayer(node, args.bag, args.topics, parse_remaps(args.remap), args.rate, args.start_offset,
-                               args.loop, args.clock, args.clock_hz, args.qos, args.qos_depth, args.duration)
-        except (PlayError, BagError) as exc:
-            print(f"bag_player: {exc}", file=sys.stderr)
-            return 2
-        if args.wait_for_subscribers > 0 and not player.wait_for_subscribers(args.wait_for_subscribers,
-                                                                             args.wait_timeout):
-            print(f"bag_player: not every topic reached {args.wait_for_subscribers} subscriber(s) within "
-                  f"{args.wait_timeout:g} s", file=sys.stderr)
-            return 3
-        try:
-            stats = player.play()
-        except KeyboardInterrupt:
-            return 0
-        node.get_logger().info(f"played {stats.published} messages in {stats.wall_s:.2f} s ({stats.loops} loops)")
-        return 0
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node("bag_player", args, lambda: BagPlayerNode(args), BagPlayerNode.run, refuse=(PlayError, BagError))
 
 
 if __name__ == "__main__":

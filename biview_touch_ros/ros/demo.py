@@ -18,40 +18,76 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from biview_touch_ros.data.labels import PHASE_CLASSES
-from biview_touch_ros.resources import config_path, load_settings, model_path
+from biview_touch_ros.resources import model_path
 from biview_touch_ros.ros.probe import GraphProbe, Received
-from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
+from biview_touch_ros.ros.processes import MAX_DOMAIN_ID, ManagedProcess, executable, pick_free_domain, ros_env
+from biview_touch_ros.schema import ConfigError, Field, Settings
+from biview_touch_ros.stream_settings import ms_to_ns
+from biview_touch_ros.sync import SIDES as HANDS
 
-HANDS = ("left", "right")
 PHASES = PHASE_CLASSES  # the order of <hand>/phase/<class> in ~/prediction and of the simulator's phase index
 DEFAULT_MODEL = "biview_small.pt"
-_KEYS = {"duration_s", "model", "domain_range", "domain_probe_s", "domain_attempts", "startup_timeout_s",
-         "refresh_s", "plain_period_s", "ground_truth_match_ms", "stop_grace_s", "node_parameters",
-         "sim_parameters"}
 
 
 class DemoError(RuntimeError):
-    """The demo cannot run (a child failed to start, bad config); exit code 1."""
+    """The demo cannot run (a child failed to start); exit code 1 (a bad ``demo.yaml``: ConfigError, also 1)."""
 
 
 class NoModelError(DemoError):
     """No checkpoint to serve; exit code 2."""
 
 
-def load_demo_config(path: str | os.PathLike | None = None) -> dict[str, Any]:
-    """``config/demo.yaml`` (or ``path``), checked for unknown / missing keys."""
-    p = config_path("demo.yaml", path)
-    doc = load_settings(p, DemoError)
-    unknown, missing = sorted(set(doc) - _KEYS), sorted(_KEYS - set(doc))
-    if unknown or missing:
-        raise DemoError(f"{p}: unknown key(s) {unknown}, missing key(s) {missing}")
-    lo, hi = doc["domain_range"]
-    if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi):
-        raise DemoError(f"{p}: domain_range must be [low, high] integers, got {doc['domain_range']!r}")
-    return doc
+def _positive(doc: str) -> Field:
+    return Field("float", lo=0.0, lo_open=True, doc=doc)
+
+
+@dataclass(frozen=True)
+class DemoSettings(Settings):
+    """``config/demo.yaml``: the demo's timing, model, ROS domain and the children's parameter overrides."""
+
+    TABLE: ClassVar = {
+        "duration_s": _positive("live view length (s), counted from the moment the node is active"),
+        "model": Field("str", empty_ok=True, doc="checkpoint to serve; empty = the shipped models/biview_small.pt"),
+        "domain_range": Field("int_range", lo=0, hi=MAX_DOMAIN_ID, doc="the demo picks a free ROS_DOMAIN_ID in "
+                              "[low, high]"),
+        "domain_probe_s": Field("float", lo=0.0, doc="listen this long for other nodes before taking a domain (s)"),
+        "domain_attempts": Field("int", lo=1, doc="domains tried at most"),
+        "startup_timeout_s": _positive("node + simulator must be up within this (s)"),
+        "refresh_s": _positive("live view redraw period on a terminal (s)"),
+        "plain_period_s": _positive("status line period when stdout is not a terminal (s)"),
+        "ground_truth_match_ms": Field("float", lo=0.0, doc="a prediction is compared with the simulator's label "
+                                       "within this of its stamp (ms)"),
+        "stop_grace_s": Field("float", lo=0.0, doc="SIGINT -> SIGTERM -> SIGKILL escalation per child (s)"),
+        "node_parameters": Field("any_map", doc="`-p name:=value` overrides of inference_node (it validates them)"),
+        "sim_parameters": Field("any_map", doc="`-p name:=value` overrides of glove_sim_node (it validates them)"),
+    }
+    FILE: ClassVar[str] = "demo.yaml"
+    WHAT: ClassVar[str] = "demo settings"
+
+    duration_s: float
+    model: str
+    domain_range: tuple[int, int]
+    domain_probe_s: float
+    domain_attempts: int
+    startup_timeout_s: float
+    refresh_s: float
+    plain_period_s: float
+    ground_truth_match_ms: float
+    stop_grace_s: float
+    node_parameters: Any
+    sim_parameters: Any
+
+
+def load_demo_config(path: str | os.PathLike | None = None) -> DemoSettings:
+    """``config/demo.yaml`` (or ``path``).
+
+    Raises:
+        ConfigError: unknown / missing keys or bad values, naming the file and the key.
+    """
+    return DemoSettings.load(path)
 
 
 def resolve_model(explicit: str | None, configured: str) -> Path:
@@ -188,13 +224,13 @@ def _check_children(children: list[ManagedProcess]) -> None:
 def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; returns the exit code (0, or 130 after Ctrl-C)."""
     cfg = load_demo_config(args.config)
-    model = resolve_model(args.model, str(cfg["model"] or ""))
-    duration = float(args.duration if args.duration is not None else cfg["duration_s"])
+    model = resolve_model(args.model, cfg.model)
+    duration = float(args.duration if args.duration is not None else cfg.duration_s)
     if not duration > 0:
         raise DemoError(f"--duration must be > 0 s, got {duration}")
-    lo, hi = cfg["domain_range"]
+    lo, hi = cfg.domain_range
     domain = args.domain_id if args.domain_id is not None else pick_free_domain(
-        lo, hi, float(cfg["domain_probe_s"]), int(cfg["domain_attempts"]))
+        lo, hi, cfg.domain_probe_s, cfg.domain_attempts)
     logs = Path(tempfile.mkdtemp(prefix="biview-demo-"))
     ros_home = os.environ.get("ROS_HOME") or str(logs / "ros_home")
     env = ros_env(domain, ros_home=ros_home)
@@ -208,23 +244,23 @@ def run_demo(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         children.append(ManagedProcess([*executable("glove_sim_node"), "--ros-args",
-                                        *ros_param_args(dict(cfg["sim_parameters"]))],
+                                        *ros_param_args(dict(cfg.sim_parameters))],
                                        env, logs / "glove_sim_node.log", "glove_sim_node"))
         children.append(ManagedProcess([*executable("inference_node"), "--ros-args", "-p", f"model_path:={model}",
-                                        *ros_param_args(dict(cfg["node_parameters"]))],
+                                        *ros_param_args(dict(cfg.node_parameters))],
                                        env, logs / "inference_node.log", "inference_node"))
         probe = GraphProbe(domain, sim_fqn="/glove_sim_node", max_records=20000, name="biview_demo_view")
         print("starting the simulated gloves and the inference node (model load + warm-up) ...", flush=True)
-        deadline = time.monotonic() + float(cfg["startup_timeout_s"])
+        deadline = time.monotonic() + cfg.startup_timeout_s
         while not (probe.diagnostics_count > 0 and probe.status("inference").get("lifecycle_active") == "True"):
             _check_children(children)
             if time.monotonic() > deadline:
-                raise DemoError(f"the inference node did not become active within {cfg['startup_timeout_s']} s; "
+                raise DemoError(f"the inference node did not become active within {cfg.startup_timeout_s} s; "
                                 f"see {logs / 'inference_node.log'}")
             time.sleep(0.1)
         started = time.monotonic()
-        tol_ns = int(round(float(cfg["ground_truth_match_ms"]) * 1e6))
-        period = float(cfg["refresh_s"] if live else cfg["plain_period_s"])
+        tol_ns = ms_to_ns(cfg.ground_truth_match_ms)
+        period = cfg.refresh_s if live else cfg.plain_period_s
         next_draw = started
         seen = 0
         while (elapsed := time.monotonic() - started) < duration:
@@ -252,7 +288,7 @@ def run_demo(args: argparse.Namespace) -> int:
         elapsed = time.monotonic() - started if started else 0.0
     finally:
         for c in reversed(children):
-            c.stop(float(cfg["stop_grace_s"]))
+            c.stop(cfg.stop_grace_s)
     if probe is not None:
         print("\n".join(summary(probe, agree, elapsed, domain, logs, received)), flush=True)
         probe.close()
@@ -275,6 +311,6 @@ def main(args: argparse.Namespace) -> int:
     """``biview-touch demo``; returns the exit code."""
     try:
         return run_demo(args)
-    except DemoError as exc:
+    except (DemoError, ConfigError) as exc:
         print(f"biview-touch demo: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, NoModelError) else 1

@@ -25,16 +25,14 @@ import json
 import sys
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, String
 
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.cli import add_ros_args, rclpy_argv
+from biview_touch_ros.ros.cli import add_ros_args, run_node
 from biview_touch_ros.ros.messages import frame_to_multiarray, ns_to_stamp
 from biview_touch_ros.ros.sim_source import SIDES, SimSession, SimulatedGloves
 
@@ -45,13 +43,13 @@ class GloveSimNode(Node):
     """See the module docstring.
 
     Raises:
-        ParamError: an invalid parameter value.
+        ConfigError: an invalid parameter value.
         ValueError: an unknown task name.
     """
 
     def __init__(self, node_name: str = P.GLOVE_SIM_NODE) -> None:
         super().__init__(node_name)
-        self.p = P.declare_params(self, P.GLOVE_SIM_SPECS, P.load_defaults(P.GLOVE_SIM_NODE, P.GLOVE_SIM_SPECS))
+        self.p = P.declare_params(self, P.GLOVE_SIM_SPECS, P.load_defaults(P.GLOVE_SIM_NODE))
         tasks = tuple(t.strip() for t in str(self.p["tasks"]).split(",") if t.strip())
         self.gloves = SimulatedGloves(self.p["corpus_config"], float(self.p["rate_hz"]), int(self.p["seed"]), tasks,
                                       int(self.p["ground_truth_window"]))
@@ -134,24 +132,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: argparse.Namespace | list[str] | None = None) -> int:
-    """Console script ``glove_sim_node``; returns the exit code."""
-    rclpy.init(args=rclpy_argv(argv, "glove_sim_node"))
-    node: GloveSimNode | None = None
-    try:
-        try:
-            node = GloveSimNode()
-        except (P.ParamError, ValueError) as exc:
-            print(f"glove_sim_node: {exc}", file=sys.stderr)
-            return 2
-        try:
-            rclpy.spin(node)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Console script ``glove_sim_node``; returns the exit code (2: a bad parameter or task name)."""
+    return run_node("glove_sim_node", argv, GloveSimNode, refuse=(ValueError,))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """``inference_node``: online bimanual BiView-Touch inference next to the glove drivers (a lifecycle node).
 
 Run: ``inference_node --ros-args --params-file config/node.yaml -r left/taxels:=/my/left/topic``
-(or ``biview-touch node --ros-args ...``). Parameters: ``config/node.yaml`` (see
-:mod:`biview_touch_ros.ros.params` for each one's meaning and constraints).
+(or ``biview-touch node --ros-args ...``). Parameters: ``config/node.yaml`` (each one's meaning and
+constraints: :mod:`biview_touch_ros.stream_settings`, as ROS descriptors: :mod:`biview_touch_ros.ros.params`).
 
 Interface (all names relative, remappable):
 
@@ -16,7 +16,8 @@ Interface (all names relative, remappable):
 * service ``~/reload`` (``std_srvs/Trigger``): reload ``model_path`` (e.g. after the file changed).
 
 Data path: subscription callback (executor thread) -> decode + validate -> shared
-:class:`~biview_touch_ros.stream.StreamPipeline` (TimeSynchronizer + two RollingWindows) -> every
+:class:`~biview_touch_ros.stream.StreamPipeline` (TimeSynchronizer + two RollingWindows, configured by
+the :class:`~biview_touch_ros.stream_settings.StreamSettings` of the current parameters) -> every
 ``stride`` pairs a window job goes into a latest-only slot -> one worker thread runs the Predictor
 and publishes. A burst replaces pending work instead of queueing it. Bad frames (encoding, width,
 NaN/inf) are dropped, counted per reason and logged throttled.
@@ -48,11 +49,9 @@ import time
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState
@@ -62,7 +61,7 @@ from visualization_msgs.msg import MarkerArray
 
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.cli import add_ros_args, rclpy_argv
+from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
 from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle
 from biview_touch_ros.ros.messages import (
@@ -76,11 +75,12 @@ from biview_touch_ros.ros.messages import (
 )
 from biview_touch_ros.ros.staleness import StaleTracker
 from biview_touch_ros.ros.worker import InferenceWorker, LoadRequest, ModelLoader
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.stream import StreamPipeline, WindowJob
+from biview_touch_ros.stream_settings import STREAM_PARAMS, StreamSettings
+from biview_touch_ros.sync import SIDES
 
-SIDES = ("left", "right")
 _RELOAD_KEYS = ("model_path", "device", "dtype")
-_PIPELINE_KEYS = ("stride", "sync.slop_ms", "stale.timeout_s")
 _torch_threads_set = False
 
 
@@ -100,14 +100,13 @@ class InferenceNode(LifecycleNode):
     """The managed inference node; see the module docstring.
 
     Raises:
-        ParamError: at construction, for an invalid parameter value (with the reason).
+        ConfigError: at construction, for an invalid parameter value (with the reason).
     """
 
     def __init__(self, node_name: str = P.INFERENCE_NODE, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._specs = P.spec_table(P.INFERENCE_SPECS)
-        self.p: dict[str, Any] = P.declare_params(self, P.INFERENCE_SPECS, P.load_defaults(P.INFERENCE_NODE,
-                                                                                            P.INFERENCE_SPECS))
+        self.p: dict[str, Any] = P.declare_params(self, P.INFERENCE_SPECS, P.load_defaults(P.INFERENCE_NODE))
         self._lock = threading.Lock()
         self._predictor: Any = None
         self._names: list[str] = []
@@ -201,7 +200,7 @@ class InferenceNode(LifecycleNode):
     def _on_reload_srv(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         reason = P.check_value(self._specs["model_path"], self.p["model_path"])
         if reason:
-            response.success, response.message = False, f"model_path refused: {reason}"
+            response.success, response.message = False, f"refused: {reason}"
             return response
         req = self._request_reload()
         if req is None:
@@ -218,12 +217,9 @@ class InferenceNode(LifecycleNode):
             spec = self._specs.get(prm.name)
             if spec is None:
                 continue  # rclpy's own parameters (use_sim_time, ...)
-            value = prm.value
-            if spec.kind is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            reason = P.check_value(spec, value)
+            reason = P.check_value(spec, prm.value)
             if reason:
-                return SetParametersResult(successful=False, reason=f"{prm.name}: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
 
     def _apply_params(self, params: list[Parameter]) -> None:
@@ -234,24 +230,20 @@ class InferenceNode(LifecycleNode):
                 changed.add(prm.name)
         if changed & set(_RELOAD_KEYS) and not self._suppress_reload:
             self._request_reload()
-        if changed & set(_PIPELINE_KEYS) and self._pipeline is not None:
+        if changed & set(STREAM_PARAMS) and self._pipeline is not None:
             self._pipeline = self._make_pipeline()
-            self.get_logger().info(f"pipeline rebuilt after parameter change: {sorted(changed & set(_PIPELINE_KEYS))}")
+            self.get_logger().info(f"pipeline rebuilt after parameter change: {sorted(changed & set(STREAM_PARAMS))}")
         if any(k.startswith("markers.") for k in changed) and self._layout is not None:
             self._markers = HandMarkers(self._layout, self._marker_style())
 
     # ================================================================== pipeline
+    def stream_settings(self) -> StreamSettings:
+        """The :class:`StreamSettings` of the current parameters (what the pipeline is built with)."""
+        return StreamSettings.from_params(self.p, f"{self.get_name()} parameters")
+
     def _make_pipeline(self) -> StreamPipeline:
         assert self._layout is not None
-        return StreamPipeline(
-            num_taxels=self._layout.num_taxels,
-            window=int(self.p["window"]),
-            stride=int(self.p["stride"]),
-            slop_ns=int(round(float(self.p["sync.slop_ms"]) * 1e6)),
-            queue_size=int(self.p["sync.queue_size"]),
-            regression_tolerance_ns=int(round(float(self.p["sync.regression_tolerance_ms"]) * 1e6)),
-            stale_gap_ns=int(round(float(self.p["stale.timeout_s"]) * 1e9)),
-        )
+        return StreamPipeline.from_settings(self.stream_settings(), self._layout.num_taxels)
 
     def _marker_style(self) -> MarkerStyle:
         return MarkerStyle(
@@ -331,6 +323,11 @@ class InferenceNode(LifecycleNode):
         for tmr in self._io_timers:
             self.destroy_timer(tmr)
         self._subs, self._io_timers = [], []
+
+    def destroy_node(self) -> None:
+        """Release the model, worker threads and publishers, then destroy the node."""
+        self._release()
+        super().destroy_node()
 
     def _release(self) -> None:
         self._drop_io()
@@ -507,31 +504,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_ros_args(parser)
 
 
+def _start_and_spin(node: InferenceNode) -> int:
+    if node.p["autostart"] and not node.autostart():
+        print("inference_node: start-up failed (configure/activate); see the error above", file=sys.stderr)
+        return 1
+    return spin(node)
+
+
 def main(argv: argparse.Namespace | list[str] | None = None) -> int:
     """Console script ``inference_node``: ROS arguments after ``--ros-args``; returns the exit code."""
-    rclpy.init(args=rclpy_argv(argv, "inference_node"))
-    node: InferenceNode | None = None
-    try:
-        try:
-            node = InferenceNode()
-        except P.ParamError as exc:
-            print(f"inference_node: invalid parameter: {exc}", file=sys.stderr)
-            return 2
-        if node.p["autostart"] and not node.autostart():
-            print("inference_node: start-up failed (configure/activate); see the error above", file=sys.stderr)
-            return 1
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        return 0
-    finally:
-        if node is not None:
-            node._release()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    return run_node("inference_node", argv, InferenceNode, _start_and_spin, refuse=(ConfigError,),
+                    refuse_prefix="invalid parameter: ")
 
 
 if __name__ == "__main__":

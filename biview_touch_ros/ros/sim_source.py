@@ -118,9 +118,9 @@ class SimulatedGloves:
         if seed >= 0:
             overrides["seed"] = int(seed)
         self.cfg = load_corpus_config(path, overrides or None)
-        lay = Path(self.cfg["corpus"]["layout"])
+        lay = Path(self.cfg.corpus.layout)
         self.layout = HandLayout.from_file(lay if lay.exists() else config_path(str(lay)))
-        specs = parse_tasks(self.cfg["tasks"], self.layout)
+        specs = parse_tasks(self.cfg.tasks, self.layout)
         plans, _ = plan_corpus(self.cfg, specs)
         if tasks:
             known = {t.name for t in specs}
@@ -130,10 +130,10 @@ class SimulatedGloves:
             plans = [q for q in plans if q.task.name in tasks]
         self.plans = plans
         self.window = int(window)
-        self.rate_hz = float(self.cfg["glove"]["rate_hz"])
+        self.rate_hz = float(self.cfg.glove.rate_hz)
         self._sim = SessionSimulator(self.cfg, self.layout)
-        self._images = {s: ImageCdr(self.cfg["glove"]["frame_ids"][s], self.layout.num_taxels) for s in SIDES}
-        self._pose = PoseStampedCdr(self.cfg["tracker"]["frame_id"])
+        self._images = {s: ImageCdr(getattr(self.cfg.glove.frame_ids, s), self.layout.num_taxels) for s in SIDES}
+        self._pose = PoseStampedCdr(self.cfg.tracker.frame_id)
 
     def session(self, k: int, start_ns: int, kinds: tuple[str, ...] = KINDS) -> SimSession:
         """The k-th session of the cycle, its first sample stamped ``start_ns``; only streams of ``kinds``."""

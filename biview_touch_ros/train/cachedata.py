@@ -1,4 +1,4 @@
-"""The training tools' view of a window cache (:class:`~biview_touch_ros.data.windows.WindowCache`).
+"""The training tools' view of a window cache (:class:`~biview_touch_ros.data.cache_reader.WindowCache`).
 
 Adds what pretraining, probing and evaluation need on top of the cache reader: per-hand labels
 stacked the way the readout heads emit them (hand axis 0 = left, 1 = right), per-window task /
@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.data.windows import WindowCache, WindowsError
+from biview_touch_ros.data.cache_format import WindowsError
+from biview_touch_ros.data.cache_reader import WindowCache
 from biview_touch_ros.layout import HandLayout
 
 __all__ = ["CacheView", "open_cache"]

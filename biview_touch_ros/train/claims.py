@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from biview_touch_ros.train.metrics import mean_ci
+
+if TYPE_CHECKING:
+    from biview_touch_ros.train.evaluate import EvaluateSettings
 
 __all__ = ["CLAIM_IDS", "build_claims"]
 
@@ -105,14 +108,14 @@ def _paired_drops(a: tuple[list[float], list[int]] | None, b: tuple[list[float],
     return mean_ci([x - y for x, y in zip(a[0], b[0], strict=True)], a[1])
 
 
-def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
-    """Every claim of :data:`CLAIM_IDS` from an evaluation record (``evaluation.json``)."""
-    cs = settings["claims"]
-    split, vis, budget = cs["split"], cs["visibility"], f"{float(cs['budget']):g}"
-    main_name = settings["main_method"]
+def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any]]:
+    """Every claim of :data:`CLAIM_IDS` from an evaluation record (``evaluation.json``) and its settings."""
+    cs = settings.claims
+    split, vis, budget = cs.split, cs.visibility, f"{cs.budget:g}"
+    main_name = settings.main_method
     main = _pick(res, main_name) or main_name
     claims: list[dict[str, Any]] = []
-    ctrl = _pick(res, cs["random_init"]) or cs["random_init"]
+    ctrl = _pick(res, cs.random_init) or cs.random_init
     for metric in ("phase.bacc", "contact.bacc"):
         claims.append(_claim(
             "pretrained_beats_random_init",
@@ -120,8 +123,8 @@ def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
             f"({metric.split('.')[0]}, {float(budget) * 100:g} % labels, {vis}-masked target)?",
             main, ctrl, f"{metric} difference (pp), {split}, {vis}, budget {budget}",
             paired_difference(res, main, ctrl, split, vis, budget, metric), "greater"))
-    refs = [r for r in settings["reference_methods"] if r in res.get("methods", {})]
-    metric = cs["coupling_metric"]
+    refs = [r for r in settings.reference_methods if r in res.get("methods", {})]
+    metric = cs.coupling_metric
     best_ref, best_mean = None, -math.inf
     for r in refs:  # the strongest within-hand reference on coupled tasks
         st = res.get("label_efficiency_by_task", {}).get(r, {}).get(split, {}).get(vis, {}).get(budget, {})
@@ -137,23 +140,23 @@ def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
         paired_difference(res, main, best_ref, split, vis, budget, metric, "coupled"), "greater"))
     claims.append(_claim(
         "no_gain_on_uncoupled",
-        f"On tasks without coupling, is the gain over the within-hand reference below {cs['no_gain_margin']:g} pp "
+        f"On tasks without coupling, is the gain over the within-hand reference below {cs.no_gain_margin:g} pp "
         f"(a cross-hand model must not invent a benefit where there is nothing to complete from)?",
         main, best_ref, f"{metric} difference (pp) on uncoupled tasks, {split}, {vis}, budget {budget}",
         paired_difference(res, main, best_ref, split, vis, budget, metric, "uncoupled"), "no_gain",
-        margin=float(cs["no_gain_margin"])))
-    isplit = settings["interventions"]["split"]
-    pair = settings["sync_ablation"]
-    w = _intervention_drop(res, pair["with"], isplit, "temporal_shift", "full", metric)
-    wo = _intervention_drop(res, pair["without"], isplit, "temporal_shift", "full", metric)
+        margin=cs.no_gain_margin))
+    isplit = settings.interventions.split
+    pair = settings.sync_ablation
+    w = _intervention_drop(res, pair.with_, isplit, "temporal_shift", "full", metric)
+    wo = _intervention_drop(res, pair.without, isplit, "temporal_shift", "full", metric)
     stat = _paired_drops(w, wo)
     claims.append(_claim(
         "l_sync_gives_shift_sensitivity",
         "Does L_sync make the features sensitive to temporal misalignment of the source (a larger drop under a "
         "temporal shift with L_sync than without)?",
-        pair["with"], pair["without"], f"({metric} drop under temporal_shift) with - without (pp), {isplit}, full",
+        pair.with_, pair.without, f"({metric} drop under temporal_shift) with - without (pp), {isplit}, full",
         stat, "greater", detail="paired by (draw, head seed) of the interventions budget's heads"))
-    for v in settings["interventions"]["visibilities"]:
+    for v in settings.interventions.visibilities:
         p = _intervention_drop(res, main_name, isplit, "region_permutation", v, metric)
         c = _intervention_drop(res, main_name, isplit, "cross_session_matched_phase", v, metric)
         stat = _paired_drops(p, c)
@@ -171,12 +174,12 @@ def build_claims(res: Mapping, settings: Mapping) -> list[dict[str, Any]]:
         main_name, "ground-truth coupling matrices", "Spearman rho over coupled (task, role, direction) maps",
         mean_ci(rhos) if rhos else None, "greater"))
     cal = (res.get("calibration") or {}).get(main, {})
-    for task in cs["calibration_tasks"]:
+    for task in cs.calibration_tasks:
         st = cal.get(task)
         detail = ""
         if st:
             detail = (f"ECE {st['ece_before']['mean']:.4f} -> {st['ece_after']['mean']:.4f}, temperature "
-                      f"{st['temperature']['mean']:.2f} (fitted on validation sessions, scored on {cs['split']})")
+                      f"{st['temperature']['mean']:.2f} (fitted on validation sessions, scored on {cs.split})")
         claims.append(_claim(
             "calibration_ece",
             f"Does temperature scaling fitted on validation lower the test expected calibration error ({task})?",

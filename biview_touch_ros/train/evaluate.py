@@ -28,7 +28,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -38,8 +38,8 @@ from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.checkpoint import CheckpointError, build_model, load_checkpoint
 from biview_touch_ros.model.losses import ObjectiveConfig
 from biview_touch_ros.model.teacher import EMATeacher
+from biview_touch_ros.schema import ConfigError, Field, Record, Settings
 from biview_touch_ros.train.cachedata import CacheView, open_cache
-from biview_touch_ros.train.config import SettingsError, as_choice, as_int, check_keys, read_yaml
 from biview_touch_ros.train.dependence import dependence_map
 from biview_touch_ros.train.interventions import (
     INTERVENTIONS,
@@ -56,108 +56,145 @@ from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, scor
 EVAL_FILE = "evaluation.json"
 STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence", "calibration")
 CLAIMS_FILE = "claims.json"
-_TOP = ("main_method", "reference_methods", "sync_ablation", "layout_ablation", "compute_dtype", "batch_size",
-        "interventions", "transitions", "force", "dependence", "calibration", "claims")
-
 
 class EvaluateError(RuntimeError):
     """Evaluation cannot run (missing probe run, bad settings, ...)."""
 
 
 # ---------------------------------------------------------------------------------------- settings
-def _names(d: Mapping, key: str, source: str, allowed: Sequence[str] | None = None) -> tuple[str, ...]:
-    v = d[key]
-    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-        raise SettingsError(f"{source}: '{key}' must be a list of names, got {v!r}")
-    if allowed is not None:
-        bad = [x for x in v if x not in allowed]
-        if bad:
-            raise SettingsError(f"{source}: '{key}' has unknown entries {bad} (choose from {', '.join(allowed)})")
-    return tuple(v)
+#: metrics kept per run for the per-task tables and the paired claims
+RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae")
+
+
+def _names(doc: str, choices: Sequence[str] | None = None) -> Field:
+    """A list of names (any names, or entries of ``choices``); may be empty."""
+    return Field("list", item=Field("str") if choices is None else Field("choice", choices=tuple(choices)), doc=doc)
+
+
+def _budget(doc: str) -> Field:
+    return Field("float", lo=0.0, lo_open=True, hi=1.0, doc=doc)
+
+
+@dataclass(frozen=True, init=False)
+class AblationPair(Record):
+    """``{with: NAME, without: NAME}``: the backbone names of one ablation pair.
+
+    ``with`` is a Python keyword, so the attribute is :attr:`with_` (the file key stays ``with``).
+    """
+
+    TABLE: ClassVar[dict[str, Field]] = {
+        "with": Field("str", doc="backbone name trained with the loss term"),
+        "without": Field("str", doc="backbone name trained without it"),
+    }
+
+    with_: str
+    without: str
+
+    def __init__(self, **keys: str) -> None:
+        object.__setattr__(self, "with_", keys["with"])
+        object.__setattr__(self, "without", keys["without"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"with": ..., "without": ...}`` (the file's keys)."""
+        return {"with": self.with_, "without": self.without}
+
+
+INTERVENTIONS_TABLE: dict[str, Field] = {
+    "methods": _names("backbones that get the full grid (absent ones are skipped); the ablation partners always"
+                      " get paired + temporal_shift / region_permutation at full visibility"),
+    "split": Field("str", doc="eval split the interventions run on"),
+    "budget": _budget("label budget of the fixed heads (every draw x head seed, per visibility)"),
+    "max_windows": Field("int", lo=0, doc="evenly spaced subset of the split (0 = all)"),
+    "visibilities": _names("target visibilities of the grid", VISIBILITIES),
+    "names": _names("interventions of the grid (train/interventions.py)", INTERVENTIONS),
+    "same_task": Field("bool", doc="cross-session donors come from the same task (falls back to any task)"),
+    "shift_frames": Field("int", lo=0, doc="whole-source temporal shift (frames)"),
+    "seed": Field("int", lo=0, doc="seed of the donors, permutations and visibility masks"),
+}
+TRANSITIONS_TABLE: dict[str, Field] = {
+    "split": Field("str", doc="split of the future-transition stage (the held-out task)"),
+    "names": _names("source-context conditions", INTERVENTIONS),
+}
+FORCE_TABLE: dict[str, Field] = {
+    "split": Field("str", doc="split of the force stage"),
+    "visibilities": _names("target masks besides full visibility", VISIBILITIES),
+}
+DEPENDENCE_TABLE: dict[str, Field] = {
+    "methods": _names("backbones that get dependence maps"),
+    "tasks": _names("tasks mapped ([] = every task)"),
+    "windows_per_group": Field("int", lo=2, doc="windows per (task, active hand) group, evenly spaced"),
+    "controls": Field("int", lo=0, doc="random-initialisation control models"),
+    "repeats": Field("int", lo=0, doc="split-half repeats"),
+    "batch_size": Field("int", lo=1, doc="windows per forward"),
+    "seed": Field("int", lo=0, doc="seed of the controls and the split halves"),
+}
+CALIBRATION_TABLE: dict[str, Field] = {
+    "split": Field("str", doc="split the calibrated heads are scored on (fitted on validation sessions)"),
+    "budget": _budget("label budget of the calibrated heads"),
+    "methods": _names("backbone names ([] = every frozen method)"),
+}
+CLAIMS_TABLE: dict[str, Field] = {
+    "split": Field("str", doc="eval split of the claims"),
+    "visibility": Field("choice", choices=VISIBILITIES, doc="target visibility of the label-efficiency claims"),
+    "budget": _budget("label budget of the label-efficiency claims"),
+    "random_init": Field("str", doc="method name of the random-init control row written by probe"),
+    "coupling_metric": Field("choice", choices=RUN_METRICS, doc="metric of the coupled / uncoupled claims"),
+    "no_gain_margin": Field("float", lo=0.0, doc="pp: 'no gain on uncoupled tasks' holds when the CI's upper end"
+                                                 " is below this"),
+    "calibration_tasks": _names("tasks of the calibration claims", ("phase", "contact", "transition", "wrist")),
+}
 
 
 @dataclass(frozen=True)
-class EvaluateSettings:
-    """``config/evaluate.yaml`` (see the file for each key)."""
+class EvaluateSettings(Settings):
+    """``config/evaluate.yaml`` (see the file, and each field's ``doc``, for the meaning of every key).
 
-    doc: dict
-    source: str
+    Sections are frozen records: ``settings.interventions.seed``, ``settings.sync_ablation.with_``.
+    """
+
+    TABLE: ClassVar[dict[str, Field]] = {
+        "main_method": Field("str", doc="backbone name (from `probe --backbone NAME=...`) the report headlines"),
+        "reference_methods": _names("frozen SSL baselines for the relative-gain claim"),
+        "sync_ablation": Field("map", record=AblationPair, doc="backbone names of the L_sync ablation pair"),
+        "layout_ablation": Field("map", record=AblationPair, doc="backbone names of the L_layout ablation pair"),
+        "compute_dtype": Field("choice", choices=("float32", "bfloat16"), doc="dtype of the intervention forwards"),
+        "batch_size": Field("int", lo=1, doc="windows per forward"),
+        "interventions": Field("map", spec=INTERVENTIONS_TABLE, doc="source-context interventions x visibility"),
+        "transitions": Field("map", spec=TRANSITIONS_TABLE, doc="future contact transitions on the held-out task"),
+        "force": Field("map", spec=FORCE_TABLE, doc="force regression under target masking"),
+        "dependence": Field("map", spec=DEPENDENCE_TABLE, doc="per-region dependence maps vs ground-truth coupling"),
+        "calibration": Field("map", spec=CALIBRATION_TABLE, doc="temperature per head, fitted on validation"),
+        "claims": Field("map", spec=CLAIMS_TABLE, doc="claims.json (train/claims.py): holds is computed from the CI"),
+    }
+    WHAT: ClassVar[str] = "evaluate settings"
+
+    main_method: str
+    reference_methods: tuple[str, ...]
+    sync_ablation: AblationPair
+    layout_ablation: AblationPair
+    compute_dtype: str
+    batch_size: int
+    interventions: Any
+    transitions: Any
+    force: Any
+    dependence: Any
+    calibration: Any
+    claims: Any
 
     @classmethod
-    def load(cls, path: str | None = None) -> EvaluateSettings:
-        """Load ``path`` or the shipped ``config/evaluate.yaml``; validated."""
-        doc, source = read_yaml(path or "evaluate", "{name}.yaml")
-        return cls.from_dict(doc, source)
+    def default_name(cls) -> str:
+        """``config/evaluate.yaml``."""
+        return "evaluate"
 
     @classmethod
-    def from_dict(cls, doc: dict, source: str = "evaluate settings") -> EvaluateSettings:
-        """Validate every key and sub-key; raises :class:`SettingsError`."""
-        check_keys(doc, _TOP, source)
-        if not isinstance(doc["main_method"], str):
-            raise SettingsError(f"{source}: 'main_method' must be a backbone name, got {doc['main_method']!r}")
-        _names(doc, "reference_methods", source)
-        for key in ("sync_ablation", "layout_ablation"):
-            if not isinstance(doc[key], dict):
-                raise SettingsError(f"{source}: '{key}' must be a mapping with 'with' and 'without'")
-            check_keys(doc[key], ("with", "without"), f"{source}: {key}")
-        as_choice(doc, "compute_dtype", source, ("float32", "bfloat16"))
-        as_int(doc, "batch_size", source, 1)
-        iv = doc["interventions"]
-        s = f"{source}: interventions"
-        check_keys(iv, ("methods", "split", "budget", "max_windows", "visibilities", "names", "same_task",
-                        "shift_frames", "seed"), s)
-        _names(iv, "methods", s)
-        _names(iv, "visibilities", s, VISIBILITIES)
-        _names(iv, "names", s, INTERVENTIONS)
-        for k in ("max_windows", "shift_frames", "seed"):
-            as_int(iv, k, s, 0)
-        if not isinstance(iv["budget"], (int, float)) or not 0 < iv["budget"] <= 1:
-            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {iv['budget']!r}")
-        if not isinstance(iv["same_task"], bool):
-            raise SettingsError(f"{s}: 'same_task' must be true or false")
-        tr = doc["transitions"]
-        check_keys(tr, ("split", "names"), f"{source}: transitions")
-        _names(tr, "names", f"{source}: transitions", INTERVENTIONS)
-        fo = doc["force"]
-        check_keys(fo, ("split", "visibilities"), f"{source}: force")
-        _names(fo, "visibilities", f"{source}: force", VISIBILITIES)
-        de = doc["dependence"]
-        s = f"{source}: dependence"
-        check_keys(de, ("methods", "tasks", "windows_per_group", "controls", "repeats", "batch_size", "seed"), s)
-        _names(de, "methods", s)
-        _names(de, "tasks", s)
-        as_int(de, "windows_per_group", s, 2)
-        for k in ("controls", "repeats", "seed"):
-            as_int(de, k, s, 0)
-        as_int(de, "batch_size", s, 1)
-        ca = doc["calibration"]
-        s = f"{source}: calibration"
-        check_keys(ca, ("split", "budget", "methods"), s)
-        _names(ca, "methods", s)
-        if not isinstance(ca["budget"], (int, float)) or not 0 < ca["budget"] <= 1:
-            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {ca['budget']!r}")
-        cl = doc["claims"]
-        s = f"{source}: claims"
-        check_keys(cl, ("split", "visibility", "budget", "random_init", "coupling_metric", "no_gain_margin",
-                        "calibration_tasks"), s)
-        if cl["visibility"] not in VISIBILITIES:
-            raise SettingsError(f"{s}: 'visibility' must be one of {list(VISIBILITIES)}, got {cl['visibility']!r}")
-        if not isinstance(cl["budget"], (int, float)) or not 0 < cl["budget"] <= 1:
-            raise SettingsError(f"{s}: 'budget' must be a probed label budget in (0, 1], got {cl['budget']!r}")
-        if cl["coupling_metric"] not in RUN_METRICS:
-            raise SettingsError(f"{s}: 'coupling_metric' must be one of {list(RUN_METRICS)}")
-        if not isinstance(cl["no_gain_margin"], (int, float)) or cl["no_gain_margin"] < 0:
-            raise SettingsError(f"{s}: 'no_gain_margin' must be a number of percentage points >= 0")
-        _names(cl, "calibration_tasks", s, ("phase", "contact", "transition", "wrist"))
-        return cls(doc=doc, source=source)
-
-    def __getitem__(self, key: str) -> Any:
-        return self.doc[key]
+    def from_dict(cls, doc: Any, source: str = "evaluate settings") -> EvaluateSettings:
+        """Validate every key and sub-key against :attr:`TABLE`; raises :class:`ConfigError` naming ``source``."""
+        return super().from_dict(doc, source)
 
     @property
     def dtype(self) -> torch.dtype:
         """Compute dtype of the intervention forwards."""
-        return torch.bfloat16 if self.doc["compute_dtype"] == "bfloat16" else torch.float32
+        return torch.bfloat16 if self.compute_dtype == "bfloat16" else torch.float32
 
 
 # ---------------------------------------------------------------------------------------- loading
@@ -203,10 +240,6 @@ def _method_heads(probe_dir: Path, record: Mapping, method: str, budget: float, 
     runs = sorted(runs, key=lambda r: (r.get("draw", 0), r["seed"]))
     return ([load_head(probe_dir, r, model.num_patches, model.num_regions, view.num_taxels) for r in runs],
             [int(r.get("draw", 0)) for r in runs])
-
-
-#: metrics kept per run for the per-task tables and the paired claims
-RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae")
 
 
 def _prediction_labels(view: CacheView, z: Mapping[str, np.ndarray]) -> tuple[dict, dict, np.ndarray]:
@@ -351,26 +384,27 @@ def _fit_summary(runs: Sequence[Mapping]) -> dict[str, Any]:
 
 def run_conditions(model: nn.Module, heads, view: CacheView, layout: HandLayout,
                    index: np.ndarray, pool: np.ndarray, names: Sequence[str], visibilities: Sequence[str],
-                   iv: Mapping, batch_size: int, dtype: torch.dtype) -> dict:
+                   iv: Any, batch_size: int, dtype: torch.dtype) -> dict:
     """{intervention: {visibility: {"metrics", "values", "donor_found", "shift_frames", "same_task", "heads"}}}.
 
     ``heads``: a list of heads used at every visibility, or a callable visibility -> (heads, note,
     draws) (the heads trained under that visibility, every budget draw x head seed). ``metrics`` is
     aggregated over the heads with a 95 % CI clustered by draw; ``values`` keeps each head's
-    :data:`RUN_METRICS` (and ``draws`` their draw) for paired comparisons.
+    :data:`RUN_METRICS` (and ``draws`` their draw) for paired comparisons. ``iv``: the
+    ``interventions`` section of :class:`EvaluateSettings` (its ``seed``, ``same_task``, ``shift_frames``).
     """
     horizons = view.horizons_ms
     labels = view.labels(index)
     out: dict = {}
     for vis in visibilities:
         hs, note, draws = heads(vis) if callable(heads) else (heads, "fixed heads", [0] * len(heads))
-        mask = visibility_mask(vis, layout, index.size, model.num_patches, int(iv["seed"]) + 17)
+        mask = visibility_mask(vis, layout, index.size, model.num_patches, iv.seed + 17)
         for name in names:
             per_head: list[dict[int, dict]] = [{} for _ in hs]
             found, shift, same = [], [], []
             for hand in (0, 1):
-                plan = plan_intervention(view, index, hand, name, pool, int(iv["seed"]), model.num_regions,
-                                         same_task=bool(iv["same_task"]), shift_frames=int(iv["shift_frames"]))
+                plan = plan_intervention(view, index, hand, name, pool, iv.seed, model.num_regions,
+                                         same_task=iv.same_task, shift_frames=iv.shift_frames)
                 outs = intervened_outputs(model, hs, view, plan, mask, batch_size, dtype)
                 for slot, o in zip(per_head, outs, strict=True):
                     slot[hand] = o
@@ -440,7 +474,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     view = open_cache(cache or record["cache"]["path"], layout)
     methods = record["methods"]
     by_name = {name.split("/")[0]: m["backbone"] for name, m in methods.items() if m["kind"] == "frozen"}
-    results: dict[str, Any] = {"settings": settings.doc, "probe_dir": str(probe_dir), "cache": view.identity(),
+    results: dict[str, Any] = {"settings": settings.to_dict(), "probe_dir": str(probe_dir), "cache": view.identity(),
                                "methods": methods, "budgets": record["settings"]["budgets"],
                                "head_seeds": record["settings"]["head_seeds"], "eval_splits": record["eval_splits"],
                                "horizons_ms": list(view.horizons_ms), "region_names": list(layout.region_names),
@@ -469,8 +503,8 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         cands = [m for m in methods if m.split("/")[0] == name]
         return f"{name}/bilateral" if f"{name}/bilateral" in cands else cands[0]
 
-    iv = settings["interventions"]
-    dtype, bs = settings.dtype, int(settings["batch_size"])
+    iv = settings.interventions
+    dtype, bs = settings.dtype, settings.batch_size
     probed_vis = set(record["settings"].get("visibilities", ["full"]))
 
     def heads_at(method: str, model: nn.Module):
@@ -480,19 +514,19 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         """
         def get(vis: str):
             v = vis if vis in probed_vis else "full"
-            hs, draws = _method_heads(probe_dir, record, method, float(iv["budget"]), view, model, visibility=v,
+            hs, draws = _method_heads(probe_dir, record, method, iv.budget, view, model, visibility=v,
                                       draw=None)
-            note = (f"heads trained at {v} visibility ({len(hs)} = draws x seeds, budget {float(iv['budget']):g})")
+            note = (f"heads trained at {v} visibility ({len(hs)} = draws x seeds, budget {iv.budget:g})")
             return hs, note, draws
         return get
     if "interventions" not in skip:
         t = time.perf_counter()
-        index, pool = _subset(view, iv["split"], int(iv["max_windows"]))
-        plan: dict[str, tuple[list[str], list[str]]] = {m: (list(iv["names"]), list(iv["visibilities"]))
-                                                       for m in iv["methods"] if m in by_name}
-        for pair, extra in (("sync_ablation", "temporal_shift"), ("layout_ablation", "region_permutation")):
-            for role in ("with", "without"):
-                m = settings[pair][role]
+        index, pool = _subset(view, iv.split, iv.max_windows)
+        plan: dict[str, tuple[list[str], list[str]]] = {m: (list(iv.names), list(iv.visibilities))
+                                                       for m in iv.methods if m in by_name}
+        for pair, extra in ((settings.sync_ablation, "temporal_shift"),
+                            (settings.layout_ablation, "region_permutation")):
+            for m in (pair.with_, pair.without):
                 if m in by_name and m not in plan:
                     plan[m] = (["paired", extra], ["full"])
                 elif m in by_name and extra not in plan[m][0]:
@@ -500,43 +534,42 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         results["interventions"] = {}
         for m, (names, vis) in plan.items():
             model, _, _ = backbone(m)
-            results["interventions"][m] = {iv["split"]: run_conditions(
+            results["interventions"][m] = {iv.split: run_conditions(
                 model, heads_at(readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
             log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
         results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
-    main = settings["main_method"]
+    main = settings.main_method
     if "transitions" not in skip and main in by_name:
         t = time.perf_counter()
-        tr = settings["transitions"]
-        index, pool = _subset(view, tr["split"], int(iv["max_windows"]))
+        tr = settings.transitions
+        index, pool = _subset(view, tr.split, iv.max_windows)
         if index.size:
             model, _, _ = backbone(main)
-            results["transitions"] = {main: {tr["split"]: run_conditions(
-                model, heads_at(readout_name(main), model), view, layout, index, pool, list(tr["names"]),
+            results["transitions"] = {main: {tr.split: run_conditions(
+                model, heads_at(readout_name(main), model), view, layout, index, pool, list(tr.names),
                 ["full"], iv, bs, dtype)}}
         else:
-            results["notes"].append(f"transitions: split {tr['split']!r} has no windows")
+            results["notes"].append(f"transitions: split {tr.split!r} has no windows")
         results["timing_s"]["transitions"] = round(time.perf_counter() - t, 1)
     if "force" not in skip:
         t = time.perf_counter()
-        fo = settings["force"]
-        index, pool = _subset(view, fo["split"], int(iv["max_windows"]))
+        fo = settings.force
+        index, pool = _subset(view, fo.split, iv.max_windows)
         results["force"] = {}
         for m in methods:
             if methods[m]["kind"] != "frozen":
                 continue
             model, _, _ = backbone(m.split("/")[0])
-            results["force"][m] = {fo["split"]: run_conditions(model, heads_at(m, model), view, layout, index, pool,
-                                                               ["paired"], ["full", *fo["visibilities"]], iv, bs,
-                                                               dtype)}
+            results["force"][m] = {fo.split: run_conditions(model, heads_at(m, model), view, layout, index, pool,
+                                                            ["paired"], ["full", *fo.visibilities], iv, bs, dtype)}
         results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
     if "dependence" not in skip:
         t = time.perf_counter()
-        de = settings["dependence"]
+        de = settings.dependence
         groups = view.coupling_groups()
-        wanted = set(de["tasks"])
+        wanted = set(de.tasks)
         results["dependence"] = {}
-        for m in de["methods"]:
+        for m in de.methods:
             if m not in by_name:
                 continue
             model, teacher, _ = backbone(m)
@@ -548,12 +581,12 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
                 if wanted and g["task"] not in wanted:
                     continue
                 idx = view.cache.session_indices(g["sessions"])
-                cap = int(de["windows_per_group"])
+                cap = de.windows_per_group
                 if idx.size > cap:
                     idx = idx[np.linspace(0, idx.size - 1, cap).round().astype(np.int64)]
                 maps += [d.to_dict() | {"task": g["task"], "active": g["active"], "coupled": g["coupled"]}
-                         for d in dependence_map(model, teacher, view, layout, key, idx, g, int(de["controls"]),
-                                                 int(de["repeats"]), int(de["seed"]), int(de["batch_size"]))]
+                         for d in dependence_map(model, teacher, view, layout, key, idx, g, de.controls,
+                                                 de.repeats, de.seed, de.batch_size)]
             results["dependence"][m] = maps
             log(f"evaluate: dependence maps of {m}: {len(maps)} (group, direction) maps")
         if not groups:
@@ -561,16 +594,16 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
     if "calibration" not in skip:
         t = time.perf_counter()
-        ca = settings["calibration"]
-        wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca["methods"]
-                  or m.split("/")[0] in ca["methods"])]
-        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, float(ca["budget"]), ca["split"])
+        ca = settings.calibration
+        wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca.methods
+                  or m.split("/")[0] in ca.methods)]
+        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, ca.budget, ca.split)
         results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
-        log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca['split']})")
+        log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca.split})")
     results["provenance"] = provenance()
     from biview_touch_ros.train.claims import build_claims
 
-    results["claims"] = build_claims(results, settings.doc)
+    results["claims"] = build_claims(results, settings)
     write_json(out_dir / EVAL_FILE, results)
     write_json(out_dir / CLAIMS_FILE, {"claims": results["claims"], "evaluation": str(out_dir / EVAL_FILE),
                                        "rules": "holds is computed from the 95 % CI (train/claims.py), never typed"})
@@ -600,7 +633,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         settings = EvaluateSettings.load(args.config)
         res = run_evaluate(args.probe, args.out, settings, cache=args.cache, skip=args.skip, report_dir=args.report)
-    except (EvaluateError, SettingsError, CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (EvaluateError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"biview-touch evaluate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(args.probe) / "eval"

@@ -55,6 +55,7 @@ from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.losses import ObjectiveConfig, collapse_stats
 from biview_touch_ros.model.masking import FunctionalMask, sample_functional_mask
 from biview_touch_ros.model.teacher import EMATeacher
+from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import distributed as dist_glue
 from biview_touch_ros.train.batches import (
     STREAM_MASK,
@@ -65,7 +66,7 @@ from biview_touch_ros.train.batches import (
     step_seed,
 )
 from biview_touch_ros.train.cachedata import CacheView, open_cache
-from biview_touch_ros.train.config import SettingsError, TrainConfig
+from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
 from biview_touch_ros.train.plots import plot_convergence, plot_loss_curve
 from biview_touch_ros.train.precision import ComputeCopy, resolve_dtype
@@ -78,6 +79,8 @@ STATE_FILE = "train_state.pt"
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.jsonl"
 STATE_FORMAT = "biview_touch_train_state"
+#: the entries of :meth:`Pretrainer.run_identity`: what a resume must find unchanged
+IDENTITY_KEYS = ("train_config", "model_config", "objective", "layout_fingerprint", "cache")
 TEACHER_INIT_LIMIT = 0.01  # a run whose EMA keeps more of the teacher's random init than this is "too short"
 
 
@@ -207,7 +210,7 @@ class Pretrainer:
         self.model_cfg = base.replace(decoder=cfg.decoder)
         try:
             self.total_steps = cfg.total_steps(int(self.train_index.size))
-        except SettingsError as exc:
+        except ConfigError as exc:
             raise PretrainError(str(exc)) from exc
         torch.manual_seed(cfg.seed)
         self.model = BiViewTouch(self.model_cfg, self.layout).to(self.ctx.device)
@@ -250,6 +253,27 @@ class Pretrainer:
             self.random_init_scores = self.online_probe.score(control)
 
     # ------------------------------------------------------------------ state
+    def run_identity(self, *keys: str) -> dict[str, Any]:
+        """The run's identity: its settings, the layout and the data (plain values).
+
+        Saved in the training state and checked on resume (all of :data:`IDENTITY_KEYS`), and
+        recorded in ``run.json`` and in every checkpoint's provenance (``keys``: only these, in order).
+        """
+        identity = {
+            "train_config": self.cfg.to_dict(),
+            "model_config": self.model_cfg.to_dict(),
+            "objective": self.objective.to_dict(),
+            "layout_fingerprint": self.layout.fingerprint(),
+            "cache": self.view.identity(),
+        }
+        return {k: identity[k] for k in (keys or IDENTITY_KEYS)}
+
+    def _backbone_provenance(self, kind: str, **extra: Any) -> dict[str, Any]:
+        """Provenance of a saved backbone (checkpoint or snapshot) at this step."""
+        return provenance(kind=kind, variant=self.cfg.variant, step=self.step, total_steps=self.total_steps,
+                          epochs_seen=round(self.sampler.epoch_of(self.step), 4), **extra,
+                          **self.run_identity("train_config", "objective", "cache"))
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bit-for-bit (plain tensors and primitives only)."""
         return {
@@ -257,11 +281,7 @@ class Pretrainer:
             "step": self.step,
             "total_steps": self.total_steps,
             "probe_history": self.probe_history,
-            "train_config": self.cfg.to_dict(),
-            "model_config": self.model_cfg.to_dict(),
-            "objective": self.objective.to_dict(),
-            "layout_fingerprint": self.layout.fingerprint(),
-            "cache": self.view.identity(),
+            **self.run_identity(),
             "world_size": self.ctx.world_size,
             "model": self.model.state_dict(),
             "teacher": self.teacher.state_dict(),
@@ -278,14 +298,7 @@ class Pretrainer:
             raise PretrainError(f"--resume: {path} is not a readable training state: {exc}") from exc
         if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
             raise PretrainError(f"--resume: {path} is not a BiView-Touch training state")
-        checks = {
-            "train_config": self.cfg.to_dict(),
-            "model_config": self.model_cfg.to_dict(),
-            "objective": self.objective.to_dict(),
-            "layout_fingerprint": self.layout.fingerprint(),
-            "cache": self.view.identity(),
-        }
-        for key, want in checks.items():
+        for key, want in self.run_identity().items():
             if st.get(key) != want:
                 raise PretrainError(
                     f"--resume: {path} was written with a different {key.replace('_', ' ')}:"
@@ -308,11 +321,8 @@ class Pretrainer:
         tmp = self.run_dir / (STATE_FILE + ".tmp")
         torch.save(self.state_dict(), tmp)
         tmp.replace(self.run_dir / STATE_FILE)
-        save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=provenance(
-            kind="pretrained backbone", variant=self.cfg.variant, step=self.step, total_steps=self.total_steps,
-            epochs_seen=round(self.sampler.epoch_of(self.step), 4), teacher_init_fraction=self.teacher_init_fraction(),
-            train_config=self.cfg.to_dict(), objective=self.objective.to_dict(), cache=self.view.identity(),
-        ))
+        save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=self._backbone_provenance(
+            "pretrained backbone", teacher_init_fraction=self.teacher_init_fraction()))
 
     def save_snapshot(self) -> Path | None:
         """Keep a copy of the backbone at this step as ``RUN/snapshots/step_NNNNNN.pt`` (rank 0)."""
@@ -320,10 +330,8 @@ class Pretrainer:
             return None
         path = self.run_dir / "snapshots" / f"step_{self.step:06d}.pt"
         path.parent.mkdir(parents=True, exist_ok=True)
-        return save_checkpoint(path, self.model, self.layout, provenance=provenance(
-            kind="pretrained backbone snapshot", variant=self.cfg.variant, step=self.step,
-            total_steps=self.total_steps, epochs_seen=round(self.sampler.epoch_of(self.step), 4),
-            train_config=self.cfg.to_dict(), objective=self.objective.to_dict(), cache=self.view.identity()))
+        return save_checkpoint(path, self.model, self.layout,
+                               provenance=self._backbone_provenance("pretrained backbone snapshot"))
 
     # ------------------------------------------------------------------ schedule accounting
     def teacher_init_fraction(self, upto: int | None = None) -> float:
@@ -555,8 +563,7 @@ class Pretrainer:
             plot_loss_curve(records, self.run_dir / "loss_curve.png", title=f"pretraining ({cfg.variant})")
             plot_convergence(records, self.run_dir / "convergence.png", title=f"convergence ({cfg.variant})")
             write_json(self.run_dir / "run.json", {
-                "variant": cfg.variant, "train_config": cfg.to_dict(), "model_config": self.model_cfg.to_dict(),
-                "objective": self.objective.to_dict(), "cache": self.view.identity(),
+                "variant": cfg.variant, **self.run_identity("train_config", "model_config", "objective", "cache"),
                 "parameters": self.model.num_parameters(), "world_size": self.ctx.world_size,
                 "schedule": sched, "teacher_init_fraction": self.teacher_init_fraction(),
                 "epochs_seen": round(self.sampler.epoch_of(self.step), 4), "online_probe": self.probe_history,
@@ -629,7 +636,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg = TrainConfig.load(args.config).replace(variant=args.variant, steps=args.steps, epochs=args.epochs,
                                                     batch_size=args.batch_size, seed=args.seed, dtype=args.dtype)
-    except SettingsError as exc:
+    except ConfigError as exc:
         print(f"biview-touch pretrain: {exc}", file=sys.stderr)
         return 2
     ctx = dist_glue.init_distributed(args.device)

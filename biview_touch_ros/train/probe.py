@@ -42,7 +42,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -51,28 +51,18 @@ from torch import nn
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.checkpoint import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from biview_touch_ros.model.heads import ALL_TASKS
+from biview_touch_ros.schema import ConfigError, Field, Settings, fail, thaw
 from biview_touch_ros.train.baselines import BASELINES, build_baseline
 from biview_touch_ros.train.batches import gather_windows
 from biview_touch_ros.train.cachedata import CacheView, open_cache
-from biview_touch_ros.train.config import (
-    SettingsError,
-    as_choice,
-    as_float,
-    as_int,
-    check_keys,
-    read_yaml,
-)
 from biview_touch_ros.train.features import encode_sample_features
 from biview_touch_ros.train.fit import FitSettings, fit_module, fit_with_lr_choice, predict_module
+from biview_touch_ros.train.interventions import VISIBILITIES
 from biview_touch_ros.train.readouts import READOUTS, make_readout
 from biview_touch_ros.train.runlog import provenance, write_json
 
 PROBE_FILE = "probe.json"
 RANDOM_INIT = "random_init"
-_KEYS = ("budgets", "budget_seed", "budget_draws", "head_seeds", "tasks", "eval_splits", "max_eval_windows",
-         "visibilities", "visibility_seed", "val_fraction", "max_steps", "eval_every", "patience", "lr_grid",
-         "batch_size", "weight_decay", "class_weighting", "class_weight_cap", "loss_weights", "feature_dtype",
-         "feature_batch", "compute_dtype", "readouts", "baselines", "random_init", "export")
 
 
 class ProbeError(RuntimeError):
@@ -80,9 +70,85 @@ class ProbeError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------- settings
+def _fraction(doc: str) -> Field:
+    return Field("float", lo=0.0, lo_open=True, hi=1.0, doc=doc)
+
+
+#: ``baselines.raw_mlp`` (train/baselines.py:RawMLP)
+RAW_MLP_TABLE: dict[str, Field] = {
+    "token_dim": Field("int", lo=1, doc="per-(hand, patch) projection width h (capacity-matched to the heads)"),
+}
+#: ``baselines.dual_cnn`` (train/baselines.py:DualBranchCNN)
+DUAL_CNN_TABLE: dict[str, Field] = {
+    "channels": Field("list", item=Field("int", lo=1), n=2, doc="[c1, c2] conv widths of each hand's branch"),
+    "kernel": Field("int", lo=1, doc="temporal kernel size (frames, odd)"),
+    "fusion_hidden": Field("int", lo=1, doc="width of the fusion MLP"),
+}
+_DECODERS = ("cross", "dense", "within")
+
+
 @dataclass(frozen=True)
-class ProbeSettings:
-    """``config/probe.yaml`` (see the file for each key)."""
+class ProbeSettings(Settings):
+    """``config/probe.yaml`` (see the file, and each field's ``doc``, for the meaning of every key).
+
+    Derived views: :attr:`fit` (the optimizer settings of one head), :attr:`random_init_seed`
+    (``None`` when the control is disabled), :attr:`export_budget` / :attr:`export_seed`,
+    :attr:`baseline_names` and :meth:`baseline_settings`, :meth:`readouts_for`; :meth:`to_record`
+    is the settings record stored in ``probe.json``. ``budgets`` are kept in ascending order.
+    """
+
+    TABLE: ClassVar[dict[str, Field]] = {
+        "budgets": Field("list", item=_fraction("label budget"), min_len=1,
+                         doc="fractions of TRAIN sessions in (0, 1] (nested within a draw; task x role stratified)"),
+        "budget_seed": Field("int", lo=0, nullable=True,
+                             doc="seed of the budget order; null = the cache's budget seed (windows.yaml)"),
+        "budget_draws": Field("int", lo=1, doc="independent draws of the labelled sessions"),
+        "head_seeds": Field("list", item=Field("int", lo=0), min_len=1,
+                            doc="independently initialised heads per (method, visibility, draw, budget)"),
+        "tasks": Field("list", item=Field("choice", choices=ALL_TASKS), min_len=1, unique=True,
+                       doc="tasks the heads are trained on (a distinct subset of ALL_TASKS)"),
+        "eval_splits": Field("list", item=Field("str"), min_len=1,
+                             doc="splits the trained heads are scored on (missing splits are skipped)"),
+        "max_eval_windows": Field("int", lo=0, doc="cap per eval split (evenly spaced subset; 0 = all windows)"),
+        "visibilities": Field("list", item=Field("choice", choices=VISIBILITIES), min_len=1, unique=True,
+                              doc="target visibility conditions (full / region / hand)"),
+        "visibility_seed": Field("int", lo=0, doc="seed of the region masks (one fixed mask per window and hand)"),
+        "val_fraction": Field("float", lo=0.0, hi=0.9,
+                              doc="of each budget's labelled sessions, held out for early stopping and the lr"),
+        "max_steps": Field("int", lo=1, doc="optimizer steps at most per head training"),
+        "eval_every": Field("int", lo=1, doc="steps between validation-loss evaluations"),
+        "patience": Field("int", lo=1, doc="evaluations without improvement before stopping"),
+        "lr_grid": Field("list", item=_fraction("learning rate"), min_len=1,
+                         doc="AdamW learning rates in (0, 1]; chosen on validation (draw 0, first head seed)"),
+        "batch_size": Field("int", lo=1, doc="samples per optimizer step"),
+        "weight_decay": Field("float", lo=0.0, hi=10.0, doc="AdamW weight decay"),
+        "class_weighting": Field("choice", choices=("balanced", "none"),
+                                 doc="balanced (inverse class frequency in the subset) | none"),
+        "class_weight_cap": Field("float", lo=1.0, doc="largest class / positive weight"),
+        "loss_weights": Field("map", spec={t: Field("float", lo=0.0, optional=True, default=1.0,
+                                                    doc=f"weight of the {t} loss (default 1)") for t in ALL_TASKS},
+                              doc="per-task loss weights (tasks left out weigh 1)"),
+        "feature_dtype": Field("choice", choices=("float16", "float32"), doc="storage of the cached frozen features"),
+        "feature_batch": Field("int", lo=1, doc="samples per backbone forward when caching features"),
+        "compute_dtype": Field("choice", choices=("float32", "bfloat16"), doc="dtype of the backbone forwards"),
+        "readouts": Field("map", spec={k: Field("list", item=Field("choice", choices=READOUTS), min_len=1,
+                                                doc=f"readout protocols of {k}-decoder backbones")
+                                       for k in _DECODERS},
+                          doc="readout protocols per backbone decoder kind (train/readouts.py)"),
+        "baselines": Field("map", spec={
+            "raw_mlp": Field("map", spec=RAW_MLP_TABLE, optional=True, doc="raw-input MLP (absent = not offered)"),
+            "dual_cnn": Field("map", spec=DUAL_CNN_TABLE, optional=True, doc="dual-branch CNN (absent = not offered)"),
+        }, doc="supervised raw-input baselines offered (same subsets, protocol and optimizer)"),
+        "random_init": Field("map", spec={
+            "enabled": Field("bool", doc="train the random-init control row"),
+            "seed": Field("int", lo=0, doc="initialisation seed of the control"),
+        }, doc="control: the first backbone's architecture and input statistics, never trained"),
+        "export": Field("map", spec={
+            "budget": _fraction("label budget of the exported heads (1.0 = every train session)"),
+            "seed": Field("int", lo=0, doc="head seed of the exported heads"),
+        }, doc="heads shipped inside the exported checkpoint (--export), temperature-calibrated"),
+    }
+    WHAT: ClassVar[str] = "probe settings"
 
     budgets: tuple[float, ...]
     budget_seed: int | None
@@ -94,114 +160,89 @@ class ProbeSettings:
     visibilities: tuple[str, ...]
     visibility_seed: int
     val_fraction: float
+    max_steps: int
+    eval_every: int
+    patience: int
     lr_grid: tuple[float, ...]
-    fit: FitSettings
+    batch_size: int
+    weight_decay: float
+    class_weighting: str
+    class_weight_cap: float
+    loss_weights: Any
     feature_dtype: str
     feature_batch: int
     compute_dtype: str
-    readouts: dict[str, tuple[str, ...]]
-    baselines: dict[str, dict]
-    random_init_seed: int | None
-    export_budget: float
-    export_seed: int
-    source: str = "<dict>"
+    readouts: Any
+    baselines: Any
+    random_init: Any
+    export: Any
+
+    #: the file the settings were read from (set by :meth:`from_dict`; not a settings key)
+    source: ClassVar[str] = "<dict>"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "budgets", tuple(sorted(self.budgets)))
 
     @classmethod
-    def load(cls, path: str | os.PathLike | None = None) -> ProbeSettings:
-        """Load ``path`` or the shipped ``config/probe.yaml``."""
-        doc, source = read_yaml(path or "probe", "{name}.yaml")
-        return cls.from_dict(doc, source)
+    def default_name(cls) -> str:
+        """``config/probe.yaml``."""
+        return "probe"
 
     @classmethod
-    def from_dict(cls, doc: dict, source: str = "probe settings") -> ProbeSettings:
-        """Validate every key; raises :class:`SettingsError`."""
-        from biview_touch_ros.train.interventions import VISIBILITIES
+    def from_dict(cls, doc: Any, source: str = "probe settings") -> ProbeSettings:
+        """Validate every key against :attr:`TABLE`; raises :class:`ConfigError` naming ``source``."""
+        obj = super().from_dict(doc, source)
+        object.__setattr__(obj, "source", source)
+        return obj
 
-        check_keys(doc, _KEYS, source)
-        budgets = doc["budgets"]
-        if (not isinstance(budgets, list) or not budgets
-                or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 < b <= 1 for b in budgets)):
-            raise SettingsError(f"{source}: 'budgets' must be a non-empty list of fractions in (0, 1], got {budgets!r}")
-        seeds = doc["head_seeds"]
-        if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
-            raise SettingsError(f"{source}: 'head_seeds' must be a non-empty list of integers >= 0, got {seeds!r}")
-        tasks = doc["tasks"]
-        if not isinstance(tasks, list) or not tasks or any(t not in ALL_TASKS for t in tasks):
-            raise SettingsError(f"{source}: 'tasks' must be a non-empty subset of {list(ALL_TASKS)}, got {tasks!r}")
-        splits = doc["eval_splits"]
-        if not isinstance(splits, list) or not splits or not all(isinstance(s, str) for s in splits):
-            raise SettingsError(f"{source}: 'eval_splits' must be a non-empty list of split names, got {splits!r}")
-        vis = doc["visibilities"]
-        if (not isinstance(vis, list) or not vis or any(v not in VISIBILITIES for v in vis)
-                or len(set(vis)) != len(vis)):
-            raise SettingsError(f"{source}: 'visibilities' must be a non-empty list of distinct entries of"
-                                f" {list(VISIBILITIES)}, got {vis!r}")
-        grid = doc["lr_grid"]
-        if (not isinstance(grid, list) or not grid
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x <= 1 for x in grid)):
-            raise SettingsError(f"{source}: 'lr_grid' must be a non-empty list of learning rates in (0, 1],"
-                                f" got {grid!r}")
-        lw = doc["loss_weights"]
-        if not isinstance(lw, dict) or set(lw) - set(ALL_TASKS):
-            raise SettingsError(f"{source}: 'loss_weights' must map task names {list(ALL_TASKS)} to numbers,"
-                                f" got {lw!r}")
-        for t in lw:
-            as_float(lw, t, f"{source}: loss_weights")
-        ro = doc["readouts"]
-        if not isinstance(ro, dict) or set(ro) != {"cross", "dense", "within"}:
-            raise SettingsError(f"{source}: 'readouts' must map each decoder kind cross/dense/within to a list")
-        for kind, lst in ro.items():
-            if not isinstance(lst, list) or not lst or any(r not in READOUTS for r in lst):
-                raise SettingsError(f"{source}: readouts.{kind} must be a non-empty list of {list(READOUTS)}, "
-                                    f"got {lst!r}")
-        bl = doc["baselines"]
-        if not isinstance(bl, dict) or set(bl) - set(BASELINES):
-            raise SettingsError(f"{source}: 'baselines' keys must be among {list(BASELINES)}, got {list(bl or {})}")
-        if "raw_mlp" in bl:
-            check_keys(bl["raw_mlp"], ("token_dim",), f"{source}: baselines.raw_mlp")
-            as_int(bl["raw_mlp"], "token_dim", f"{source}: baselines.raw_mlp", 1)
-        if "dual_cnn" in bl:
-            check_keys(bl["dual_cnn"], ("channels", "kernel", "fusion_hidden"), f"{source}: baselines.dual_cnn")
-        ri = doc["random_init"]
-        if not isinstance(ri, dict):
-            raise SettingsError(f"{source}: 'random_init' must be a mapping with 'enabled' and 'seed'")
-        check_keys(ri, ("enabled", "seed"), f"{source}: random_init")
-        if not isinstance(ri["enabled"], bool):
-            raise SettingsError(f"{source}: random_init.enabled must be true or false, got {ri['enabled']!r}")
-        ri_seed = as_int(ri, "seed", f"{source}: random_init", 0)
-        ex = doc["export"]
-        if not isinstance(ex, dict):
-            raise SettingsError(f"{source}: 'export' must be a mapping with budget and seed")
-        check_keys(ex, ("budget", "seed"), f"{source}: export")
-        bseed = doc["budget_seed"]
-        if bseed is not None and (isinstance(bseed, bool) or not isinstance(bseed, int) or bseed < 0):
-            raise SettingsError(f"{source}: 'budget_seed' must be null or an integer >= 0, got {bseed!r}")
-        fit = FitSettings(
-            max_steps=as_int(doc, "max_steps", source, 1), batch_size=as_int(doc, "batch_size", source, 1),
-            lr=float(grid[0]), weight_decay=as_float(doc, "weight_decay", source, 0.0, 10.0),
-            class_weighting=as_choice(doc, "class_weighting", source, ("balanced", "none")),
-            class_weight_cap=as_float(doc, "class_weight_cap", source, 1.0),
-            loss_weights={t: float(lw.get(t, 1.0)) for t in ALL_TASKS},
-            eval_every=as_int(doc, "eval_every", source, 1), patience=as_int(doc, "patience", source, 1),
-        )
-        return cls(
-            budgets=tuple(sorted(float(b) for b in budgets)), budget_seed=bseed,
-            budget_draws=as_int(doc, "budget_draws", source, 1),
-            head_seeds=tuple(int(s) for s in seeds), tasks=tuple(tasks), eval_splits=tuple(splits),
-            max_eval_windows=as_int(doc, "max_eval_windows", source, 0), visibilities=tuple(vis),
-            visibility_seed=as_int(doc, "visibility_seed", source, 0),
-            val_fraction=as_float(doc, "val_fraction", source, 0.0, 0.9),
-            lr_grid=tuple(float(x) for x in grid), fit=fit,
-            feature_dtype=as_choice(doc, "feature_dtype", source, ("float16", "float32")),
-            feature_batch=as_int(doc, "feature_batch", source, 1),
-            compute_dtype=as_choice(doc, "compute_dtype", source, ("float32", "bfloat16")),
-            readouts={k: tuple(v) for k, v in ro.items()}, baselines={k: dict(v) for k, v in bl.items()},
-            random_init_seed=ri_seed if ri["enabled"] else None,
-            export_budget=as_float(ex, "budget", f"{source}: export", 0.0, 1.0, low_open=True),
-            export_seed=as_int(ex, "seed", f"{source}: export", 0), source=source,
-        )
+    def validate(self, source: str) -> None:
+        """Cross-field rules: the dual-branch CNN's kernel is odd."""
+        cnn = self.baselines.dual_cnn
+        if cnn is not None and cnn.kernel % 2 == 0:
+            raise fail(source, "baselines.dual_cnn.kernel", f"{cnn.kernel} is even, expected an odd kernel size")
 
-    def to_dict(self) -> dict[str, Any]:
+    @property
+    def fit(self) -> FitSettings:
+        """Optimization settings of one head (learning rate: the first of :attr:`lr_grid`)."""
+        return FitSettings(max_steps=self.max_steps, batch_size=self.batch_size, lr=float(self.lr_grid[0]),
+                           weight_decay=self.weight_decay, class_weighting=self.class_weighting,
+                           class_weight_cap=self.class_weight_cap,
+                           loss_weights={t: getattr(self.loss_weights, t) for t in ALL_TASKS},
+                           eval_every=self.eval_every, patience=self.patience)
+
+    @property
+    def random_init_seed(self) -> int | None:
+        """Seed of the random-init control, or None when ``random_init.enabled`` is false."""
+        return self.random_init.seed if self.random_init.enabled else None
+
+    @property
+    def export_budget(self) -> float:
+        """Label budget of the exported heads."""
+        return self.export.budget
+
+    @property
+    def export_seed(self) -> int:
+        """Head seed of the exported heads."""
+        return self.export.seed
+
+    @property
+    def baseline_names(self) -> tuple[str, ...]:
+        """The baselines with a settings block (in :data:`BASELINES` order)."""
+        return tuple(b for b in BASELINES if getattr(self.baselines, b) is not None)
+
+    def baseline_settings(self, name: str) -> dict[str, Any]:
+        """Plain settings block of baseline ``name`` (for :func:`build_baseline` and the records)."""
+        block = getattr(self.baselines, name, None) if name in BASELINES else None
+        if block is None:
+            raise ProbeError(f"baseline {name!r} has no settings block in {self.source}")
+        return block.to_dict()
+
+    def readouts_for(self, decoder: str) -> tuple[str, ...]:
+        """Readout protocols of a backbone with decoder kind ``decoder``."""
+        return getattr(self.readouts, decoder)
+
+    def to_record(self) -> dict[str, Any]:
         """JSON record of the settings (stored in ``probe.json``)."""
         return {
             "budgets": list(self.budgets), "budget_seed": self.budget_seed, "budget_draws": self.budget_draws,
@@ -210,8 +251,8 @@ class ProbeSettings:
             "visibility_seed": self.visibility_seed, "val_fraction": self.val_fraction,
             "lr_grid": list(self.lr_grid), "fit": dict(self.fit.__dict__),
             "feature_dtype": self.feature_dtype, "compute_dtype": self.compute_dtype,
-            "readouts": {k: list(v) for k, v in self.readouts.items()}, "baselines": self.baselines,
-            "random_init": {"enabled": self.random_init_seed is not None, "seed": self.random_init_seed},
+            "readouts": thaw(self.readouts), "baselines": {b: self.baseline_settings(b) for b in self.baseline_names},
+            "random_init": {"enabled": self.random_init.enabled, "seed": self.random_init_seed},
             "export": {"budget": self.export_budget, "seed": self.export_seed}, "source": self.source,
         }
 
@@ -528,7 +569,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
     eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
     lab_labels = {v: view.target_labels(smp.window, smp.target) for v, smp in lab_samples.items()}
     record: dict[str, Any] = {
-        "cache": view.identity(), "settings": settings.to_dict(), "methods": {}, "runs": [],
+        "cache": view.identity(), "settings": settings.to_record(), "methods": {}, "runs": [],
         "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
                              | {"fit_windows": int(p["fit_index"].size), "val_windows": int(p["val_index"].size)}
                              for b, p in per.items()} for d, per in plan.items()},
@@ -598,8 +639,8 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         def eval_source(vis, split, efeats=efeats):
             return feature_source(efeats[vis][split])
 
-        for readout in settings.readouts[cfg.decoder]:
-            multi = len(settings.readouts[cfg.decoder]) > 1
+        for readout in settings.readouts_for(cfg.decoder):
+            multi = len(settings.readouts_for(cfg.decoder)) > 1
             m = Method(f"{name}/{readout}" if multi else name, "frozen", name, readout)
             record["methods"][m.name] = {
                 "kind": "frozen", "backbone": str(ckpt_path), "decoder": cfg.decoder, "readout": readout,
@@ -617,11 +658,10 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
             train_cells(m, build, fit_source, eval_source, {"readout": readout, "tasks": list(tasks),
                                                "model_config": cfg.to_dict()})
     for bname in baselines:
-        if bname not in settings.baselines:
-            raise ProbeError(f"baseline {bname!r} has no settings block in {settings.source}")
+        block = settings.baseline_settings(bname)  # ProbeError when the settings offer no such baseline
         m = Method(bname, "supervised", None, bname)
-        proto = build_baseline(bname, cfg0, view.num_taxels, settings.baselines[bname], tasks, 0)
-        record["methods"][m.name] = {"kind": "supervised", "baseline": bname, "settings": settings.baselines[bname],
+        proto = build_baseline(bname, cfg0, view.num_taxels, block, tasks, 0)
+        record["methods"][m.name] = {"kind": "supervised", "baseline": bname, "settings": block,
                                      "parameters": int(sum(p_.numel() for p_ in proto.parameters())),
                                      "param_counts": proto.param_counts()}
         mean, std = _raw_stats(view, labelled)  # statistics of the labelled windows only
@@ -632,10 +672,10 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         def raw_eval(vis, split, mean=mean, std=std):
             return raw_source(view, eval_samples[vis][split], mean, std, layout=layout)
 
-        def build(seed, bname=bname):
-            return build_baseline(bname, cfg0, view.num_taxels, settings.baselines[bname], tasks, seed)
+        def build(seed, bname=bname, block=block):
+            return build_baseline(bname, cfg0, view.num_taxels, block, tasks, seed)
 
-        train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": settings.baselines[bname],
+        train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": block,
                                         "tasks": list(tasks), "input_mean": mean.tolist(),
                                         "input_std": std.tolist(), "model_config": cfg0.to_dict()})
     write_json(out / record_file, record)
@@ -863,7 +903,7 @@ def main(args: argparse.Namespace) -> int:
             return 0
         settings = ProbeSettings.load(args.config)
         backbones = parse_backbones(args.backbone)
-        baselines = list(settings.baselines) if args.baselines is None else list(args.baselines)
+        baselines = list(settings.baseline_names) if args.baselines is None else list(args.baselines)
         unknown = [b for b in baselines if b not in BASELINES]
         if unknown:
             raise ProbeError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
@@ -880,7 +920,7 @@ def main(args: argparse.Namespace) -> int:
             path = export_checkpoint(args.export, backbones[name], Path(args.out), open_cache(args.cache, layout),
                                      settings, layout, record, name=name)
             print(f"exported {path}")
-    except (ProbeError, SettingsError, CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (ProbeError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"biview-touch probe: {exc}", file=sys.stderr)
         return 2
     with contextlib.suppress(Exception):

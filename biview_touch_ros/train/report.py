@@ -21,7 +21,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,7 +29,10 @@ from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.train import plots
 from biview_touch_ros.train.runlog import read_jsonl
 
-__all__ = ["render_markdown", "write_report"]
+if TYPE_CHECKING:
+    from biview_touch_ros.train.evaluate import EvaluateSettings
+
+__all__ = ["record_settings", "render_markdown", "write_report"]
 
 REPORT_FILE = "REPORT.md"
 NA = "n/a"
@@ -76,11 +79,18 @@ def _pct(b: str) -> str:
     return f"{100 * float(b):g}%"
 
 
+def record_settings(res: Mapping) -> EvaluateSettings:
+    """The evaluate settings the record was made with (``res["settings"]``), validated into their frozen form."""
+    from biview_touch_ros.train.evaluate import EvaluateSettings
+
+    return EvaluateSettings.from_dict(res["settings"], "evaluation record: settings")
+
+
 def _method_order(res: Mapping) -> list[str]:
     methods = list(res.get("methods", {}))
     sup = [m for m in methods if res["methods"][m]["kind"] == "supervised"]
     fro = [m for m in methods if res["methods"][m]["kind"] == "frozen"]
-    main = res["settings"]["main_method"]
+    main = record_settings(res).main_method
     fro.sort(key=lambda m: (m.split("/")[0] == main, m))
     return sup + fro
 
@@ -208,13 +218,13 @@ def pretraining_table(res: Mapping) -> str:
 
 def sync_ablation_table(res: Mapping, split: str) -> str:
     """Seed Table "Ablation of the synchronization objective" + temporal-shift drop."""
-    pair = res["settings"]["sync_ablation"]
+    settings = record_settings(res)
+    pair = settings.sync_ablation
     budgets = _budget_keys(res)
     use = [b for b in budgets if b in ("0.05", "0.25")] or budgets
-    isplit = res["settings"]["interventions"]["split"]
+    isplit = settings.interventions.split
     rows = []
-    for role, label in (("without", "w/o L_sync"), ("with", "w/ L_sync")):
-        m = pair[role]
+    for m, label in ((pair.without, "w/o L_sync"), (pair.with_, "w/ L_sync")):
         meth = m if m in res.get("methods", {}) else f"{m}/bilateral"
         le = _get(res, "label_efficiency", meth, split) or {}
         cells = [_ms(_get(le, b, f"{t}.bacc")) for t in ("phase", "wrist") for b in use]
@@ -227,11 +237,11 @@ def sync_ablation_table(res: Mapping, split: str) -> str:
 
 def layout_ablation_table(res: Mapping) -> str:
     """Region-permutation drops with / without L_layout."""
-    pair = res["settings"]["layout_ablation"]
-    split = res["settings"]["interventions"]["split"]
+    settings = record_settings(res)
+    pair = settings.layout_ablation
+    split = settings.interventions.split
     rows = []
-    for role, label in (("without", "w/o L_layout"), ("with", "w/ L_layout")):
-        m = pair[role]
+    for m, label in ((pair.without, "w/o L_layout"), (pair.with_, "w/ L_layout")):
         rows.append([f"{label} ({m})"] + [_fmt(_drop(res, m, split, "region_permutation", "full", f"{t}.bacc"))
                                           for t in ("phase", "wrist", "contact")])
     return _table(["Method", "Phase drop (pp)", "Wrist drop (pp)", "Contact drop (pp)"], rows)
@@ -239,7 +249,7 @@ def layout_ablation_table(res: Mapping) -> str:
 
 def intervention_table(res: Mapping, m: str) -> tuple[str, dict[str, dict[str, float]]]:
     """Seed Fig. "source-context sensitivity": bAcc (and drop vs paired) per intervention x visibility."""
-    split = res["settings"]["interventions"]["split"]
+    split = record_settings(res).interventions.split
     grid = _get(res, "interventions", m, split) or {}
     vis = [v for v in ("full", "region", "hand") if any(v in grid[n] for n in grid)]
     header = ["Source context"] + [f"{t} bAcc ({v})" for v in vis for t in ("Phase", "Wrist")] + ["donor found"]
@@ -260,8 +270,9 @@ def intervention_table(res: Mapping, m: str) -> tuple[str, dict[str, dict[str, f
 
 def transition_table(res: Mapping) -> str:
     """Seed Table "future contact-transition prediction on the held-out task"."""
-    main = res["settings"]["main_method"]
-    split = res["settings"]["transitions"]["split"]
+    settings = record_settings(res)
+    main = settings.main_method
+    split = settings.transitions.split
     grid = _get(res, "transitions", main, split) or {}
     rows = []
     for h in res.get("horizons_ms", []):
@@ -276,7 +287,7 @@ def transition_table(res: Mapping) -> str:
 
 def force_table(res: Mapping) -> str:
     """Seed Table "frozen-feature force regression" (MAE / RMSE in N)."""
-    split = res["settings"]["force"]["split"]
+    split = record_settings(res).force.split
     rows = []
     for m, per in (res.get("force") or {}).items():
         g = _get(per, split, "paired") or {}
@@ -332,7 +343,8 @@ def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
         p = plots.plot_label_efficiency(curves, out / "label_efficiency.png")
         made.append(("Label efficiency (test bAcc vs budget, full visibility; mean and 95 % CI over draws x seeds)",
                      p.name))
-    main = res["settings"]["main_method"]
+    settings = record_settings(res)
+    main = settings.main_method
     main_m = main if main in le else f"{main}/bilateral"
     conf = _get(res, "confusion", main_m, split) or {}
     for key, classes in (("phase", PHASE_CLASSES), ("wrist", WRIST_CLASSES)):
@@ -340,7 +352,7 @@ def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
             p = plots.plot_confusion(conf[key], classes, out / f"confusion_{key}.png",
                                      f"{main_m} {key} ({split}, largest budget, all head seeds)")
             made.append((f"Confusion matrix: {key}", p.name))
-    isplit = res["settings"]["interventions"]["split"]
+    isplit = settings.interventions.split
     if _get(res, "interventions", main, isplit):
         _, drops = intervention_table(res, main)
         cols = sorted({c for d in drops.values() for c in d}, key=lambda c: (c.split()[1], c.split()[0]))
@@ -378,7 +390,8 @@ def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
 def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> str:
     """The report text (pure function of the evaluation record and the figure list)."""
     split = "test" if "test" in res.get("eval_splits", {}) else next(iter(res.get("eval_splits", {"test": 0})))
-    main = res["settings"]["main_method"]
+    settings = record_settings(res)
+    main = settings.main_method
     parts = [
         "# BiView-Touch evaluation report",
         "",
@@ -402,8 +415,7 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
         label_efficiency_table(res, split),
     ]
     if res.get("label_efficiency_by_visibility"):
-        cl = res["settings"].get("claims", {})
-        cvis, cb = cl.get("visibility", "region"), f"{float(cl.get('budget', 0.05)):g}"
+        cvis, cb = settings.claims.visibility, f"{settings.claims.budget:g}"
         parts += ["", f"## Label efficiency by target visibility ({split}, bAcc %)", "", visibility_table(res, split),
                   "", f"## Phase bAcc by task ({split}, {cvis} visibility, {_pct(cb)} labels; c = coupled, "
                       "u = uncoupled)", "", task_table(res, split, cvis, cb),
@@ -413,7 +425,7 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
                   fit_table(res)]
     if res.get("calibration"):
         parts += ["", "## Calibration (temperature per head fitted on validation sessions; scored on "
-                      f"{res['settings']['calibration']['split']})", "", calibration_table(res)]
+                      f"{settings.calibration.split})", "", calibration_table(res)]
     for other in res.get("eval_splits", {}):
         if other != split:
             parts += ["", f"### Label efficiency ({other} split)", "", label_efficiency_table(res, other)]
@@ -421,10 +433,10 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
               "", "## Layout-loss ablation (region-permutation drop, full visibility)", "", layout_ablation_table(res)]
     if _get(res, "interventions", main):
         table, _ = intervention_table(res, main)
-        parts += ["", f"## Source-context interventions ({main}, {res['settings']['interventions']['split']} split, "
-                      f"heads of the {_pct(str(res['settings']['interventions']['budget']))} budget; "
+        parts += ["", f"## Source-context interventions ({main}, {settings.interventions.split} split, "
+                      f"heads of the {_pct(str(settings.interventions.budget))} budget; "
                       "bAcc % and change vs paired in pp)", "", table]
-    parts += ["", f"## Future contact transitions ({res['settings']['transitions']['split']}, {main})", "",
+    parts += ["", f"## Future contact transitions ({settings.transitions.split}, {main})", "",
               transition_table(res), "", "## Force regression under target masking (N)", "", force_table(res),
               "", "## Region dependence maps vs ground-truth coupling", "", dependence_table(res)]
     if figures:

@@ -1,13 +1,24 @@
 """Readout outputs + labels -> flat metric records, and their aggregation over head seeds.
 
+The one scorer of the package: the evaluation (``train/evaluate.py``) and the replay
+(``biview-touch replay``, :func:`score_by_hand`) score with it, in one key vocabulary.
+
 Per-hand tasks (phase, contact, transition, force) pool the two hands' windows into one set (2n
 samples); wrist motion is one label per window. Decisions: phase / wrist = argmax of the class
 probabilities; contact / transition = probability >= 0.5 (the heads were trained with balanced
 class weights, so 0.5 is the balanced operating point). Keys of a record::
 
     phase.bacc  phase.acc  phase.macro_f1      (same for contact, wrist)
+    contact.auprc
     transition.<h>ms.bacc  .auprc  .prevalence
     force.mae  force.rmse                       (newtons)
+
+and, from :func:`counts`, the labelled samples behind them: ``phase.n`` (same for contact, wrist,
+force) and ``transition.<h>ms.n``. A metric without a labelled sample is NaN.
+
+Shapes (n windows, H horizons): predictions ``phase`` (n, 2, 6), ``contact`` (n, 2), ``transition``
+(n, 2, H), ``wrist`` (n, 4), ``force`` (n, 2) N; labels ``phase`` / ``contact`` (n, 2), ``transition``
+(n, 2, H), ``wrist`` (n,), ``force`` (n, 2) N, -1 = missing (hand axis: 0 = left, 1 = right).
 
 Aggregated records map each key to :func:`~biview_touch_ros.train.metrics.mean_spread` over seeds.
 """
@@ -32,7 +43,11 @@ from biview_touch_ros.train.metrics import (
     rmse,
 )
 
-__all__ = ["aggregate", "aggregate_ci", "confusions", "score", "score_target_hands"]
+__all__ = ["HAND_GROUPS", "aggregate", "aggregate_ci", "confusions", "counts", "score", "score_by_hand",
+           "score_target_hands"]
+
+#: hand groups of :func:`score_by_hand`: both hands pooled, each hand alone
+HAND_GROUPS: dict[str, tuple[int, ...]] = {"both": (0, 1), "left": (0,), "right": (1,)}
 
 
 def _cls(prefix: str, y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
@@ -56,8 +71,9 @@ def score(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray], hor
     if "phase" in preds:
         out.update(_cls("phase", labels["phase"][:, hs].ravel(), preds["phase"][:, hs].argmax(-1).ravel()))
     if "contact" in preds:
-        out.update(_cls("contact", labels["contact"][:, hs].ravel(),
-                        (preds["contact"][:, hs] >= 0.5).astype(np.int64).ravel()))
+        y, p = labels["contact"][:, hs].ravel(), preds["contact"][:, hs].ravel()
+        out.update(_cls("contact", y, (p >= 0.5).astype(np.int64)))
+        out["contact.auprc"] = average_precision(y, p)
     if "wrist" in preds:
         out.update(_cls("wrist", labels["wrist"], preds["wrist"].argmax(-1)))
     if "transition" in preds:
@@ -72,6 +88,40 @@ def score(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray], hor
         y, p = labels["force"][:, hs].ravel(), preds["force"][:, hs].ravel()
         out["force.mae"], out["force.rmse"] = mae(y, p), rmse(y, p)
     return out
+
+
+def counts(labels: Mapping[str, np.ndarray], horizons_ms: Sequence[int], hands: Sequence[int] = (0, 1)
+           ) -> dict[str, int]:
+    """Labelled samples (label != -1) behind each key of :func:`score`, hands pooled the same way.
+
+    Keys ``<task>.n`` for the tasks present in ``labels`` and ``transition.<h>ms.n`` per horizon.
+    """
+    hs = list(hands)
+    out: dict[str, int] = {}
+    for task in ("phase", "contact"):
+        if task in labels:
+            out[f"{task}.n"] = int((np.asarray(labels[task])[:, hs] >= 0).sum())
+    if "wrist" in labels:
+        out["wrist.n"] = int((np.asarray(labels["wrist"]) >= 0).sum())
+    if "transition" in labels:
+        tr = np.asarray(labels["transition"])
+        for j, h in enumerate(horizons_ms):
+            out[f"transition.{h}ms.n"] = int((tr[:, hs, j] >= 0).sum())
+    if "force" in labels:
+        f = np.asarray(labels["force"], dtype=np.float64)[:, hs]
+        out["force.n"] = int(((f != -1) & np.isfinite(f)).sum())
+    return out
+
+
+def score_by_hand(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray],
+                  horizons_ms: Sequence[int]) -> dict[str, dict[str, float]]:
+    """:func:`score` plus :func:`counts` per hand group (:data:`HAND_GROUPS`): ``{"both"|"left"|"right": record}``.
+
+    ``both`` is the record :func:`score` gives with both hands pooled (the evaluation's); the wrist
+    keys, one label per window, are the same in every group.
+    """
+    return {group: {**score(preds, labels, horizons_ms, hands), **counts(labels, horizons_ms, hands)}
+            for group, hands in HAND_GROUPS.items()}
 
 
 def _pool(per_hand: Mapping[int, Mapping[str, np.ndarray]], labels: Mapping[str, np.ndarray]

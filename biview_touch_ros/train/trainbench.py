@@ -10,7 +10,8 @@ config and seed: the same initial weights and the same batches. Candidates are i
 * the loss after ``warmup_steps + steps`` steps and its difference to the baseline's (all
   candidates train on identical batches, so the losses agree up to floating-point effects).
 
-Settings: the ``train:`` section of ``config/bench.yaml``. Pure torch, no ROS.
+Settings: the ``train:`` section of ``config/bench.yaml``, read by ``bench_settings.BenchSettings`` into
+:class:`TrainBenchSettings`. Pure torch, no ROS.
 """
 
 from __future__ import annotations
@@ -24,90 +25,17 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Candidate", "TrainBenchSettings", "format_train_table", "run_train_bench"]
+from biview_touch_ros.bench_settings import Candidate, TrainBenchSettings
 
-CANDIDATE_KEYS = ("name", "dtype", "threads", "ranks", "compile")
-SETTING_KEYS = ("config", "batch_size", "warmup_steps", "steps", "rounds", "timeout_s", "candidates")
+__all__ = ["Candidate", "TrainBenchError", "TrainBenchSettings", "format_train_table", "run_train_bench"]
 
 
 class TrainBenchError(ValueError):
-    """Bad ``train:`` bench settings, or a candidate process failed."""
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One execution path: ``dtype`` float32 | bfloat16, ``threads`` per process, ``ranks`` DDP processes."""
-
-    name: str
-    dtype: str
-    threads: int
-    ranks: int
-    compile: bool
-
-
-@dataclass(frozen=True)
-class TrainBenchSettings:
-    """The ``train:`` section of ``config/bench.yaml`` (see the file for each key)."""
-
-    config: str
-    batch_size: int
-    warmup_steps: int
-    steps: int
-    rounds: int
-    timeout_s: float
-    candidates: tuple[Candidate, ...]
-
-    @classmethod
-    def from_dict(cls, doc: Any, source: str = "bench.yaml: train") -> TrainBenchSettings:
-        """Validate; raises :class:`TrainBenchError` naming the key."""
-        if not isinstance(doc, dict):
-            raise TrainBenchError(f"{source}: expected a mapping, got {type(doc).__name__}")
-        _keys(doc, SETTING_KEYS, source)
-
-        def pos_int(d: dict, key: str, where: str, low: int = 1) -> int:
-            v = d[key]
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise TrainBenchError(f"{where}: '{key}' must be an integer >= {low}, got {v!r}")
-            return v
-
-        cands = doc["candidates"]
-        if not isinstance(cands, list) or not cands:
-            raise TrainBenchError(f"{source}: 'candidates' must be a non-empty list")
-        out = []
-        for i, c in enumerate(cands):
-            where = f"{source}: candidates[{i}]"
-            if not isinstance(c, dict):
-                raise TrainBenchError(f"{where}: expected a mapping, got {type(c).__name__}")
-            _keys(c, CANDIDATE_KEYS, where)
-            if c["dtype"] not in ("float32", "bfloat16"):
-                raise TrainBenchError(f"{where}: 'dtype' must be float32 or bfloat16, got {c['dtype']!r}")
-            if not isinstance(c["compile"], bool):
-                raise TrainBenchError(f"{where}: 'compile' must be true or false, got {c['compile']!r}")
-            if not isinstance(c["name"], str) or not c["name"]:
-                raise TrainBenchError(f"{where}: 'name' must be a non-empty string")
-            out.append(Candidate(c["name"], c["dtype"], pos_int(c, "threads", where), pos_int(c, "ranks", where),
-                                 c["compile"]))
-        if len({c.name for c in out}) != len(out):
-            raise TrainBenchError(f"{source}: candidate names must be unique")
-        timeout = doc["timeout_s"]
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or timeout <= 0:
-            raise TrainBenchError(f"{source}: 'timeout_s' must be a positive number, got {timeout!r}")
-        if not isinstance(doc["config"], str):
-            raise TrainBenchError(f"{source}: 'config' must be a train settings name or path")
-        return cls(doc["config"], pos_int(doc, "batch_size", source, 2), pos_int(doc, "warmup_steps", source, 0),
-                   pos_int(doc, "steps", source), pos_int(doc, "rounds", source), float(timeout), tuple(out))
-
-
-def _keys(doc: dict, expected: tuple[str, ...], where: str) -> None:
-    unknown = sorted(set(doc) - set(expected))
-    missing = [k for k in expected if k not in doc]
-    if unknown or missing:
-        raise TrainBenchError(f"{where}: unknown key(s) {unknown}, missing key(s) {missing} (expected:"
-                              f" {', '.join(expected)})")
+    """A ``bench --train`` candidate process failed or ran past its timeout (bad settings: ``ConfigError``)."""
 
 
 # ---------------------------------------------------------------------------------------- worker
@@ -122,9 +50,9 @@ def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
     cand = Candidate(**spec["candidate"])
     torch.set_num_threads(cand.threads)
     total = spec["warmup_steps"] + spec["steps"]
-    cfg = TrainConfig.load(spec["config"]).replace(
-        batch_size=spec["batch_size"], dtype=cand.dtype, probe_every=0, snapshot_every=0, plateau_patience=0,
-        steps=max(total, TrainConfig.load(spec["config"]).warmup_steps + 1))
+    base = TrainConfig.load(spec["config"])
+    cfg = base.replace(batch_size=spec["batch_size"], dtype=cand.dtype, probe_every=0, snapshot_every=0,
+                       plateau_patience=0, steps=max(total, base.warmup_steps + 1))
     ctx = dist_glue.init_distributed("cpu")
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -203,7 +131,7 @@ def run_train_bench(cache: str | os.PathLike, settings: TrainBenchSettings, log=
                      "final_loss": loss, "loss_diff": loss - base_loss,
                      "loss_rel_diff": abs(loss - base_loss) / max(abs(base_loss), 1e-12),
                      "warmup_seconds": statistics.median(x["warmup_seconds"] for x in runs[cand.name])})
-    return {"settings": {**asdict(settings), "candidates": [asdict(c) for c in settings.candidates]},
+    return {"settings": settings.to_dict(),
             "cache": cache, "baseline": base.name, "rows": rows, "cpu_count": os.cpu_count()}
 
 

@@ -1,9 +1,11 @@
 """Corpus config: load ``config/corpus_*.yaml`` (with ``extends``), apply overrides, validate.
 
-The file's sections are declared in :data:`CORPUS_SPEC`; task entries are validated against
-their family's parameter spec by :mod:`biview_touch_ros.data.corpus.tasks`. Units are in the key
-names: ``_s`` seconds, ``_m`` metres, ``_rad`` radians, ``_n`` newtons, ``_hz`` hertz. ``[lo, hi]``
-values are uniform ranges.
+The file's sections are declared in :data:`CORPUS_TABLE` and read into :class:`CorpusSettings`
+(a frozen dataclass; every section is a frozen record, ``cfg.glove.rate_hz``). Task entries are
+kept as given (deep-frozen, for the digest and the manifest) and validated against their family's
+parameter spec by :mod:`biview_touch_ros.data.corpus.tasks`. Units are in the key names: ``_s``
+seconds, ``_m`` metres, ``_rad`` radians, ``_n`` newtons, ``_hz`` hertz. ``[lo, hi]`` values are
+uniform ranges.
 """
 
 from __future__ import annotations
@@ -11,11 +13,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from biview_touch_ros.data.corpus.schema import CorpusConfigError, Field, check_map
 from biview_touch_ros.resources import config_path, load_settings
+from biview_touch_ros.schema import ConfigError, Field, Settings, check, fail, thaw
 
 F = Field
 
@@ -30,9 +34,24 @@ _HOME = F("map", spec={
     "rpy_rad": F("vec", n=3, lo=-7.0, hi=7.0),
 })
 
+
+def stream_table(**extras: Field) -> dict[str, Field]:
+    """The table of a recorded device stream (glove, tracker): the common clock, delivery and QoS
+    fields, then the stream's own ``extras`` (topics, frame ids, noise, ...)."""
+    return {
+        "rate_hz": F("float", lo=1.0, hi=2000.0, doc="sample rate (Hz)"),
+        "clock_offset_s": F("range", lo=0.0, hi=1.0, doc="phase of the device's sample clock in a session (s)"),
+        "stamp_jitter_s": F("float", lo=0.0, hi=0.1, doc="std of the header stamp jitter (s)"),
+        "stamp_jitter_max_s": F("float", lo=0.0, hi=0.1, doc="stamp jitter clip (s), below half a period"),
+        "transport_delay_s": F("range", lo=0.0, hi=1.0, doc="bag log time = stamp + this delay (s)"),
+        "drop_rate": F("float", lo=0.0, hi=0.5, doc="probability of an independent frame drop"),
+        "qos": _QOS,
+        **extras,
+    }
+
+
 #: Declared layout of the corpus YAML (everything except the per-family task parameters).
-CORPUS_SPEC: dict[str, Field] = {
-    "extends": F("str", optional=True, doc="base config file this one overrides"),
+CORPUS_TABLE: dict[str, Field] = {
     "corpus": F("map", spec={
         "name": F("str"),
         "seed": F("int", lo=0, hi=2**63 - 1),
@@ -54,33 +73,19 @@ CORPUS_SPEC: dict[str, Field] = {
         "test_coverage": F("choice", choices=("none", "task", "task_role"),
                            doc="test participants get >= 1 session of every non-held-out task (x role)"),
     }),
-    "glove": F("map", spec={
-        "rate_hz": F("float", lo=1.0, hi=2000.0),
-        "topics": F("map", spec={k: F("str") for k in ("left_taxels", "right_taxels", "left_force", "right_force")}),
-        "frame_ids": F("map", spec={"left": F("str"), "right": F("str")}),
-        "clock_offset_s": F("range", lo=0.0, hi=1.0),
-        "stamp_jitter_s": F("float", lo=0.0, hi=0.1),
-        "stamp_jitter_max_s": F("float", lo=0.0, hi=0.1),
-        "transport_delay_s": F("range", lo=0.0, hi=1.0),
-        "drop_rate": F("float", lo=0.0, hi=0.5),
-        "burst_rate_hz": F("float", lo=0.0, hi=10.0),
-        "burst_frames": F("int_range", lo=1, hi=10000),
-        "qos": _QOS,
-    }),
-    "tracker": F("map", spec={
-        "rate_hz": F("float", lo=1.0, hi=2000.0),
-        "topics": F("map", spec={"left": F("str"), "right": F("str")}),
-        "frame_id": F("str"),
-        "clock_offset_s": F("range", lo=0.0, hi=1.0),
-        "stamp_jitter_s": F("float", lo=0.0, hi=0.1),
-        "stamp_jitter_max_s": F("float", lo=0.0, hi=0.1),
-        "transport_delay_s": F("range", lo=0.0, hi=1.0),
-        "drop_rate": F("float", lo=0.0, hi=0.5),
-        "position_noise_m": F("float", lo=0.0, hi=0.05),
-        "rotation_noise_rad": F("float", lo=0.0, hi=0.5),
-        "home": F("map", spec={"left": _HOME, "right": _HOME}),
-        "qos": _QOS,
-    }),
+    "glove": F("map", spec=stream_table(
+        topics=F("map", spec={k: F("str") for k in ("left_taxels", "right_taxels", "left_force", "right_force")}),
+        frame_ids=F("map", spec={"left": F("str"), "right": F("str")}),
+        burst_rate_hz=F("float", lo=0.0, hi=10.0, doc="onsets of dropout bursts per second"),
+        burst_frames=F("int_range", lo=1, hi=10000, doc="frames lost per burst"),
+    )),
+    "tracker": F("map", spec=stream_table(
+        topics=F("map", spec={"left": F("str"), "right": F("str")}),
+        frame_id=F("str"),
+        position_noise_m=F("float", lo=0.0, hi=0.05),
+        rotation_noise_rad=F("float", lo=0.0, hi=0.5),
+        home=F("map", spec={"left": _HOME, "right": _HOME}),
+    )),
     "participant": F("map", spec={
         "gain": F("range", lo=0.05, hi=20.0),
         "force_scale": F("range", lo=0.05, hi=20.0),
@@ -141,8 +146,11 @@ CORPUS_SPEC: dict[str, Field] = {
         "saturated_fraction": F("range", lo=0.0, hi=1.0),
         "adc_bits": F("int", lo=0, hi=32, doc="quantization bits of the reading (0 = none)"),
     }),
-    "tasks": F("list", lo=1, item=F("any_map"), doc="task programs (see tasks.py)"),
+    "tasks": F("list", min_len=1, item=F("any_map"), doc="task programs (see tasks.py)"),
 }
+
+#: the stream sections (tables built by :func:`stream_table`)
+STREAMS = ("glove", "tracker")
 
 #: CLI / API override name -> dotted config key.
 OVERRIDE_KEYS: dict[str, str] = {
@@ -152,6 +160,86 @@ OVERRIDE_KEYS: dict[str, str] = {
     "storage": "corpus.storage",
     "rate_hz": "glove.rate_hz",
 }
+
+DEFAULT_CONFIG = "corpus_small.yaml"
+
+
+def check_stream(stream: Any, path: str, source: str) -> None:
+    """The stream's stamp jitter clip must stay below half its sample period (stamps keep increasing)."""
+    half = 0.5 / stream.rate_hz
+    if stream.stamp_jitter_max_s >= half:
+        raise fail(source, f"{path}.stamp_jitter_max_s",
+                   f"{stream.stamp_jitter_max_s} must be below half the sample period ({half:.6f} s at"
+                   f" {path}.rate_hz={stream.rate_hz}) to keep stamps increasing")
+
+
+@dataclass(frozen=True)
+class CorpusSettings(Settings):
+    """A validated corpus config (:data:`CORPUS_TABLE`); every section is a frozen record.
+
+    ``tasks`` holds the task entries as written (deep-frozen mappings); :func:`.tasks.parse_tasks`
+    validates them against their families and returns typed :class:`~.tasks.TaskSpec` objects.
+    """
+
+    TABLE: ClassVar[Mapping[str, Field]] = CORPUS_TABLE
+    PATTERN: ClassVar[str] = "corpus_{name}.yaml"
+    WHAT: ClassVar[str] = "corpus config"
+
+    corpus: Any
+    splits: Any
+    glove: Any
+    tracker: Any
+    participant: Any
+    contact: Any
+    wrist_load: Any
+    choreography: Any
+    stats: Any
+    motion: Any
+    sensor: Any
+    tasks: tuple[Mapping[str, Any], ...]
+
+    @classmethod
+    def from_dict(cls, doc: Any, source: str = "<corpus config>") -> CorpusSettings:
+        """Validate a (merged) corpus mapping; an ``extends`` line left in it is checked and dropped."""
+        if isinstance(doc, dict) and "extends" in doc:
+            doc = dict(doc)
+            base = doc.pop("extends")
+            if base is not None:
+                try:
+                    check(base, F("str"), "extends")
+                except ConfigError as exc:
+                    raise ConfigError(f"{source}: {exc}") from None
+        return super().from_dict(doc, source)
+
+    @classmethod
+    def load(cls, name_or_path: str | os.PathLike | None = None,
+             overrides: Mapping[str, Any] | None = None) -> CorpusSettings:
+        """Read a corpus YAML (a path or a shipped ``config/`` name, ``extends`` resolved), apply overrides."""
+        path = _resolve(name_or_path if name_or_path not in (None, "") else DEFAULT_CONFIG)
+        return cls.from_dict(apply_overrides(load_raw(path), overrides), str(path))
+
+    @classmethod
+    def default_name(cls) -> str:
+        """The config written when none is named."""
+        return DEFAULT_CONFIG
+
+    def validate(self, source: str) -> None:
+        """Cross-field rules: stream jitter vs period, a reach direction, lag 0, a unit normal, a training split."""
+        for sect in STREAMS:
+            check_stream(getattr(self, sect), sect, source)
+        if not any(self.motion.reach_direction):
+            raise fail(source, "motion.reach_direction",
+                       f"{list(self.motion.reach_direction)} is the zero vector, expected a direction")
+        lo, hi = self.stats.ridge_lag_s
+        if not lo <= 0.0 <= hi:
+            raise fail(source, "stats.ridge_lag_s", f"[{lo}, {hi}] must include 0 (the target's own frame)")
+        normal = self.wrist_load.normal
+        if abs(sum(x * x for x in normal) - 1.0) > 1e-3:
+            raise fail(source, "wrist_load.normal", f"{list(normal)} must be a unit vector")
+        n_test = self.splits.test_participants
+        if n_test >= self.corpus.participants:
+            raise fail(source, "splits.test_participants",
+                       f"{n_test} leaves no training participant (corpus.participants={self.corpus.participants})")
 
 
 def _resolve(name: str | os.PathLike, relative_to: Path | None = None) -> Path:
@@ -163,22 +251,22 @@ def _resolve(name: str | os.PathLike, relative_to: Path | None = None) -> Path:
     try:
         return config_path(p.name)
     except FileNotFoundError as exc:
-        raise CorpusConfigError(f"corpus config {str(name)!r} not found ({exc})") from exc
+        raise ConfigError(f"corpus config {str(name)!r} not found ({exc})") from exc
 
 
 def load_raw(path: str | os.PathLike) -> dict[str, Any]:
     """Read a corpus YAML and everything it ``extends`` (deep-merged, child wins); unvalidated."""
-    return load_settings(_resolve(path), CorpusConfigError)
+    return load_settings(_resolve(path), ConfigError)
 
 
-def apply_overrides(doc: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+def apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any] | None) -> dict[str, Any]:
     """Set ``overrides`` (names of :data:`OVERRIDE_KEYS`; ``None`` values are skipped) in a copy."""
     out = json.loads(json.dumps(doc))
     for name, value in (overrides or {}).items():
         if value is None:
             continue
         if name not in OVERRIDE_KEYS:
-            raise CorpusConfigError(f"unknown override {name!r} (known: {', '.join(OVERRIDE_KEYS)})")
+            raise ConfigError(f"unknown override {name!r} (known: {', '.join(OVERRIDE_KEYS)})")
         node = out
         *parents, leaf = OVERRIDE_KEYS[name].split(".")
         for key in parents:
@@ -187,49 +275,19 @@ def apply_overrides(doc: dict[str, Any], overrides: dict[str, Any] | None) -> di
     return out
 
 
-def validate(doc: dict[str, Any], source: str = "<corpus config>") -> dict[str, Any]:
-    """Check the corpus sections (not the task parameters) and cross-field constraints."""
-    try:
-        cfg = check_map(doc, CORPUS_SPEC, "")
-    except CorpusConfigError as exc:
-        raise CorpusConfigError(f"{source}: {exc}") from None
-    for sect in ("glove", "tracker"):
-        period = 1.0 / cfg[sect]["rate_hz"]
-        if cfg[sect]["stamp_jitter_max_s"] >= period / 2:
-            raise CorpusConfigError(
-                f"{source}: {sect}.stamp_jitter_max_s={cfg[sect]['stamp_jitter_max_s']} must be below half the"
-                f" sample period ({period / 2:.6f} s at {sect}.rate_hz={cfg[sect]['rate_hz']})"
-                " to keep stamps increasing"
-            )
-    if not any(cfg["motion"]["reach_direction"]):
-        raise CorpusConfigError(f"{source}: motion.reach_direction must not be the zero vector")
-    lo, hi = cfg["stats"]["ridge_lag_s"]
-    if not lo <= 0.0 <= hi:
-        raise CorpusConfigError(f"{source}: stats.ridge_lag_s [{lo}, {hi}] must include 0 (the target's own frame)")
-    if abs(sum(x * x for x in cfg["wrist_load"]["normal"]) - 1.0) > 1e-3:
-        raise CorpusConfigError(f"{source}: wrist_load.normal {cfg['wrist_load']['normal']} must be a unit vector")
-    n_test = cfg["splits"]["test_participants"]
-    if n_test >= cfg["corpus"]["participants"]:
-        raise CorpusConfigError(
-            f"{source}: splits.test_participants={n_test} leaves no training participant"
-            f" (corpus.participants={cfg['corpus']['participants']})"
-        )
-    cfg.pop("extends", None)
-    return cfg
-
-
-def load_corpus_config(path: str | os.PathLike, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Load, override and validate a corpus config file; returns the normalized mapping."""
-    return validate(apply_overrides(load_raw(path), overrides), source=str(path))
+def load_corpus_config(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None) -> CorpusSettings:
+    """Load, override and validate a corpus config file (:meth:`CorpusSettings.load`)."""
+    return CorpusSettings.load(path, overrides)
 
 
 #: config sections that do not change what is written into the bags (left out of the digest)
 NON_CONTENT_SECTIONS = ("stats",)
 
 
-def config_digest(cfg: dict[str, Any]) -> str:
-    """Stable short hash of a validated config (key order independent, without :data:`NON_CONTENT_SECTIONS`)."""
-    doc = {k: v for k, v in cfg.items() if k not in NON_CONTENT_SECTIONS}
+def config_digest(cfg: CorpusSettings | Mapping[str, Any]) -> str:
+    """Stable short hash of a validated config, or of ``{"config": cfg, ...}`` (key order independent,
+    without :data:`NON_CONTENT_SECTIONS`); computed on the plain (:func:`~biview_touch_ros.schema.thaw`) form."""
+    doc = {k: v for k, v in thaw(cfg).items() if k not in NON_CONTENT_SECTIONS}
     if "config" in doc and isinstance(doc["config"], dict):
         doc["config"] = {k: v for k, v in doc["config"].items() if k not in NON_CONTENT_SECTIONS}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]

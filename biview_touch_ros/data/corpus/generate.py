@@ -25,9 +25,15 @@ from typing import Any
 
 from tqdm import tqdm
 
-from biview_touch_ros.data.corpus.config import apply_overrides, config_digest, load_corpus_config, load_raw, validate
+from biview_touch_ros.data.corpus.config import (
+    DEFAULT_CONFIG,
+    CorpusSettings,
+    apply_overrides,
+    config_digest,
+    load_corpus_config,
+    load_raw,
+)
 from biview_touch_ros.data.corpus.plan import SPLITS, SessionPlan, plan_corpus
-from biview_touch_ros.data.corpus.schema import CorpusConfigError
 from biview_touch_ros.data.corpus.session import SessionRecording, SessionSimulator
 from biview_touch_ros.data.corpus.stats import (
     STATS_FILE,
@@ -42,10 +48,10 @@ from biview_touch_ros.data.corpus.tasks import DIRECTIONS, TaskSpec, parse_tasks
 from biview_touch_ros.data.corpus.writer import STORAGE, read_session_meta, topic_map, write_session_bag
 from biview_touch_ros.layout import HandLayout, LayoutError
 from biview_touch_ros.resources import config_path
+from biview_touch_ros.schema import ConfigError, thaw
 
 GENERATOR_VERSION = "2.0.0"
 MANIFEST = "corpus.json"
-DEFAULT_CONFIG = "corpus_small.yaml"
 
 
 @dataclass
@@ -69,15 +75,17 @@ class CorpusResult:
         return self.recorded_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def _load_config(config: str | os.PathLike | dict[str, Any], overrides: dict[str, Any] | None) -> tuple[dict, str]:
+def _load_config(config: str | os.PathLike | dict[str, Any], overrides: dict[str, Any] | None
+                 ) -> tuple[CorpusSettings, str]:
+    """The validated config and its source (a path, or ``"<dict>"`` for an unvalidated mapping)."""
     if isinstance(config, dict):
-        return validate(apply_overrides(config, overrides), "<dict>"), "<dict>"
+        return CorpusSettings.from_dict(apply_overrides(config, overrides), "<dict>"), "<dict>"
     path = Path(config)
     if not path.exists():
         try:
             path = config_path(str(config))
         except FileNotFoundError as exc:
-            raise CorpusConfigError(f"corpus config {str(config)!r} not found: {exc}") from exc
+            raise ConfigError(f"corpus config {str(config)!r} not found: {exc}") from exc
     load_raw(path)  # surfaces YAML / extends errors with the file name first
     return load_corpus_config(path, overrides), str(path)
 
@@ -87,10 +95,10 @@ def _layout(name: str) -> HandLayout:
     try:
         return HandLayout.from_file(p if p.exists() else config_path(name))
     except FileNotFoundError as exc:
-        raise CorpusConfigError(f"corpus.layout: hand layout {name!r} not found: {exc}") from exc
+        raise ConfigError(f"corpus.layout: hand layout {name!r} not found: {exc}") from exc
 
 
-def session_meta(plan: SessionPlan, rec: SessionRecording, cfg: dict[str, Any], layout: HandLayout,
+def session_meta(plan: SessionPlan, rec: SessionRecording, cfg: CorpusSettings, layout: HandLayout,
                  digest: str, counts: dict[str, int]) -> dict[str, Any]:
     """The JSON stored under ``biview_touch/session`` in a bag's metadata."""
     return {
@@ -104,10 +112,10 @@ def session_meta(plan: SessionPlan, rec: SessionRecording, cfg: dict[str, Any], 
         "roles": {"active": plan.active, "support": plan.support},
         "split": plan.split,
         "generator_version": GENERATOR_VERSION,
-        "seed": cfg["corpus"]["seed"],
+        "seed": cfg.corpus.seed,
         "config_digest": digest,
-        "rate_hz": cfg["glove"]["rate_hz"],
-        "tracker_rate_hz": cfg["tracker"]["rate_hz"],
+        "rate_hz": cfg.glove.rate_hz,
+        "tracker_rate_hz": cfg.tracker.rate_hz,
         "layout_name": layout.name,
         "layout_fingerprint": layout.fingerprint(),
         "num_taxels": layout.num_taxels,
@@ -155,27 +163,27 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
         stats: compute and write ``corpus_stats.json`` (:mod:`.stats`; kept bags are read back).
 
     Raises:
-        CorpusConfigError: bad config, override or task name (the message names the key).
+        ConfigError: bad config, override or task name (the message names the key).
         FileExistsError: a bag exists and ``resume`` is off, or was written by another config.
     """
     t_wall = time.perf_counter()
     cfg, source = _load_config(config, overrides)
     try:
-        layout = _layout(cfg["corpus"]["layout"])
+        layout = _layout(cfg.corpus.layout)
     except LayoutError as exc:
-        raise CorpusConfigError(f"corpus.layout: {exc}") from exc
-    specs = parse_tasks(cfg["tasks"], layout)
+        raise ConfigError(f"corpus.layout: {exc}") from exc
+    specs = parse_tasks(cfg.tasks, layout)
     plans, participants = plan_corpus(cfg, specs)
     if tasks:
         unknown = sorted(set(tasks) - {t.name for t in specs})
         if unknown:
-            raise CorpusConfigError(f"--tasks: unknown task(s) {unknown} (tasks: {', '.join(t.name for t in specs)})")
+            raise ConfigError(f"--tasks: unknown task(s) {unknown} (tasks: {', '.join(t.name for t in specs)})")
         plans = [p for p in plans if p.task.name in tasks]
     digest = config_digest({"config": cfg, "layout": layout.fingerprint(), "generator": GENERATOR_VERSION})
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sim = SessionSimulator(cfg, layout)
-    storage = cfg["corpus"]["storage"]
+    storage = cfg.corpus.storage
     metas: list[dict[str, Any]] = []
     signals: list[SessionSignals] = []
     written = skipped = 0
@@ -216,19 +224,19 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
     finally:
         bar.close()
 
-    heldout = cfg["splits"]["heldout_task"]
-    test_ids = {p.pid for p in participants[-cfg["splits"]["test_participants"]:]}
+    heldout = cfg.splits.heldout_task
+    test_ids = {p.pid for p in participants[-cfg.splits.test_participants:]}
     manifest = {
         "format": "biview_touch_synthetic_corpus",
         "generator_version": GENERATOR_VERSION,
-        "name": cfg["corpus"]["name"],
+        "name": cfg.corpus.name,
         "config_source": source,
         "config_digest": digest,
-        "config": cfg,
-        "seed": cfg["corpus"]["seed"],
+        "config": thaw(cfg),
+        "seed": cfg.corpus.seed,
         "storage": storage,
-        "rate_hz": cfg["glove"]["rate_hz"],
-        "tracker_rate_hz": cfg["tracker"]["rate_hz"],
+        "rate_hz": cfg.glove.rate_hz,
+        "tracker_rate_hz": cfg.tracker.rate_hz,
         "layout": {"name": layout.name, "fingerprint": layout.fingerprint(), "num_taxels": layout.num_taxels,
                    "region_names": list(layout.region_names)},
         "topics": topic_map(cfg),
@@ -248,7 +256,7 @@ def generate_corpus(config: str | os.PathLike | dict[str, Any], out_dir: str | o
     doc = stats_path = None
     if stats:
         doc = corpus_stats(signals, manifest["tasks"], cfg, layout.num_regions)
-        doc["corpus"] = {"name": cfg["corpus"]["name"], "config_digest": digest, "sessions": len(signals),
+        doc["corpus"] = {"name": cfg.corpus.name, "config_digest": digest, "sessions": len(signals),
                          "generator_version": GENERATOR_VERSION}
         stats_path = write_stats(out, doc)
     return CorpusResult(out_dir=out, manifest_path=path, manifest=manifest, written=written, skipped=skipped,
@@ -281,7 +289,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         res = generate_corpus(args.config, args.out, overrides=overrides, tasks=tasks, resume=args.resume,
                               progress=not args.no_progress, stats=not args.no_stats)
-    except (CorpusConfigError, FileExistsError) as exc:
+    except (ConfigError, FileExistsError) as exc:
         print(f"biview-touch corpus: error: {exc}", file=sys.stderr)
         return 2
     tot = res.manifest["totals"]

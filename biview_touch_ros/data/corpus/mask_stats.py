@@ -38,6 +38,7 @@ from biview_touch_ros.data.corpus.stats import (
     ridge_r2,
     role_design,
     session_halves,
+    written_config,
 )
 
 __all__ = ["format_markdown", "masking_incentive", "sample_masks"]
@@ -64,7 +65,7 @@ def sample_masks(group_regions: np.ndarray, p: float, draws: int, rng: np.random
     return out
 
 
-def _task_incentive(sessions: list[_Prepared], sc: dict[str, Any], rate: float, masks: list[tuple[np.ndarray,
+def _task_incentive(sessions: list[_Prepared], sc: Any, rate: float, masks: list[tuple[np.ndarray,
                     np.ndarray]], K: int) -> dict[str, float] | None:
     lags = ridge_lags(sc, rate)
     halves = session_halves(sessions)
@@ -76,16 +77,16 @@ def _task_incentive(sessions: list[_Prepared], sc: dict[str, Any], rate: float, 
     y_col = own_cols[lags.index(0)]  # lag-0 own regions: the targets
     r2s: dict[str, list[float]] = {"own": [], "own_other": []}
     for role in ROLES:
-        d = role_design(halves, role, lags, sc["frame_step"])
+        d = role_design(halves, role, lags, sc.frame_step)
         if d is None:
             return None
         for primary, hidden in masks:
             yf, ys = d.x_fit[:, y_col[primary]].sum(axis=1), d.x_score[:, y_col[primary]].sum(axis=1)
-            if ys.std() < sc["min_target_std"]:
+            if ys.std() < sc.min_target_std:
                 continue
             own = own_cols[:, ~hidden].ravel()
             for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols]))):
-                r2s[name].append(ridge_r2(d, cols, yf, ys, sc["ridge_alpha"]))
+                r2s[name].append(ridge_r2(d, cols, yf, ys, sc.ridge_alpha))
     if not r2s["own"]:
         return None
     own, both = float(np.mean(r2s["own"])), float(np.mean(r2s["own_other"]))
@@ -97,14 +98,13 @@ def masking_incentive(corpus_dir: str | Path, p_values: list[float], draws: int 
                       log=print) -> dict[str, Any]:
     """The statistic of the module docstring for every task of a written corpus and every ``p``."""
     man, signals = load_corpus_signals(corpus_dir)
-    full = man["config"]  # the validated corpus config the bags were written with
-    sc, rate = full["stats"], float(full["glove"]["rate_hz"])
+    full = written_config(man, str(Path(corpus_dir) / "corpus.json"))  # the config the bags were written with
+    sc, rate = full.stats, float(full.glove.rate_hz)
     layout = _layout_of(man)
-    wl = full["wrist_load"]
+    wl = full.wrist_load
     prepared: dict[str, list[_Prepared]] = {}
     for sig in signals:
-        pr = _prepare(sig, sc, rate, full["tracker"]["home"], np.asarray(wl["normal"], dtype=np.float64),
-                      wl["gravity_m_s2"])
+        pr = _prepare(sig, sc, rate, full.tracker.home, np.asarray(wl.normal, dtype=np.float64), wl.gravity_m_s2)
         if pr is not None:
             prepared.setdefault(sig.task, []).append(pr)
     groups = layout.group_region_mask()

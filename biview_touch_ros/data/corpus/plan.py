@@ -34,9 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.program import Participant
-from biview_touch_ros.data.corpus.schema import CorpusConfigError
 from biview_touch_ros.data.corpus.tasks import TaskSpec
+from biview_touch_ros.schema import ConfigError
 
 SIDES = ("left", "right")
 SPLITS = ("train", "val", "test", "heldout_task")
@@ -74,64 +75,65 @@ class SessionPlan:
         return f"{self.session_id}_{self.task.name}_{self.participant.pid}_{self.active}-active"
 
 
-def sample_participants(cfg: dict[str, Any], n: int, seed: int) -> list[Participant]:
+def sample_participants(cfg: CorpusSettings, n: int, seed: int) -> list[Participant]:
     """``n`` participants ``P01..`` with behaviour drawn from the ``participant`` section."""
-    pc = cfg["participant"]
+    pc = cfg.participant
     width = max(2, len(str(n)))
     out = []
     for i in range(n):
         rng = stream(seed, PARTICIPANT, i)
         out.append(Participant(
             pid=f"P{i + 1:0{width}d}",
-            **{k: float(rng.uniform(*pc[k])) for k in
+            **{k: float(rng.uniform(*getattr(pc, k))) for k in
                ("gain", "force_scale", "speed", "tremor_pos_m", "tremor_rot_rad", "force_tremor")},
         ))
     return out
 
 
-def plan_corpus(cfg: dict[str, Any], tasks: list[TaskSpec]) -> tuple[list[SessionPlan], list[Participant]]:
+def plan_corpus(cfg: CorpusSettings, tasks: list[TaskSpec]) -> tuple[list[SessionPlan], list[Participant]]:
     """Sessions and participants of the corpus described by a validated config."""
-    c, sp = cfg["corpus"], cfg["splits"]
-    seed = c["seed"]
+    c, sp = cfg.corpus, cfg.splits
+    seed = c.seed
     names = [t.name for t in tasks]
-    if sp["heldout_task"] not in names:
-        raise CorpusConfigError(
-            f"splits.heldout_task: {sp['heldout_task']!r} is not a task (tasks: {', '.join(names)})")
-    participants = sample_participants(cfg, c["participants"], seed)
-    test_ids = {p.pid for p in participants[-sp["test_participants"]:]}
+    if sp.heldout_task not in names:
+        raise ConfigError(
+            f"splits.heldout_task: {sp.heldout_task!r} is not a task (tasks: {', '.join(names)})")
+    participants = sample_participants(cfg, c.participants, seed)
+    test_ids = {p.pid for p in participants[-sp.test_participants:]}
     rng = stream(seed, PLAN)
-    lo, hi = c["session_duration_s"]
-    n_sessions = max(2 * len(tasks), math.ceil(c["hours"] * 3600.0 / ((lo + hi) / 2)))
+    lo, hi = c.session_duration_s
+    n_sessions = max(2 * len(tasks), math.ceil(c.hours * 3600.0 / ((lo + hi) / 2)))
     groups = [(t, side) for t in tasks for side in ("right", "left")]
     who = _deal_participants(n_sessions, groups, participants, sp, rng)
     plans: list[SessionPlan] = []
-    start_ns = int(c["start_epoch_s"]) * 10**9
+    start_ns = int(c.start_epoch_s) * 10**9
     for i in range(n_sessions):
         task, active = groups[i % len(groups)]
         dur = float(rng.uniform(lo, hi))
         p = who[i]
-        split = "heldout_task" if task.name == sp["heldout_task"] else ("test" if p.pid in test_ids else "train")
+        split = "heldout_task" if task.name == sp.heldout_task else ("test" if p.pid in test_ids else "train")
         plans.append(SessionPlan(index=i, session_id=f"S{i:04d}", task=task, participant=p, active=active,
                                  split=split, duration_s=dur, start_ns=start_ns))
-        start_ns += int(round((dur + rng.uniform(*c["session_gap_s"])) * 1e9))
-    _assign_val(plans, sp["val_fraction"], rng)
+        start_ns += int(round((dur + rng.uniform(*c.session_gap_s)) * 1e9))
+    _assign_val(plans, sp.val_fraction, rng)
     return plans, participants
 
 
 def _deal_participants(n: int, groups: list[tuple[TaskSpec, str]], participants: list[Participant],
-                       sp: dict[str, Any], rng: np.random.Generator) -> list[Participant]:
-    """Participant of each of the ``n`` sessions (module docstring: test coverage, then balance)."""
+                       sp: Any, rng: np.random.Generator) -> list[Participant]:
+    """Participant of each of the ``n`` sessions (module docstring: test coverage, then balance); ``sp``:
+    the config's ``splits`` section."""
     G = len(groups)
-    test = participants[-sp["test_participants"]:]
+    test = participants[-sp.test_participants:]
     slots: dict[tuple[str, str], list[int]] = {}
     for i in range(n):
         t, side = groups[i % G]
         slots.setdefault((t.name, side), []).append(i)
     need: list[tuple[str, str]] = []
-    names = list(dict.fromkeys(t.name for t, _ in groups if t.name != sp["heldout_task"]))
-    if sp["test_coverage"] == "task_role":
+    names = list(dict.fromkeys(t.name for t, _ in groups if t.name != sp.heldout_task))
+    if sp.test_coverage == "task_role":
         need = [(name, side) for name in names for side in ("right", "left")]
-    elif sp["test_coverage"] == "task":
+    elif sp.test_coverage == "task":
         need = [(name, ("right", "left")[int(rng.integers(2))]) for name in names]
     who: list[Participant | None] = [None] * n
     count = {p.pid: 0 for p in participants}

@@ -17,6 +17,7 @@ coupling (applied later, at a fixed lag) stays locked to the other hand.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,10 +49,11 @@ class Participant:
 class ProgramBuilder:
     """Collects one session's contacts and moves per role (times in s from session start)."""
 
-    def __init__(self, rng: np.random.Generator, patterns: PatternSampler, contact_cfg: dict[str, Any],
+    def __init__(self, rng: np.random.Generator, patterns: PatternSampler, contact_cfg: Any,
                  participant: Participant, reach_direction: np.ndarray, carry_roles: tuple[str, ...] = (),
-                 jitter_s: dict[str, list[float]] | None = None) -> None:
-        """``reach_direction``: (3,) hand-canonical direction of :meth:`reach` (normalized here);
+                 jitter_s: Mapping[str, tuple[float, float]] | None = None) -> None:
+        """``contact_cfg``: the config's ``contact`` section (``touch_s``, ``touch_fraction``,
+        ``release_s`` ranges); ``reach_direction``: (3,) hand-canonical direction of :meth:`reach` (normalized here);
         ``carry_roles``: roles whose contacts carry the object; ``jitter_s``: role -> [lo, hi] s
         offset range of each of its events (module docstring)."""
         norm = float(np.linalg.norm(reach_direction))
@@ -122,10 +124,10 @@ class ProgramBuilder:
             carries = like.carries if like is not None else role in self.carry_roles
         c = Contact(
             t0=self._jit(role, t0),
-            touch_s=self.dur(self.cfg["touch_s"]) if touch else 0.0,
-            touch_fraction=self.u(self.cfg["touch_fraction"]) if touch else 0.0,
+            touch_s=self.dur(self.cfg.touch_s) if touch else 0.0,
+            touch_fraction=self.u(self.cfg.touch_fraction) if touch else 0.0,
             load_s=load_s, hold_s=0.0 if hold_s is None else hold_s, unload_s=unload_s,
-            release_s=self.dur(self.cfg["release_s"]) if touch else 0.0,
+            release_s=self.dur(self.cfg.release_s) if touch else 0.0,
             peak_n=peak_n, pattern=pattern, shares=region,
             mod_amp=mod_amp, mod_hz=mod_hz, mod_phase=float(self.rng.uniform(0, 2 * np.pi)), carries=carries,
         )
@@ -157,7 +159,7 @@ class ProgramBuilder:
         self.moves[role].append(m)
         return m
 
-    def reach(self, role: str, t0: float, reach_m: list[float], reach_s: list[float]) -> Move:
+    def reach(self, role: str, t0: float, reach_m: tuple[float, float], reach_s: tuple[float, float]) -> Move:
         """Reach towards the work space in front of the midline."""
         return self.move(role, t0, self.dur(reach_s), dpos=self.reach_dir * self.u(reach_m))
 

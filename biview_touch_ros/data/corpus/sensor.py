@@ -54,21 +54,21 @@ class GloveSensor:
     adc_bits: int
 
     @classmethod
-    def sample(cls, cfg: dict[str, Any], layout: HandLayout, gain: float, rng: np.random.Generator,
+    def sample(cls, cfg: Any, layout: HandLayout, gain: float, rng: np.random.Generator,
                weights: np.ndarray | None = None) -> GloveSensor:
-        """Draw a session's glove state from the ``sensor`` config section.
+        """Draw a session's glove state from the ``sensor`` config section (its frozen record, ``cfg.f0_n``).
 
         ``weights``: precomputed :func:`crosstalk_weights` (computed here when ``None``).
         """
         C = layout.num_taxels
         if weights is None:
-            weights = crosstalk_weights(layout, cfg["crosstalk_radius_m"], cfg["crosstalk_sigma_m"])
-        mix = np.eye(C) + cfg["crosstalk"] * weights.T
-        f0 = cfg["f0_n"] * np.exp(rng.normal(0.0, cfg["f0_spread"], size=C))
-        offset = rng.uniform(*cfg["offset"], size=C)
-        drift_rate = rng.normal(0.0, cfg["drift_per_min"] / 60.0, size=C)
-        n_dead = int(round(rng.uniform(*cfg["dead_fraction"]) * C))
-        n_sat = int(round(rng.uniform(*cfg["saturated_fraction"]) * C))
+            weights = crosstalk_weights(layout, cfg.crosstalk_radius_m, cfg.crosstalk_sigma_m)
+        mix = np.eye(C) + cfg.crosstalk * weights.T
+        f0 = cfg.f0_n * np.exp(rng.normal(0.0, cfg.f0_spread, size=C))
+        offset = rng.uniform(*cfg.offset, size=C)
+        drift_rate = rng.normal(0.0, cfg.drift_per_min / 60.0, size=C)
+        n_dead = int(round(rng.uniform(*cfg.dead_fraction) * C))
+        n_sat = int(round(rng.uniform(*cfg.saturated_fraction) * C))
         order = rng.permutation(C)
         dead = np.zeros(C, dtype=bool)
         sat = np.zeros(C, dtype=bool)
@@ -76,9 +76,9 @@ class GloveSensor:
         sat[order[n_dead:n_dead + n_sat]] = True
         return cls(
             gain=float(gain), f0=f0, offset=offset, drift_rate=drift_rate,
-            common_amp=cfg["common_drift"], common_period_s=float(rng.uniform(*cfg["common_drift_period_s"])),
+            common_amp=cfg.common_drift, common_period_s=float(rng.uniform(*cfg.common_drift_period_s)),
             common_phase=float(rng.uniform(0, 2 * np.pi)), dead=dead, saturated=sat,
-            mix=mix.astype(np.float32), noise_std=cfg["noise_std"], adc_bits=cfg["adc_bits"],
+            mix=mix.astype(np.float32), noise_std=cfg.noise_std, adc_bits=cfg.adc_bits,
         )
 
     def read(self, force: np.ndarray, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.motion import WristModel, quat_from_rpy, rotate
 from biview_touch_ros.data.corpus.physics import (
     HandForceModel,
@@ -87,58 +88,58 @@ def side_key(target_side: str) -> str:
 class SessionSimulator:
     """Simulates sessions of one validated config on one layout (shared precomputations)."""
 
-    def __init__(self, cfg: dict[str, Any], layout: HandLayout) -> None:
+    def __init__(self, cfg: CorpusSettings, layout: HandLayout) -> None:
         self.cfg = cfg
         self.layout = layout
-        cc = cfg["contact"]
-        self.patterns = PatternSampler(layout, tuple(cc["blob_sigma_m"]), cc["blob_floor"], cc["blob_jitter_m"])
-        s = cfg["sensor"]
-        self.crosstalk = crosstalk_weights(layout, s["crosstalk_radius_m"], s["crosstalk_sigma_m"])
+        cc = cfg.contact
+        self.patterns = PatternSampler(layout, tuple(cc.blob_sigma_m), cc.blob_floor, cc.blob_jitter_m)
+        s = cfg.sensor
+        self.crosstalk = crosstalk_weights(layout, s.crosstalk_radius_m, s.crosstalk_sigma_m)
 
     def simulate(self, plan: SessionPlan) -> SessionRecording:
         """Simulate ``plan``; deterministic in ``(corpus seed, plan.index)``."""
         cfg, layout = self.cfg, self.layout
-        c = cfg["corpus"]
-        rng = stream(c["seed"], SESSION, plan.index)
+        c = cfg.corpus
+        rng = stream(c.seed, SESSION, plan.index)
         who = plan.participant
         task = plan.task
-        b = ProgramBuilder(rng, self.patterns, cfg["contact"], who, np.asarray(cfg["motion"]["reach_direction"]),
+        b = ProgramBuilder(rng, self.patterns, cfg.contact, who, np.asarray(cfg.motion.reach_direction),
                            carry_roles=task.carry_roles,
-                           jitter_s={"support": cfg["choreography"]["support_jitter_s"]})
-        t_start = float(rng.uniform(*c["idle_start_s"]))
-        idle_end = float(rng.uniform(*c["idle_end_s"]))
-        end = build_session_program(task, b, t_start, plan.duration_s - idle_end, c["cycle_gap_s"])
+                           jitter_s={"support": cfg.choreography.support_jitter_s})
+        t_start = float(rng.uniform(*c.idle_start_s))
+        idle_end = float(rng.uniform(*c.idle_end_s))
+        end = build_session_program(task, b, t_start, plan.duration_s - idle_end, c.cycle_gap_s)
         duration = max(plan.duration_s, end + idle_end)
 
         K, C = layout.num_regions, layout.num_taxels
-        n_trem = cfg["contact"]["tremor_components"]
+        n_trem = cfg.contact.tremor_components
         hands = {}
         for side in SIDES:
             hands[side] = HandForceModel(
                 contacts=b.contacts[role_of(plan, side)], tremor_amp=who.force_tremor,
-                tremor_freqs=rng.uniform(*cfg["contact"]["tremor_hz"], size=n_trem),
+                tremor_freqs=rng.uniform(*cfg.contact.tremor_hz, size=n_trem),
                 tremor_phases=rng.uniform(0, 2 * np.pi, size=n_trem), num_regions=K)
         lags = {d: float(rng.uniform(*task.lag_s[d])) for d in task.lag_s}
 
-        tr = cfg["tracker"]
-        mc = cfg["motion"]
-        wl = cfg["wrist_load"]
+        tr = cfg.tracker
+        mc = cfg.motion
+        wl = cfg.wrist_load
         wrists: dict[str, WristModel] = {}
         mass: dict[str, float] = {}
-        mass_range = task.mass_kg if task.mass_kg is not None else wl["mass_kg"]
+        mass_range = task.mass_kg if task.mass_kg is not None else wl.mass_kg
         for side in SIDES:
-            home = tr["home"][side]
+            home = getattr(tr.home, side)
             wrists[side] = WristModel(
-                side=side, home_pos=np.asarray(home["position_m"]),
-                home_quat=quat_from_rpy(np.asarray(home["rpy_rad"])),
+                side=side, home_pos=np.asarray(home.position_m),
+                home_quat=quat_from_rpy(np.asarray(home.rpy_rad)),
                 moves=b.moves[role_of(plan, side)], tremor_pos_m=who.tremor_pos_m, tremor_rot_rad=who.tremor_rot_rad,
-                tremor_freqs=rng.uniform(*mc["tremor_hz"], size=(2, 3, mc["tremor_components"])),
-                tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc["tremor_components"])))
+                tremor_freqs=rng.uniform(*mc.tremor_hz, size=(2, 3, mc.tremor_components)),
+                tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc.tremor_components)))
             carrying = role_of(plan, side) in task.carry_roles
             mass[side] = float(rng.uniform(*mass_range)) if carrying else 0.0
-        normal_home = np.asarray(wl["normal"], dtype=np.float64)
+        normal_home = np.asarray(wl.normal, dtype=np.float64)
         normal_home /= np.linalg.norm(normal_home)
-        gate_n = cfg["contact"]["coupling_gate_n"]
+        gate_n = cfg.contact.coupling_gate_n
 
         def own_force(side: str, t: np.ndarray, with_taxels: bool) -> tuple[np.ndarray | None, np.ndarray]:
             """The hand's own (T, C) taxel (or None) and (T, K) region force: contacts + held-object load."""
@@ -146,9 +147,9 @@ class SessionSimulator:
             F = hands[side].taxel_force(t, C) if with_taxels else None
             if mass[side] > 0:
                 acc, rot = wrists[side].kinematics(t)
-                load = holding_load(acc, rotate(normal_home, rot), normal_home, mass[side], wl["gravity_m_s2"])
+                load = holding_load(acc, rotate(normal_home, rot), normal_home, mass[side], wl.gravity_m_s2)
                 carry = hands[side].region_force(t, carrying_only=True)
-                F, R = apply_holding_load(F, R, carry, load, wl["gate_n"], layout.region_of_taxel)
+                F, R = apply_holding_load(F, R, carry, load, wl.gate_n, layout.region_of_taxel)
             return F, R
 
         free_pattern: dict[str, np.ndarray] = {}
@@ -159,7 +160,7 @@ class SessionSimulator:
                 P[k] = self.patterns.sample(np.eye(K)[k], rng)[0]
             free_pattern[d] = P
 
-        g = cfg["glove"]
+        g = cfg.glove
         glove: dict[str, GloveStream] = {}
         coupling: dict[str, np.ndarray] = {}
         coupling_free: dict[str, np.ndarray] = {}
@@ -167,8 +168,8 @@ class SessionSimulator:
         sensor_info: dict[str, dict[str, Any]] = {}
         for side in SIDES:
             other = "right" if side == "left" else "left"
-            t = sample_clock(duration, g["rate_hz"], float(rng.uniform(*g["clock_offset_s"])), g["stamp_jitter_s"],
-                             g["stamp_jitter_max_s"], g["drop_rate"], g["burst_rate_hz"], tuple(g["burst_frames"]), rng)
+            t = sample_clock(duration, g.rate_hz, float(rng.uniform(*g.clock_offset_s)), g.stamp_jitter_s,
+                             g.stamp_jitter_max_s, g.drop_rate, g.burst_rate_hz, tuple(g.burst_frames), rng)
             d = direction_key(plan, side)
             M = task.coupling[d]
             own_F, own_R = own_force(side, t, with_taxels=True)
@@ -176,10 +177,10 @@ class SessionSimulator:
             force, _ = couple(own_F, own_R, src_R, M, gate_n, layout.region_of_taxel,
                               M_free=task.coupling_free[d], free_pattern=free_pattern[d])
             force = force.astype(np.float32)
-            sensor = GloveSensor.sample(cfg["sensor"], layout, who.gain, rng, weights=self.crosstalk)
+            sensor = GloveSensor.sample(cfg.sensor, layout, who.gain, rng, weights=self.crosstalk)
             taxels = sensor.read(force, t, rng)
             stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
-            log = stamp + np.round(transport_delay(len(t), g["transport_delay_s"], rng) * 1e9).astype(np.int64)
+            log = stamp + np.round(transport_delay(len(t), g.transport_delay_s, rng) * 1e9).astype(np.int64)
             glove[side] = GloveStream(stamp_ns=stamp, log_ns=log, taxels=taxels, force=force)
             coupling[side_key(side)] = M
             coupling_free[side_key(side)] = task.coupling_free[d]
@@ -189,13 +190,13 @@ class SessionSimulator:
                                  "gain": round(sensor.gain, 6)}
 
         wrist: dict[str, PoseStream] = {}
-        tracker_offset = float(rng.uniform(*tr["clock_offset_s"]))
+        tracker_offset = float(rng.uniform(*tr.clock_offset_s))
         for side in SIDES:
-            t = sample_clock(duration, tr["rate_hz"], tracker_offset, tr["stamp_jitter_s"], tr["stamp_jitter_max_s"],
-                             tr["drop_rate"], 0.0, (1, 1), rng)
-            poses = wrists[side].poses(t, tr["position_noise_m"], tr["rotation_noise_rad"], rng)
+            t = sample_clock(duration, tr.rate_hz, tracker_offset, tr.stamp_jitter_s, tr.stamp_jitter_max_s,
+                             tr.drop_rate, 0.0, (1, 1), rng)
+            poses = wrists[side].poses(t, tr.position_noise_m, tr.rotation_noise_rad, rng)
             stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
-            log = stamp + np.round(transport_delay(len(t), tr["transport_delay_s"], rng) * 1e9).astype(np.int64)
+            log = stamp + np.round(transport_delay(len(t), tr.transport_delay_s, rng) * 1e9).astype(np.int64)
             wrist[side] = PoseStream(stamp_ns=stamp, log_ns=log, poses=poses)
 
         return SessionRecording(plan=plan, duration_s=duration, glove=glove, wrist=wrist, coupling=coupling,

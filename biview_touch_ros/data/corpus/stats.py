@@ -47,8 +47,10 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.motion import quat_from_rpy, quat_mul, to_tracker
 from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.schema import thaw
 
 SIDES = ("left", "right")
 ROLES = ("active", "support")
@@ -136,17 +138,22 @@ def read_session_signals(bag: str | Path, meta: dict[str, Any], layout: HandLayo
 
 
 def load_corpus_signals(out_dir: str | Path) -> tuple[dict[str, Any], list[SessionSignals]]:
-    """The manifest and every session's signals of a written corpus directory."""
+    """The manifest (the parsed ``corpus.json``) and every session's signals of a written corpus directory."""
     out = Path(out_dir)
     man = json.loads((out / "corpus.json").read_text())
     layout = _layout_of(man)
     return man, [read_session_signals(out / s["bag"], s, layout) for s in man["sessions"]]
 
 
+def written_config(man: dict[str, Any], source: str = "corpus.json") -> CorpusSettings:
+    """The validated corpus config a corpus was written with (its manifest's ``config``)."""
+    return CorpusSettings.from_dict(man["config"], f"{source}: config")
+
+
 def _layout_of(man: dict[str, Any]) -> HandLayout:
     from biview_touch_ros.data.corpus.generate import _layout
 
-    return _layout(man["config"]["corpus"]["layout"])
+    return _layout(written_config(man).corpus.layout)
 
 
 # ---------------------------------------------------------------------------------- signal prep
@@ -198,8 +205,9 @@ def _wrist_signal(h: HandSignals, grid: np.ndarray, side: str, rate: float, smoo
     return (acc * n).sum(axis=1) + gravity * (n[:, 2] - n0[2])
 
 
-def _prepare(sig: SessionSignals, sc: dict[str, Any], rate: float, home: dict[str, Any], normal_home: np.ndarray,
+def _prepare(sig: SessionSignals, sc: Any, rate: float, home: Any, normal_home: np.ndarray,
              gravity: float) -> _Prepared | None:
+    """``sc``: the config's ``stats`` section; ``home``: ``tracker.home`` (``home.left.rpy_rad``)."""
     h = sig.hands
     t0 = max(h[s].stamp_ns[0] for s in SIDES)
     t1 = min(h[s].stamp_ns[-1] for s in SIDES)
@@ -207,7 +215,7 @@ def _prepare(sig: SessionSignals, sc: dict[str, Any], rate: float, home: dict[st
     if t1 - t0 < 4 * step:
         return None
     grid = np.arange(t0, t1, step, dtype=np.int64)
-    smooth = max(1, int(round(sc["smooth_s"] * rate)))
+    smooth = max(1, int(round(sc.smooth_s * rate)))
     region, force, wrist = {}, {}, {}
     for role in ROLES:
         side = sig.side(role)
@@ -215,10 +223,10 @@ def _prepare(sig: SessionSignals, sc: dict[str, Any], rate: float, home: dict[st
         ts = (hs.stamp_ns - t0) / 1e9
         tg = (grid - t0) / 1e9
         r = np.stack([np.interp(tg, ts, hs.region[:, k]) for k in range(hs.region.shape[1])], axis=1)
-        r = r - np.quantile(r, sc["baseline_quantile"], axis=0)[None, :]
+        r = r - np.quantile(r, sc.baseline_quantile, axis=0)[None, :]
         region[role] = _movavg(r, smooth)
         force[role] = np.interp(tg, ts, hs.force_total)
-        wrist[role] = _wrist_signal(hs, grid, side, rate, smooth, np.asarray(home[side]["rpy_rad"]), normal_home,
+        wrist[role] = _wrist_signal(hs, grid, side, rate, smooth, np.asarray(getattr(home, side).rpy_rad), normal_home,
                                     gravity)
     return _Prepared(task=sig.task, active=sig.active, index=sig.index, region=region, force=force, wrist_s=wrist)
 
@@ -253,10 +261,10 @@ def _lagged(x: np.ndarray, lags: list[int], rows: np.ndarray) -> np.ndarray:
     return np.concatenate([x[rows - lag] for lag in lags], axis=1)
 
 
-def ridge_lags(sc: dict[str, Any], rate: float) -> list[int]:
+def ridge_lags(sc: Any, rate: float) -> list[int]:
     """Feature lags in frames: ``ridge_lag_s`` in steps of ``ridge_lag_step_s`` (0 included by config)."""
-    lo, hi = sc["ridge_lag_s"]
-    st = sc["ridge_lag_step_s"]
+    lo, hi = sc.ridge_lag_s
+    st = sc.ridge_lag_step_s
     return sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
 
 
@@ -311,7 +319,7 @@ def ridge_r2(d: RoleDesign, cols: np.ndarray, y_fit: np.ndarray, y_score: np.nda
     return 1.0 - float(((y_score - pred) ** 2).sum() / ((y_score - y_score.mean()) ** 2).sum())
 
 
-def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targets: dict[str, set[int]],
+def _completion(sessions: list[_Prepared], sc: Any, rate: float, targets: dict[str, set[int]],
                 K: int) -> dict[str, Any]:
     """Ridge masked-region completion R^2, own vs own+other (module docstring)."""
     lags = ridge_lags(sc, rate)
@@ -321,7 +329,7 @@ def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targ
     L = len(lags)
     per: list[dict[str, Any]] = []
     for role in ROLES:
-        d = role_design(halves, role, lags, sc["frame_step"])
+        d = role_design(halves, role, lags, sc.frame_step)
         if d is None:
             return {"scored_targets": 0}
         Xf, Xs = d.x_fit, d.x_score
@@ -332,10 +340,10 @@ def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targ
         for mask_name, regions in [("single", [k]) for k in range(K)] + [("group", tset)] * bool(tset):
             for k in (regions if mask_name == "group" else regions[:1]):
                 yk, ys = Xf[:, y_col[k]], Xs[:, y_col[k]]
-                if ys.std() < sc["min_target_std"]:
+                if ys.std() < sc.min_target_std:
                     continue
                 own = own_cols[:, [j for j in range(K) if j not in regions]].ravel()  # masked at every lag
-                r2 = {name: ridge_r2(d, cols, yk, ys, sc["ridge_alpha"])
+                r2 = {name: ridge_r2(d, cols, yk, ys, sc.ridge_alpha)
                       for name, cols in (("own", own), ("own_other", np.concatenate([own, other_cols])))}
                 per.append({"role": role, "region": k, "mask": mask_name, **r2})
     out: dict[str, Any] = {"scored_targets": len(per), "fit_sessions": len(halves["fit"]),
@@ -353,12 +361,12 @@ def _completion(sessions: list[_Prepared], sc: dict[str, Any], rate: float, targ
     return out
 
 
-def _wrist_trace(sessions: list[_Prepared], sc: dict[str, Any], rate: float) -> dict[str, Any]:
+def _wrist_trace(sessions: list[_Prepared], sc: Any, rate: float) -> dict[str, Any]:
     """Correlation of the detrended hand signal with the pose-implied held load, holding vs empty."""
-    hp = max(2, int(round(sc["highpass_s"] * rate)))
+    hp = max(2, int(round(sc.highpass_s * rate)))
     # a frame counts only if its whole detrend window (and smoothing) is holding / empty, so that the
     # detrend filter does not smear grasp onsets into empty frames
-    span = hp + 2 * max(1, int(round(sc["smooth_s"] * rate)))
+    span = hp + 2 * max(1, int(round(sc.smooth_s * rate)))
     acc: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"holding": [], "empty": []}
     for p in sessions:
         for role in ROLES:
@@ -366,7 +374,7 @@ def _wrist_trace(sessions: list[_Prepared], sc: dict[str, Any], rate: float) -> 
             x = x - _movavg(x, hp)
             s = p.wrist_s[role] - _movavg(p.wrist_s[role], hp)
             f = p.force[role]
-            for key, inside in (("holding", f > sc["contact_n"]), ("empty", f == 0)):
+            for key, inside in (("holding", f > sc.contact_n), ("empty", f == 0)):
                 mask = _movavg(inside.astype(np.float64), span) > 1.0 - 1e-9
                 if mask.any():
                     acc[key].append((x[mask], s[mask]))
@@ -382,23 +390,24 @@ def _wrist_trace(sessions: list[_Prepared], sc: dict[str, Any], rate: float) -> 
     return out
 
 
-def corpus_stats(signals: list[SessionSignals], tasks: dict[str, Any], cfg: dict[str, Any], num_regions: int
+def corpus_stats(signals: list[SessionSignals], tasks: dict[str, Any], cfg: CorpusSettings, num_regions: int
                  ) -> dict[str, Any]:
     """Per-task statistics (module docstring) of sessions' signals.
 
     Args:
         signals: the sessions (any subset of a corpus).
         tasks: ``corpus.json``'s ``tasks`` (coupling matrices as lists, ``coupled``, ``family``).
-        cfg: the validated corpus config (``stats``, ``glove.rate_hz``, ``tracker.home``, ``wrist_load``).
+        cfg: the validated corpus config (``stats``, ``glove.rate_hz``, ``tracker.home``, ``wrist_load``);
+            of a written corpus: :func:`written_config`.
         num_regions: K.
     """
-    sc = cfg["stats"]
-    rate = float(cfg["glove"]["rate_hz"])
-    wl = cfg["wrist_load"]
-    normal_home = np.asarray(wl["normal"], dtype=np.float64)
+    sc = cfg.stats
+    rate = float(cfg.glove.rate_hz)
+    wl = cfg.wrist_load
+    normal_home = np.asarray(wl.normal, dtype=np.float64)
     prepared: dict[str, list[_Prepared]] = {}
     for sig in signals:
-        p = _prepare(sig, sc, rate, cfg["tracker"]["home"], normal_home, wl["gravity_m_s2"])
+        p = _prepare(sig, sc, rate, cfg.tracker.home, normal_home, wl.gravity_m_s2)
         if p is not None:
             prepared.setdefault(sig.task, []).append(p)
     per_task: dict[str, Any] = {}
@@ -406,7 +415,7 @@ def corpus_stats(signals: list[SessionSignals], tasks: dict[str, Any], cfg: dict
         info = tasks.get(name, {})
         targets = {role: set(np.flatnonzero(np.asarray(info["coupling"][DIRECTION_INTO[role]]).any(axis=1)).tolist())
                    for role in ROLES} if "coupling" in info else {}
-        r, lag = _xcorr(ps, int(round(sc["xcorr_max_lag_s"] * rate)))
+        r, lag = _xcorr(ps, int(round(sc.xcorr_max_lag_s * rate)))
         per_task[name] = {
             "coupled": bool(info.get("coupled", False)),
             "family": info.get("family"),
@@ -433,7 +442,7 @@ def corpus_stats(signals: list[SessionSignals], tasks: dict[str, Any], cfg: dict
             "wrist_trace": "Pearson r of the hand's total signal vs s = a.n + g (n_z - n0_z) from the wrist poses "
                            "(a: double-differentiated smoothed position; n: grasp normal rotated from home), both "
                            "detrended by a highpass_s moving average, pooled over holding / empty frames",
-            "settings": sc,
+            "settings": thaw(sc),
         },
         "tasks": per_task,
     }

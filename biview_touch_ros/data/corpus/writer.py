@@ -25,6 +25,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from biview_touch_ros.data.corpus.cdr import ImageCdr, PoseStampedCdr
+from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.plan import SIDES
 from biview_touch_ros.data.corpus.session import SessionRecording
 
@@ -44,41 +45,42 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-def qos_profile(q: dict[str, Any]) -> Qos:
-    """Offered QoS of a recorded publisher from a ``qos`` config section."""
+def qos_profile(q: Any) -> Qos:
+    """Offered QoS of a recorded publisher from a stream's ``qos`` config section (its frozen record)."""
     return Qos(
-        history=QosHistory.KEEP_LAST, depth=q["depth"],
-        reliability=QosReliability[q["reliability"].upper()], durability=QosDurability[q["durability"].upper()],
+        history=QosHistory.KEEP_LAST, depth=q.depth,
+        reliability=QosReliability[q.reliability.upper()], durability=QosDurability[q.durability.upper()],
         deadline=_INFINITE, lifespan=_INFINITE, liveliness=QosLiveliness.AUTOMATIC,
         liveliness_lease_duration=_INFINITE, avoid_ros_namespace_conventions=False,
     )
 
 
-def topic_map(cfg: dict[str, Any]) -> dict[str, dict[str, str]]:
+def topic_map(cfg: CorpusSettings) -> dict[str, dict[str, str]]:
     """``{side: {"taxels": topic, "force": topic, "pose": topic}}`` from the config."""
-    g, tr = cfg["glove"]["topics"], cfg["tracker"]["topics"]
-    return {s: {"taxels": g[f"{s}_taxels"], "force": g[f"{s}_force"], "pose": tr[s]} for s in SIDES}
+    g, tr = cfg.glove.topics, cfg.tracker.topics
+    return {s: {"taxels": getattr(g, f"{s}_taxels"), "force": getattr(g, f"{s}_force"), "pose": getattr(tr, s)}
+            for s in SIDES}
 
 
-def _streams(rec: SessionRecording, cfg: dict[str, Any], num_taxels: int
+def _streams(rec: SessionRecording, cfg: CorpusSettings, num_taxels: int
              ) -> list[tuple[str, str, Qos, np.ndarray, np.ndarray]]:
     """(topic, type, qos, log_ns (N,), payloads (N, L) uint8) per topic."""
     topics = topic_map(cfg)
-    gq, tq = qos_profile(cfg["glove"]["qos"]), qos_profile(cfg["tracker"]["qos"])
+    gq, tq = qos_profile(cfg.glove.qos), qos_profile(cfg.tracker.qos)
     out = []
     for side in SIDES:
-        img = ImageCdr(cfg["glove"]["frame_ids"][side], num_taxels)
+        img = ImageCdr(getattr(cfg.glove.frame_ids, side), num_taxels)
         gs = rec.glove[side]
         out.append((topics[side]["taxels"], IMAGE, gq, gs.log_ns, img.serialize(gs.stamp_ns, gs.taxels)))
         out.append((topics[side]["force"], IMAGE, gq, gs.log_ns, img.serialize(gs.stamp_ns, gs.force)))
     for side in SIDES:
-        pose = PoseStampedCdr(cfg["tracker"]["frame_id"])
+        pose = PoseStampedCdr(cfg.tracker.frame_id)
         ws = rec.wrist[side]
         out.append((topics[side]["pose"], POSE, tq, ws.log_ns, pose.serialize(ws.stamp_ns, ws.poses)))
     return out
 
 
-def write_session_bag(rec: SessionRecording, out_dir: Path, cfg: dict[str, Any], num_taxels: int,
+def write_session_bag(rec: SessionRecording, out_dir: Path, cfg: CorpusSettings, num_taxels: int,
                       session_meta: dict[str, Any], storage: str) -> tuple[Path, dict[str, int]]:
     """Write ``rec`` to ``out_dir/<bag name>``; returns the bag path and message counts per topic.
 

@@ -1,0 +1,107 @@
+"""``config/bench.yaml`` -> :class:`BenchSettings`: the inference benchmark and its ``train:`` section.
+
+One declared table for the whole file (:mod:`biview_touch_ros.schema`): ``biview-touch bench``
+(``bench.py``) reads the inference keys, ``bench --train`` (``train/trainbench.py``) the
+:class:`TrainBenchSettings` record of the ``train:`` section. No torch import.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+from biview_touch_ros.schema import Field, Settings, fail
+
+__all__ = ["DTYPES", "BenchSettings", "Candidate", "TrainBenchSettings"]
+
+DTYPES = ("float32", "bfloat16")
+
+
+@dataclass(frozen=True)
+class Candidate(Settings):
+    """One execution path of ``bench --train`` (one entry of ``train.candidates``)."""
+
+    TABLE: ClassVar = {
+        "name": Field("str", doc="row label (unique; --candidates selects by it)"),
+        "dtype": Field("choice", choices=DTYPES, doc="compute dtype (bfloat16: bf16 compute copies)"),
+        "threads": Field("int", lo=1, doc="intra-op threads per process"),
+        "ranks": Field("int", lo=1, doc="DDP processes (gloo)"),
+        "compile": Field("bool", doc="torch.compile the student step and the teacher"),
+    }
+
+    name: str
+    dtype: str
+    threads: int
+    ranks: int
+    compile: bool
+
+
+@dataclass(frozen=True)
+class TrainBenchSettings(Settings):
+    """The ``train:`` section of ``config/bench.yaml``: pretraining throughput per execution path."""
+
+    TABLE: ClassVar = {
+        "config": Field("str", doc="train settings (config/train_<name>.yaml or a path) the candidates run"),
+        "batch_size": Field("int", lo=2, doc="global batch in windows"),
+        "warmup_steps": Field("int", lo=0, doc="untimed steps (allocator warm-up, torch.compile compilation)"),
+        "steps": Field("int", lo=1, doc="timed optimizer steps"),
+        "rounds": Field("int", lo=1, doc="interleaved repetitions (median reported)"),
+        "timeout_s": Field("float", lo=0.0, lo_open=True, doc="per candidate process, seconds"),
+        "candidates": Field("list", item=Field("map", record=Candidate), min_len=1,
+                            doc="execution paths; the first is the baseline of the ratios and of the loss agreement"),
+    }
+    WHAT: ClassVar[str] = "bench train settings"
+
+    config: str
+    batch_size: int
+    warmup_steps: int
+    steps: int
+    rounds: int
+    timeout_s: float
+    candidates: tuple[Candidate, ...]
+
+    def validate(self, source: str, prefix: str = "") -> None:
+        """Candidate names are unique (``prefix``: this section's key path in ``bench.yaml``)."""
+        seen: list[str] = []
+        for i, c in enumerate(self.candidates):
+            if c.name in seen:
+                raise fail(source, f"{prefix}candidates[{i}].name",
+                           f"{c.name!r} is repeated (expected unique candidate names)")
+            seen.append(c.name)
+
+
+@dataclass(frozen=True)
+class BenchSettings(Settings):
+    """``config/bench.yaml``: inference latency / throughput cells, and the ``train:`` section."""
+
+    TABLE: ClassVar = {
+        "configs": Field("list", item=Field("str"), min_len=1,
+                         doc="model configs (config/model_<name>.yaml) to measure"),
+        "dtypes": Field("list", item=Field("choice", choices=DTYPES), min_len=1, doc="compute dtypes to measure"),
+        "batch_sizes": Field("list", item=Field("int", lo=1), min_len=1,
+                             doc="batch 1 = online latency; > 1 = offline throughput"),
+        "warmup_iters": Field("int", lo=0, doc="untimed calls per cell"),
+        "min_iters": Field("int", lo=1, doc="timed calls per cell, at least"),
+        "max_seconds": Field("float", lo=0.0, doc="per cell: stop after this much measured time once min_iters ran"),
+        "roofline_matmul_n": Field("int", lo=1, doc="square matmul size for the measured fp32 / bf16 roofline"),
+        "roofline_seconds": Field("float", lo=0.0, lo_open=True, doc="measuring time of each roofline, seconds"),
+        "train": Field("map", record=TrainBenchSettings, optional=True,
+                       doc="bench --train settings (absent: bench --train is unavailable)"),
+    }
+    FILE: ClassVar[str] = "bench.yaml"
+    WHAT: ClassVar[str] = "bench settings"
+
+    configs: tuple[str, ...]
+    dtypes: tuple[str, ...]
+    batch_sizes: tuple[int, ...]
+    warmup_iters: int
+    min_iters: int
+    max_seconds: float
+    roofline_matmul_n: int
+    roofline_seconds: float
+    train: TrainBenchSettings | None
+
+    def validate(self, source: str) -> None:
+        """The ``train:`` section's own rules (unique candidate names)."""
+        if self.train is not None:
+            self.train.validate(source, "train.")

@@ -1,0 +1,284 @@
+"""The stream settings (T, S, synchronizer, window restart gap) and ``config/node.yaml``, the file they come from.
+
+``config/node.yaml`` holds the ROS parameters of the package's two nodes. :class:`NodeSettings`
+reads it: one declared table per node gives every parameter's meaning, unit and bounds (here, in
+the ML core, so the replay and the window cache read the file without ROS;
+``ros/params.py`` only maps these tables to ROS parameter descriptors).
+
+:class:`StreamSettings` is what the frame -> pair -> window path
+(:class:`~biview_touch_ros.stream.StreamPipeline`) needs: T frames per window, stride S, the
+synchronizer's slop, queue bound and regression tolerance, and the gap that restarts the windows,
+all in ns. :meth:`StreamSettings.from_params` builds it from the inference node's parameter values
+and is the one place where their ms / s become ns (:func:`ms_to_ns`, :func:`s_to_ns`). The live
+node calls it on its current parameters, the replay (:meth:`StreamSettings.from_node_config`) and
+the window cache (``node_config`` of ``config/windows.yaml``) on the values in ``node.yaml``, so all
+three pair and window frames alike.
+
+No ROS import here.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from biview_touch_ros.schema import ConfigError, Field, Settings
+
+__all__ = [
+    "DTYPES", "GLOVE_SIM_NODE", "INFERENCE_NODE", "INPUT_TYPES", "NODE_TABLES", "QOS_PROFILES", "STALE_POLICIES",
+    "STREAM_PARAMS", "NodeSettings", "StreamSettings", "flat_table", "flatten", "ms_to_ns", "s_to_ns",
+]
+
+INFERENCE_NODE = "inference_node"
+GLOVE_SIM_NODE = "glove_sim_node"
+QOS_PROFILES = ("sensor_data", "reliable")
+INPUT_TYPES = ("image", "float32_multiarray")
+STALE_POLICIES = ("stop", "flag")
+DTYPES = ("float32", "bfloat16")
+MAX_FRAMES = 100000
+
+
+def ms_to_ns(ms: float) -> int:
+    """Milliseconds -> integer nanoseconds (rounded): the one ms -> ns conversion of the settings."""
+    return int(round(float(ms) * 1e6))
+
+
+def s_to_ns(s: float) -> int:
+    """Seconds -> integer nanoseconds (rounded)."""
+    return int(round(float(s) * 1e9))
+
+
+def _positive(doc: str) -> Field:
+    return Field("float", lo=0.0, lo_open=True, doc=doc)
+
+
+# ------------------------------------------------------------------------------------------ stream fields
+# declared once: node.yaml's keys and StreamSettings share these Field objects
+WINDOW = Field("int", lo=1, hi=MAX_FRAMES, doc="T, frames per window; must equal the checkpoint's window")
+STRIDE = Field("int", lo=1, hi=MAX_FRAMES, doc="S, paired frames between two inferences (two emitted windows)")
+QUEUE_SIZE = Field("int", lo=1, hi=MAX_FRAMES, doc="bound of each side's synchronizer queue (frames)")
+
+
+@dataclass(frozen=True)
+class StreamSettings(Settings):
+    """How glove frames become pairs and windows (:class:`~biview_touch_ros.stream.StreamPipeline`); times in ns.
+
+    Attributes:
+        window: T, frames per window.
+        stride: S, pairs between two emitted windows.
+        slop_ns: largest |left - right| stamp difference that pairs (inclusive), ns.
+        queue_size: bound of each side's synchronizer queue, frames (the window cache lifts it).
+        regression_tolerance_ns: a stamp this much older than its side's newest is a regression (reset), ns.
+        stale_gap_ns: a gap between consecutive pair stamps above this restarts the windows, ns
+            (the node's ``stale.timeout_s``: a stalled glove's old frames are never glued to new ones).
+    """
+
+    TABLE: ClassVar = {
+        "window": WINDOW,
+        "stride": STRIDE,
+        "slop_ns": Field("int", lo=0, doc="largest |left - right| stamp difference that pairs (inclusive), ns"),
+        "queue_size": QUEUE_SIZE,
+        "regression_tolerance_ns": Field("int", lo=0, doc="backward stamp step that counts as a regression, ns"),
+        "stale_gap_ns": Field("int", lo=0, doc="pair-stamp gap above which the windows restart, ns"),
+    }
+    WHAT: ClassVar[str] = "stream settings"
+
+    window: int
+    stride: int
+    slop_ns: int
+    queue_size: int
+    regression_tolerance_ns: int
+    stale_gap_ns: int
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any], source: str = "inference_node parameters") -> StreamSettings:
+        """From the inference node's parameters (dotted names, as in :data:`STREAM_PARAMS`); ms / s -> ns here.
+
+        Args:
+            params: ``{"window": T, "stride": S, "sync.slop_ms": ms, "sync.queue_size": n,
+                "sync.regression_tolerance_ms": ms, "stale.timeout_s": s, ...}`` (other keys ignored).
+            source: where the values come from (error messages).
+        """
+        missing = [k for k in STREAM_PARAMS if k not in params]
+        if missing:
+            raise ConfigError(f"{source}: missing stream parameter(s) {missing}")
+        return cls.from_dict({
+            "window": params["window"],
+            "stride": params["stride"],
+            "slop_ns": ms_to_ns(params["sync.slop_ms"]),
+            "queue_size": params["sync.queue_size"],
+            "regression_tolerance_ns": ms_to_ns(params["sync.regression_tolerance_ms"]),
+            "stale_gap_ns": s_to_ns(params["stale.timeout_s"]),
+        }, source)
+
+    @classmethod
+    def from_node_config(cls, path: str | os.PathLike | None = None, **overrides: Any) -> StreamSettings:
+        """The inference node's stream settings in ``config/node.yaml`` (or ``path``); no ROS needed.
+
+        Keyword ``overrides`` (attribute names: ``stride``, ``window``, ``slop_ns``, ...) win when not
+        None and are validated like the file.
+        """
+        node = NodeSettings.load(path)
+        settings = node.stream()
+        changes = {k: v for k, v in overrides.items() if v is not None}
+        return settings.replace(f"{node.source} (with overrides {changes})", **changes) if changes else settings
+
+
+#: the inference node's parameters that make up its :class:`StreamSettings` (a change rebuilds the pipeline)
+STREAM_PARAMS: tuple[str, ...] = ("window", "stride", "sync.slop_ms", "sync.queue_size",
+                                  "sync.regression_tolerance_ms", "stale.timeout_s")
+
+
+# ------------------------------------------------------------------------------------------ node.yaml
+_QOS = Field("map", doc="QoS of the glove topics", spec={
+    "profile": Field("choice", choices=QOS_PROFILES,
+                     doc="input QoS: sensor_data (best effort, keep last) or reliable (keep last)"),
+    "depth": Field("int", lo=1, hi=10000, doc="history depth of the glove subscriptions / publishers (messages)"),
+})
+
+INFERENCE_NODE_TABLE: dict[str, Field] = {
+    "model_path": Field("str", empty_ok=True, doc="checkpoint file; empty = the shipped models/biview_small.pt. "
+                        "Changing it at runtime loads the new model off the hot path and swaps it atomically"),
+    "layout_path": Field("str", empty_ok=True, doc="hand layout file; empty = the shipped config/hand_layout.yaml"),
+    "device": Field("str", pattern=r"cpu|cuda(:\d+)?|mps",
+                    doc="torch device: cpu, cuda, cuda:N or mps (changing it reloads the model)"),
+    "dtype": Field("choice", choices=DTYPES, doc="inference precision (changing it reloads the model)"),
+    "torch_threads": Field("int", lo=0, hi=1024, doc="torch intra-op threads, set once at start-up; 0 = torch default"),
+    "window": WINDOW,
+    "stride": STRIDE,
+    "frame_rate_hz": _positive("nominal glove frame rate (Hz): the expected input rate in diagnostics"),
+    "input_type": Field("choice", choices=INPUT_TYPES,
+                        doc="glove message type: image (sensor_msgs/Image 32FC1 1xC, stamped) or "
+                            "float32_multiarray (std_msgs/Float32MultiArray, stamped on arrival)"),
+    "qos": _QOS,
+    "sync": Field("map", doc="the TimeSynchronizer (biview_touch_ros.sync)", spec={
+        "slop_ms": Field("float", lo=0.0, doc="largest |left - right| stamp difference that pairs (ms, inclusive); "
+                         "changing it resets the synchronizer"),
+        "queue_size": QUEUE_SIZE,
+        "regression_tolerance_ms": Field("float", lo=0.0, doc="a stamp older than its side's newest by more than "
+                                         "this is a regression (bag loop / clock reset) and resets queues and "
+                                         "windows (ms)"),
+    }),
+    "stale": Field("map", doc="a glove that stops sending", spec={
+        "timeout_s": _positive("a glove with no frame for this long (steady clock, s) is stale; a gap this long "
+                               "between pair stamps restarts the windows"),
+        "policy": Field("choice", choices=STALE_POLICIES, doc="stale glove: stop = publish nothing until it "
+                        "returns; flag = keep predicting with its last frame held and status/<hand>_stale = 1"),
+        "check_period_s": _positive("how often staleness is checked (s)"),
+    }),
+    "inference": Field("map", doc="the model", spec={
+        "warmup_iterations": Field("int", lo=0, hi=1000, doc="forward passes on zeros before the first real one"),
+    }),
+    "diagnostics": Field("map", doc="/diagnostics", spec={
+        "period_s": _positive("/diagnostics publish period (s)"),
+        "latency_samples": Field("int", lo=10, hi=1000000, doc="latency / inference-time samples kept for p50 / p99"),
+        "min_rate_fraction": Field("float", lo=0.0, hi=1.0,
+                                   doc="input rate below this fraction of frame_rate_hz is a WARN"),
+    }),
+    "markers": Field("map", doc="~/markers (visualization_msgs/MarkerArray)", spec={
+        "enabled": Field("bool", doc="publish ~/markers"),
+        "max_rate_hz": _positive("upper bound of the ~/markers publish rate (Hz)"),
+        "frame_id": Field("str", doc="frame of the markers"),
+        "hand_spacing_m": _positive("distance between the two drawn hands (m)"),
+        "intensity_full_scale": _positive("reading shown at full colour (sensor units)"),
+        "point_size_m": _positive("taxel point size (m)"),
+        "region_size_m": _positive("region sphere diameter (m)"),
+        "text_height_m": _positive("phase text height (m)"),
+    }),
+    "autostart": Field("bool", doc="walk the lifecycle to active at start-up (no lifecycle manager needed); "
+                       "a failed configure then exits non-zero"),
+    "log_throttle_s": _positive("minimum period between repeated warnings of one kind (s)"),
+}
+
+GLOVE_SIM_NODE_TABLE: dict[str, Field] = {
+    "corpus_config": Field("str", doc="corpus config (file name under config/ or a path) whose session "
+                           "simulation drives the gloves"),
+    "rate_hz": Field("float", lo=0.0, doc="glove frame rate (Hz); 0 = the corpus config's rate"),
+    "seed": Field("int", lo=-1, doc="corpus seed; -1 = the corpus config's seed"),
+    "tasks": Field("str", empty_ok=True, doc="comma-separated task names to simulate; empty = all tasks of the corpus"),
+    "start_session": Field("int", lo=0, doc="index of the first simulated session in the corpus plan (then the next "
+                           "ones, cycling)"),
+    "input_type": Field("choice", choices=INPUT_TYPES, doc="published glove message type"),
+    "qos": _QOS,
+    "publish_force": Field("bool", doc="also publish calibrated force (newtons per taxel) on <hand>/force"),
+    "publish_wrist": Field("bool", doc="also publish the wrist tracker's poses on <hand>/wrist_pose"),
+    "ground_truth_window": Field("int", lo=1, hi=MAX_FRAMES,
+                                 doc="T of the ground-truth phase/contact labels on ~/ground_truth (frames)"),
+    "tick_hz": _positive("publishing timer rate (Hz); each tick sends the messages that became due"),
+    "max_catchup_messages": Field("int", lo=1, hi=1000000, doc="messages sent at most per tick; when further "
+                                  "behind, the oldest due messages are skipped (counted)"),
+}
+
+#: node name -> its parameter table (nested sections; ROS names are the dotted key paths)
+NODE_TABLES: dict[str, dict[str, Field]] = {INFERENCE_NODE: INFERENCE_NODE_TABLE, GLOVE_SIM_NODE: GLOVE_SIM_NODE_TABLE}
+
+
+def _node_section(name: str, table: dict[str, Field]) -> Field:
+    return Field("map", optional=True, doc=f"the {name} node", spec={
+        "ros__parameters": Field("map", spec=table, doc=f"{name}'s ROS parameters (their defaults)"),
+    })
+
+
+def flatten(doc: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mapping -> ``{"a.b": value}`` (ROS parameter names)."""
+    out: dict[str, Any] = {}
+    for key, value in doc.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def flat_table(table: Mapping[str, Field], prefix: str = "") -> dict[str, Field]:
+    """A nested table's leaves by dotted name (``sync.slop_ms``), in declaration order."""
+    out: dict[str, Field] = {}
+    for key, f in table.items():
+        if f.kind == "map":
+            out.update(flat_table(f.table, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = f
+    return out
+
+
+@dataclass(frozen=True)
+class NodeSettings(Settings):
+    """``config/node.yaml``: the default ROS parameters of ``inference_node`` and ``glove_sim_node``.
+
+    Each node's section (``<node>: ros__parameters: ...``) may be left out of a file that serves
+    only the other node; :meth:`parameters` then says so.
+    """
+
+    TABLE: ClassVar = {INFERENCE_NODE: _node_section(INFERENCE_NODE, INFERENCE_NODE_TABLE),
+                       GLOVE_SIM_NODE: _node_section(GLOVE_SIM_NODE, GLOVE_SIM_NODE_TABLE)}
+    FILE: ClassVar[str] = "node.yaml"
+    WHAT: ClassVar[str] = "node parameters"
+
+    inference_node: Any
+    glove_sim_node: Any
+
+    #: the file the settings were read from (set by :meth:`from_dict`; not a settings key)
+    source: ClassVar[str] = "<dict>"
+
+    @classmethod
+    def from_dict(cls, doc: Any, source: str = "node parameters") -> NodeSettings:
+        """Validate every node's parameters against its table; raises :class:`ConfigError` naming ``source``."""
+        obj = super().from_dict(doc, source)
+        object.__setattr__(obj, "source", source)
+        return obj
+
+    def parameters(self, node: str) -> dict[str, Any]:
+        """``{dotted name: value}`` of ``node``'s parameters, in table order (the node's defaults)."""
+        if node not in NODE_TABLES:
+            raise ConfigError(f"{self.source}: unknown node {node!r} (known: {', '.join(NODE_TABLES)})")
+        section = getattr(self, node)
+        if section is None:
+            raise ConfigError(f"{self.source}: no '{node}: ros__parameters:' section")
+        return flatten(section.ros__parameters.to_dict())
+
+    def stream(self) -> StreamSettings:
+        """The inference node's :class:`StreamSettings`."""
+        return StreamSettings.from_params(self.parameters(INFERENCE_NODE), self.source)
