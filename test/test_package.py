@@ -58,12 +58,14 @@ CORE_MODULES = [
     "biview_touch_ros.window",
     "biview_touch_ros.stream",
     "biview_touch_ros.replay",
+    "biview_touch_ros.frame_faults",
+    "biview_touch_ros.stream_settings",
+    "biview_touch_ros.schema",
     "biview_touch_ros.train.pretrain",
     "biview_touch_ros.data.windows_config",
     "biview_touch_ros.data.label_alignment",
     "biview_touch_ros.data.cache_writer",
     "biview_touch_ros.data.cache_reader",
-    "biview_touch_ros.stream_settings",
     "biview_touch_ros.data.labels",
 ]
 

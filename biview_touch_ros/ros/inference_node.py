@@ -59,14 +59,13 @@ from std_msgs.msg import Float32MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from biview_touch_ros.frame_faults import FRAME_DROP_REASONS, FrameError
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
 from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle
 from biview_touch_ros.ros.messages import (
-    FRAME_DROP_REASONS,
-    FrameError,
     image_to_frame,
     joint_state_names,
     multiarray_to_frame,

@@ -9,7 +9,8 @@ Glove frames (one hand, one sample, C taxels in the layout's canonical order):
 
 Decoding never trusts the sender: a frame with the wrong encoding, shape or width, a truncated
 payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one of
-:data:`FRAME_DROP_REASONS` so the node can count drops per reason.
+:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS` (the vocabulary the node, ``replay`` and
+``windows`` share) so drops are counted per reason.
 
 Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped values:
 ``name`` = :func:`joint_state_names` (the Predictor's ``prediction_names`` followed by
@@ -25,25 +26,12 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
+from biview_touch_ros.frame_faults import FrameError
+
 NS_PER_S = 1_000_000_000
 IMAGE_ENCODING = "32FC1"
-FRAME_DROP_REASONS = ("wrong_encoding", "wrong_shape", "wrong_width", "truncated", "non_finite")
 # appended after the model's values in every ~/prediction message: 1.0 while that glove is stale
 STATUS_NAMES = ("status/left_stale", "status/right_stale")
-
-
-class FrameError(ValueError):
-    """A glove message that cannot be used as a frame.
-
-    Attributes:
-        reason: one of :data:`FRAME_DROP_REASONS` (the drop counter it belongs to).
-    """
-
-    def __init__(self, reason: str, message: str) -> None:
-        if reason not in FRAME_DROP_REASONS:
-            raise ValueError(f"unknown frame drop reason {reason!r}; expected one of {FRAME_DROP_REASONS}")
-        self.reason = reason
-        super().__init__(message)
 
 
 # ----------------------------------------------------------------------------- time
