@@ -6,6 +6,8 @@ PoseStamped at 90 Hz) per storage format into a temporary directory, then times
 * ``read``:    :func:`biview_touch_ros.data.bagio.read_glove_streams` (bag -> numpy frames),
 * ``windows``: :func:`biview_touch_ros.data.cache_writer.build_cache` (bag -> synced windows + labels on disk),
 * ``decode``:  the batch CDR decoder alone on one taxel topic's payloads (already in memory),
+* ``skip 1%``: the same with every 100th payload a malformed frame (one taxel short), dropped and
+  counted by :func:`biview_touch_ros.data.cdr.decode_image_batch` (the skip-and-count path),
 * ``typestore``: for reference, the same payloads deserialized message by message with rosbags.
 
 and prints frames/s (per-hand glove frames) for each. Usage::
@@ -97,7 +99,7 @@ def main() -> None:
     cfg = load_windows_config()
     print(f"session: {args.seconds:g} s at {args.rate:g} Hz, C={c}, T={cfg.window}, stride={cfg.stride}")
     print(f"{'storage':8s} {'bag MB':>7s} {'read fr/s':>11s} {'windows fr/s':>13s} {'decode fr/s':>13s} "
-          f"{'typestore fr/s':>15s}")
+          f"{'skip 1% fr/s':>13s} {'typestore fr/s':>15s}")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         for storage in ("mcap", "sqlite3"):
@@ -112,13 +114,26 @@ def main() -> None:
             with open_bag(bag) as b:
                 payloads = [raw for _, _, raw in b.messages([DEFAULT_TOPICS["left"]])]
             t_fast = _best(lambda payloads=payloads: cdr.decode_images(payloads, width=c), args.repeat)
+            bad = _with_bad_frames(payloads, c)
+            t_skip = _best(lambda bad=bad: cdr.decode_image_batch(bad, width=c), args.repeat)
             t_ts = _best(lambda payloads=payloads: [np.asarray(TS.deserialize_cdr(raw, IMAGE).data).view(np.float32)
                                                     for raw in payloads], 1)
             print(f"{storage:8s} {size:7.1f} {n / t_read:11.0f} {n / t_win:13.0f} {n / t_fast:13.0f} "
-                  f"{n / t_ts:15.0f}")
+                  f"{n / t_skip:13.0f} {n / t_ts:15.0f}")
     print("fr/s = frames of one hand per second of wall time. read: bag -> numpy, all 6 topics; windows: bag ->"
           " cache incl. sync, windows, labels; decode / typestore: one taxel topic's payloads already in memory,"
-          " batch CDR decoder vs rosbags per-message deserialization")
+          " batch CDR decoder vs rosbags per-message deserialization; skip 1%: the decoder with 1 % malformed"
+          " frames dropped and counted")
+
+
+def _with_bad_frames(payloads: list[bytes], c: int, every: int = 100) -> list[bytes]:
+    """``payloads`` with every ``every``-th one replaced by a 1 x (C - 1) Image (a ``wrong_width`` frame)."""
+    Header, Image = TS.types["std_msgs/msg/Header"], TS.types[IMAGE]
+    frame = np.zeros(c - 1, np.float32)
+    short = bytes(TS.serialize_cdr(Image(header=Header(stamp=_stamp(0), frame_id="left"), height=1, width=c - 1,
+                                         encoding="32FC1", is_bigendian=0, step=4 * (c - 1),
+                                         data=frame.view(np.uint8)), IMAGE))
+    return [short if i % every == every - 1 else raw for i, raw in enumerate(payloads)]
 
 
 if __name__ == "__main__":

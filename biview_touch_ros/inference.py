@@ -128,7 +128,13 @@ class BatchPrediction:
 
 
 class Predictor:
-    """Frozen backbone + readout heads; thread-compatible (one call at a time per instance)."""
+    """Frozen backbone + readout heads; thread-compatible (one call at a time per instance).
+
+    Attributes:
+        frame_rate_hz: the frame rate (Hz) the model was trained at (the checkpoint's recorded
+            rate; the model config's ``heads.rate_hz`` for older checkpoints or when built directly):
+            the paired input rate the windows should have (:func:`biview_touch_ros.stream.rate_mismatch`).
+    """
 
     def __init__(
         self,
@@ -138,6 +144,7 @@ class Predictor:
         device: str | torch.device = "cpu",
         dtype: str | torch.dtype = "float32",
         model_id: str = "",
+        frame_rate_hz: float | None = None,
     ) -> None:
         self.device = torch.device(device)
         self.dtype = resolve_dtype(dtype)
@@ -150,6 +157,9 @@ class Predictor:
         self.window = int(self.cfg.window)
         self.num_taxels = layout.num_taxels
         self.horizons_ms = tuple(int(h) for h in self.cfg.heads.horizons_ms)
+        self.frame_rate_hz = float(self.cfg.heads.rate_hz if frame_rate_hz is None else frame_rate_hz)
+        if not (np.isfinite(self.frame_rate_hz) and self.frame_rate_hz > 0):
+            raise ValueError(f"frame_rate_hz must be a finite number of Hz > 0, got {frame_rate_hz!r}")
         self.model_id = model_id or f"{self.cfg.name}:{layout.fingerprint()}"
         missing = {"phase", "contact", "transition", "wrist", "force"} - set(heads.task_names)
         if missing:
@@ -173,7 +183,8 @@ class Predictor:
         lay = layout or HandLayout.default()
         model = build_model(ckpt, lay)
         heads = build_heads(ckpt)
-        return cls(model, heads, lay, device=device, dtype=dtype, model_id=ckpt.model_id)
+        return cls(model, heads, lay, device=device, dtype=dtype, model_id=ckpt.model_id,
+                   frame_rate_hz=ckpt.frame_rate_hz)
 
     # ------------------------------------------------------------------ validation
     def check_windows(self, x: np.ndarray | torch.Tensor, name: str, batched: bool) -> torch.Tensor:

@@ -12,6 +12,14 @@ topics, come from the window cache's label functions
 agree; the metrics are the evaluation's (:func:`biview_touch_ros.train.scoring.score`, its key
 vocabulary).
 
+Faults, as ``windows`` handles them (the same options, :func:`biview_touch_ros.cli.add_bag_input_arguments`):
+a malformed frame is dropped and counted per topic and reason (``summary.json`` ``frame_drops``,
+one ``frame drops:`` line) and the other frames are used; ``--strict`` aborts on the first one.
+``--salvage`` reads a truncated MCAP up to its intact part (``salvaged``). The paired frame rate is
+checked against the checkpoint's training frame rate with the one rate rule
+(:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``): a mismatch
+is an error naming both rates unless ``--accept-rate`` (then it is recorded in ``rate``).
+
 No ROS import here: this module is part of the ML core.
 """
 
@@ -23,20 +31,28 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
+from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
+from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 from biview_touch_ros.stream_settings import StreamSettings, ms_to_ns
 from biview_touch_ros.sync import SIDES
 
 
 class ReplayError(ValueError):
-    """Replay cannot run: bad arguments, a model/bag mismatch."""
+    """Replay cannot run: bad arguments, a model/bag mismatch (window, frame rate)."""
+
+
+def model_rate_hz(predictor: Any) -> float:
+    """The frame rate (Hz) the predictor's model was trained at: the checkpoint's ``frame_rate_hz``,
+    else the model config's ``heads.rate_hz``."""
+    rate = getattr(predictor, "frame_rate_hz", None)
+    return float(rate) if rate else float(predictor.cfg.heads.rate_hz)
 
 
 @dataclass
@@ -96,6 +112,11 @@ def replay_bag(
     left_topic: str | None = None,
     right_topic: str | None = None,
     batch_size: int = 64,
+    *,
+    topics: Mapping[str, str | None] | None = None,
+    strict: bool = False,
+    salvage: bool = False,
+    accept_rate: bool = False,
 ) -> ReplayResult:
     """Run the node's pipeline and the Predictor over a bag without ROS transport; write the results.
 
@@ -104,8 +125,20 @@ def replay_bag(
     ``prediction_names`` entry), ``predictions.npz`` (stamps, names, values (N, F) and the per-head
     arrays phase_probs (N,2,6), contact_prob (N,2), transition_probs (N,2,H), force (N,2),
     wrist_motion_probs (N,4), plus the labels when derivable), ``metrics.json`` (when the bag has
-    force / pose topics; :func:`replay_metrics`) and ``summary.json``. Deterministic: same bag, model
-    and config -> same files.
+    force / pose topics; :func:`replay_metrics`) and ``summary.json`` (counts, ``frame_drops``
+    ``{topic: {reason: n}}``, ``pipeline_drops`` ``{side: {reason: n}}``, ``pair_dt``, ``reset_log``,
+    ``rate``, ``salvaged``, ``failed_bags``). Deterministic: same bag, model and config -> same files.
+
+    Args:
+        topics: role -> topic (``left``, ``right``, ``left_force``, ``right_force``, ``left_pose``,
+            ``right_pose``; a role left out or None: its default topic); ``left_topic`` /
+            ``right_topic`` are the same for the taxel topics.
+        strict: abort on the first malformed frame (default: drop and count it).
+        salvage: read a truncated / corrupt MCAP up to its intact part.
+        accept_rate: replay even when the bag's paired frame rate is not the model's (recorded in ``rate``).
+
+    Raises:
+        ReplayError: window or frame-rate mismatch; BagError: the bag cannot be used.
     """
     from biview_touch_ros.data.bagio import DEFAULT_TOPICS, read_glove_streams
     from biview_touch_ros.inference import prediction_names
@@ -114,8 +147,16 @@ def replay_bag(
     out = Path(out_dir)
     if predictor.window != config.window:
         raise ReplayError(f"model window T={predictor.window} but the replay config has window={config.window}")
-    streams = read_glove_streams(bag_path, left_topic or DEFAULT_TOPICS["left"], right_topic or DEFAULT_TOPICS["right"],
-                                 num_taxels=predictor.num_taxels)
+    given = {**{"left": left_topic, "right": right_topic}, **{r: t for r, t in (topics or {}).items() if t}}
+    unknown = sorted(set(given) - set(DEFAULT_TOPICS))
+    if unknown:
+        raise ReplayError(f"unknown topic role(s) {unknown}; expected some of {list(DEFAULT_TOPICS)}")
+    role_topic = {r: given.get(r) or DEFAULT_TOPICS[r] for r in DEFAULT_TOPICS}
+    streams = read_glove_streams(bag_path, role_topic["left"], role_topic["right"],
+                                 left_force_topic=role_topic["left_force"],
+                                 right_force_topic=role_topic["right_force"],
+                                 left_pose_topic=role_topic["left_pose"], right_pose_topic=role_topic["right_pose"],
+                                 num_taxels=predictor.num_taxels, strict=strict, salvage=salvage)
     pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True)
     names = prediction_names(predictor.horizons_ms)
     heads: dict[str, list[np.ndarray]] = {k: [] for k in HEAD_ARRAYS}
@@ -143,6 +184,16 @@ def replay_bag(
             run(pending)
     run(pending)
 
+    pairs = pipe.pair_stamps()
+    measured = span_rate_hz(pairs[:, 2])
+    model_hz = model_rate_hz(predictor)
+    warning = rate_mismatch(measured, model_hz, config.rate_tolerance)
+    if warning is not None and not accept_rate:
+        raise ReplayError(
+            f"bag {bag_path}: {warning}; the model was trained on {model_hz:g} Hz frames (the checkpoint's frame "
+            "rate), so its windows and horizons would span other times than it learned -- replay a bag recorded at "
+            "that rate, or pass --accept-rate to replay anyway (the warning is recorded in summary.json)"
+        )
     n = len(meta["stamp_ns"])
     H = len(predictor.horizons_ms)
     empty = {"phase_probs": (0, 2, 6), "contact_prob": (0, 2), "transition_probs": (0, 2, H), "force": (0, 2),
@@ -151,7 +202,7 @@ def replay_bag(
     stamps = np.asarray(meta["stamp_ns"], dtype=np.int64)
     values = _flat_values(arrays)
     pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
-    labels = _labels(streams, pipe.pair_stamps(), pair_index, predictor.horizons_ms, bag_path) if n else None
+    labels = _labels(streams, pairs, pair_index, predictor.horizons_ms, bag_path) if n else None
     metrics = replay_metrics(labels, arrays, predictor.horizons_ms) if labels is not None else None
 
     out.mkdir(parents=True, exist_ok=True)
@@ -168,10 +219,19 @@ def replay_bag(
     np.savez(out / "predictions.npz", **npz)
     summary = {
         "bag": str(bag_path), "model_id": predictor.model_id, "config": config.to_dict(), "windows": n,
-        "pairs": pipe.pairs_pushed, "pipeline_resets": pipe.resets, "sync": pipe.sync.stats.as_dict(),
+        "pairs": pipe.pairs_pushed, "pipeline_resets": pipe.resets,
+        "reset_log": [[int(st), str(why)] for st, why in pipe.reset_log], "sync": pipe.sync.stats.as_dict(),
+        "pair_dt": pipe.pair_dt.summary(),
+        "rate": {"measured_hz": None if measured is None else round(measured, 4), "model_hz": model_hz,
+                 "tolerance": config.rate_tolerance, "warning": warning, "accepted": warning is not None},
+        "topics": role_topic,
+        "frame_drops": streams.drops.as_dict(), "frame_drops_line": streams.drops.line(),
+        "frame_drop_examples": streams.drop_examples(), "pipeline_drops": pipe.drops.as_dict(),
+        "failed_bags": [], "salvaged": [r.as_dict() for r in streams.info.salvaged],
+        "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate},
         "streams": streams.stats(), "session": streams.info.session and {
             k: streams.info.session.get(k) for k in ("session_id", "task", "participant", "split", "roles")},
-        "labels": labels is not None,
+        "labels": labels is not None, "label_topics_missing": list(streams.missing),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     if metrics is not None:
@@ -229,8 +289,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window", type=int, default=None, help="override the node's window T (must match the model)")
     parser.add_argument("--slop-ms", type=float, default=None, help="override the node's sync slop (ms)")
     parser.add_argument("--node-config", default=None, help="node parameter file (default: config/node.yaml)")
-    parser.add_argument("--left-topic", default=None, help="left taxel topic (default /glove/left/taxels)")
-    parser.add_argument("--right-topic", default=None, help="right taxel topic (default /glove/right/taxels)")
+    add_bag_input_arguments(parser, topic_default="the package's", rate_of="the checkpoint's training frame rate")
     parser.add_argument("--batch-size", type=int, default=64, help="windows per forward pass")
 
 
@@ -248,11 +307,14 @@ def main(args: argparse.Namespace) -> int:
             slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms))
         layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
         predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout)
-        res = replay_bag(args.bag, args.out, predictor, cfg, args.left_topic, args.right_topic, args.batch_size)
+        res = replay_bag(args.bag, args.out, predictor, cfg, batch_size=args.batch_size, topics=bag_topics(args),
+                         strict=args.strict, salvage=args.salvage, accept_rate=args.accept_rate)
     except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError) as exc:
         print(f"biview-touch replay: {exc}", file=sys.stderr)
         return 2
     print(f"{res.windows} windows from {res.summary['pairs']} paired frames -> {res.out_dir}/predictions.csv")
+    for line in replay_fault_lines(res.summary):
+        print(line)
     if res.metrics is not None:
         for hand in SIDES:
             m = res.metrics[hand]
@@ -265,6 +327,23 @@ def main(args: argparse.Namespace) -> int:
     else:
         print("  no force / pose topics in the bag: no labels, no metrics")
     return 0
+
+
+def replay_fault_lines(summary: dict[str, Any]) -> list[str]:
+    """The one-line fault reports of a replay: frame drops (always), pipeline drops, salvage, an accepted rate."""
+    from biview_touch_ros.frame_faults import DropCounts
+
+    lines = [f"frame drops: {summary['frame_drops_line']}"]
+    pipe = DropCounts()
+    pipe.merge(summary.get("pipeline_drops", {}))
+    if pipe.total():
+        lines.append(f"pipeline drops: {pipe.line()}")
+    for r in summary.get("salvaged", []):
+        lines.append(f"salvaged {r['file']}: {r['messages_recovered']} messages recovered, {r['lost_bytes']} bytes "
+                     f"lost (last good log time {r['last_good_log_ns']} ns)")
+    if summary["rate"]["warning"]:
+        lines.append(f"rate accepted (--accept-rate): {summary['rate']['warning']}")
+    return lines
 
 
 def _fmt(v: float | None) -> str:

@@ -9,7 +9,11 @@ all three configure it with one :class:`~biview_touch_ros.stream_settings.Stream
 Shapes: C taxels per frame, T frames per window, S stride (pairs between two emitted windows),
 P pairs pushed so far, N_L / N_R frames of a recorded left / right stream. Stamps are int64 ns.
 
-:class:`StreamPipeline`: each glove frame is offered to the shared
+:class:`StreamPipeline`: each glove frame first passes a :class:`~biview_touch_ros.sync.StampGate`
+(a stamp equal to its side's previous one is dropped as ``duplicate``; a single frame stamped far
+from its side's stamps -- 0, +1 h -- is dropped as ``bad_stamp`` and resets nothing; a stamp jump
+that the next ``outlier_confirm_frames`` frames confirm is a new timeline and passes on; counts in
+:attr:`StreamPipeline.drops`), then is offered to the shared
 :class:`~biview_touch_ros.sync.TimeSynchronizer`; each pair it releases is pushed into two
 :class:`~biview_touch_ros.window.RollingWindow` rings (one per hand, (T, C) float32) plus one
 (T, 3) int64 ring (each pair's left frame stamp, right frame stamp and pair index), and every S pairs a
@@ -17,7 +21,13 @@ P pairs pushed so far, N_L / N_R frames of a recorded left / right stream. Stamp
 synchronizer (bag loop, clock reset), an explicit :meth:`StreamPipeline.reset`,
 :meth:`~StreamPipeline.restart_windows` or :meth:`~StreamPipeline.end_epoch` clears both windows and
 starts a new *generation*; a gap between pair stamps above ``stale_gap_ns`` makes the rings restart
-themselves. No window ever mixes frames from before and after a restart.
+themselves. No window ever mixes frames from before and after a restart. Every pipeline reset is
+logged in :attr:`StreamPipeline.reset_log` and reported to :attr:`StreamPipeline.on_reset`.
+
+Stamp statistics: :attr:`StreamPipeline.pair_dt` (left - right stamp difference of the pairs: a
+constant offset between the gloves shows here) and :meth:`StreamPipeline.pair_rate_hz` (the paired
+input rate), checked against the model's frame rate by :func:`rate_mismatch`, the one rate rule of
+the node, ``replay`` and ``windows``.
 
 Recorded streams (:func:`stream_recording`) are fed in one of two orders:
 
@@ -33,30 +43,132 @@ Recorded streams (:func:`stream_recording`) are fed in one of two orders:
   recording is at hand, so the live memory bound is lifted). For in-order streams without a
   regression both orders give the same pairs and windows.
 
+Both orders apply the live stamp gate's rule to each recorded stream first
+(:func:`~biview_touch_ros.sync.screen_stamps`: a side's verdicts depend only on its own frames, in
+recording order, so they are the live ones): a dropped frame is merged where it was recorded, not
+where its bad stamp would sort it, and in ``"epochs"`` order only confirmed regressions start an epoch.
+
 No ROS import here: this module is part of the ML core.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import collections
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
+from biview_touch_ros.frame_faults import DropCounts
 from biview_touch_ros.stream_settings import StreamSettings
 from biview_touch_ros.sync import (
+    DEFAULT_OUTLIER_CONFIRM_FRAMES,
+    DEFAULT_OUTLIER_NS,
     DEFAULT_QUEUE_SIZE,
     DEFAULT_REGRESSION_TOLERANCE_NS,
     SIDES,
     Pair,
+    StampGate,
     TimeSynchronizer,
+    screen_stamps,
     stream_epochs,
 )
 from biview_touch_ros.window import RollingWindow
 
 FeedOrder = Literal["arrival", "epochs"]
 FEED_ORDERS: tuple[str, ...] = ("arrival", "epochs")
+
+
+def rate_mismatch(measured_hz: float | None, model_hz: float, tolerance: float) -> str | None:
+    """The one rate rule (node, ``replay``, ``windows``): a message when the paired input rate is not the model's.
+
+    Args:
+        measured_hz: the measured paired input rate (:meth:`StreamPipeline.pair_rate_hz`), None when
+            too few pairs were seen to tell.
+        model_hz: the rate the model was trained at (the checkpoint's frame rate), Hz > 0.
+        tolerance: largest accepted relative deviation ``|measured / model - 1|`` (``StreamSettings.rate_tolerance``).
+
+    Returns:
+        None when ``measured_hz`` is None or within the tolerance; else a message naming both rates,
+        e.g. ``"paired input rate 100.0 Hz differs from the model's 60.0 Hz by 67 % (tolerance 5 %)"``.
+    """
+    if measured_hz is None:
+        return None
+    if not model_hz > 0:
+        raise ValueError(f"rate_mismatch: model_hz must be > 0, got {model_hz!r}")
+    deviation = abs(float(measured_hz) / float(model_hz) - 1.0)
+    if deviation <= tolerance + 1e-12:  # a deviation of exactly the tolerance is accepted (despite rounding)
+        return None
+    return (f"paired input rate {float(measured_hz):.1f} Hz differs from the model's {float(model_hz):.1f} Hz"
+            f" by {deviation * 100:.0f} % (tolerance {tolerance * 100:g} %)")
+
+
+#: pair stamps kept for :meth:`StreamPipeline.pair_rate_hz` (about 4 s at 60 Hz)
+RATE_RING = 256
+#: intervals per span of the rate estimate (spans of k intervals average out per-frame jitter)
+RATE_SPAN = 8
+#: fewest pairs :meth:`StreamPipeline.pair_rate_hz` measures a rate from
+MIN_RATE_PAIRS = 3
+#: entries kept in :attr:`StreamPipeline.reset_log`
+RESET_LOG_LEN = 32
+
+
+def span_rate_hz(stamps: np.ndarray) -> float | None:
+    """Rate (Hz) of increasing stamps (ns): 1e9 / median over ``(t[i + k] - t[i]) / k``, k = min(8, n - 1).
+
+    Spans over gaps, drops or resets are a minority and fall out of the median (spans <= 0 are
+    ignored). None for fewer than :data:`MIN_RATE_PAIRS` stamps.
+    """
+    st = np.asarray(stamps, dtype=np.int64)
+    n = st.size
+    if n < MIN_RATE_PAIRS:
+        return None
+    k = min(RATE_SPAN, n - 1)
+    spans = (st[k:] - st[:-k]) / k
+    spans = spans[spans > 0]
+    return 1e9 / float(np.median(spans)) if spans.size else None
+
+
+class PairDtStats:
+    """left - right stamp difference of the synchronized pairs, in bounded memory.
+
+    Mean and largest |dt| run over every pair; median and p95 of |dt| over the last ``recent`` pairs.
+
+    Args:
+        recent: pairs kept for the median / p95 (>= 1).
+    """
+
+    def __init__(self, recent: int = 1000) -> None:
+        self._recent: collections.deque[int] = collections.deque(maxlen=max(1, int(recent)))
+        self.n = 0
+        self._sum = 0
+        self._max_abs = 0
+
+    def add(self, dt_ns: int) -> None:
+        """Count one pair's left - right stamp difference (ns)."""
+        dt = int(dt_ns)
+        self._recent.append(dt)
+        self.n += 1
+        self._sum += dt
+        self._max_abs = max(self._max_abs, abs(dt))
+
+    def summary(self) -> dict[str, float | int | None]:
+        """``{"n", "mean_ms", "median_ms", "p95_abs_ms", "max_abs_ms"}`` (ms; None when no pair was seen).
+
+        ``n``, ``mean_ms`` and ``max_abs_ms`` cover every pair; ``median_ms`` (signed) and
+        ``p95_abs_ms`` the most recent ones.
+        """
+        if not self.n:
+            return {"n": 0, "mean_ms": None, "median_ms": None, "p95_abs_ms": None, "max_abs_ms": None}
+        recent = np.fromiter(self._recent, dtype=np.int64, count=len(self._recent))
+        return {
+            "n": self.n,
+            "mean_ms": self._sum / self.n / 1e6,
+            "median_ms": float(np.median(recent)) / 1e6,
+            "p95_abs_ms": float(np.percentile(np.abs(recent), 95)) / 1e6,
+            "max_abs_ms": self._max_abs / 1e6,
+        }
 
 
 @dataclass(frozen=True)
@@ -100,6 +212,19 @@ class StreamPipeline:
         stale_gap_ns: a gap between consecutive pair stamps larger than this restarts the windows
             (a stalled glove's old frames are never glued to new ones); None disables it.
         keep_pairs: remember every pushed pair's stamps (:meth:`pair_stamps`; for offline labels).
+        outlier_ns: forward stamp jump that makes a frame suspect (:class:`~biview_touch_ros.sync.StampGate`), ns.
+        outlier_confirm_frames: consecutive frames that confirm a stamp jump as a new timeline; a
+            shorter jump is dropped as ``bad_stamp`` (1: every jump is passed on, the old behaviour).
+
+    Attributes:
+        drops: frames the pipeline itself dropped, per side (``"left"`` / ``"right"``): ``duplicate``
+            (stamp equal to the side's previous one) and ``bad_stamp`` (stamp outliers, never confirmed).
+            Frames the synchronizer drops are in ``sync.stats``.
+        pair_dt: :class:`PairDtStats` of the synchronized pairs' left - right stamp difference.
+        on_reset: None, or called with the reason once per pipeline reset (each :attr:`resets`
+            increment: a confirmed stamp regression, :meth:`reset`, :meth:`end_epoch`, :meth:`restart_windows`).
+        reset_log: the last :data:`RESET_LOG_LEN` resets as ``(stamp_ns, reason)``, oldest first
+            (stamp: the frame that caused it, else the last stamp passed to the synchronizer; 0 before any).
     """
 
     def __init__(
@@ -112,6 +237,8 @@ class StreamPipeline:
         regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
         stale_gap_ns: int | None = None,
         keep_pairs: bool = False,
+        outlier_ns: int = DEFAULT_OUTLIER_NS,
+        outlier_confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES,
     ) -> None:
         self.num_taxels = int(num_taxels)
         self.window = int(window)
@@ -133,11 +260,18 @@ class StreamPipeline:
         self._clears = 0  # _clear_windows calls (each also counts in the rings' own reset counters)
         self._clears_nonempty = 0
         self._held_pairs = 0
+        self.gate = StampGate(outlier_ns, regression_tolerance_ns, outlier_confirm_frames)
+        self.drops = DropCounts(SIDES)
+        self.pair_dt = PairDtStats()
+        self._pair_times: collections.deque[int] = collections.deque(maxlen=RATE_RING)
+        self.on_reset: Callable[[str], None] | None = None
+        self.reset_log: list[tuple[int, str]] = []
+        self._stamp_now = 0  # the stamp being offered (or the newest one): reset_log's stamp
 
     @classmethod
     def from_settings(cls, settings: StreamSettings, num_taxels: int, *, queue_size: int | None = None,
                       keep_pairs: bool = False) -> StreamPipeline:
-        """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap; ns).
+        """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap, outliers).
 
         Args:
             settings: the stream settings.
@@ -147,7 +281,8 @@ class StreamPipeline:
         """
         return cls(num_taxels, settings.window, settings.stride, settings.slop_ns,
                    settings.queue_size if queue_size is None else queue_size, settings.regression_tolerance_ns,
-                   settings.stale_gap_ns, keep_pairs=keep_pairs)
+                   settings.stale_gap_ns, keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
+                   outlier_confirm_frames=settings.outlier_confirm_frames)
 
     # ------------------------------------------------------------------ state
     @property
@@ -178,8 +313,12 @@ class StreamPipeline:
         return np.asarray(self._pair_log, dtype=np.int64).reshape(-1, 3)
 
     def last_frame(self, side: str) -> np.ndarray | None:
-        """The newest frame seen on ``side`` (held for the ``flag`` staleness policy), or None."""
+        """The newest frame passed on for ``side`` (held for the ``flag`` staleness policy), or None."""
         return self._last_frame[side]
+
+    def pair_rate_hz(self) -> float | None:
+        """Measured paired input rate (Hz) over the recent pairs (:func:`span_rate_hz`); None with too few pairs."""
+        return span_rate_hz(np.fromiter(self._pair_times, dtype=np.int64, count=len(self._pair_times)))
 
     def _on_sync_reset(self, reason: str) -> None:
         self.sync_resets += 1
@@ -198,10 +337,22 @@ class StreamPipeline:
         self.generation += 1
         self.resets += 1
         self.last_reset_reason = reason
+        self.reset_log.append((self._stamp_now, reason))
+        del self.reset_log[:-RESET_LOG_LEN]
+        if self.on_reset is not None:
+            self.on_reset(reason)
 
     def reset(self, reason: str) -> None:
-        """Drop queued frames and both windows; a new generation starts."""
+        """Drop queued frames and both windows, forget the stamp history; a new generation starts.
+
+        Frames the stamp gate still held back (an unconfirmed jump) are dropped as ``bad_stamp``.
+        """
+        self._count_drops(self.gate.clear())
         self.sync.reset(reason)  # calls _on_sync_reset
+
+    def _count_drops(self, dropped: list) -> None:
+        for side, *_, reason in dropped:
+            self.drops.add(side, reason)
 
     def end_epoch(self, reason: str) -> list[WindowJob]:
         """Offline epoch boundary: pair what the queues can still pair, emit its windows, then :meth:`reset`.
@@ -216,10 +367,34 @@ class StreamPipeline:
 
     # ------------------------------------------------------------------ input
     def add(self, side: str, stamp_ns: int, frame: np.ndarray) -> list[WindowJob]:
-        """Offer one validated (C,) float32 frame; returns the windows that became due (usually 0 or 1)."""
+        """Offer one validated (C,) float32 frame; returns the windows that became due (usually 0 or 1).
+
+        The frame first passes the stamp gate (:class:`~biview_touch_ros.sync.StampGate`): a
+        duplicate stamp or an outlier is dropped (:attr:`drops`), a stamp jump is held back until
+        the next frames confirm it, then reaches the synchronizer.
+        """
+        return self._offer(side, stamp_ns, frame)[0]
+
+    def _offer(self, side: str, stamp_ns: int,
+               frame: np.ndarray) -> tuple[list[WindowJob], list[tuple[int, np.ndarray]]]:
+        """:meth:`add`, also returning the ``(stamp, frame)`` the gate passed on to the synchronizer."""
+        if side not in SIDES:
+            raise ValueError(f"StreamPipeline.add: side must be 'left' or 'right', got {side!r}")
+        stamp = int(stamp_ns)
+        released, dropped = self.gate.offer(side, stamp, frame)
+        for _, _, reason in dropped:
+            self.drops.add(side, reason)
+        jobs: list[WindowJob] = []
+        for st, fr in released:
+            jobs += self._add_screened(side, st, fr)
+        return jobs, released
+
+    def _add_screened(self, side: str, stamp: int, frame: np.ndarray) -> list[WindowJob]:
+        """Hand one frame that passed the stamp gate to the synchronizer; push its pairs."""
         self._last_frame[side] = frame
+        self._stamp_now = stamp
         jobs = []
-        for pair in self.sync.add(side, stamp_ns, frame):
+        for pair in self.sync.add(side, stamp, frame):
             job = self._push(pair)
             if job is not None:
                 jobs.append(job)
@@ -235,18 +410,23 @@ class StreamPipeline:
         """
         other = "right" if live_side == "left" else "left"
         held = self._last_frame[other]
-        jobs = self.add(live_side, stamp_ns, frame)  # normally no pair: the other side sends nothing
-        if held is None:
+        # normally no pair: the other side sends nothing. A frame the stamp gate drops or holds
+        # back makes no held pair either (a confirmed jump's frames all make one).
+        jobs, passed = self._offer(live_side, stamp_ns, frame)
+        if held is None or not passed:
             return jobs
-        stamp = int(stamp_ns)
-        left, right = (frame, held) if live_side == "left" else (held, frame)
-        pair = Pair(stamp_ns=stamp, left_stamp_ns=stamp, right_stamp_ns=stamp, left=left, right=right)
-        self._held_pairs += 1
-        job = self._push(pair, stale=(other == "left", other == "right"))
-        return jobs + ([job] if job is not None else [])
+        for stamp, live in passed:
+            left, right = (live, held) if live_side == "left" else (held, live)
+            pair = Pair(stamp_ns=stamp, left_stamp_ns=stamp, right_stamp_ns=stamp, left=left, right=right)
+            self._held_pairs += 1
+            job = self._push(pair, stale=(other == "left", other == "right"))
+            if job is not None:
+                jobs.append(job)
+        return jobs
 
     def flush(self) -> list[WindowJob]:
-        """End of stream: pair what can still be paired."""
+        """End of stream: pair what can still be paired (held-back stamp jumps are dropped as ``bad_stamp``)."""
+        self._count_drops(self.gate.flush())
         jobs = [self._push(p) for p in self.sync.flush()]
         return [j for j in jobs if j is not None]
 
@@ -257,6 +437,9 @@ class StreamPipeline:
         self._pair_ring.push(np.array([pair.left_stamp_ns, pair.right_stamp_ns, self.pairs_pushed], np.int64), stamp)
         if self.keep_pairs:
             self._pair_log.append((pair.left_stamp_ns, pair.right_stamp_ns, stamp))
+        if stale == (False, False):
+            self.pair_dt.add(pair.left_stamp_ns - pair.right_stamp_ns)
+        self._pair_times.append(stamp)
         self.pairs_pushed += 1
         if due != due_r:  # both rings see the same stamps, so this cannot happen unless misused
             raise RuntimeError(f"StreamPipeline: left/right windows out of step at stamp {stamp} ns")
@@ -357,14 +540,40 @@ def stream_recording(pipe: StreamPipeline, left_stamps: np.ndarray, left_frames:
             raise ValueError(f"stream_recording: {side} has {st.size} stamps but {len(fr)} frames")
     frames = {"left": left_frames, "right": right_frames}
     stamps = {"left": ls, "right": rs}
+    g = pipe.gate
+    verdict = {side: screen_stamps(st, g.outlier_ns, g.regression_tolerance_ns, g.confirm_frames)
+               for side, st in stamps.items()}
     if order == "arrival":
-        for side, i in merged_frames(ls, rs):
+        # a dropped frame arrives where it was recorded, not where its bad stamp would sort it
+        keys = {side: _arrival_keys(stamps[side], verdict[side] == "") for side in SIDES}
+        for side, i in merged_frames(keys["left"], keys["right"]):
             yield from pipe.add(side, int(stamps[side][i]), frames[side][i])
     else:
+        # the gate's verdicts per stream (the same rule as live), then epochs of what it keeps
+        kept = {}
+        for side in SIDES:
+            for reason in verdict[side][verdict[side] != ""].tolist():
+                pipe.drops.add(side, reason)
+            kept[side] = np.flatnonzero(verdict[side] == "")
         current = 0
-        for side, i, epoch in epoch_frames(ls, rs, pipe.sync.regression_tolerance_ns):
+        for side, k, epoch in epoch_frames(ls[kept["left"]], rs[kept["right"]], pipe.sync.regression_tolerance_ns):
             if epoch != current:
                 yield from pipe.end_epoch(f"recording epoch {epoch}: a stream's stamps went back (clock reset)")
                 current = epoch
-            yield from pipe.add(side, int(stamps[side][i]), frames[side][i])
+            i = int(kept[side][k])
+            yield from pipe._add_screened(side, int(stamps[side][i]), frames[side][i])
     yield from pipe.flush()
+
+
+def _arrival_keys(stamps: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Merge keys of one stream: its stamps, a dropped frame's replaced by its recording neighbour's (previous kept)."""
+    keys = stamps.copy()
+    if keep.all():
+        return keys
+    idx = np.where(keep, np.arange(keys.size), -1)
+    prev = np.maximum.accumulate(idx)  # latest kept index at or before each frame
+    has = prev >= 0
+    keys[has] = stamps[prev[has]]
+    if not has.all() and keep.any():
+        keys[~has] = stamps[int(np.flatnonzero(keep)[0])]  # leading dropped frames: the first kept one's
+    return keys

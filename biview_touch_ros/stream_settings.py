@@ -7,12 +7,14 @@ the ML core, so the replay and the window cache read the file without ROS;
 
 :class:`StreamSettings` is what the frame -> pair -> window path
 (:class:`~biview_touch_ros.stream.StreamPipeline`) needs: T frames per window, stride S, the
-synchronizer's slop, queue bound and regression tolerance, and the gap that restarts the windows,
-all in ns. :meth:`StreamSettings.from_params` builds it from the inference node's parameter values
-and is the one place where their ms / s become ns (:func:`ms_to_ns`, :func:`s_to_ns`). The live
-node calls it on its current parameters, the replay (:meth:`StreamSettings.from_node_config`) and
-the window cache (``node_config`` of ``config/windows.yaml``) on the values in ``node.yaml``, so all
-three pair and window frames alike.
+synchronizer's slop, queue bound and regression tolerance, the gap that restarts the windows and
+the stamp-outlier rule (``outlier_ns``, ``outlier_confirm_frames``), all in ns, plus the tolerance of
+the paired input rate against the model's frame rate (``rate_tolerance``, relative).
+:meth:`StreamSettings.from_params` builds it from the inference node's parameter values and is the
+one place where their ms / s become ns (:func:`ms_to_ns`, :func:`s_to_ns`). The live node calls it
+on its current parameters, the replay (:meth:`StreamSettings.from_node_config`) and the window
+cache (``node_config`` of ``config/windows.yaml``) on the values in ``node.yaml``, so all three
+pair and window frames alike.
 
 No ROS import here.
 """
@@ -59,6 +61,11 @@ def _positive(doc: str) -> Field:
 WINDOW = Field("int", lo=1, hi=MAX_FRAMES, doc="T, frames per window; must equal the checkpoint's window")
 STRIDE = Field("int", lo=1, hi=MAX_FRAMES, doc="S, paired frames between two inferences (two emitted windows)")
 QUEUE_SIZE = Field("int", lo=1, hi=MAX_FRAMES, doc="bound of each side's synchronizer queue (frames)")
+RATE_TOLERANCE = Field("float", lo=0.0, hi=10.0, doc="largest relative deviation |measured / model - 1| of the "
+                       "paired input rate from the checkpoint's training frame rate before a WARN (node, replay) "
+                       "or an error (windows)")
+OUTLIER_CONFIRM = Field("int", lo=1, hi=1000, doc="consecutive frames that confirm a new timeline after a stamp "
+                        "jump (a bag loop, a clock reset); fewer are dropped as bad_stamp outliers")
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,12 @@ class StreamSettings(Settings):
         regression_tolerance_ns: a stamp this much older than its side's newest is a regression (reset), ns.
         stale_gap_ns: a gap between consecutive pair stamps above this restarts the windows, ns
             (the node's ``stale.timeout_s``: a stalled glove's old frames are never glued to new ones).
+        outlier_ns: a stamp more than this newer than its side's newest accepted stamp is a *jump*
+            (as is a stamp older by more than ``regression_tolerance_ns``, e.g. a stamp of 0), ns.
+        outlier_confirm_frames: a jump is a new timeline (a regression resets, as a bag loop should)
+            once this many consecutive frames of its side confirm it; fewer are dropped as ``bad_stamp``.
+        rate_tolerance: relative tolerance of the paired input rate against the model's frame rate
+            (:func:`~biview_touch_ros.stream.rate_mismatch`; node, replay and window cache alike).
     """
 
     TABLE: ClassVar = {
@@ -82,6 +95,9 @@ class StreamSettings(Settings):
         "queue_size": QUEUE_SIZE,
         "regression_tolerance_ns": Field("int", lo=0, doc="backward stamp step that counts as a regression, ns"),
         "stale_gap_ns": Field("int", lo=0, doc="pair-stamp gap above which the windows restart, ns"),
+        "outlier_ns": Field("int", lo=0, doc="forward stamp jump beyond which a frame is a suspected outlier, ns"),
+        "outlier_confirm_frames": OUTLIER_CONFIRM,
+        "rate_tolerance": RATE_TOLERANCE,
     }
     WHAT: ClassVar[str] = "stream settings"
 
@@ -91,6 +107,9 @@ class StreamSettings(Settings):
     queue_size: int
     regression_tolerance_ns: int
     stale_gap_ns: int
+    outlier_ns: int
+    outlier_confirm_frames: int
+    rate_tolerance: float
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any], source: str = "inference_node parameters") -> StreamSettings:
@@ -98,7 +117,8 @@ class StreamSettings(Settings):
 
         Args:
             params: ``{"window": T, "stride": S, "sync.slop_ms": ms, "sync.queue_size": n,
-                "sync.regression_tolerance_ms": ms, "stale.timeout_s": s, ...}`` (other keys ignored).
+                "sync.regression_tolerance_ms": ms, "sync.outlier_ms": ms, "sync.outlier_confirm_frames": n,
+                "stale.timeout_s": s, "frame_rate_tolerance": r, ...}`` (other keys ignored).
             source: where the values come from (error messages).
         """
         missing = [k for k in STREAM_PARAMS if k not in params]
@@ -111,6 +131,9 @@ class StreamSettings(Settings):
             "queue_size": params["sync.queue_size"],
             "regression_tolerance_ns": ms_to_ns(params["sync.regression_tolerance_ms"]),
             "stale_gap_ns": s_to_ns(params["stale.timeout_s"]),
+            "outlier_ns": ms_to_ns(params["sync.outlier_ms"]),
+            "outlier_confirm_frames": params["sync.outlier_confirm_frames"],
+            "rate_tolerance": params["frame_rate_tolerance"],
         }, source)
 
     @classmethod
@@ -128,7 +151,8 @@ class StreamSettings(Settings):
 
 #: the inference node's parameters that make up its :class:`StreamSettings` (a change rebuilds the pipeline)
 STREAM_PARAMS: tuple[str, ...] = ("window", "stride", "sync.slop_ms", "sync.queue_size",
-                                  "sync.regression_tolerance_ms", "stale.timeout_s")
+                                  "sync.regression_tolerance_ms", "sync.outlier_ms", "sync.outlier_confirm_frames",
+                                  "stale.timeout_s", "frame_rate_tolerance")
 
 
 # ------------------------------------------------------------------------------------------ node.yaml
@@ -149,6 +173,7 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
     "window": WINDOW,
     "stride": STRIDE,
     "frame_rate_hz": _positive("nominal glove frame rate (Hz): the expected input rate in diagnostics"),
+    "frame_rate_tolerance": RATE_TOLERANCE,
     "input_type": Field("choice", choices=INPUT_TYPES,
                         doc="glove message type: image (sensor_msgs/Image 32FC1 1xC, stamped) or "
                             "float32_multiarray (std_msgs/Float32MultiArray, stamped on arrival)"),
@@ -159,7 +184,11 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
         "queue_size": QUEUE_SIZE,
         "regression_tolerance_ms": Field("float", lo=0.0, doc="a stamp older than its side's newest by more than "
                                          "this is a regression (bag loop / clock reset) and resets queues and "
-                                         "windows (ms)"),
+                                         "windows (ms) once outlier_confirm_frames frames confirm it"),
+        "outlier_ms": Field("float", lo=0.0, doc="a stamp more than this newer than its side's newest is a jump "
+                            "(ms); a jump (or a regression) that fewer than outlier_confirm_frames consecutive "
+                            "frames confirm is an outlier, dropped and counted as bad_stamp, and resets nothing"),
+        "outlier_confirm_frames": OUTLIER_CONFIRM,
     }),
     "stale": Field("map", doc="a glove that stops sending", spec={
         "timeout_s": _positive("a glove with no frame for this long (steady clock, s) is stale; a gap this long "
@@ -176,6 +205,15 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
         "latency_samples": Field("int", lo=10, hi=1000000, doc="latency / inference-time samples kept for p50 / p99"),
         "min_rate_fraction": Field("float", lo=0.0, hi=1.0,
                                    doc="input rate below this fraction of frame_rate_hz is a WARN"),
+        "stall_warn_s": _positive("both gloves send but no pair formed, or no prediction went out beyond the "
+                                  "time a window takes to fill ((window + stride) frames at frame_rate_hz; no "
+                                  "allowance once window + stride pairs formed), for this long: WARN (s)"),
+        "stall_error_s": _positive("the same stall lasting this long: ERROR (s)"),
+        "drop_window_s": _positive("sliding window over which each glove's drop fraction is measured (s)"),
+        "drop_fraction_warn": Field("float", lo=0.0, hi=1.0, doc="a glove's fraction (0..1) of frames dropped "
+                                    "(any reason) or dropped by the synchronizer over drop_window_s above this: "
+                                    "WARN naming each reason"),
+        "drop_error_after_s": _positive("a drop fraction above drop_fraction_warn for this long: ERROR (s)"),
     }),
     "markers": Field("map", doc="~/markers (visualization_msgs/MarkerArray)", spec={
         "enabled": Field("bool", doc="publish ~/markers"),

@@ -29,9 +29,17 @@ epoch. Smaller out-of-order steps are inserted in order, or dropped as LATE when
 decided past them; with ``reorder_ns`` > 0, decisions wait until each side has moved that far past
 them, so frames arriving up to ``reorder_ns`` out of stamp order pair exactly as if in order.
 
-Thread safety: every method may be called from any thread. ``on_pair`` / ``on_reset`` run outside
-the internal lock, in emission order; a callback may call :meth:`TimeSynchronizer.add` (its pairs are
-delivered after the current ones). When several threads add concurrently, the thread already
+:class:`StampGate` screens each side's stamps before they reach the synchronizer (the
+:class:`~biview_touch_ros.stream.StreamPipeline` puts one in front of it): a stamp equal to its
+side's previous one is a duplicate, and a single frame far from its side's stamps (stamped 0, or
++1 h) is dropped as an outlier instead of resetting everything; a regression only reaches the
+synchronizer (and resets it) once a few consecutive frames confirm the new timeline.
+:func:`screen_stamps` gives the same verdicts for a recorded stream.
+
+Thread safety: every method of :class:`TimeSynchronizer` may be called from any thread (a
+:class:`StampGate` from one thread). ``on_pair`` / ``on_reset`` run outside the internal lock, in
+emission order; a callback may call :meth:`TimeSynchronizer.add` (its pairs are delivered after the
+current ones). When several threads add concurrently, the thread already
 delivering callbacks delivers the others' too, so :meth:`add` may return before the callbacks for
 its own pairs have run; its return value always holds exactly the pairs its call emitted.
 """
@@ -437,6 +445,123 @@ class TimeSynchronizer:
             with self._lock:
                 self._delivering = False
             raise
+
+
+#: Default forward stamp jump (ns) beyond which a frame is suspect (:class:`StampGate`).
+DEFAULT_OUTLIER_NS = 1_000_000_000
+#: Default number of consecutive frames that confirm a new timeline (:class:`StampGate`).
+DEFAULT_OUTLIER_CONFIRM_FRAMES = 3
+#: The drop reasons a :class:`StampGate` gives (from :data:`biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+GATE_DUPLICATE = "duplicate"
+GATE_BAD_STAMP = "bad_stamp"
+
+
+class StampGate:
+    """Screens each side's stamps ahead of the synchronizer: duplicates and single-frame outliers.
+
+    Per side, in arrival order (one side's decisions never depend on the other side's frames):
+
+    1. A stamp equal to the side's previous stamp is dropped as ``"duplicate"``.
+    2. A stamp more than ``regression_tolerance_ns`` older (a regression; a stamp of 0 in a stream
+       on a real clock) or more than ``outlier_ns`` newer (e.g. +1 h) than the side's newest
+       *accepted* stamp is a **jump**. A jump is held back, not passed on. Consecutive jumps of the
+       side that continue each other (each newer than the previous one by at most ``outlier_ns``)
+       form a chain; once the chain holds ``confirm_frames`` frames the new timeline is confirmed
+       and the whole chain is released in order (a confirmed regression then resets the
+       synchronizer as before: a bag loop, a clock reset). A frame that is not a jump, or a jump
+       that does not continue the chain, ends the chain: its frames are dropped as ``"bad_stamp"``
+       (an outlier costs nothing but itself: no reset, no other frame lost).
+    3. Everything else is accepted at once (out-of-order steps smaller than the regression
+       tolerance are left to the synchronizer, as before).
+
+    The side's first frame (no accepted stamp yet) is always accepted. ``confirm_frames == 1``
+    passes every jump on at once (no outlier rule). :func:`screen_stamps` applies the same rule
+    to a recorded stream.
+
+    Args:
+        outlier_ns: forward jump bound, ns >= 0.
+        regression_tolerance_ns: backward jump bound (the synchronizer's regression rule), ns >= 0.
+        confirm_frames: consecutive frames that confirm a jump (>= 1).
+    """
+
+    def __init__(self, outlier_ns: int = DEFAULT_OUTLIER_NS,
+                 regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
+                 confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES) -> None:
+        self.outlier_ns = _check_int("outlier_ns", outlier_ns, 0)
+        self.regression_tolerance_ns = _check_int("regression_tolerance_ns", regression_tolerance_ns, 0)
+        self.confirm_frames = _check_int("confirm_frames", confirm_frames, 1)
+        self._previous: dict[str, int | None] = {}
+        self._newest: dict[str, int | None] = {}
+        self._chain: dict[str, list[tuple[int, Any]]] = {}
+        self.clear()
+
+    def clear(self) -> list[tuple[str, int, Any, str]]:
+        """Forget every side's stamps (a new, unrelated stream); returns the held frames, dropped as bad_stamp."""
+        dropped = [(side, st, d, GATE_BAD_STAMP) for side, chain in self._chain.items() for st, d in chain]
+        self._previous = {s: None for s in SIDES}
+        self._newest = {s: None for s in SIDES}
+        self._chain = {s: [] for s in SIDES}
+        return dropped
+
+    def newest(self, side: str) -> int | None:
+        """The side's newest accepted stamp (None before its first frame)."""
+        return self._newest[side]
+
+    def held(self, side: str) -> int:
+        """Frames of ``side`` held back as an unconfirmed jump."""
+        return len(self._chain[side])
+
+    def _is_jump(self, ref: int, stamp: int) -> bool:
+        return stamp < ref - self.regression_tolerance_ns or stamp > ref + self.outlier_ns
+
+    def offer(self, side: str, stamp: int, data: Any) -> tuple[list[tuple[int, Any]], list[tuple[int, Any, str]]]:
+        """One frame of ``side``: (released ``[(stamp, data)]``, in order; dropped ``[(stamp, data, reason)]``)."""
+        if stamp == self._previous[side]:
+            return [], [(stamp, data, GATE_DUPLICATE)]
+        self._previous[side] = stamp
+        ref = self._newest[side]
+        chain = self._chain[side]
+        if ref is None or not self._is_jump(ref, stamp):
+            dropped = [(st, d, GATE_BAD_STAMP) for st, d in chain]
+            chain.clear()
+            self._newest[side] = stamp if ref is None else max(ref, stamp)
+            return [(stamp, data)], dropped
+        dropped = []
+        if chain and not chain[-1][0] < stamp <= chain[-1][0] + self.outlier_ns:
+            dropped = [(st, d, GATE_BAD_STAMP) for st, d in chain]
+            chain.clear()
+        chain.append((stamp, data))
+        if len(chain) < self.confirm_frames:
+            return [], dropped
+        released = list(chain)
+        chain.clear()
+        self._newest[side] = released[-1][0]  # the new timeline
+        return released, dropped
+
+    def flush(self) -> list[tuple[str, int, Any, str]]:
+        """End of stream: drop the held (unconfirmed) frames, as ``(side, stamp, data, "bad_stamp")``."""
+        dropped = [(side, st, d, GATE_BAD_STAMP) for side, chain in self._chain.items() for st, d in chain]
+        for chain in self._chain.values():
+            chain.clear()
+        return dropped
+
+
+def screen_stamps(stamps: Sequence[int] | np.ndarray, outlier_ns: int = DEFAULT_OUTLIER_NS,
+                  regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
+                  confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES) -> np.ndarray:
+    """(N,) the :class:`StampGate` verdict on one recorded stream: ``""`` kept, ``"duplicate"`` or ``"bad_stamp"``.
+
+    The frames of one side reach the gate in recording order, so this is exactly what a live
+    :class:`StampGate` (and :class:`~biview_touch_ros.stream.StreamPipeline`) decides for them.
+    """
+    gate = StampGate(outlier_ns, regression_tolerance_ns, confirm_frames)
+    verdict = np.full(len(stamps), "", dtype=object)
+    for i, t in enumerate(np.asarray(stamps).tolist()):
+        for _, j, reason in gate.offer("left", int(t), i)[1]:
+            verdict[j] = reason
+    for _, _, j, reason in gate.flush():
+        verdict[j] = reason
+    return verdict
 
 
 def stream_epochs(stamps: Sequence[int] | np.ndarray, regression_tolerance_ns: int) -> np.ndarray:

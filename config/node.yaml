@@ -14,6 +14,7 @@ inference_node:
     window: 60                # T frames; must equal the checkpoint's window
     stride: 5                 # paired frames between two inferences
     frame_rate_hz: 60.0       # nominal glove rate (diagnostics compare against it)
+    frame_rate_tolerance: 0.05  # paired input rate vs the checkpoint's training rate: beyond 5 % -> WARN
     input_type: image         # image (sensor_msgs/Image 32FC1 1xC) | float32_multiarray
     qos:
       profile: sensor_data    # sensor_data (best effort) | reliable
@@ -21,7 +22,9 @@ inference_node:
     sync:
       slop_ms: 8.0            # pair frames with |left - right| <= 8 ms (half a 60 Hz period)
       queue_size: 120         # per-side bound: 2 s at 60 Hz
-      regression_tolerance_ms: 500.0
+      regression_tolerance_ms: 500.0  # older than the side's newest by more -> regression (reset once confirmed)
+      outlier_ms: 1000.0      # newer than the side's newest by more -> a jump (a stamp of +1 h)
+      outlier_confirm_frames: 3   # a jump / regression is real after 3 consecutive frames; fewer -> bad_stamp
     stale:
       timeout_s: 0.5          # no frame for 0.5 s -> that glove is stale
       policy: stop            # stop | flag
@@ -32,6 +35,11 @@ inference_node:
       period_s: 1.0
       latency_samples: 1000
       min_rate_fraction: 0.5  # input below half the nominal rate -> WARN
+      stall_warn_s: 0.5       # frames arrive, no pair / prediction (beyond a window fill) for 0.5 s -> WARN
+      stall_error_s: 5.0      # ... for 5 s -> ERROR
+      drop_window_s: 1.0      # drop fractions over the last 1 s
+      drop_fraction_warn: 0.1 # > 10% of a glove's frames dropped in the window -> WARN (per reason)
+      drop_error_after_s: 5.0 # ... for 5 s -> ERROR
     markers:
       enabled: true
       max_rate_hz: 10.0

@@ -7,11 +7,12 @@ node_config: node.yaml           # TimeSynchronizer (biview_touch_ros.sync) and 
                                  # the node: sync.slop_ms (8 ms, half a 60 Hz period), sync.regression_tolerance_ms
                                  # (500 ms: a stamp this much older than its side's newest is a regression, a
                                  # reset) and stale.timeout_s (0.5 s: a gap between consecutive paired frames
-                                 # larger than this restarts the windows), so replay and training pair alike
+                                 # larger than this restarts the windows), so replay and training pair alike;
+                                 # its frame_rate_tolerance (5 %) bounds a bag's paired-frame rate against
+                                 # rate_hz (beyond it the bag is an error unless `--accept-rate`)
 window: null                     # override T here (null: take it from model_config)
 stride: 10                       # S, paired frames between consecutive windows (CLI --stride overrides)
 rate_hz: 60.0                    # nominal glove frame rate: frame <-> ms conversion for horizons and wrist motion
-rate_tolerance: 0.05             # a bag whose measured paired-frame rate differs by more (relative) is an error
 
 topics:                          # CLI --left-topic / --right-topic / ... override
   left: /glove/left/taxels

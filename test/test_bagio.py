@@ -408,10 +408,11 @@ def test_unsupported_type_on_glove_topic(tmp_path: Path, session: Session) -> No
 
 def test_taxel_width_mismatch_names_topic_got_expected(tmp_path: Path) -> None:
     s = make_session(10, c=200)
-    with pytest.raises(TaxelWidthError) as ei:
+    with pytest.raises(TaxelWidthError) as ei:  # every frame dropped: the bag as a whole is unusable
         read_glove_streams(write_session_bag(tmp_path / "bag", s, pose=False), num_taxels=C)
     msg = str(ei.value)
     assert "/glove/" in msg and "got 1x200 (200 taxels)" in msg and "expected 1x290 (290 taxels)" in msg
+    assert "all 10 messages of the topic (wrong_width 10)" in msg and ei.value.reason == "wrong_width"
 
 
 def test_taxel_width_mismatch_multiarray(tmp_path: Path) -> None:
@@ -425,8 +426,14 @@ def test_wrong_encoding(tmp_path: Path, session: Session) -> None:
     k = next(i for i, m in enumerate(msgs) if m[0] == TOPICS["right"])
     topic, typ, log, _ = msgs[k]
     msgs[k] = (topic, typ, log, image_msg(int(session.stamps[0]), np.zeros(C, np.float32), encoding="mono8"))
-    with pytest.raises(WrongEncodingError, match=r"/glove/right/taxels.*'mono8', expected '32FC1'"):
-        read_glove_streams(write_bag(tmp_path / "bag", msgs), num_taxels=C)
+    bag = write_bag(tmp_path / "bag", msgs)
+    with pytest.raises(WrongEncodingError, match=r"/glove/right/taxels.*'mono8', expected '32FC1'.*--strict"):
+        read_glove_streams(bag, num_taxels=C, strict=True)
+    g = read_glove_streams(bag, num_taxels=C)  # default: dropped and counted, the other frames kept
+    assert g.drops.as_dict() == {TOPICS["right"]: {"wrong_encoding": 1}}
+    assert len(g.right) == 89 and g.right.read == 90 and len(g.left) == 90
+    assert "message #0 has image encoding 'mono8'" in g.drop_examples()[TOPICS["right"]]["wrong_encoding"]
+    np.testing.assert_array_equal(g.right.dropped_index, [0])
 
 
 def test_nonfinite_frames_counted_and_skipped(tmp_path: Path) -> None:
@@ -453,7 +460,7 @@ def test_truncated_mcap_names_the_file(tmp_path: Path, session: Session, single:
     with pytest.raises(CorruptBagError) as ei:
         read_glove_streams(f if single else bag, num_taxels=C)
     err = ei.value
-    assert err.file == f and str(f) in str(err) and "truncated or corrupt" in str(err)
+    assert err.file == f and str(f) in str(err) and "truncated or corrupt" in str(err) and "--salvage" in str(err)
     assert err.offset is not None and 0 < err.offset <= size // 2
 
 
@@ -490,8 +497,12 @@ def test_corrupt_payload_reports_message_index(tmp_path: Path, session: Session)
         for i, (t, ty, lg, m) in enumerate(sorted(msgs, key=lambda m: m[2])):
             w.write(conns[t], lg, raw[:40] if (t, lg) == (topic, log) else TS.serialize_cdr(m, ty))
             _ = i
-    with pytest.raises(CorruptBagError, match=r"/glove/left/taxels.*cannot decode message #4 of the topic"):
-        read_glove_streams(bag, num_taxels=C)
+    with pytest.raises(CorruptBagError, match=r"/glove/left/taxels.*cannot decode message #4 of the topic") as ei:
+        read_glove_streams(bag, num_taxels=C, strict=True)
+    assert ei.value.reason == "truncated" and ei.value.topic == TOPICS["left"] and ei.value.topic_index == 4
+    g = read_glove_streams(bag, num_taxels=C)
+    assert g.drops.as_dict() == {TOPICS["left"]: {"truncated": 1}} and len(g.left) == 89
+    np.testing.assert_array_equal(g.left.stamps_ns, np.delete(session.stamps, 4))
 
 
 def test_missing_metadata_yaml(tmp_path: Path, session: Session) -> None:

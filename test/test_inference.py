@@ -103,16 +103,75 @@ def test_bad_checkpoint_files(tmp_path: Path, tiny_ckpt: Path, layout: HandLayou
         Predictor.from_checkpoint(tmp_path / "missing.pt")
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(tiny_ckpt.read_bytes()[:5000])
-    with pytest.raises(CheckpointError, match=r"trunc\.pt: not a readable checkpoint \(5000 bytes"):
+    with pytest.raises(CheckpointError, match=r"trunc\.pt: not a loadable checkpoint \(5000 bytes"):
         Predictor.from_checkpoint(trunc)
     txt = tmp_path / "notes.pt"
     txt.write_text("hello")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="not a loadable checkpoint"):
         Predictor.from_checkpoint(txt)
     other = tmp_path / "tensor.pt"
     torch.save({"weights": torch.zeros(3)}, other)
     with pytest.raises(CheckpointError, match="not a BiView-Touch checkpoint"):
         Predictor.from_checkpoint(other)
+
+
+class _Payload:
+    """Pickles to a call of os.getcwd: what a malicious file would run with unsafe loading (harmless here)."""
+
+    def __reduce__(self):
+        import os
+        return (os.getcwd, ())
+
+
+def test_unloadable_checkpoints_never_suggest_unsafe_loading(tmp_path: Path, tiny_ckpt: Path) -> None:
+    """torch advises retrying with weights_only=False (or allow-listing globals); the errors must not pass that on."""
+    import pickle
+
+    blob = torch.load(tiny_ckpt, weights_only=True)
+    blob["provenance"]["payload"] = _Payload()
+    evil = tmp_path / "evil.pt"
+    torch.save(blob, evil)
+    plain = tmp_path / "plain.pt"
+    plain.write_bytes(pickle.dumps(_Payload(), protocol=2))
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x95" + bytes(range(64)))
+    other = tmp_path / "object.pt"
+    torch.save({"format": "biview_touch_checkpoint", "x": Path("/tmp")}, other)
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(tiny_ckpt.read_bytes()[:5000])
+    for path, why in ((evil, r"refers to Python code \(posix\.getcwd\).*may be malicious"),
+                      (plain, r"refers to Python code \(posix\.getcwd\)"),  # a bare pickle, no torch zip
+                      (junk, "not a torch checkpoint"),
+                      (other, r"refers to Python code \(pathlib\.\w*Path\)"),
+                      (trunc, "truncated, corrupt or not a torch file")):
+        pattern = rf"{path.name}: not a loadable checkpoint \(\d+ bytes\): .*{why}"
+        with pytest.raises(CheckpointError, match=pattern) as err:
+            Predictor.from_checkpoint(path)
+        msg = str(err.value)
+        assert "weights_only" not in msg and "safe_globals" not in msg and "trusted source" not in msg, msg
+        assert err.value.__cause__ is None and err.value.__suppress_context__  # no chained torch advice either
+
+
+def test_checkpoint_records_the_training_frame_rate(tmp_path: Path, tiny_ckpt: Path, layout: HandLayout) -> None:
+    # older checkpoints (no recorded rate): the model config's heads.rate_hz
+    old = load_checkpoint(tiny_ckpt)
+    assert (old.frame_rate_hz, old.frame_rate_recorded) == (old.config.heads.rate_hz, False) == (60.0, False)
+    assert Predictor.from_checkpoint(tiny_ckpt).frame_rate_hz == 60.0
+    model = BiViewTouch(old.config, layout)
+    heads = ReadoutHeads(old.config, old.config.num_patches, layout.num_regions)
+    path = save_checkpoint(tmp_path / "rate.pt", model, layout, heads, frame_rate_hz=100.0)
+    ck = load_checkpoint(path)
+    assert (ck.frame_rate_hz, ck.frame_rate_recorded) == (100.0, True)
+    pred = Predictor.from_checkpoint(path)
+    assert pred.frame_rate_hz == 100.0
+    assert Predictor(pred.model, pred.heads, layout).frame_rate_hz == 60.0  # built directly: the config's rate
+    with pytest.raises(ValueError, match="frame rate must be a finite number of Hz > 0"):
+        save_checkpoint(tmp_path / "bad.pt", model, layout, heads, frame_rate_hz=0.0)
+    blob = torch.load(path, weights_only=True)
+    blob["frame_rate_hz"] = "fast"
+    torch.save(blob, tmp_path / "bad_rate.pt")
+    with pytest.raises(CheckpointError, match=r"bad_rate\.pt: invalid checkpoint: frame_rate_hz"):
+        load_checkpoint(tmp_path / "bad_rate.pt")
 
 
 def test_checkpoint_for_other_layout_or_config(tmp_path: Path, tiny_ckpt: Path, layout: HandLayout) -> None:

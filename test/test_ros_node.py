@@ -218,11 +218,15 @@ def test_stale_glove_then_recovery(policy: str, tiny_ckpt: Path, start_node, pro
     # the right glove returns: a fresh window must fill before predictions resume (no mixing)
     probe.clear()
     probe.publish_pairs(left[back:], right[back:], stamps[back:], rate)
+    out = node.output()  # before both gloves go stale at the end
     assert probe.wait_for(lambda: len(probe.snapshot()) >= 3, timeout=20.0), node.output()
     after = [r for r in probe.snapshot() if r.values["status/right_stale"] == 0.0]
     assert after and after[0].stamp_ns == int(stamps[back + T - 1])
     assert all(r.stamp_ns >= int(stamps[back + T - 1]) for r in after)
     assert probe.wait_for(lambda: probe.status("staleness").get("level") == 0, timeout=5.0)
+    # every pipeline reset is logged once, with its reason
+    assert out.count("right glove recovered; the windows restart") == 1, out
+    assert out.count("right glove stale; the windows restart") == (1 if policy == "stop" else 0), out
 
 
 def test_stamp_regression_resets_without_mixing(tiny_ckpt: Path, start_node, probe: GraphProbe) -> None:
@@ -244,6 +248,10 @@ def test_stamp_regression_resets_without_mixing(tiny_ckpt: Path, start_node, pro
     np.testing.assert_allclose([recs[1].values[k] for k in names], want, rtol=1e-4, atol=1e-5)
     assert probe.wait_for_diagnostics(2)
     assert int(probe.status("sync")["resets"]) == 1  # exactly the one regression
+    # every reset logged once with its reason: the regression, then (the gloves stop) the stale ones
+    out = node.output()
+    assert out.count("pipeline reset #1: left stamp regression") == 1, out
+    assert out.count("pipeline reset #") == int(probe.status("inference")["pipeline_resets"]), out
 
 
 def _rss_kib(pid: int) -> int:

@@ -13,13 +13,27 @@ from diagnostic_msgs.msg import DiagnosticStatus
 
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics, diagnostics_to_dict
+from biview_touch_ros.ros.diagnostics import (
+    DropWindow,
+    FaultLimits,
+    FaultMonitor,
+    KeyedThrottle,
+    NodeHealth,
+    RateMeter,
+    SampleStats,
+    Stall,
+    StallTimer,
+    WindowedCounts,
+    build_diagnostics,
+    diagnostics_to_dict,
+)
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle, intensity_colours
 from biview_touch_ros.ros.messages import (
     STATUS_NAMES,
     FrameError,
     frame_to_image,
     frame_to_multiarray,
+    image_stamp_ns,
     image_to_frame,
     joint_state_names,
     joint_state_to_dict,
@@ -27,6 +41,7 @@ from biview_touch_ros.ros.messages import (
     ns_to_stamp,
     prediction_to_joint_state,
     stamp_to_ns,
+    type_mismatches,
 )
 from biview_touch_ros.ros.worker import InferenceWorker, LatestSlot, ModelLoader
 from biview_touch_ros.schema import ConfigError
@@ -73,6 +88,25 @@ def test_non_finite_and_multiarray() -> None:
     with pytest.raises(FrameError, match="holds 289 values") as info:
         multiarray_to_frame(frame_to_multiarray(g[:-1]), C)
     assert info.value.reason == "wrong_width"
+
+
+def test_negative_image_stamp_is_a_bad_stamp_and_type_mismatches_are_named() -> None:
+    msg = frame_to_image(np.zeros(C, np.float32), 5, "x")
+    assert image_stamp_ns(msg) == 5
+    msg.header.stamp.sec = -3
+    with pytest.raises(FrameError, match="negative") as info:
+        image_stamp_ns(msg, "left/taxels")
+    assert info.value.reason == "bad_stamp"
+
+    class Info:
+        def __init__(self, kind: str, node: str, ns: str = "/") -> None:
+            self.topic_type, self.node_name, self.node_namespace = kind, node, ns
+
+    pubs = [Info("sensor_msgs/msg/Image", "glove"), Info("std_msgs/msg/Float32MultiArray", "probe", "/lab"),
+            Info("std_msgs/msg/Float32MultiArray", "probe", "/lab")]
+    assert type_mismatches("sensor_msgs/msg/Image", pubs) == [
+        "std_msgs/msg/Float32MultiArray from /lab/probe (expected sensor_msgs/msg/Image)"]
+    assert type_mismatches("sensor_msgs/msg/Image", pubs[:1]) == []
 
 
 def test_prediction_message_names_values_stamp() -> None:
@@ -231,6 +265,126 @@ def test_diagnostics_levels_and_values() -> None:
     assert d["n: staleness"]["level"] == DiagnosticStatus.WARN[0] and "right" in d["n: staleness"]["message"]
     assert d["n: inference"]["level"] == DiagnosticStatus.ERROR[0]
     assert d["n: inputs"]["level"] == 1 and "left 10.0 Hz" in d["n: inputs"]["message"]
+
+
+def test_windowed_counts_stall_timer_and_keyed_throttle() -> None:
+    w = WindowedCounts(window_s=1.0)
+    assert w.delta() == ({}, 0.0)
+    for i in range(31):  # 3 s at 10 Hz; counter "a" grows 5 per sample
+        w.sample(i * 0.1, {"a": 5 * i, "b": 7})
+    delta, span = w.delta()
+    assert delta == {"a": 50, "b": 0} and span == pytest.approx(1.0)
+    w.sample(3.1, {"a": 3, "b": 7})  # a counter that restarted counts from 0
+    assert w.delta()[0]["a"] == 3
+    for i in range(1000):  # dense samples replace the newest one: memory stays bounded
+        w.sample(4.0 + i * 1e-4, {"a": i})
+    assert len(w._samples) <= 256
+
+    t = StallTimer(idle_s=0.5)
+    assert t.stall(0.0) is None
+    t.feed(1.0, "left")
+    t.feed(1.2, "right")
+    t.feed(1.4, "left")
+    assert t.stall(1.5) == (pytest.approx(0.5), {"left": 2, "right": 1})
+    t.done(1.6)
+    assert t.stall(1.7) is None
+    t.feed(2.0, "left")
+    assert t.stall(2.6) is None  # the inputs paused: staleness, not a stall
+    t.feed(3.0, "left")  # a new episode starts after the pause
+    assert t.stall(3.1) == (pytest.approx(0.1), {"left": 1})
+
+    th = KeyedThrottle(period_s=5.0)
+    assert th.allow(("left", "wrong_width"), 0.0) == 0
+    assert th.allow(("left", "non_finite"), 0.1) == 0  # another reason is not throttled by the first
+    assert th.allow(("left", "wrong_width"), 1.0) is None and th.allow(("left", "wrong_width"), 2.0) is None
+    assert th.allow(("left", "wrong_width"), 5.5) == 2  # the next message says how many were held back
+
+
+def test_fault_monitor_stalls_and_drop_fractions() -> None:
+    lim = FaultLimits(stall_warn_s=0.5, stall_error_s=2.0, drop_window_s=1.0, drop_fraction_warn=0.1,
+                      drop_error_after_s=3.0)
+    m = FaultMonitor(lim, active_s=0.5, now=0.0)
+    drops = {"left": {"duplicate": 0}, "right": {"duplicate": 0}}
+    sync = {"received": {"left": 0, "right": 0}, "dropped": {"left": {"unmatched": 0, "reset": 0}, "right": {}}}
+    for i in range(1, 41):  # 2 s at 20 Hz per glove; left frames all duplicates, nothing pairs
+        t = i * 0.05
+        m.received("left", t)
+        m.received("right", t)
+        drops["left"]["duplicate"] = i
+        sync["received"]["right"] = i
+        sync["dropped"]["left"]["reset"] = i  # reset drops do not count towards the fraction
+        m.sample(t, {"left": i, "right": i}, drops, sync)
+    fw = m.frame_window["left"]
+    assert fw.fraction == pytest.approx(1.0) and fw.dropped == {"duplicate": 20} and fw.offered == 20
+    assert fw.high_for_s == pytest.approx(1.9)  # high since the second sample (the first has no window yet)
+    assert m.frame_window["right"] == DropWindow(pytest.approx(1.0), 20, {}, 0.0)
+    assert m.sync_window["left"].total == 0
+    pair, pred = m.stalls(2.0, fill_s=1.0, window_pairs=65)
+    assert pair is not None and pair.age_s == pytest.approx(1.95) and pair.frames == {"left": 39, "right": 40}
+    assert pred is not None and pred.excess_s == pytest.approx(0.95) and not pred.pairs_overdue
+    m.paired(2.0, 70)  # pairs form but no prediction: overdue without the fill allowance
+    pair, pred = m.stalls(2.0, fill_s=1.0, window_pairs=65)
+    assert pair is None and pred.pairs_overdue and pred.excess_s == pytest.approx(1.95)
+    m.published(2.1)
+    assert m.stalls(2.1, 1.0, 65) == (None, None)
+    m.received("left", 2.6)  # one glove only (the right one silent for 0.6 s): no pair is due, no stall
+    assert m.stalls(2.7, 1.0, 65) == (None, None)
+    assert m.sending(2.7) == {"left": True, "right": False}
+
+
+def test_diagnostics_faults_levels_and_messages() -> None:
+    lim = FaultLimits(stall_warn_s=0.5, stall_error_s=2.0, drop_window_s=1.0, drop_fraction_warn=0.1,
+                      drop_error_after_s=3.0)
+    half = DropWindow(1.0, 60, {"wrong_width": 30}, 0.8)
+    d = diagnostics_to_dict(build_diagnostics(_health(
+        limits=lim, frame_window={"left": half, "right": DropWindow(1.0, 60)},
+        pair_stall=Stall(2.5, 0.0, {"left": 150, "right": 150}),
+        inference_stall=Stall(1.2, 0.0, {"left": 70, "right": 70}, allowance_s=1.0),
+        rate_problem="paired input rate 100.0 Hz differs from the model's 60.0 Hz by 67 % (tolerance 5 %)",
+        pair_rate_hz=100.0, model_rate_hz=60.0, rate_tolerance=0.05,
+        pair_dt={"n": 3, "mean_ms": 0.5, "median_ms": 0.25, "p95_abs_ms": 1.0, "max_abs_ms": 2.0},
+        type_mismatches={"/left/taxels": ["std_msgs/msg/Float32MultiArray from /probe (expected "
+                                          "sensor_msgs/msg/Image)"]})))
+    inputs, sync, inf = d["n: inputs"], d["n: sync"], d["n: inference"]
+    assert inputs["level"] == 1  # the left glove still sends readable frames: the mismatch is a WARN
+    assert "type mismatch on /left/taxels: std_msgs/msg/Float32MultiArray from /probe" in inputs["message"]
+    assert "dropped left 30 of 60 frames in 1.0 s (50%: wrong_width 30) > 10% for 0.8 s" in inputs["message"]
+    assert "paired input rate 100.0 Hz differs from the model's 60.0 Hz" in inputs["message"]
+    assert inputs["left.last_1s.drop.wrong_width"] == "30" and inputs["left.last_1s.drop_fraction"] == "0.500"
+    assert inputs["pair_rate_hz"] == "100.000" and inputs["model_rate_hz"] == "60.000"
+    assert sync["level"] == 2 and sync["message"].startswith("no pair for 2.5 s while both gloves send (since ")
+    assert "300 frames since: left 150, right 150" in sync["message"]
+    assert sync["pair_dt.median_ms"] == "0.250" and sync["pair_dt.max_abs_ms"] == "2.000"
+    assert inf["level"] == 0  # 1.2 s, of which 1.0 s is a window filling: not overdue yet
+    d = diagnostics_to_dict(build_diagnostics(_health(
+        limits=lim, frame_window={"left": DropWindow(1.0, 60, {"duplicate": 60}, 3.5), "right": DropWindow()},
+        inference_stall=Stall(1.6, 0.0, {"left": 90}, allowance_s=1.0),
+        type_mismatches={"/right/taxels": ["sensor_msgs/msg/Image from /x (expected std_msgs/msg/"
+                                           "Float32MultiArray)"]})))
+    inputs, inf = d["n: inputs"], d["n: inference"]
+    assert inputs["level"] == 2  # sustained drops; and nothing readable from the right glove
+    assert inputs["message"].startswith("type mismatch on /right/taxels") or inputs["message"].startswith("dropped")
+    assert inf["level"] == 1 and "no prediction for 1.6 s while frames arrive" in inf["message"]
+    assert "a window fills in 1.0 s" in inf["message"]
+    ok = diagnostics_to_dict(build_diagnostics(_health(pair_rate_hz=60.0, model_rate_hz=60.0)))
+    assert ok["n: inputs"]["message"] == "inputs at nominal rate (paired 60.0 Hz, model 60 Hz)"
+    assert {v["level"] for v in ok.values()} == {0}
+
+
+def test_fault_limits_come_from_node_yaml() -> None:
+    p = P.load_defaults(P.INFERENCE_NODE)
+    lim = FaultLimits.from_params(p)
+    assert lim == FaultLimits(min_rate_fraction=p["diagnostics.min_rate_fraction"],
+                              stall_warn_s=p["diagnostics.stall_warn_s"], stall_error_s=p["diagnostics.stall_error_s"],
+                              drop_window_s=p["diagnostics.drop_window_s"],
+                              drop_fraction_warn=p["diagnostics.drop_fraction_warn"],
+                              drop_error_after_s=p["diagnostics.drop_error_after_s"])
+    specs = P.spec_table(P.INFERENCE_SPECS)
+    for name in ("stall_warn_s", "stall_error_s", "drop_window_s", "drop_fraction_warn", "drop_error_after_s"):
+        spec = specs[f"diagnostics.{name}"]
+        assert spec.description and not spec.read_only  # documented, changeable at runtime
+    assert "(s)" in specs["diagnostics.stall_warn_s"].description
+    assert P.check_value(specs["diagnostics.drop_fraction_warn"], 1.5) is not None
 
 
 # ----------------------------------------------------------------------------- worker threads

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 import numpy as np
 import pytest
 
-from biview_touch_ros.sync import DropReason, Pair, TimeSynchronizer, stream_epochs
+from biview_touch_ros.sync import DropReason, Pair, StampGate, TimeSynchronizer, screen_stamps, stream_epochs
 
 MS = 1_000_000
 PERIOD = 16_666_667  # 60 Hz, ns
@@ -455,3 +455,56 @@ def test_stream_epochs_follow_the_regression_rule() -> None:
     # a step back within the tolerance stays in the epoch and does not lower its newest stamp
     assert stream_epochs([0, 10, 20, 16, 21, 0, 10, 3], regression_tolerance_ns=5).tolist() == [0, 0, 0, 0, 0, 1, 1, 2]
     assert stream_epochs([], regression_tolerance_ns=5).dtype == np.int64
+
+
+# ----------------------------------------------------------------------------- the stamp gate
+
+T0 = 1_000_000_000_000
+HOUR = 3_600_000_000_000
+
+
+def gate_verdicts(stamps: list[int], **kw) -> list[str]:
+    return screen_stamps(np.array(stamps, np.int64), outlier_ns=1000 * MS, regression_tolerance_ns=500 * MS,
+                         **kw).tolist()
+
+
+def test_stamp_gate_drops_single_outliers_and_confirms_new_timelines() -> None:
+    t = [T0 + i * PERIOD for i in range(10)]
+    ok = [""] * 10
+    assert gate_verdicts(t) == ok
+    assert gate_verdicts(t[:4] + [0] + t[5:]) == ok[:4] + ["bad_stamp"] + ok[5:]
+    assert gate_verdicts(t[:4] + [t[4] + HOUR] + t[5:]) == ok[:4] + ["bad_stamp"] + ok[5:]
+    # two jumps that do not continue each other (0, then +1 h): two outliers
+    assert gate_verdicts(t[:4] + [0, t[5] + HOUR] + t[6:]) == ok[:4] + ["bad_stamp"] * 2 + ok[6:]
+    # a regression of two frames is dropped, three consecutive frames are a new timeline (kept: the synchronizer resets)
+    loop = [T0 - 5_000_000_000 + i * PERIOD for i in range(5)]
+    assert gate_verdicts(t[:5] + loop[:2] + t[5:]) == ok[:5] + ["bad_stamp"] * 2 + ok[5:]
+    assert gate_verdicts(t[:5] + loop) == ok[:5] + [""] * 5
+    assert gate_verdicts(t[:5] + loop, confirm_frames=6) == ok[:5] + ["bad_stamp"] * 5  # never confirmed
+    # a forward jump (a 2 s stall) is held back, then confirmed: nothing lost
+    assert gate_verdicts(t[:5] + [s + 2_000_000_000 for s in t[5:]]) == ok
+    # repeated stamps: duplicates, even of a bad stamp (a run of zeros never confirms)
+    assert gate_verdicts(t[:3] + [t[2]] + t[3:]) == ok[:3] + ["duplicate"] + ok[3:]
+    assert gate_verdicts(t[:4] + [0, 0, 0, 0] + t[4:]) == ok[:4] + ["bad_stamp"] + ["duplicate"] * 3 + ok[4:]
+    # a step back within the regression tolerance is the synchronizer's business (late / out of order)
+    assert gate_verdicts(t[:5] + [t[3] + 1] + t[5:]) == ok[:5] + [""] + ok[5:]
+    # confirm_frames = 1 is the old rule: every stamp passes
+    assert gate_verdicts(t[:4] + [0] + t[5:], confirm_frames=1) == ok
+
+
+def test_stamp_gate_releases_in_order_and_per_side() -> None:
+    gate = StampGate(outlier_ns=1000 * MS, regression_tolerance_ns=500 * MS, confirm_frames=2)
+    assert gate.offer("left", T0, "a") == ([(T0, "a")], [])
+    assert gate.offer("right", 5, "r") == ([(5, "r")], [])  # each side has its own history
+    assert gate.offer("left", 7, "b") == ([], [])  # held back
+    assert gate.held("left") == 1 and gate.newest("left") == T0
+    assert gate.offer("left", 8, "c") == ([(7, "b"), (8, "c")], [])  # confirmed: released in order
+    assert gate.newest("left") == 8
+    assert gate.offer("left", 8, "d") == ([], [(8, "d", "duplicate")])
+    assert gate.offer("left", T0 + HOUR, "e") == ([], [])
+    assert gate.flush() == [("left", T0 + HOUR, "e", "bad_stamp")]
+    assert gate.offer("left", T0, "f") == ([], [])  # the history stays after a flush
+    assert gate.clear() == [("left", T0, "f", "bad_stamp")]
+    assert gate.offer("left", T0, "g") == ([(T0, "g")], [])
+    with pytest.raises(ValueError, match="confirm_frames must be >= 1"):
+        StampGate(confirm_frames=0)

@@ -101,6 +101,21 @@ def test_resume_refuses_other_settings_and_missing_state(cache, tmp_path):
         P.Pretrainer(cache, tmp_path / "empty", cfg, resume=True, progress=False)
 
 
+def test_checkpoints_record_the_caches_frame_rate(cache, tmp_path):
+    """The backbone checkpoint carries the rate of the windows it was trained on; the random-init control keeps it."""
+    from biview_touch_ros.train.probe import random_init_checkpoint
+
+    rate = float(open_cache(cache).meta["rate_hz"])
+    tr = P.Pretrainer(cache, tmp_path / "run", tiny(steps=2, batch_size=2), progress=False)
+    assert tr.frame_rate_hz == rate
+    tr.save()
+    ck = load_checkpoint(tmp_path / "run" / P.CHECKPOINT_FILE)
+    assert (ck.frame_rate_hz, ck.frame_rate_recorded) == (rate, True)
+    control = load_checkpoint(random_init_checkpoint(tmp_path / "run" / P.CHECKPOINT_FILE, tmp_path / "rand.pt",
+                                                     tr.layout, seed=1))
+    assert (control.frame_rate_hz, control.frame_rate_recorded) == (rate, True)
+
+
 @pytest.mark.parametrize("variant", ["within", "no_sync", "no_layout", "dense"])
 def test_variants_use_their_own_objective_terms(cache, tmp_path, variant):
     cfg = tiny(steps=2, batch_size=4, log_every=1, variant=variant)

@@ -250,15 +250,21 @@ def test_errors_duplicate_session_existing_output_rate(tmp_path: Path, cfg) -> N
     a = write_session_bag(tmp_path / "a", s, force=False, pose=False, custom=session_json("same"))
     b = write_session_bag(tmp_path / "b", s, force=False, pose=False, custom=session_json("same"))
     with pytest.raises(WindowsError, match=r"session id 'same' of bag .*b was already used by bag .*a"):
-        build_cache([a, b], tmp_path / "c", cfg)
+        build_cache([a, b], tmp_path / "c", cfg, strict=True)
     assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c.partial-*"))  # nothing half-written
-    build_cache([a], tmp_path / "c", cfg)
+    meta = build_cache([a, b], tmp_path / "c", cfg)  # default: b is listed as failed, a is kept
+    assert [r["session_id"] for r in meta["sessions"]] == ["same"] and meta["sources"][0]["bag"] == str(a.resolve())
+    (fail,) = meta["failed_bags"]
+    assert fail["bag"] == str(b) and "session id 'same' of bag" in fail["reason"] and "already used" in fail["reason"]
+    assert meta["num_windows"] == expected_windows(70, 10)
     with pytest.raises(WindowsError, match="exists"):
         build_cache([a], tmp_path / "c", cfg)
     build_cache([a], tmp_path / "c", cfg, overwrite=True)
+    assert not list(tmp_path.glob(".c.*"))  # neither staging nor the replaced cache is left
     with pytest.raises(WindowsError, match="not a window cache"):
         build_cache([a], tmp_path / "a", cfg, overwrite=True)
-    with pytest.raises(WindowsError, match=r"paired frames arrive at 60.000 Hz but the config expects rate_hz 100"):
+    with pytest.raises(WindowsError, match=r"paired input rate 60.0 Hz differs from the model's 100.0 Hz.*"
+                                           r"--accept-rate"):
         build_cache([a], tmp_path / "d", dataclasses.replace(cfg, rate_hz=100.0))
     with pytest.raises(WindowsError, match="no metadata.json|not a window cache"):
         WindowCache(tmp_path / "a")

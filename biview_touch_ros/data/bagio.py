@@ -16,6 +16,15 @@ wrist pose topics) out of a bag in one pass and decodes the CDR payloads in batc
 
 Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
 
+Malformed frames (skip-and-count): a message that cannot be used as a frame is dropped and counted
+per topic under its reason of :data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS` (the node's
+names: ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``non_finite``,
+``bad_stamp``, ``undecodable``), every other frame is kept (:attr:`TopicStream.drops`,
+:attr:`GloveStreams.drops`); ``strict=True`` raises a :class:`MalformedFrameError` on the first one
+instead. A truncated or corrupt MCAP file is an error unless ``salvage=True``: then the records up
+to the break are read (the mcap library's non-seeking stream reader) and what was lost is reported
+(:class:`SalvageReport`, :attr:`BagInfo.salvaged`).
+
 Every failure is a :class:`BagError` subclass (a ``ValueError``) whose message says what was wrong,
 where (bag, file, topic, message index or byte offset) and what was expected.
 """
@@ -34,6 +43,7 @@ import numpy as np
 import yaml
 
 from biview_touch_ros.data import cdr
+from biview_touch_ros.frame_faults import DropCounts
 
 SESSION_KEY = "biview_touch/session"
 SUPPORTED_METADATA_VERSIONS = (4, 5, 6, 7, 8, 9)
@@ -107,12 +117,50 @@ class UnsupportedMessageTypeError(BagError):
     """A glove / force / pose topic carries a message type we do not decode."""
 
 
-class TaxelWidthError(BagError):
-    """A frame's taxel count does not match the hand layout."""
+class MalformedFrameError(BagError):
+    """A message that cannot be used as a frame (raised only with ``strict=True``; otherwise dropped and counted).
+
+    Attributes:
+        reason: its drop reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+        topic: the topic it was read from.
+        message_index: its index among the topic's messages (read order).
+    """
+
+    def __init__(self, msg: str, *, reason: str = "undecodable", topic: str = "",
+                 message_index: int | None = None) -> None:
+        super().__init__(msg)
+        self.reason = reason
+        self.topic = topic
+        self.message_index = message_index
 
 
-class WrongEncodingError(BagError):
+class TaxelWidthError(MalformedFrameError):
+    """A frame's taxel count (``wrong_width``) or image shape (``wrong_shape``) does not match the hand layout."""
+
+
+class WrongEncodingError(MalformedFrameError):
     """A glove Image is not ``32FC1``."""
+
+
+class NonFiniteFrameError(MalformedFrameError):
+    """A frame holds NaN / inf values."""
+
+
+class CorruptFrameError(CorruptBagError, MalformedFrameError):
+    """A message payload that cannot be decoded (``truncated``, ``bad_stamp``, ``undecodable``)."""
+
+    def __init__(self, msg: str, *, reason: str, topic: str, topic_index: int | None, file: Path | None = None,
+                 message_index: int | None = None) -> None:
+        CorruptBagError.__init__(self, msg, file=file, message_index=message_index)
+        self.reason = reason
+        self.topic = topic
+        self.topic_index = topic_index
+
+
+_STRICT_ERRORS: dict[str, type[MalformedFrameError]] = {
+    "wrong_encoding": WrongEncodingError, "wrong_shape": TaxelWidthError, "wrong_width": TaxelWidthError,
+    "non_finite": NonFiniteFrameError,
+}
 
 
 # ============================================================================= bag info
@@ -143,6 +191,7 @@ class BagInfo:
         custom_data: the metadata ``custom_data`` mapping (str -> str).
         session: the parsed ``biview_touch/session`` JSON, or ``None`` when absent.
         size_bytes: total size of the storage files.
+        salvaged: one :class:`SalvageReport` per storage file read only up to a break (``salvage=True``).
     """
 
     path: Path
@@ -157,6 +206,7 @@ class BagInfo:
     custom_data: dict[str, str] = field(default_factory=dict)
     session: dict[str, Any] | None = None
     size_bytes: int = 0
+    salvaged: tuple[SalvageReport, ...] = ()
 
     @property
     def duration_ns(self) -> int:
@@ -168,6 +218,48 @@ class BagInfo:
         if not self.topics:
             return "(no topics)"
         return ", ".join(f"{t.name} [{t.msgtype}] ({t.count} msgs)" for t in self.topics.values())
+
+
+@dataclass(frozen=True)
+class SalvageReport:
+    """What salvaging one truncated / corrupt MCAP file recovered and lost.
+
+    Attributes:
+        file: the storage file.
+        size_bytes: its size.
+        intact_bytes: byte offset after the last record read intact (the rest is lost).
+        messages: messages recovered from it (all topics).
+        last_log_ns: log time of the last recovered message (``None``: none recovered).
+        error: why reading stopped.
+        expected_messages: the bag's message count per its metadata.yaml (``None``: unknown).
+    """
+
+    file: Path
+    size_bytes: int
+    intact_bytes: int
+    messages: int
+    last_log_ns: int | None
+    error: str
+    expected_messages: int | None = None
+
+    @property
+    def lost_bytes(self) -> int:
+        """Bytes after the break."""
+        return max(0, self.size_bytes - self.intact_bytes)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able record (the offline tools' ``salvaged`` summary entry)."""
+        return {"file": str(self.file), "size_bytes": self.size_bytes, "intact_bytes": self.intact_bytes,
+                "lost_bytes": self.lost_bytes, "messages_recovered": self.messages,
+                "expected_messages": self.expected_messages, "last_good_log_ns": self.last_log_ns,
+                "error": self.error}
+
+    def line(self) -> str:
+        """One human line: what was recovered and lost."""
+        last = "none" if self.last_log_ns is None else f"{self.last_log_ns} ns"
+        exp = f" of {self.expected_messages}" if self.expected_messages is not None else ""
+        return (f"salvaged {self.file}: {self.messages}{exp} messages recovered up to byte {self.intact_bytes} of "
+                f"{self.size_bytes} ({self.lost_bytes} bytes lost, last good log time {last}; {self.error})")
 
 
 def _parse_session(custom: dict[str, str], where: str) -> dict[str, Any] | None:
@@ -220,9 +312,17 @@ def _scan_mcap(path: Path) -> tuple[bool, int, int, str]:
                 if isinstance(rec, Message):
                     n += 1
         except Exception as exc:  # noqa: BLE001 - any parse failure is the diagnosis we report
-            detail = str(exc)
-            return False, good, n, f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
+            return False, good, n, _mcap_break(exc)
     return True, good, n, ""
+
+
+def _mcap_break(exc: BaseException) -> str:
+    """Why an MCAP record stream stopped, in words."""
+    name = type(exc).__name__
+    if name == "EndOfFile":
+        return "EndOfFile: the file ends inside a record (truncated)"
+    detail = str(exc)
+    return f"{name}: {detail}" if detail else name
 
 
 def _scan_sqlite(path: Path) -> tuple[bool, str]:
@@ -252,7 +352,8 @@ def _diagnose(files: Sequence[Path], cause: BaseException, what: str, message_in
                 return CorruptBagError(
                     f"{what}: MCAP file {f} is truncated or corrupt: readable up to byte offset {offset} of "
                     f"{size} ({n} messages intact before it); {detail}. Expected a complete MCAP file ending in "
-                    "a footer -- was the recording interrupted? (`mcap recover` can salvage the intact part)",
+                    "a footer -- was the recording interrupted? Pass --salvage (salvage=True) to read the intact "
+                    f"part: {size - offset} bytes would be lost",
                     file=f, offset=offset, message_index=message_index,
                 )
         elif f.suffix == ".db3":
@@ -265,8 +366,10 @@ def _diagnose(files: Sequence[Path], cause: BaseException, what: str, message_in
                 )
     where = f" at message #{message_index}" if message_index is not None else ""
     names = ", ".join(str(f) for f in files)
+    hint = "; pass --salvage (salvage=True) to read the records that are intact" if any(
+        f.suffix == ".mcap" for f in files) else ""
     return CorruptBagError(
-        f"{what}: cannot read the bag{where} ({type(cause).__name__}: {cause}); storage files: {names}",
+        f"{what}: cannot read the bag{where} ({type(cause).__name__}: {cause}); storage files: {names}{hint}",
         file=files[0] if len(files) == 1 else None, message_index=message_index,
     )
 
@@ -395,6 +498,146 @@ class _SqliteBackend:
             self._con.close()
 
 
+class _SalvageMcapBackend:
+    """MCAP storage file(s) read record by record up to the first break (``salvage=True``).
+
+    Uses the mcap library's non-seeking :class:`~mcap.stream_reader.StreamReader` (no summary,
+    footer or index needed): every record before the break (a truncated tail, a bad CRC) is read,
+    what follows is lost and reported in :attr:`reports`. Messages are yielded in log-time order.
+
+    Args:
+        path: the bag as given.
+        files: its MCAP storage files, in read order.
+        message_compression: per-message zstd (rosbag2 ``compression_mode: message``).
+        expected_messages: the bag's message count per its metadata (for the report).
+    """
+
+    def __init__(self, path: Path, files: Sequence[Path], *, message_compression: bool = False,
+                 expected_messages: int | None = None) -> None:
+        self.files = tuple(files)
+        self._path = path
+        self._zstd = message_compression
+        self._topics: dict[str, TopicInfo] = {}
+        self.custom: tuple[int | None, dict[str, str]] = (None, {})
+        self.reports: list[SalvageReport] = []
+        lo, hi, total = None, None, 0
+        counts: dict[str, int] = {}
+        types: dict[str, str] = {}
+        for f in self.files:
+            n, last = 0, None
+            for _, _, log_ns, _ in self._records(f, None, types, counts):
+                n += 1
+                last = log_ns if last is None else max(last, log_ns)
+            if last is not None:
+                first = self._first_log
+                lo = first if lo is None else min(lo, first)
+                hi = last if hi is None else max(hi, last)
+            total += n
+            ok, good, detail = self._last_scan
+            listed = None if not ok else _mcap_summary_count(f)
+            if ok and listed is not None and listed > n:  # the stream went on past damaged records
+                detail = (f"damaged records skipped: the stream reader recovered {n} of the {listed} messages "
+                          "the file's summary lists")
+                ok = False
+            if not ok:
+                self.reports.append(SalvageReport(f, f.stat().st_size, good, n, last, detail,
+                                                  listed if listed is not None else expected_messages))
+        self._topics = {t: TopicInfo(t, types[t], counts.get(t, 0)) for t in types}
+        self._span = (lo, hi, total) if total else (0, 0, 0)
+
+    def _records(self, f: Path, want: set[str] | None, types: dict[str, str],
+                 counts: dict[str, int]) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, msgtype, log_ns, payload) of the intact messages of ``f``.
+
+        Afterwards ``_last_scan`` is ``(intact, byte offset after the last intact record, why it stopped)``
+        and ``_first_log`` the smallest log time seen.
+        """
+        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.stream_reader import StreamReader
+
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        good = 0
+        self._last_scan: tuple[bool, int, str] = (True, 0, "")
+        self._first_log: int | None = None
+        with f.open("rb") as fh:
+            try:
+                for rec in StreamReader(fh, validate_crcs=True).records:
+                    good = fh.tell()
+                    if isinstance(rec, Message):
+                        topic, msgtype = channels.get(rec.channel_id, ("", ""))
+                        if not topic:
+                            continue
+                        counts[topic] = counts.get(topic, 0) + 1
+                        if self._first_log is None or rec.log_time < self._first_log:
+                            self._first_log = int(rec.log_time)
+                        if want is None or topic in want:
+                            data = rec.data
+                            if self._zstd and want is not None:
+                                data = _zstd_decompress(data)
+                            yield topic, msgtype, int(rec.log_time), data
+                    elif isinstance(rec, Schema):
+                        schemas[rec.id] = rec.name
+                    elif isinstance(rec, Channel):
+                        if rec.message_encoding != "cdr":
+                            raise UnsupportedBagError(f"{f}: channel {rec.topic} has message encoding "
+                                                      f"{rec.message_encoding!r}, expected 'cdr'")
+                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                        types.setdefault(rec.topic, schemas.get(rec.schema_id, ""))
+                    elif isinstance(rec, Metadata) and rec.name == "rosbag2" and "serialized_metadata" in rec.metadata:
+                        with suppress(MetadataError):
+                            self.custom = _custom_from_yaml_text(rec.metadata["serialized_metadata"],
+                                                                 f"MCAP file {f}")
+            except BagError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - the break: a truncated tail, a bad CRC, a garbled record
+                self._last_scan = (False, good, _mcap_break(exc))
+        if self._last_scan[0]:
+            self._last_scan = (True, good, "")
+
+    def topics(self) -> dict[str, TopicInfo]:
+        return dict(self._topics)
+
+    def span(self) -> tuple[int, int, int]:
+        return self._span
+
+    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        want = set(topics)
+        if not want:
+            return
+        out: list[tuple[int, int, str, bytes]] = []
+        k = 0
+        for f in self.files:
+            for topic, _, log_ns, data in self._records(f, want, {}, {}):
+                out.append((log_ns, k, topic, data))
+                k += 1
+        out.sort(key=lambda m: (m[0], m[1]))
+        for log_ns, _, topic, data in out:
+            yield topic, log_ns, data
+
+    def close(self) -> None:
+        pass
+
+
+def _mcap_summary_count(f: Path) -> int | None:
+    """Messages an MCAP file's summary (statistics record) lists, None when it has none / is unreadable."""
+    from mcap.reader import make_reader
+
+    try:
+        with f.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - a damaged or missing summary: unknown
+        return None
+    stats = summary.statistics if summary is not None else None
+    return int(stats.message_count) if stats is not None else None
+
+
+def _zstd_decompress(data: bytes) -> bytes:
+    import zstandard
+
+    return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+
+
 def _mcap_embedded_metadata(path: Path) -> tuple[int | None, dict[str, str]]:
     """(version, custom_data) from the ``rosbag2`` metadata record of an MCAP file, if any."""
     from mcap.reader import make_reader
@@ -457,13 +700,20 @@ def _load_metadata_yaml(bagdir: Path) -> dict[str, Any]:
 
 
 class Bag:
-    """An open bag (directory or single file). Use as a context manager; see :func:`open_bag`."""
+    """An open bag (directory or single file). Use as a context manager; see :func:`open_bag`.
 
-    def __init__(self, path: str | Path) -> None:
+    ``salvage=True``: a truncated or corrupt MCAP storage file is read up to its break
+    (:class:`_SalvageMcapBackend`; :attr:`BagInfo.salvaged` reports what was lost) instead of raising.
+    """
+
+    def __init__(self, path: str | Path, *, salvage: bool = False) -> None:
         path = Path(path)
         if not path.exists():
             raise BagNotFoundError(f"bag not found: {path} (expected a rosbag2 directory, a .mcap or a .db3 file)")
         self.path = path
+        self.salvage = bool(salvage)
+        self._expected: int | None = None
+        self._msg_zstd = False
         version: int | None
         custom: dict[str, str]
         compression = ""
@@ -482,18 +732,33 @@ class Bag:
             if mode and mode != "none":
                 compression = f"{mode}:{meta.get('compression_format') or '?'}"
             custom = {str(k): str(v) for k, v in (meta.get("custom_data") or {}).items()}
-            self._backend: _RosbagsBackend | _SqliteBackend = _RosbagsBackend(path, files)
+            self._msg_zstd = mode == "message"
+            with suppress(TypeError, ValueError):
+                self._expected = int(meta.get("message_count"))
+            self._backend: _RosbagsBackend | _SqliteBackend | _SalvageMcapBackend
+            try:
+                self._backend = _RosbagsBackend(path, files)
+            except CorruptBagError:
+                if not self._can_salvage(storage, files):
+                    raise
+                self._backend = self._salvage_backend(files)
         elif path.suffix == ".mcap":
             storage, files = "mcap", (path,)
-            self._backend = _RosbagsBackend(path, files)
             try:
-                version, custom = _mcap_embedded_metadata(path)
-            except MetadataError:
-                self._backend.close()
-                raise
-            except Exception as exc:  # noqa: BLE001 - mcap library errors on a damaged summary
-                self._backend.close()
-                raise _diagnose(files, exc, f"bag {path}", None) from exc
+                self._backend = _RosbagsBackend(path, files)
+                try:
+                    version, custom = _mcap_embedded_metadata(path)
+                except MetadataError:
+                    self._backend.close()
+                    raise
+                except Exception as exc:  # noqa: BLE001 - mcap library errors on a damaged summary
+                    self._backend.close()
+                    raise _diagnose(files, exc, f"bag {path}", None) from exc
+            except CorruptBagError:
+                if not self._can_salvage(storage, files):
+                    raise
+                self._backend = self._salvage_backend(files)
+                version, custom = self._backend.custom
         elif path.suffix == ".db3":
             storage, files = "sqlite3", (path,)
             self._backend = _SqliteBackend(path)
@@ -509,21 +774,39 @@ class Bag:
         except MetadataError:
             self._backend.close()
             raise
+        self._storage, self._version, self._compression, self._custom, self._session = (
+            storage, version, compression, custom, session)
+        self._set_info(files)
+
+    def _set_info(self, files: tuple[Path, ...]) -> None:
         start, end, count = self._backend.span()
         self.info = BagInfo(
-            path=path,
-            storage=storage,
-            metadata_version=version,
+            path=self.path,
+            storage=self._storage,
+            metadata_version=self._version,
             files=files,
             topics=self._backend.topics(),
             start_ns=start,
             end_ns=end,
             message_count=count,
-            compression=compression,
-            custom_data=custom,
-            session=session,
+            compression=self._compression,
+            custom_data=self._custom,
+            session=self._session,
             size_bytes=sum(f.stat().st_size for f in files if f.exists()),
+            salvaged=tuple(getattr(self._backend, "reports", ())),
         )
+
+    def _can_salvage(self, storage: str, files: Sequence[Path]) -> bool:
+        return self.salvage and storage == "mcap" and all(f.suffix == ".mcap" and f.exists() for f in files)
+
+    def _salvage_backend(self, files: Sequence[Path]) -> _SalvageMcapBackend:
+        return _SalvageMcapBackend(self.path, files, message_compression=self._msg_zstd,
+                                   expected_messages=self._expected)
+
+    @property
+    def salvaging(self) -> bool:
+        """Whether the bag is read by the salvage reader (a damaged MCAP, ``salvage=True``)."""
+        return isinstance(self._backend, _SalvageMcapBackend)
 
     def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
         """Yield ``(topic, log_time_ns, payload)`` for the given topics in log-time order.
@@ -541,6 +824,20 @@ class Bag:
         except Exception as exc:  # noqa: BLE001 - storage libraries raise many unrelated error types
             raise _diagnose(self.info.files, exc, f"bag {self.path}", n) from exc
 
+    def read_all(self, topics: Iterable[str]) -> list[tuple[str, int, bytes]]:
+        """Every ``(topic, log_time_ns, payload)`` of ``topics``; with ``salvage``, a read that breaks
+        mid-way (a damaged chunk behind an intact summary) is redone by the salvage reader."""
+        wanted = list(topics)
+        try:
+            return list(self.messages(wanted))
+        except CorruptBagError:
+            if self.salvaging or not self._can_salvage(self._storage, self.info.files):
+                raise
+        self._backend.close()
+        self._backend = self._salvage_backend(self.info.files)
+        self._set_info(self.info.files)
+        return list(self.messages(wanted))
+
     def close(self) -> None:
         """Release the storage files."""
         self._backend.close()
@@ -552,9 +849,12 @@ class Bag:
         self.close()
 
 
-def open_bag(path: str | Path) -> Bag:
-    """Open a bag directory (metadata v4-9, mcap/sqlite3, split) or a single .mcap / .db3 file."""
-    return Bag(path)
+def open_bag(path: str | Path, *, salvage: bool = False) -> Bag:
+    """Open a bag directory (metadata v4-9, mcap/sqlite3, split) or a single .mcap / .db3 file.
+
+    ``salvage``: read a truncated / corrupt MCAP file up to its break (see :class:`Bag`).
+    """
+    return Bag(path, salvage=salvage)
 
 
 def bag_info(path: str | Path) -> BagInfo:
@@ -577,8 +877,11 @@ class TopicStream:
         log_ns: (N,) int64 bag log (receive) time.
         values: (N, C) float32 taxel frames, or (N, 7) float64 poses ``[x, y, z, qx, qy, qz, qw]``.
         stamp_source: ``"header"`` or ``"log_time"``.
-        read: messages read from the bag (before dropping non-finite ones).
-        nonfinite_dropped: messages skipped because they held NaN or inf.
+        read: messages read from the bag (before dropping malformed ones).
+        nonfinite_dropped: messages skipped because they held NaN or inf (= ``drops["non_finite"]``).
+        drops: messages skipped, per reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+        drop_examples: per reason, what was wrong with its first dropped message and where.
+        dropped_index: (D,) int64 index (among the topic's messages) of every dropped message, ascending.
     """
 
     topic: str
@@ -589,18 +892,22 @@ class TopicStream:
     stamp_source: str
     read: int
     nonfinite_dropped: int
+    drops: dict[str, int] = field(default_factory=dict)
+    drop_examples: dict[str, str] = field(default_factory=dict)
+    dropped_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __len__(self) -> int:
         return int(self.stamps_ns.shape[0])
 
     def stats(self) -> dict[str, Any]:
-        """JSON-able summary (counts, stamp source, first/last stamp)."""
+        """JSON-able summary (counts, drops per reason, stamp source, first/last stamp)."""
         return {
             "topic": self.topic,
             "msgtype": self.msgtype,
             "read": self.read,
             "kept": len(self),
             "nonfinite_dropped": self.nonfinite_dropped,
+            "dropped": dict(self.drops),
             "stamp_source": self.stamp_source,
             "first_stamp_ns": int(self.stamps_ns[0]) if len(self) else None,
             "last_stamp_ns": int(self.stamps_ns[-1]) if len(self) else None,
@@ -612,7 +919,7 @@ class GloveStreams:
     """Decoded glove, force and wrist streams of one bag.
 
     Attributes:
-        info: the bag's :class:`BagInfo`.
+        info: the bag's :class:`BagInfo` (``info.salvaged``: what a salvaged read lost).
         left, right: taxel streams (N_l, C) / (N_r, C) float32.
         left_force, right_force: calibrated force streams (newtons per taxel), or ``None`` if the
             bag has no such topic (or it was not requested).
@@ -629,8 +936,30 @@ class GloveStreams:
     right_pose: TopicStream | None = None
     missing: list[str] = field(default_factory=list)
 
+    def _streams(self) -> list[TopicStream]:
+        """Each decoded topic once (a topic serving two roles is one stream), in role order."""
+        out: list[TopicStream] = []
+        for role in DEFAULT_TOPICS:
+            st = getattr(self, role)
+            if st is not None and all(st is not o for o in out):
+                out.append(st)
+        return out
+
+    @property
+    def drops(self) -> DropCounts:
+        """Messages dropped per topic and reason (``{topic: {reason: n}}`` via :meth:`DropCounts.as_dict`)."""
+        counts = DropCounts()
+        for st in self._streams():
+            for reason, n in st.drops.items():
+                counts.add(st.topic, reason, n)
+        return counts
+
+    def drop_examples(self) -> dict[str, dict[str, str]]:
+        """Per topic and reason, what was wrong with the first dropped message and where."""
+        return {st.topic: dict(st.drop_examples) for st in self._streams() if st.drop_examples}
+
     def stats(self) -> dict[str, Any]:
-        """Per-role stream statistics (including non-finite frames dropped) and the missing roles."""
+        """Per-role stream statistics (including frames dropped per reason) and the missing roles."""
         out: dict[str, Any] = {"missing": list(self.missing)}
         for role in DEFAULT_TOPICS:
             s = getattr(self, role)
@@ -638,47 +967,84 @@ class GloveStreams:
         return out
 
 
-def _decode(
-    topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], width: int, bag: Bag, pos: list[int]
-) -> TopicStream:
-    """Decode one topic's payloads; maps decoder errors onto :class:`BagError` subclasses."""
+def _fault_text(where: str, exc: cdr.CdrError, i: int, bag_idx: int | None, log_ns: int, files: str) -> str:
+    """What is wrong with message ``i`` of a topic, where, and what was expected (one sentence)."""
+    if isinstance(exc, cdr.CdrEncodingError):
+        return (f"{where}: message #{i} has image encoding {exc.got!r}, expected {exc.expected!r} "
+                "(one float32 per taxel)")
+    if isinstance(exc, cdr.CdrShapeError):
+        what = "taxel width" if exc.drop_reason == "wrong_width" else "frame shape"
+        return (f"{where}: {what} mismatch at message #{i}: got {exc.got}, expected {exc.expected} "
+                "(the hand layout's taxel count C)")
+    if exc.drop_reason == "wrong_shape":
+        return f"{where}: frame shape mismatch at message #{i}: {exc.reason}"
+    return (f"{where}: cannot decode message #{i} of the topic (#{bag_idx} of those read from the bag, log time "
+            f"{log_ns} ns): {exc.reason}; files: {files}")
+
+
+def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], width: int, bag: Bag,
+            pos: list[int], strict: bool, required: bool = False) -> TopicStream:
+    """Decode one topic's payloads; malformed messages are dropped and counted (``strict``: the first raises).
+
+    ``required`` (a taxel topic): a topic none of whose messages is usable raises the first one's error.
+    """
     where = f"bag {bag.path}, topic {topic} [{msgtype}]"
     logs = np.asarray(log_ns, dtype=np.int64)
-    try:
-        if msgtype == IMAGE_TYPE:
-            stamps, values = cdr.decode_images(payloads, width=width)
-            source = "header"
-        elif msgtype == MULTIARRAY_TYPE:
-            values = cdr.decode_float32_multiarrays(payloads, width=width)
-            stamps, source = logs.copy(), "log_time"
-        else:
-            stamps, values = cdr.decode_poses(payloads)
-            source = "header"
-    except cdr.CdrEncodingError as exc:
-        raise WrongEncodingError(
-            f"{where}: message #{exc.index} has image encoding {exc.got!r}, expected {exc.expected!r} "
-            "(one float32 per taxel)"
-        ) from None
-    except cdr.CdrShapeError as exc:
-        raise TaxelWidthError(
-            f"{where}: taxel width mismatch at message #{exc.index}: got {exc.got}, expected {exc.expected} "
-            "(the hand layout's taxel count C)"
-        ) from None
-    except cdr.CdrError as exc:
-        idx = exc.index
-        bag_idx = pos[idx] if idx is not None and idx < len(pos) else None
-        files = bag.info.files
-        file = files[0] if len(files) == 1 else None
-        raise CorruptBagError(
-            f"{where}: cannot decode message #{idx} of the topic (#{bag_idx} of those read from the bag, log time "
-            f"{log_ns[idx] if idx is not None else '?'} ns): {exc.reason}; files: {', '.join(map(str, files))}",
-            file=file, message_index=bag_idx,
-        ) from None
+    if msgtype == IMAGE_TYPE:
+        d = cdr.decode_image_batch(payloads, width=width)
+        source = "header"
+    elif msgtype == MULTIARRAY_TYPE:
+        d = cdr.decode_multiarray_batch(payloads, width=width)
+        source = "log_time"
+    else:
+        d = cdr.decode_pose_batch(payloads)
+        source = "header"
+    values = d.values
+    stamps = logs.copy() if d.stamps is None else d.stamps
+    ok = d.ok
     finite = np.isfinite(values).all(axis=1)
-    dropped = int(values.shape[0] - finite.sum())
-    if dropped:
-        values, stamps, logs = values[finite], stamps[finite], logs[finite]
-    return TopicStream(topic, msgtype, stamps, logs, values, source, len(payloads), dropped)
+    nonfinite = np.flatnonzero(ok & ~finite)
+    files = bag.info.files
+    file = files[0] if len(files) == 1 else None
+    names = ", ".join(map(str, files))
+    faults: dict[int, tuple[str, str]] = {}
+    for i, exc in d.bad.items():
+        bag_idx = pos[i] if i < len(pos) else None
+        faults[i] = (exc.drop_reason, _fault_text(where, exc, i, bag_idx, int(logs[i]), names))
+    for i in nonfinite.tolist():
+        cols = np.flatnonzero(~np.isfinite(values[i]))
+        faults[i] = ("non_finite", f"{where}: message #{i} (log time {int(logs[i])} ns) holds {cols.size} NaN/inf "
+                                   f"value(s), first at index {int(cols[0])}; expected finite readings")
+    everything = bool(faults) and len(faults) == len(payloads) and required
+    if faults and (strict or everything):
+        i = min(faults)
+        reason, text = faults[i]
+        bag_idx = pos[i] if i < len(pos) else None
+        if strict:
+            hint = " (--strict: the first malformed frame aborts the run; without it, it is dropped and counted)"
+        else:
+            per: dict[str, int] = {}
+            for r, _ in faults.values():
+                per[r] = per.get(r, 0) + 1
+            counts = ", ".join(f"{r} {n}" for r, n in per.items())
+            hint = (f" -- and so are all {len(payloads)} messages of the topic ({counts}): no usable frame, the bag "
+                    "cannot be used")
+        if reason in _STRICT_ERRORS:
+            raise _STRICT_ERRORS[reason](text + hint, reason=reason, topic=topic, message_index=i)
+        raise CorruptFrameError(text + hint, reason=reason, topic=topic, topic_index=i, file=file,
+                                message_index=bag_idx)
+    drops: dict[str, int] = {}
+    examples: dict[str, str] = {}
+    for i in sorted(faults):
+        reason, text = faults[i]
+        drops[reason] = drops.get(reason, 0) + 1
+        examples.setdefault(reason, text)
+    keep = ok & finite
+    dropped = np.flatnonzero(~keep).astype(np.int64)
+    if dropped.size:
+        values, stamps, logs = values[keep], stamps[keep], logs[keep]
+    return TopicStream(topic, msgtype, stamps, logs, values, source, len(payloads), drops.get("non_finite", 0),
+                       drops, examples, dropped)
 
 
 def read_glove_streams(
@@ -691,6 +1057,8 @@ def read_glove_streams(
     left_pose_topic: str | None = DEFAULT_TOPICS["left_pose"],
     right_pose_topic: str | None = DEFAULT_TOPICS["right_pose"],
     num_taxels: int | None = None,
+    strict: bool = False,
+    salvage: bool = False,
 ) -> GloveStreams:
     """Read the glove taxel topics (required) and force / pose topics (optional) of one bag.
 
@@ -702,14 +1070,20 @@ def read_glove_streams(
             Absent from the bag -> the stream is ``None`` and the role is listed in ``missing``.
         left_pose_topic, right_pose_topic: wrist ``geometry_msgs/msg/PoseStamped`` topics; ``None`` to skip.
         num_taxels: C; defaults to the shipped hand layout's taxel count.
+        strict: raise on the first malformed message (:class:`MalformedFrameError`) instead of
+            dropping and counting it.
+        salvage: read a truncated / corrupt MCAP file up to its break (``info.salvaged`` says what was lost).
 
     Returns:
-        :class:`GloveStreams`; frames with NaN/inf are dropped and counted per stream.
+        :class:`GloveStreams`; malformed frames (wrong encoding / shape / width, truncated, NaN/inf,
+        bad stamp, undecodable) are dropped and counted per topic and reason (:attr:`GloveStreams.drops`).
 
     Raises:
         NoGloveTopicsError: neither taxel topic is in the bag (the message lists what is).
         MissingTopicError: one taxel topic is absent or has no messages.
-        UnsupportedMessageTypeError, WrongEncodingError, TaxelWidthError, CorruptBagError, ...
+        UnsupportedMessageTypeError, CorruptBagError, ...: the bag as a whole cannot be read.
+        MalformedFrameError (WrongEncodingError, TaxelWidthError, NonFiniteFrameError,
+            CorruptFrameError): ``strict`` only.
     """
     if num_taxels is None:
         from biview_touch_ros.layout import HandLayout
@@ -723,47 +1097,31 @@ def read_glove_streams(
         "left_pose": left_pose_topic,
         "right_pose": right_pose_topic,
     }
-    with open_bag(path) as bag:
-        info = bag.info
-        present = {r: t for r, t in roles.items() if t is not None and t in info.topics}
-        if "left" not in present and "right" not in present:
-            raise NoGloveTopicsError(
-                f"bag {path} has none of the glove topics {left_topic}, {right_topic}; it holds: "
-                f"{info.describe_topics()} (pass the right topic names, e.g. --left-topic / --right-topic)"
-            )
-        for r in ("left", "right"):
-            if r not in present:
-                raise MissingTopicError(
-                    f"bag {path} has no {r} glove topic {roles[r]}; it holds: {info.describe_topics()}"
-                )
-            if info.topics[roles[r]].count == 0:
-                raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages")
-        for r, t in present.items():
-            msgtype = info.topics[t].msgtype
-            allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES
-            if msgtype not in allowed:
-                raise UnsupportedMessageTypeError(
-                    f"bag {path}: topic {t} ({r.replace('_', ' ')}) has message type {msgtype!r}, expected one of "
-                    f"{list(allowed)}"
-                )
-        topic_roles: dict[str, list[str]] = {}
-        for r, t in present.items():
-            topic_roles.setdefault(t, []).append(r)
+    with open_bag(path, salvage=salvage) as bag:
+        topic_roles = _check_topics(bag, path, roles)
         payloads: dict[str, list[bytes]] = {t: [] for t in topic_roles}
         logs: dict[str, list[int]] = {t: [] for t in topic_roles}
         positions: dict[str, list[int]] = {t: [] for t in topic_roles}
-        for i, (topic, log_ns, data) in enumerate(bag.messages(topic_roles)):
-            payloads[topic].append(data)
-            logs[topic].append(log_ns)
-            positions[topic].append(i)
+        items = bag.read_all(topic_roles)
+        if bag.salvaging:  # the salvage reader may hold fewer messages / topics than the first look
+            topic_roles = _check_topics(bag, path, roles)
+        for i, (topic, log_ns, data) in enumerate(items):
+            if topic in payloads:
+                payloads[topic].append(data)
+                logs[topic].append(log_ns)
+                positions[topic].append(i)
+        del items
+        info = bag.info
         streams: dict[str, TopicStream] = {}
         for t, rs in topic_roles.items():
             msgtype = info.topics[t].msgtype
-            s = _decode(t, msgtype, payloads[t], logs[t], num_taxels, bag, positions[t])
+            s = _decode(t, msgtype, payloads[t], logs[t], num_taxels, bag, positions[t], strict,
+                        required=bool({"left", "right"} & set(rs)))
             for r in rs:
                 streams[r] = s
             payloads[t] = []
-    missing = [r for r in roles if r not in ("left", "right") and roles[r] is not None and r not in present]
+    present_roles = {r for rs in topic_roles.values() for r in rs}
+    missing = [r for r in roles if r not in ("left", "right") and roles[r] is not None and r not in present_roles]
     return GloveStreams(
         info=info,
         left=streams["left"],
@@ -776,6 +1134,38 @@ def read_glove_streams(
     )
 
 
+def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> dict[str, list[str]]:
+    """The bag's topics of the wanted roles (topic -> roles); raises when a taxel topic is absent / empty."""
+    info = bag.info
+    left_topic, right_topic = roles["left"], roles["right"]
+    present = {r: t for r, t in roles.items() if t is not None and t in info.topics}
+    if "left" not in present and "right" not in present:
+        raise NoGloveTopicsError(
+            f"bag {path} has none of the glove topics {left_topic}, {right_topic}; it holds: "
+            f"{info.describe_topics()} (pass the right topic names, e.g. --left-topic / --right-topic)"
+        )
+    for r in ("left", "right"):
+        if r not in present:
+            raise MissingTopicError(
+                f"bag {path} has no {r} glove topic {roles[r]}; it holds: {info.describe_topics()}"
+            )
+        if info.topics[roles[r]].count == 0:
+            lost = "; the salvaged part holds none of them" if info.salvaged else ""
+            raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages{lost}")
+    for r, t in present.items():
+        msgtype = info.topics[t].msgtype
+        allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES
+        if msgtype not in allowed:
+            raise UnsupportedMessageTypeError(
+                f"bag {path}: topic {t} ({r.replace('_', ' ')}) has message type {msgtype!r}, expected one of "
+                f"{list(allowed)}"
+            )
+    topic_roles: dict[str, list[str]] = {}
+    for r, t in present.items():
+        topic_roles.setdefault(t, []).append(r)
+    return topic_roles
+
+
 __all__ = [
     "DEFAULT_TOPICS",
     "SESSION_KEY",
@@ -784,11 +1174,15 @@ __all__ = [
     "BagInfo",
     "BagNotFoundError",
     "CorruptBagError",
+    "CorruptFrameError",
     "GloveStreams",
+    "MalformedFrameError",
     "MetadataError",
     "MissingMetadataError",
     "MissingTopicError",
     "NoGloveTopicsError",
+    "NonFiniteFrameError",
+    "SalvageReport",
     "TaxelWidthError",
     "TopicInfo",
     "TopicStream",

@@ -20,15 +20,36 @@ Per bag (= one session):
 The files written (T frames, C taxels, H horizons, N windows): :mod:`biview_touch_ros.data.cache_format`.
 Arrays are streamed to disk in chunks of ``write_chunk_windows`` windows (the .npy header is
 written last, once N is known), so a corpus larger than RAM works; only one bag's frames are held
-at a time. The cache is built in a temporary sibling directory and renamed into place at the end.
-Same bags + config -> byte-identical arrays.
+at a time. Same bags + config -> byte-identical arrays.
+
+Faults (skip-and-count; ``strict=True`` restores abort-on-first-error):
+
+* a malformed frame is dropped and counted per topic and reason
+  (:attr:`~biview_touch_ros.data.bagio.GloveStreams.drops`), the pipeline's own drops
+  (``duplicate`` / ``bad_stamp``) per side; ``meta.json`` holds both (``frame_drops``,
+  ``pipeline_drops``, per session and in all);
+* a bag that fails as a whole (unreadable, wrong topics, every frame unusable, a duplicate session
+  id, a rate mismatch) is rolled back out of the writers, listed in ``failed_bags`` with its
+  reason, and the other bags are kept (:class:`WindowsError` only when no bag is left);
+* the paired frame rate is checked with the one rate rule
+  (:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``) against
+  ``rate_hz``: a mismatch fails the bag unless ``accept_rate`` (then it is recorded in ``rate_warnings``);
+* ``salvage=True`` reads a truncated MCAP up to its intact part (``salvaged`` says what was lost).
+
+Staging: the cache is built in the hidden sibling ``.<out name>.partial-<pid>`` (with an ``OWNER``
+file naming the process) and renamed into place at the end. A run killed before that leaves the
+folder behind; every later run for the same ``--out`` removes the staging folders whose owner is
+no longer running (:func:`remove_stale_staging`) and reports them (``stale_staging_removed``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import json
 import os
 import shutil
+import socket
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -38,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from biview_touch_ros.data import labels as L
-from biview_touch_ros.data.bagio import DEFAULT_TOPICS, read_glove_streams
+from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, read_glove_streams
 from biview_touch_ros.data.cache_format import (
     CACHE_FORMAT,
     CACHE_VERSION,
@@ -54,11 +75,12 @@ from biview_touch_ros.data.cache_format import (
 )
 from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
 from biview_touch_ros.data.windows_config import WindowsConfig
+from biview_touch_ros.frame_faults import DropCounts
 from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.stream import StreamPipeline, WindowJob, stream_recording
+from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 
-__all__ = ["NpyStreamWriter", "build_cache", "find_bags", "format_label_stats", "measured_rate_hz", "session_fields",
-           "session_pipeline"]
+__all__ = ["NpyStreamWriter", "build_cache", "find_bags", "format_label_stats", "measured_rate_hz",
+           "remove_stale_staging", "session_fields", "session_pipeline", "staging_dir"]
 
 
 # ============================================================================= streaming .npy writer
@@ -108,25 +130,28 @@ class NpyStreamWriter:
         if not self._f.closed:
             self._f.close()
 
+    def mark(self) -> tuple[int, int]:
+        """The current ``(rows, file position)``, for :meth:`rollback`."""
+        return self.rows, self._f.tell()
+
+    def rollback(self, mark: tuple[int, int]) -> None:
+        """Forget every row appended since :meth:`mark` returned ``mark`` (a bag that failed half-way)."""
+        rows, pos = mark
+        self._f.seek(pos)
+        self._f.truncate()
+        self.rows = rows
+
 
 # ============================================================================= per-session helpers
 
-RATE_SPAN_FRAMES = 8  # frame intervals averaged per rate sample (cancels stamp jitter)
-
-
 def measured_rate_hz(stamps: np.ndarray) -> float | None:
-    """Frame rate of a stamp sequence (Hz): median over ``(t[i + k] - t[i]) / k``, k = 8 intervals.
+    """Frame rate of a stamp sequence (Hz): :func:`biview_touch_ros.stream.span_rate_hz`, the node's estimator.
 
-    Spans over gaps, drops or resets are a minority and fall out of the median; spans of k
-    intervals average out per-frame stamp jitter. ``None`` for fewer than two stamps.
+    Median over ``(t[i + k] - t[i]) / k``, k = 8 intervals: spans over gaps, drops or resets are a
+    minority and fall out of the median; spans of k intervals average out per-frame stamp jitter.
+    ``None`` for too few stamps.
     """
-    n = stamps.size
-    if n < 2:
-        return None
-    k = min(RATE_SPAN_FRAMES, n - 1)
-    spans = (stamps[k:] - stamps[:-k]) / k
-    spans = spans[spans > 0]
-    return 1e9 / float(np.median(spans)) if spans.size else None
+    return span_rate_hz(stamps)
 
 
 def session_fields(session: dict[str, Any] | None, bag: Path) -> dict[str, Any]:
@@ -163,6 +188,13 @@ class _Writers:
     def abort(self) -> None:
         for w in self.arrays.values():
             w.abort()
+
+    def mark(self) -> dict[str, tuple[int, int]]:
+        return {k: w.mark() for k, w in self.arrays.items()}
+
+    def rollback(self, marks: dict[str, tuple[int, int]]) -> None:
+        for k, w in self.arrays.items():
+            w.rollback(marks[k])
 
 
 def _open_writers(tmp: Path, T: int, C: int, H: int) -> _Writers:
@@ -205,16 +237,19 @@ def _write_windows(jobs: Iterator[WindowJob], T: int, C: int, chunk: int, writer
 
 def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.LabelConfig,
                  horizons: tuple[int, ...], writers: _Writers, session_row: int,
-                 tables: dict[str, list[str]], seen: dict[str, str]) -> dict[str, Any]:
+                 tables: dict[str, list[str]], seen: dict[str, str], *, strict: bool = False,
+                 salvage: bool = False, accept_rate: bool = False) -> dict[str, Any]:
     """Append one bag's windows and labels to the writers; returns its sessions-table record.
 
     ``tables`` (task / participant / split name lists) and ``seen`` (session id -> bag) are updated.
+    On an error the caller rolls the writers, ``tables`` and ``seen`` back.
     """
     t = cfg.topics
     g = read_glove_streams(
         bag, t.left or DEFAULT_TOPICS["left"], t.right or DEFAULT_TOPICS["right"],
         left_force_topic=t.left_force, right_force_topic=t.right_force,
         left_pose_topic=t.left_pose, right_pose_topic=t.right_pose, num_taxels=layout.num_taxels,
+        strict=strict, salvage=salvage,
     )
     rec = session_fields(g.info.session, bag)
     sid = rec["session_id"]
@@ -236,11 +271,13 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
     pst = pairs[:, 2]
     P = int(pst.size)
     measured = measured_rate_hz(pst)
-    if measured is not None and abs(measured / cfg.rate_hz - 1.0) > cfg.rate_tolerance:
+    tolerance = cfg.stream.rate_tolerance
+    warning = rate_mismatch(measured, cfg.rate_hz, tolerance)
+    if warning is not None and not accept_rate:
         raise WindowsError(
-            f"bag {bag}: paired frames arrive at {measured:.3f} Hz but the config expects rate_hz "
-            f"{cfg.rate_hz:g} (tolerance {cfg.rate_tolerance:.0%}); horizons and wrist windows would be "
-            f"wrong -- set rate_hz in {cfg.source} (or --config) to the glove's frame rate"
+            f"bag {bag}: {warning} (rate_hz of {cfg.source}); horizons and wrist windows would be wrong -- set "
+            "rate_hz to the glove's frame rate, or pass --accept-rate to build the cache anyway (the warning is "
+            "recorded in meta.json)"
         )
     hands = session_label_inputs(g, pairs, cfg, bag)
     M = win_idx.shape[0]
@@ -258,8 +295,17 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         "paired_frames": P,
         "windows": M,
         "measured_rate_hz": None if measured is None else round(measured, 4),
+        "rate": {"measured_hz": None if measured is None else round(measured, 4), "expected_hz": cfg.rate_hz,
+                 "tolerance": tolerance, "warning": warning, "accepted": warning is not None},
         "window_resets": pipe.window_restarts,
+        "pipeline_resets": pipe.resets,
+        "reset_log": [[int(st), str(why)] for st, why in pipe.reset_log],
         "sync": pipe.sync.stats.as_dict(),
+        "pair_dt": pipe.pair_dt.summary(),
+        "frame_drops": g.drops.as_dict(),
+        "frame_drop_examples": g.drop_examples(),
+        "pipeline_drops": pipe.drops.as_dict(),
+        "salvaged": [r.as_dict() for r in g.info.salvaged],
         "streams": g.stats(),
         "label_notes": hands["left"].notes + hands["right"].notes,
         "files": [{"path": str(f.resolve()), "size": f.stat().st_size, "mtime_ns": f.stat().st_mtime_ns}
@@ -268,33 +314,139 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
     return rec
 
 
-def find_bags(paths: Sequence[str | os.PathLike]) -> list[Path]:
+def find_bags(paths: Sequence[str | os.PathLike], *, failed: list[dict[str, str]] | None = None) -> list[Path]:
     """Expand the given paths into bags: a bag directory, a ``.mcap`` / ``.db3`` file, or a directory
     searched recursively for bag directories (sorted). Duplicates are dropped, order is kept.
 
+    Args:
+        paths: what the user gave.
+        failed: when given, a path that does not exist or holds no bag is appended here
+            (``{"bag": path, "reason": ...}``) instead of raising.
+
     Raises:
-        WindowsError: a path that does not exist, or a directory without any bag.
+        WindowsError: a path that does not exist, or a directory without any bag (``failed`` None);
+            no path at all.
     """
     out: list[Path] = []
     for given in paths:
         p = Path(given)
-        if not p.exists():
-            raise WindowsError(f"bag path not found: {p} (expected a bag directory, a .mcap/.db3 file or a folder "
-                               "of bag directories)")
-        if p.is_file() or (p / "metadata.yaml").is_file():
-            found = [p]
-        else:
-            found = sorted(m.parent for m in p.rglob("metadata.yaml"))
-            if not found:
-                loose = sorted(str(f) for f in p.rglob("*") if f.suffix in (".mcap", ".db3"))[:5]
-                hint = f"; it holds storage files {loose}: pass them one by one" if loose else ""
-                raise WindowsError(f"{p}: no bags found (no bag directory with a metadata.yaml in it or below){hint}")
+        try:
+            if not p.exists():
+                raise WindowsError(f"bag path not found: {p} (expected a bag directory, a .mcap/.db3 file or a "
+                                   "folder of bag directories)")
+            if p.is_file() or (p / "metadata.yaml").is_file():
+                found = [p]
+            else:
+                found = sorted(m.parent for m in p.rglob("metadata.yaml"))
+                if not found:
+                    loose = sorted(str(f) for f in p.rglob("*") if f.suffix in (".mcap", ".db3"))[:5]
+                    hint = f"; it holds storage files {loose}: pass them one by one" if loose else ""
+                    raise WindowsError(f"{p}: no bags found (no bag directory with a metadata.yaml in it or "
+                                       f"below){hint}")
+        except WindowsError as exc:
+            if failed is None:
+                raise
+            failed.append({"bag": str(p), "reason": str(exc)})
+            continue
         for f in found:
             if f.resolve() not in {o.resolve() for o in out}:
                 out.append(f)
-    if not out:
+    if not out and not failed:
         raise WindowsError("no bags given")
     return out
+
+
+# ============================================================================= staging
+
+STAGING_TAG = "partial"
+REPLACED_TAG = "replaced"
+OWNER_FILE = "OWNER"
+
+
+def staging_dir(out: Path, pid: int | None = None, tag: str = STAGING_TAG) -> Path:
+    """The hidden sibling a cache for ``out`` is built in: ``<parent>/.<out name>.partial-<pid>``."""
+    return out.parent / f".{out.name}.{tag}-{os.getpid() if pid is None else int(pid)}"
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """``/proc/<pid>/stat`` from field 3 (state) on, None where unknown (no procfs, no such process)."""
+    try:
+        stat = Path(f"/proc/{int(pid)}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rfind(")") + 2:].split()
+
+
+def _proc_start(pid: int) -> str | None:
+    """The kernel's start time of process ``pid`` (``/proc/<pid>/stat`` field 22), None where unknown."""
+    fields = _proc_stat(pid)
+    return fields[19] if fields is not None and len(fields) > 19 else None
+
+
+def _owner_record() -> dict[str, Any]:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def _owner_alive(pid: int, owner: dict[str, Any] | None) -> bool | None:
+    """Whether the process that made a staging folder still runs (None: cannot tell, another host)."""
+    if owner and owner.get("host") not in (None, socket.gethostname()):
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # it exists, owned by someone else
+    except OSError:
+        return None
+    fields = _proc_stat(pid)
+    if fields is not None and fields[:1] in (["Z"], ["X"]):
+        return False  # killed, not yet reaped by its parent
+    start = owner.get("start") if owner else None
+    if start is not None and fields is not None and len(fields) > 19 and fields[19] != start:
+        return False  # the pid was reused by another process
+    return True
+
+
+def _tree_bytes(path: Path) -> int:
+    total = 0
+    for f in path.rglob("*"):
+        with contextlib.suppress(OSError):
+            if f.is_file():
+                total += f.stat().st_size
+    return total
+
+
+def remove_stale_staging(out: str | os.PathLike) -> list[dict[str, Any]]:
+    """Remove the staging folders of ``out`` left by runs that no longer run (killed, crashed).
+
+    Looks for ``.<out name>.partial-<pid>`` (and ``.<out name>.replaced-<pid>``, an old cache moved
+    aside during ``--overwrite``) beside ``out``; one whose owner process is gone is deleted. A
+    folder of a live process, or of another host, is left alone.
+
+    Returns:
+        ``[{"path", "pid", "bytes"}]`` of what was removed.
+    """
+    out = Path(out)
+    removed: list[dict[str, Any]] = []
+    if not out.parent.is_dir():
+        return removed
+    for tag in (STAGING_TAG, REPLACED_TAG):
+        for d in sorted(out.parent.glob(f".{glob.escape(out.name)}.{tag}-*")):
+            suffix = d.name.rsplit("-", 1)[-1]
+            if not d.is_dir() or not suffix.isdigit():
+                continue
+            owner = None
+            with contextlib.suppress(OSError, ValueError):
+                owner = json.loads((d / OWNER_FILE).read_text(encoding="utf-8"))
+            if _owner_alive(int(suffix), owner if isinstance(owner, dict) else None) is not False:
+                continue
+            size = _tree_bytes(d)
+            shutil.rmtree(d, ignore_errors=True)
+            if not d.exists():
+                removed.append({"path": str(d), "pid": int(suffix), "bytes": size})
+    return removed
 
 
 def _label_stats(arrays: dict[str, np.ndarray], horizons_ms: Sequence[float]) -> dict[str, Any]:
@@ -351,7 +503,8 @@ def format_label_stats(stats: dict[str, Any]) -> str:
 
 def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, config: WindowsConfig | None = None, *,
                 layout: HandLayout | None = None, label_config: L.LabelConfig | None = None, overwrite: bool = False,
-                log: Callable[[str], None] | None = None) -> dict[str, Any]:
+                log: Callable[[str], None] | None = None, strict: bool = False, salvage: bool = False,
+                accept_rate: bool = False) -> dict[str, Any]:
     """Build a window cache from bags; returns its ``meta.json`` content.
 
     Args:
@@ -362,28 +515,42 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
         label_config: label rules (default: shipped ``config/labels.yaml``).
         overwrite: replace an existing cache at ``out`` (never a directory that is not a cache).
         log: progress sink (e.g. ``print``); ``None`` is silent.
+        strict: abort on the first malformed frame or failing bag (default: drop and count
+            malformed frames, list a failing bag in ``failed_bags`` and keep the others).
+        salvage: read truncated / corrupt MCAP files up to their intact part (``salvaged`` reports the loss).
+        accept_rate: build even when a bag's paired frame rate is not ``rate_hz`` (the one rate rule,
+            :func:`~biview_touch_ros.stream.rate_mismatch`); the warning goes to ``rate_warnings``.
 
     Raises:
-        WindowsError, BagError, LabelError: bad inputs, with what / where / expected.
+        WindowsError, BagError, LabelError: bad inputs, with what / where / expected (no bag usable,
+            or the first failure with ``strict``).
     """
     cfg = config or WindowsConfig.load()
     layout = layout or HandLayout.default()
     lcfg = label_config or L.default_config()
     say = log or (lambda _msg: None)
     out = Path(out)
+    stale = remove_stale_staging(out)
+    for r in stale:
+        say(f"removed stale staging folder {r['path']} ({r['bytes'] / 2**20:.1f} MB) left by process {r['pid']}, "
+            "which no longer runs (a killed or crashed earlier run)")
     if out.exists():
         if not overwrite:
             raise WindowsError(f"output {out} exists (pass --overwrite to replace a window cache)")
         if not (out / META_FILE).is_file():
             raise WindowsError(f"output {out} exists and is not a window cache (no {META_FILE}); refusing to replace")
-    bag_paths = find_bags(bags)
+    failed: list[dict[str, str]] = []
+    bag_paths = find_bags(bags, failed=None if strict else failed)
+    if not bag_paths:
+        raise WindowsError(_none_usable(failed))
     horizons = L.horizon_frames(lcfg.horizons_ms, cfg.rate_hz)
     T, C, H = cfg.window, layout.num_taxels, len(horizons)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    tmp = staging_dir(out)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    (tmp / OWNER_FILE).write_text(json.dumps(_owner_record()) + "\n", encoding="utf-8")
     tables: dict[str, list[str]] = {k: [] for k in SESSION_FIELDS}
     sessions: list[dict[str, Any]] = []
     writers = _open_writers(tmp, T, C, H)
@@ -391,17 +558,46 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
         seen: dict[str, str] = {}
         start = 0
         t0 = time.perf_counter()
-        for row, bag in enumerate(bag_paths):
-            rec = _process_bag(bag, cfg, layout, lcfg, horizons, writers, row, tables, seen)
+        n_bags = len(bag_paths) + len(failed)
+        for k, bag in enumerate(bag_paths):
+            marks = writers.mark()
+            saved = ({key: list(v) for key, v in tables.items()}, dict(seen))
+            try:
+                rec = _process_bag(bag, cfg, layout, lcfg, horizons, writers, len(sessions), tables, seen,
+                                   strict=strict, salvage=salvage, accept_rate=accept_rate)
+            except (BagError, WindowsError, L.LabelError) as exc:
+                if strict:
+                    raise
+                writers.rollback(marks)
+                tables.clear()
+                tables.update(saved[0])
+                seen.clear()
+                seen.update(saved[1])
+                failed.append({"bag": str(bag), "reason": str(exc)})
+                say(f"[{k + 1}/{len(bag_paths)}] {bag}: FAILED, skipped ({type(exc).__name__}): {exc}")
+                continue
             rec["window_start"], rec["window_stop"] = start, start + rec["windows"]
             start += rec["windows"]
             sessions.append(rec)
             notes = rec["label_notes"]
-            say(f"[{row + 1}/{len(bag_paths)}] {bag}: session {rec['session_id']} ({rec['task']}, {rec['split']}): "
+            drops, pdrops = DropCounts(), DropCounts()
+            drops.merge(rec["frame_drops"])
+            pdrops.merge(rec["pipeline_drops"])
+            say(f"[{k + 1}/{len(bag_paths)}] {bag}: session {rec['session_id']} ({rec['task']}, {rec['split']}): "
                 f"{rec['paired_frames']} paired frames -> {rec['windows']} windows"
+                + (f"; frame drops: {drops.line()}" if drops.total() else "")
+                + (f"; pipeline drops: {pdrops.line()}" if pdrops.total() else "")
+                + (f"; rate accepted: {rec['rate']['warning']}" if rec["rate"]["warning"] else "")
+                + "".join(f"; {_salvage_line(r)}" for r in rec["salvaged"])
                 + (f"; label notes: {'; '.join(notes)}" if notes else ""))
+        if not sessions:
+            raise WindowsError(_none_usable(failed))
         writers.close()
         arrays = {k: np.load(tmp / f"{k}.npy", mmap_mode="r") for k in writers.arrays}
+        frame_drops, pipeline_drops = DropCounts(), DropCounts()
+        for r in sessions:
+            frame_drops.merge(r["frame_drops"])
+            pipeline_drops.merge(r["pipeline_drops"])
         meta = {
             "format": CACHE_FORMAT,
             "version": CACHE_VERSION,
@@ -425,15 +621,44 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
             "config": cfg.meta_record(),
             "label_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(lcfg).items()},
             "sources": [{"bag": r["bag"], "files": r["files"]} for r in sessions],
+            "bags_given": n_bags,
+            "frame_drops": frame_drops.as_dict(),
+            "frame_drops_line": frame_drops.line(),
+            "pipeline_drops": pipeline_drops.as_dict(),
+            "failed_bags": failed,
+            "salvaged": [dict(s, bag=r["bag"]) for r in sessions for s in r["salvaged"]],
+            "rate_warnings": [{"bag": r["bag"], "warning": r["rate"]["warning"]} for r in sessions
+                              if r["rate"]["warning"]],
+            "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate},
+            "stale_staging_removed": stale,
         }
         del arrays
+        (tmp / OWNER_FILE).unlink()
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-        say(f"wrote {start} windows from {len(bag_paths)} bag(s) to {out} in {time.perf_counter() - t0:.1f} s")
+        if out.exists():  # move the old cache aside first, so a kill leaves one of the two complete
+            old = staging_dir(out, tag=REPLACED_TAG)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+        used = f"{len(sessions)} of {n_bags} bag(s)" if failed else f"{len(sessions)} bag(s)"
+        say(f"wrote {start} windows from {used} to {out} in {time.perf_counter() - t0:.1f} s")
         return meta
     except BaseException:
         writers.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _salvage_line(r: dict[str, Any]) -> str:
+    return (f"salvaged {r['file']}: {r['messages_recovered']} messages up to byte {r['intact_bytes']} of "
+            f"{r['size_bytes']} ({r['lost_bytes']} bytes lost, last good log time {r['last_good_log_ns']} ns)")
+
+
+def _none_usable(failed: list[dict[str, str]]) -> str:
+    """The error when no bag could be used: every failure with its reason."""
+    if len(failed) == 1:
+        return failed[0]["reason"]
+    listed = "; ".join(f"[{i + 1}] {f['bag']}: {f['reason']}" for i, f in enumerate(failed))
+    return f"none of the {len(failed)} bags could be used, nothing written: {listed}"

@@ -16,13 +16,19 @@ viewed as one (n, length) uint8 matrix and the stamps and payload are sliced out
 length, say) fall back to a per-message :mod:`struct` parse. Either way each message is validated.
 
 Errors are :class:`CdrError` (a ``ValueError``) carrying the index of the offending message within
-the batch; :mod:`biview_touch_ros.data.bagio` adds topic and file.
+the batch and its frame-drop reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`:
+``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``bad_stamp``, ``undecodable``);
+:mod:`biview_touch_ros.data.bagio` adds topic and file. The ``*_batch`` decoders
+(:func:`decode_image_batch`, :func:`decode_multiarray_batch`, :func:`decode_pose_batch`) never raise
+on a bad message: they decode every good one and return the bad ones with their error
+(:class:`Decoded`), so one malformed frame costs that frame only; :func:`decode_images` /
+:func:`decode_float32_multiarrays` / :func:`decode_poses` raise the first one instead.
 """
 
 from __future__ import annotations
 
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,11 +49,14 @@ class CdrError(ValueError):
     Attributes:
         index: position of the offending message in the decoded batch (``None`` if unknown).
         reason: what was wrong, without the position.
+        drop_reason: the frame-drop counter it belongs to (``truncated``, ``bad_stamp``,
+            ``undecodable``, ...; :data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
     """
 
-    def __init__(self, reason: str, index: int | None = None) -> None:
+    def __init__(self, reason: str, index: int | None = None, drop_reason: str = "undecodable") -> None:
         self.index = index
         self.reason = reason
+        self.drop_reason = drop_reason
         where = f"message #{index}: " if index is not None else ""
         super().__init__(f"{where}{reason}")
 
@@ -58,16 +67,44 @@ class CdrEncodingError(CdrError):
     def __init__(self, got: str, expected: str, index: int | None = None) -> None:
         self.got = got
         self.expected = expected
-        super().__init__(f"image encoding is {got!r}, expected {expected!r}", index)
+        super().__init__(f"image encoding is {got!r}, expected {expected!r}", index, "wrong_encoding")
 
 
 class CdrShapeError(CdrError):
-    """A frame's taxel count (or image shape) is not the expected one."""
+    """A frame's taxel count (``drop_reason`` ``wrong_width``) or image shape (``wrong_shape``) is not as expected."""
 
-    def __init__(self, got: str, expected: str, index: int | None = None) -> None:
+    def __init__(self, got: str, expected: str, index: int | None = None, drop_reason: str = "wrong_width") -> None:
         self.got = got
         self.expected = expected
-        super().__init__(f"frame shape is {got}, expected {expected}", index)
+        super().__init__(f"frame shape is {got}, expected {expected}", index, drop_reason)
+
+
+@dataclass
+class Decoded:
+    """A decoded batch of N messages and the ones that could not be decoded.
+
+    Attributes:
+        stamps: (N,) int64 header stamps (ns), or ``None`` for a headerless type (Float32MultiArray).
+        values: (N, C) frames (float32) or (N, 7) poses (float64); the rows of bad messages are zeros.
+        bad: message index -> its :class:`CdrError`, ascending by index.
+    """
+
+    stamps: np.ndarray | None
+    values: np.ndarray
+    bad: dict[int, CdrError]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(N,) bool: the message decoded."""
+        mask = np.ones(self.values.shape[0], dtype=bool)
+        if self.bad:
+            mask[np.fromiter(self.bad, dtype=np.int64, count=len(self.bad))] = False
+        return mask
+
+    def raise_first(self) -> None:
+        """Raise the error of the lowest-indexed bad message, if any."""
+        if self.bad:
+            raise self.bad[min(self.bad)]
 
 
 # ----------------------------------------------------------------------------- primitive reads
@@ -82,7 +119,8 @@ def _align(pos: int, n: int) -> int:
 def _endian(buf: Buffer, index: int | None) -> str:
     """``'<'`` or ``'>'`` from the encapsulation header; raises on anything but plain CDR."""
     if len(buf) < _CDR_ORIGIN:
-        raise CdrError(f"payload is {len(buf)} bytes, shorter than the 4-byte CDR encapsulation header", index)
+        raise CdrError(f"payload is {len(buf)} bytes, shorter than the 4-byte CDR encapsulation header", index,
+                       "truncated")
     head = bytes(buf[:2])
     if head == _ENCAPSULATION_LE:
         return "<"
@@ -109,7 +147,7 @@ class _Cursor:
             raise CdrError(
                 f"payload truncated reading {what}: needs {n} bytes at offset {self.pos}, "
                 f"payload is {len(self.buf)} bytes",
-                self.index,
+                self.index, "truncated",
             )
 
     def u32(self, what: str) -> int:
@@ -150,7 +188,7 @@ class _Cursor:
         sec = self.i32("header.stamp.sec")
         nsec = self.u32("header.stamp.nanosec")
         if nsec >= _NS_PER_S:
-            raise CdrError(f"header.stamp.nanosec is {nsec}, expected < 1e9 (corrupt payload)", self.index)
+            raise CdrError(f"header.stamp.nanosec is {nsec}, expected < 1e9 (corrupt payload)", self.index, "bad_stamp")
         return sec * _NS_PER_S + nsec
 
 
@@ -198,7 +236,8 @@ def parse_image_layout(buf: Buffer, index: int | None = None) -> ImageLayout:
     n = cur.u32("data length")
     if cur.pos + n > len(buf):
         raise CdrError(
-            f"payload truncated: image data needs {n} bytes at offset {cur.pos}, payload is {len(buf)} bytes", index
+            f"payload truncated: image data needs {n} bytes at offset {cur.pos}, payload is {len(buf)} bytes", index,
+            "truncated",
         )
     return ImageLayout(end, stamp, frame_id, height, width, step, encoding, bool(bigendian), cur.pos, n)
 
@@ -245,10 +284,11 @@ def parse_multiarray_layout(buf: Buffer, index: int | None = None) -> MultiArray
     start = _align(cur.pos, 4)
     if start + 4 * count > len(buf):
         raise CdrError(
-            f"payload truncated: data needs {4 * count} bytes at offset {start}, payload is {len(buf)} bytes", index
+            f"payload truncated: data needs {4 * count} bytes at offset {start}, payload is {len(buf)} bytes", index,
+            "truncated",
         )
     if data_offset > count:
-        raise CdrError(f"layout.data_offset {data_offset} exceeds the {count} data elements", index)
+        raise CdrError(f"layout.data_offset {data_offset} exceeds the {count} data elements", index, "wrong_width")
     return MultiArrayLayout(end, tuple(dims), data_offset, count, start)
 
 
@@ -277,7 +317,8 @@ def parse_pose_layout(buf: Buffer, index: int | None = None) -> PoseLayout:
     frame_id = cur.string("header.frame_id")
     off = _align(cur.pos, 8)
     if off + 56 > len(buf):
-        raise CdrError(f"payload truncated: pose needs 56 bytes at offset {off}, payload is {len(buf)} bytes", index)
+        raise CdrError(f"payload truncated: pose needs 56 bytes at offset {off}, payload is {len(buf)} bytes", index,
+                       "truncated")
     return PoseLayout(end, stamp, frame_id, off)
 
 
@@ -311,15 +352,24 @@ def _same_as_first(mat: np.ndarray, spans: Sequence[tuple[int, int]]) -> np.ndar
     return ok
 
 
-def _stamps_from(mat: np.ndarray, endian: str, first_index: np.ndarray) -> np.ndarray:
-    """(n,) int64 ns from the header stamp at bytes 4..12 of each row; validates nanosec."""
+def _stamps_from(mat: np.ndarray, endian: str, index: np.ndarray, bad: dict[int, CdrError]) -> np.ndarray:
+    """(n,) int64 ns from the header stamp at bytes 4..12 of each row; a nanosec >= 1e9 is recorded in ``bad``."""
     sec = mat[:, 4:8].copy().view(endian + "i4").reshape(-1).astype(np.int64)
     nsec = mat[:, 8:12].copy().view(endian + "u4").reshape(-1).astype(np.int64)
-    bad = np.flatnonzero(nsec >= _NS_PER_S)
-    if bad.size:
-        i = int(first_index[bad[0]])
-        raise CdrError(f"header.stamp.nanosec is {int(nsec[bad[0]])}, expected < 1e9 (corrupt payload)", i)
+    for k in np.flatnonzero(nsec >= _NS_PER_S).tolist():
+        i = int(index[k])
+        bad[i] = CdrError(f"header.stamp.nanosec is {int(nsec[k])}, expected < 1e9 (corrupt payload)", i, "bad_stamp")
     return sec * _NS_PER_S + nsec
+
+
+def _first_good(payloads: Sequence[Buffer], check: Callable[[Buffer, int], int], bad: dict[int, CdrError]) -> int:
+    """The value count of the first message that passes ``check`` (earlier ones go to ``bad``); 0 if none."""
+    for i, raw in enumerate(payloads):
+        try:
+            return check(raw, i)
+        except CdrError as exc:
+            bad[i] = exc
+    return 0
 
 
 def _floats_from(mat: np.ndarray, start: int, count: int, dtype: str) -> np.ndarray:
@@ -337,28 +387,98 @@ def _check_image(lay: ImageLayout, encoding: str, width: int | None, index: int)
     if lay.encoding != encoding:
         raise CdrEncodingError(lay.encoding, encoding, index)
     if lay.height != 1:
-        raise CdrShapeError(f"{lay.height}x{lay.width} (height x width)", f"1x{width if width else 'C'}", index)
+        raise CdrShapeError(f"{lay.height}x{lay.width} (height x width)", f"1x{width if width else 'C'}", index,
+                            "wrong_shape")
     if width is not None and lay.width != width:
         raise CdrShapeError(f"1x{lay.width} ({lay.width} taxels)", f"1x{width} ({width} taxels)", index)
-    if lay.step < 4 * lay.width or lay.data_len < lay.step * lay.height:
+    if lay.step < 4 * lay.width:
         raise CdrError(
-            f"image step {lay.step} / data length {lay.data_len} too small for width {lay.width} float32 "
-            f"(expected step >= {4 * lay.width} and data >= step * height)",
-            index,
+            f"image step {lay.step} too small for width {lay.width} float32 (expected step >= {4 * lay.width})",
+            index, "wrong_shape",
+        )
+    if lay.data_len < lay.step * lay.height:
+        raise CdrError(
+            f"image data length {lay.data_len} shorter than step * height = {lay.step * lay.height} bytes "
+            f"(expected {4 * lay.width} data bytes for width {lay.width} float32)",
+            index, "truncated",
         )
     return lay.width
+
+
+def decode_image_batch(
+    payloads: Sequence[Buffer], *, encoding: str = IMAGE_ENCODING_32FC1, width: int | None = None
+) -> Decoded:
+    """Decode serialized 1 x C float Images; a bad message is reported, not raised.
+
+    Args:
+        payloads: N serialized ``sensor_msgs/msg/Image`` messages.
+        encoding: the required pixel encoding (only ``"32FC1"`` decodes to float32).
+        width: the required taxel count C; ``None`` takes the first good message's width.
+
+    Returns:
+        :class:`Decoded` with stamps (N,) int64 and frames (N, C) float32 in input order, and the
+        bad messages (wrong encoding / shape / width, truncated, bad stamp, undecodable).
+    """
+    if encoding != IMAGE_ENCODING_32FC1:
+        raise ValueError(f"decode_images decodes only {IMAGE_ENCODING_32FC1!r} images, got encoding={encoding!r}")
+    n = len(payloads)
+    bad: dict[int, CdrError] = {}
+    if width is None:
+        width = _first_good(payloads, lambda b, i: _check_image(parse_image_layout(b, i), encoding, None, i), bad)
+    stamps = np.empty(n, np.int64)
+    frames = np.empty((n, width), np.float32)
+    if n == 0:
+        return Decoded(stamps, frames, bad)
+
+    def one(i: int) -> None:
+        try:
+            lay = parse_image_layout(payloads[i], i)
+            _check_image(lay, encoding, width, i)
+        except CdrError as exc:
+            bad[i] = exc
+            return
+        stamps[i] = lay.stamp_ns
+        dt = (">" if lay.data_bigendian else "<") + "f4"
+        frames[i] = np.frombuffer(payloads[i], dtype=dt, count=width, offset=lay.data_offset)
+
+    lengths = _lengths(payloads)
+    for idx in _groups(lengths):
+        i0 = int(idx[0])
+        try:
+            lay = parse_image_layout(payloads[i0], i0)
+            _check_image(lay, encoding, width, i0)
+        except CdrError:  # the reference is bad: judge every message of the group on its own
+            for i in idx.tolist():
+                if i not in bad:
+                    one(i)
+            continue
+        mat = _matrix(payloads, idx, int(lengths[i0]))
+        same = _same_as_first(mat, [(0, 4), (12, lay.data_offset)])
+        fast, slow = idx[same], idx[~same]
+        if fast.size:
+            sub = mat[same] if slow.size else mat
+            stamps[fast] = _stamps_from(sub, lay.endian, fast, bad)
+            dt = (">" if lay.data_bigendian else "<") + "f4"
+            frames[fast] = _floats_from(sub, lay.data_offset, width, dt)
+        for i in slow.tolist():
+            one(i)
+    return _finish(stamps, frames, bad)
+
+
+def _finish(stamps: np.ndarray | None, values: np.ndarray, bad: dict[int, CdrError]) -> Decoded:
+    """Zero the rows of the bad messages; sort ``bad`` by index."""
+    if bad:
+        rows = np.fromiter(bad, dtype=np.int64, count=len(bad))
+        values[rows] = 0
+        if stamps is not None:
+            stamps[rows] = 0
+    return Decoded(stamps, values, dict(sorted(bad.items())))
 
 
 def decode_images(
     payloads: Sequence[Buffer], *, encoding: str = IMAGE_ENCODING_32FC1, width: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Decode serialized 1 x C float Images.
-
-    Args:
-        payloads: N serialized ``sensor_msgs/msg/Image`` messages.
-        encoding: the required pixel encoding (only ``"32FC1"`` decodes to float32).
-        width: the required taxel count C; ``None`` takes the first message's width and requires
-            every other message to match it.
+    """Decode serialized 1 x C float Images, raising on the first bad one (see :func:`decode_image_batch`).
 
     Returns:
         ``(stamps_ns (N,) int64, frames (N, C) float32)`` in input order.
@@ -366,36 +486,10 @@ def decode_images(
     Raises:
         CdrEncodingError, CdrShapeError, CdrError: naming the index of the first bad message.
     """
-    if encoding != IMAGE_ENCODING_32FC1:
-        raise ValueError(f"decode_images decodes only {IMAGE_ENCODING_32FC1!r} images, got encoding={encoding!r}")
-    n = len(payloads)
-    if n == 0:
-        return np.empty(0, np.int64), np.empty((0, width or 0), np.float32)
-    if width is None:
-        width = _check_image(parse_image_layout(payloads[0], 0), encoding, None, 0)
-    stamps = np.empty(n, np.int64)
-    frames = np.empty((n, width), np.float32)
-    lengths = _lengths(payloads)
-    for idx in _groups(lengths):
-        i0 = int(idx[0])
-        lay = parse_image_layout(payloads[i0], i0)
-        _check_image(lay, encoding, width, i0)
-        mat = _matrix(payloads, idx, int(lengths[i0]))
-        same = _same_as_first(mat, [(0, 4), (12, lay.data_offset)])
-        fast, slow = idx[same], idx[~same]
-        if fast.size:
-            sub = mat[same] if slow.size else mat
-            stamps[fast] = _stamps_from(sub, lay.endian, fast)
-            dt = (">" if lay.data_bigendian else "<") + "f4"
-            frames[fast] = _floats_from(sub, lay.data_offset, width, dt)
-        for i in slow:
-            i = int(i)
-            one = parse_image_layout(payloads[i], i)
-            _check_image(one, encoding, width, i)
-            dt = (">" if one.data_bigendian else "<") + "f4"
-            stamps[i] = one.stamp_ns
-            frames[i] = np.frombuffer(payloads[i], dtype=dt, count=width, offset=one.data_offset)
-    return stamps, frames
+    d = decode_image_batch(payloads, encoding=encoding, width=width)
+    d.raise_first()
+    assert d.stamps is not None
+    return d.stamps, d.values
 
 
 # ----------------------------------------------------------------------------- Float32MultiArray
@@ -408,27 +502,46 @@ def _check_multiarray(lay: MultiArrayLayout, width: int | None, index: int) -> i
     return lay.values
 
 
-def decode_float32_multiarrays(payloads: Sequence[Buffer], *, width: int | None = None) -> np.ndarray:
-    """Decode serialized Float32MultiArray frames (``data[data_offset:]`` is the frame).
+def decode_multiarray_batch(payloads: Sequence[Buffer], *, width: int | None = None) -> Decoded:
+    """Decode serialized Float32MultiArray frames (``data[data_offset:]`` is the frame); bad ones are reported.
 
     Args:
         payloads: N serialized ``std_msgs/msg/Float32MultiArray`` messages.
-        width: required values per message C (``None``: the first message's count, for all).
+        width: required values per message C (``None``: the first good message's count).
 
     Returns:
-        frames (N, C) float32 in input order (the message has no stamp; use the log time).
+        :class:`Decoded` with ``stamps`` None (the message has no stamp; use the log time) and
+        frames (N, C) float32 in input order.
     """
     n = len(payloads)
-    if n == 0:
-        return np.empty((0, width or 0), np.float32)
+    bad: dict[int, CdrError] = {}
     if width is None:
-        width = _check_multiarray(parse_multiarray_layout(payloads[0], 0), None, 0)
+        width = _first_good(payloads, lambda b, i: _check_multiarray(parse_multiarray_layout(b, i), None, i), bad)
     frames = np.empty((n, width), np.float32)
+    if n == 0:
+        return Decoded(None, frames, bad)
+
+    def one(i: int) -> None:
+        try:
+            lay = parse_multiarray_layout(payloads[i], i)
+            _check_multiarray(lay, width, i)
+        except CdrError as exc:
+            bad[i] = exc
+            return
+        off = lay.data_start + 4 * lay.data_offset_field
+        frames[i] = np.frombuffer(payloads[i], dtype=lay.endian + "f4", count=width, offset=off)
+
     lengths = _lengths(payloads)
     for idx in _groups(lengths):
         i0 = int(idx[0])
-        lay = parse_multiarray_layout(payloads[i0], i0)
-        _check_multiarray(lay, width, i0)
+        try:
+            lay = parse_multiarray_layout(payloads[i0], i0)
+            _check_multiarray(lay, width, i0)
+        except CdrError:
+            for i in idx.tolist():
+                if i not in bad:
+                    one(i)
+            continue
         mat = _matrix(payloads, idx, int(lengths[i0]))
         same = _same_as_first(mat, [(0, lay.data_start)])
         fast, slow = idx[same], idx[~same]
@@ -436,43 +549,75 @@ def decode_float32_multiarrays(payloads: Sequence[Buffer], *, width: int | None 
         if fast.size:
             sub = mat[same] if slow.size else mat
             frames[fast] = _floats_from(sub, start, width, lay.endian + "f4")
-        for i in slow:
-            i = int(i)
-            one = parse_multiarray_layout(payloads[i], i)
-            _check_multiarray(one, width, i)
-            off = one.data_start + 4 * one.data_offset_field
-            frames[i] = np.frombuffer(payloads[i], dtype=one.endian + "f4", count=width, offset=off)
-    return frames
+        for i in slow.tolist():
+            one(i)
+    return _finish(None, frames, bad)
+
+
+def decode_float32_multiarrays(payloads: Sequence[Buffer], *, width: int | None = None) -> np.ndarray:
+    """Decode serialized Float32MultiArray frames, raising on the first bad one (:func:`decode_multiarray_batch`).
+
+    Returns:
+        frames (N, C) float32 in input order (the message has no stamp; use the log time).
+    """
+    d = decode_multiarray_batch(payloads, width=width)
+    d.raise_first()
+    return d.values
 
 
 # ----------------------------------------------------------------------------- PoseStamped
 
 
-def decode_poses(payloads: Sequence[Buffer]) -> tuple[np.ndarray, np.ndarray]:
-    """Decode serialized PoseStamped messages.
+def decode_pose_batch(payloads: Sequence[Buffer]) -> Decoded:
+    """Decode serialized PoseStamped messages; bad ones are reported.
 
     Returns:
-        ``(stamps_ns (N,) int64, poses (N, 7) float64 [x, y, z, qx, qy, qz, qw])`` in input order.
+        :class:`Decoded` with stamps (N,) int64 and poses (N, 7) float64 ``[x, y, z, qx, qy, qz, qw]``.
     """
     n = len(payloads)
+    bad: dict[int, CdrError] = {}
     stamps = np.empty(n, np.int64)
     poses = np.empty((n, 7), np.float64)
     if n == 0:
-        return stamps, poses
+        return Decoded(stamps, poses, bad)
+
+    def one(i: int) -> None:
+        try:
+            lay = parse_pose_layout(payloads[i], i)
+        except CdrError as exc:
+            bad[i] = exc
+            return
+        stamps[i] = lay.stamp_ns
+        poses[i] = np.frombuffer(payloads[i], dtype=lay.endian + "f8", count=7, offset=lay.pose_offset)
+
     lengths = _lengths(payloads)
     for idx in _groups(lengths):
         i0 = int(idx[0])
-        lay = parse_pose_layout(payloads[i0], i0)
+        try:
+            lay = parse_pose_layout(payloads[i0], i0)
+        except CdrError:
+            for i in idx.tolist():
+                one(i)
+            continue
         mat = _matrix(payloads, idx, int(lengths[i0]))
         same = _same_as_first(mat, [(0, 4), (12, lay.pose_offset)])
         fast, slow = idx[same], idx[~same]
         if fast.size:
             sub = mat[same] if slow.size else mat
-            stamps[fast] = _stamps_from(sub, lay.endian, fast)
+            stamps[fast] = _stamps_from(sub, lay.endian, fast, bad)
             poses[fast] = _floats_from(sub, lay.pose_offset, 7, lay.endian + "f8")
-        for i in slow:
-            i = int(i)
-            one = parse_pose_layout(payloads[i], i)
-            stamps[i] = one.stamp_ns
-            poses[i] = np.frombuffer(payloads[i], dtype=one.endian + "f8", count=7, offset=one.pose_offset)
-    return stamps, poses
+        for i in slow.tolist():
+            one(i)
+    return _finish(stamps, poses, bad)
+
+
+def decode_poses(payloads: Sequence[Buffer]) -> tuple[np.ndarray, np.ndarray]:
+    """Decode serialized PoseStamped messages, raising on the first bad one (:func:`decode_pose_batch`).
+
+    Returns:
+        ``(stamps_ns (N,) int64, poses (N, 7) float64 [x, y, z, qx, qy, qz, qw])`` in input order.
+    """
+    d = decode_pose_batch(payloads)
+    d.raise_first()
+    assert d.stamps is not None
+    return d.stamps, d.values

@@ -2,8 +2,10 @@
 
 The frame -> pair -> window settings are the inference node's (:class:`~biview_touch_ros.stream_settings.StreamSettings`
 of ``node_config``, i.e. ``config/node.yaml``) with the cache's own T (``window``, or the model
-config's) and stride S; the rest (frame rate, topics, label matching tolerances, budgets, write
-chunk) is the cache's. Every value is declared once in :attr:`WindowsConfig.TABLE`.
+config's) and stride S, and so is the rate tolerance (node.yaml ``frame_rate_tolerance``, the one
+rate rule :func:`~biview_touch_ros.stream.rate_mismatch` of node, replay and cache); the rest
+(frame rate, topics, label matching tolerances, budgets, write chunk) is the cache's. Every value
+is declared once in :attr:`WindowsConfig.TABLE`.
 """
 
 from __future__ import annotations
@@ -58,14 +60,13 @@ class WindowsConfig(Settings):
     TABLE: ClassVar = {
         "model_config": Field("str", doc="model config (config/<name> or an absolute path) whose window is T"),
         "node_config": Field("str", doc="node parameters (config/<name> or an absolute path) whose sync and "
-                             "stale.timeout_s pair and restart the windows, as in the node and the replay"),
+                             "stale.timeout_s pair and restart the windows, as in the node and the replay, and "
+                             "whose frame_rate_tolerance bounds a bag's paired-frame rate against rate_hz"),
         "window": Field("int", lo=WINDOW.lo, hi=WINDOW.hi, optional=True,
                         doc="T, frames per window (null: model_config's window)"),
         "stride": STRIDE,
         "rate_hz": Field("float", lo=0.0, lo_open=True, doc="nominal glove frame rate (Hz): frame <-> ms "
                          "conversion for horizons and wrist motion"),
-        "rate_tolerance": Field("float", lo=0.0, lo_open=True, doc="largest relative deviation of a bag's measured "
-                                "paired-frame rate from rate_hz"),
         "topics": Field("map", spec=_TOPICS, doc="bag topic of each role (a role left out: its default topic)"),
         "force_match_ms": Field("float", lo=0.0, doc="a taxel frame's force sample must be stamped within this (ms)"),
         "pose_max_gap_ms": Field("float", lo=0.0, lo_open=True,
@@ -85,7 +86,6 @@ class WindowsConfig(Settings):
     window: int
     stride: int
     rate_hz: float
-    rate_tolerance: float
     topics: Any
     force_match_ms: float
     pose_max_gap_ms: float
@@ -162,7 +162,7 @@ class WindowsConfig(Settings):
         s = self.stream
         return {
             "window": self.window, "stride": self.stride, "rate_hz": self.rate_hz,
-            "rate_tolerance": self.rate_tolerance, "topics": thaw(self.topics),
+            "rate_tolerance": s.rate_tolerance, "topics": thaw(self.topics),
             "slop_ms": s.slop_ns / 1e6, "regression_tolerance_ms": s.regression_tolerance_ns / 1e6,
             "window_gap_ms": s.stale_gap_ns / 1e6, "force_match_ms": self.force_match_ms,
             "pose_max_gap_ms": self.pose_max_gap_ms, "budget_fractions": list(self.budget_fractions),

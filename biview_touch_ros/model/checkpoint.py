@@ -1,7 +1,9 @@
 """Checkpoint files: one ``torch.save`` file with weights, config, layout fingerprint, heads, provenance.
 
 Loading is safe (``torch.load(weights_only=True)``: no pickled code runs). Every failure mode is a
-:class:`CheckpointError` that says what was wrong with which file and what was expected.
+:class:`CheckpointError` that says what was wrong with which file and what was expected; a file
+the safe loader refuses is "not a loadable checkpoint" with the reason (torch's own advice to retry
+with unsafe loading is never passed on: a checkpoint of this package never needs it).
 
 File layout (a plain dict of tensors and primitives)::
 
@@ -13,12 +15,17 @@ File layout (a plain dict of tensors and primitives)::
            (state_dict includes the scalar ``temperature_<task>`` buffers of the classification
            tasks; files written before those existed load with T = 1)
     provenance: {created, command, git, data, ...}   # free-form, JSON-like
+    frame_rate_hz: float   # the frame rate of the windows the backbone was trained on (the cache's
+                           # rate_hz); files written before it existed: the model config's heads.rate_hz
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import os
+import pickle
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +53,10 @@ class Checkpoint:
     model_state: dict[str, torch.Tensor]
     heads: dict[str, Any] | None
     provenance: dict[str, Any]
+    #: frame rate (Hz) of the training windows; older files: the model config's ``heads.rate_hz``
+    frame_rate_hz: float = 0.0
+    #: whether the file recorded :attr:`frame_rate_hz` (False: it is the model config's fallback)
+    frame_rate_recorded: bool = False
 
     @property
     def model_id(self) -> str:
@@ -59,8 +70,16 @@ def save_checkpoint(
     layout: HandLayout,
     heads: torch.nn.Module | None = None,
     provenance: dict[str, Any] | None = None,
+    frame_rate_hz: float | None = None,
 ) -> Path:
-    """Write ``model`` (a BiViewTouch) and optional readout ``heads`` to ``path`` atomically."""
+    """Write ``model`` (a BiViewTouch) and optional readout ``heads`` to ``path`` atomically.
+
+    Args:
+        frame_rate_hz: frame rate (Hz) of the windows the model was trained on (the window cache's
+            ``rate_hz``); None leaves it out (readers then use the model config's ``heads.rate_hz``).
+    """
+    if frame_rate_hz is not None:
+        frame_rate_hz = _check_rate(frame_rate_hz, f"save_checkpoint({path})")
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     prov = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
@@ -84,6 +103,8 @@ def save_checkpoint(
         },
         "provenance": prov,
     }
+    if frame_rate_hz is not None:
+        blob["frame_rate_hz"] = frame_rate_hz
     tmp = p.with_name(p.name + ".tmp")
     torch.save(blob, tmp)
     os.replace(tmp, p)
@@ -101,9 +122,8 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         blob = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - a truncated file fails anywhere inside the unpickler (even KeyError)
         size = p.stat().st_size
-        raise CheckpointError(
-            f"{p}: not a readable checkpoint ({size} bytes; truncated, corrupt or not a torch file): {exc}"
-        ) from exc
+        # `from None`: torch's message (and so a chained traceback) suggests retrying with unsafe loading
+        raise CheckpointError(f"{p}: not a loadable checkpoint ({size} bytes): {load_failure(exc)}") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT_NAME:
         kind = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
         raise CheckpointError(f"{p}: not a BiView-Touch checkpoint (format {kind!r}, expected {FORMAT_NAME!r})")
@@ -118,6 +138,11 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         cfg = ModelConfig.from_dict(blob["model_config"])
     except ConfigError as exc:
         raise CheckpointError(f"{p}: invalid model config in checkpoint: {exc}") from exc
+    recorded = blob.get("frame_rate_hz") is not None
+    try:
+        rate = _check_rate(blob["frame_rate_hz"] if recorded else cfg.heads.rate_hz, "frame_rate_hz")
+    except ValueError as exc:
+        raise CheckpointError(f"{p}: invalid checkpoint: {exc}") from exc
     return Checkpoint(
         path=p,
         config=cfg,
@@ -125,7 +150,43 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         model_state=blob["model"],
         heads=blob.get("heads"),
         provenance=dict(blob.get("provenance") or {}),
+        frame_rate_hz=rate,
+        frame_rate_recorded=recorded,
     )
+
+
+def _check_rate(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{what}: frame rate must be a finite number of Hz > 0, got {value!r}")
+    return float(value)
+
+
+_GLOBAL = re.compile(r"GLOBAL\s+([\w.]+)")
+_OPERAND = re.compile(r"Unsupported operand\s+(\d+)")
+
+
+def load_failure(exc: BaseException) -> str:
+    """Why the safe loader refused a file, in words, without torch's advice to load it unsafely.
+
+    torch's weights-only errors suggest retrying with ``weights_only=False`` (which runs whatever
+    code the file carries) or allow-listing its classes; a checkpoint of this package never needs
+    either, so the reason is restated instead.
+    """
+    text = str(exc)
+    if isinstance(exc, pickle.UnpicklingError) or "weights only load failed" in text.lower():
+        m = _GLOBAL.search(text)
+        if m:
+            return (f"it refers to Python code ({m.group(1)}), which a checkpoint of this package never holds;"
+                    " the file may be malicious and was not loaded (nothing in it was run)")
+        m = _OPERAND.search(text)
+        if m:
+            return (f"not a torch checkpoint (pickle opcode {m.group(1)} is not allowed: a corrupt or truncated"
+                    " file, or another kind of file)")
+        return "the safe loader refused its contents (a corrupt file, or not a checkpoint of this package)"
+    first = text.strip().splitlines()[0].split(". ")[0] if text.strip() else type(exc).__name__
+    if "weights_only" in first:
+        first = "its contents could not be read safely"
+    return f"truncated, corrupt or not a torch file ({type(exc).__name__}: {first})"
 
 
 def check_layout(ckpt: Checkpoint, layout: HandLayout) -> None:

@@ -1,19 +1,34 @@
-"""``/diagnostics`` of the inference node: bounded-memory meters and the DiagnosticArray they become.
+"""``/diagnostics`` of the inference node: bounded-memory meters, fault monitors and the DiagnosticArray they become.
 
-:class:`RateMeter` (events per second over a sliding time window) and :class:`SampleStats`
-(p50 / p99 over the last N samples, a preallocated ring) are thread-safe and never grow.
+Meters (thread-safe, bounded memory, no ROS): :class:`RateMeter` (events per second over a sliding
+window), :class:`SampleStats` (p50 / p99 over the last N samples), :class:`WindowedCounts`
+(cumulative counters -> their increase over the last ``window_s``), :class:`StallTimer` (how long an
+output has not followed inputs that keep arriving), :class:`KeyedThrottle` (log throttling per key,
+e.g. per drop reason, not per call site). :class:`FaultMonitor` combines them into the node's
+fault picture, judged against :class:`FaultLimits` (the ``diagnostics.*`` parameters).
+
 :func:`build_diagnostics` turns a :class:`NodeHealth` snapshot into one ``DiagnosticArray`` with four
-statuses, each named ``<node>: <part>``:
+statuses, each named ``<node>: <part>``; every status lists each problem it sees (what, how many,
+since when), most severe first, and takes the level of the worst one:
 
-* ``inputs``    per glove: rate (Hz) vs nominal, frames received, frames dropped by reason;
-* ``sync``      pairs, synchronizer drops by reason per side, resets, queued entries;
+* ``inputs``    per glove: rate (Hz) vs nominal, frames received, dropped by reason (since start and
+  over the last ``drop_window_s``); the paired input rate vs the model's frame rate; publishers of
+  another message type on the input topics.
+  WARN: a glove's drop fraction over the window > ``drop_fraction_warn`` (ERROR once that lasted
+  ``drop_error_after_s``), a rate below ``min_rate_fraction`` x nominal, a paired rate off the
+  model's beyond ``frame_rate_tolerance``, a publisher of the wrong type (ERROR while that glove
+  sends nothing the node can read).
+* ``sync``      pairs, synchronizer drops by reason per side, resets, queued entries, pair dt
+  (left - right stamp) statistics. WARN: both gloves send but no pair formed for ``stall_warn_s``
+  (ERROR after ``stall_error_s``); a glove's synchronizer drop fraction over the window above
+  ``drop_fraction_warn`` (ERROR when sustained, as for inputs).
 * ``inference`` model id, inferences, windows dropped by the latest-only slot, window buffer fill,
-  inference ms p50/p99, stamp->publish latency ms p50/p99, last model (re)load outcome;
+  inference ms p50/p99, stamp->publish latency ms p50/p99, pipeline resets, last model (re)load.
+  ERROR: no model. WARN: frames arrive but no prediction went out for ``stall_warn_s`` beyond the
+  time a window takes to fill, or beyond the first unanswered frame once ``window + stride`` pairs
+  formed without one (ERROR at ``stall_error_s``); the last reload was refused.
 * ``staleness`` per glove: stale flag, waiting flag (no frame yet since activation, for longer than
-  the stale timeout), seconds since its last frame, policy.
-
-Levels: ERROR when no model serves; WARN when a glove is stale or still awaited, an input rate is below
-``min_rate_fraction`` x nominal, or the last reload was refused; OK otherwise.
+  the stale timeout), seconds since its last frame, policy. WARN: a glove stale or still awaited.
 """
 
 from __future__ import annotations
@@ -31,6 +46,21 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from biview_touch_ros.ros.messages import ns_to_stamp
 
 HANDS = ("left", "right")
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+LEVEL_NAMES = {OK[0]: "OK", WARN[0]: "WARN", ERROR[0]: "ERROR"}
+#: synchronizer drop reasons that count towards its drop fraction (``reset`` drops come with a logged reset)
+SYNC_FRACTION_REASONS = ("unmatched", "duplicate", "late", "overflow")
+
+
+def level_int(level: bytes | int) -> int:
+    """A ``DiagnosticStatus`` level (bytes as rclpy holds it, or int) as an int."""
+    return level[0] if isinstance(level, (bytes, bytearray)) else int(level)
+
+
+def wall_clock(t: float) -> str:
+    """``time.time()`` seconds -> ``HH:MM:SS.mmm UTC`` (the "since when" of messages)."""
+    ms = int((t % 1.0) * 1000)
+    return time.strftime("%H:%M:%S", time.gmtime(t)) + f".{ms:03d} UTC"
 
 
 class RateMeter:
@@ -95,6 +125,317 @@ class SampleStats:
         return tuple(float(v) for v in np.percentile(kept, qs))
 
 
+class WindowedCounts:
+    """Cumulative counters sampled over time -> how much each grew over the last ``window_s`` seconds.
+
+    Samples closer together than ``window_s / 32`` replace the newest one, and at most ``max_samples``
+    are kept, so memory is bounded whatever the sampling rate. Not thread-safe (one sampling thread).
+    """
+
+    def __init__(self, window_s: float, max_samples: int = 256) -> None:
+        if not window_s > 0:
+            raise ValueError(f"WindowedCounts: window_s must be > 0, got {window_s}")
+        self.window_s = float(window_s)
+        self._samples: collections.deque[tuple[float, dict[str, int]]] = collections.deque(maxlen=int(max_samples))
+
+    def sample(self, now: float, counts: Mapping[str, int]) -> None:
+        """Record the counters' values at ``now`` (monotonic s)."""
+        snap = {str(k): int(v) for k, v in counts.items()}
+        s = self._samples
+        if len(s) >= 2 and now - s[-2][0] < self.window_s / 32:
+            s[-1] = (now, snap)
+        else:
+            s.append((now, snap))
+        while len(s) >= 2 and s[1][0] <= now - self.window_s:  # keep one baseline at or before the window start
+            s.popleft()
+
+    def delta(self) -> tuple[dict[str, int], float]:
+        """``({counter: increase}, span_s)`` between the baseline and the newest sample (a counter that went
+        down, e.g. restarted, counts from 0); ``({}, 0.0)`` before two samples."""
+        if len(self._samples) < 2:
+            return {}, 0.0
+        (t0, first), (t1, last) = self._samples[0], self._samples[-1]
+        out = {}
+        for k, v in last.items():
+            old = first.get(k, 0)
+            out[k] = v - old if v >= old else v
+        return out, t1 - t0
+
+
+class StallTimer:
+    """How long an output has not followed inputs that keep arriving.
+
+    :meth:`feed` marks an input (per key, e.g. per glove), :meth:`done` an output. A stall starts at the
+    first input after the last output, or after the inputs paused for more than ``idle_s`` (a pause is
+    staleness, not a stall), and lasts while inputs keep coming. Thread-safe.
+    """
+
+    def __init__(self, idle_s: float) -> None:
+        if not idle_s > 0:
+            raise ValueError(f"StallTimer: idle_s must be > 0, got {idle_s}")
+        self.idle_s = float(idle_s)
+        self._lock = threading.Lock()
+        self._since: float | None = None
+        self._last: float | None = None
+        self._frames: dict[str, int] = {}
+        self.last_output: float | None = None
+
+    def feed(self, now: float, key: str = "") -> None:
+        """An input at ``now`` (monotonic s)."""
+        with self._lock:
+            if self._since is None or self._last is None or now - self._last > self.idle_s:
+                self._since, self._frames = now, {}
+            self._last = now
+            self._frames[key] = self._frames.get(key, 0) + 1
+
+    def done(self, now: float) -> None:
+        """An output at ``now``: the stall (if any) is over."""
+        with self._lock:
+            self._since, self._frames = None, {}
+            self.last_output = now
+
+    def stall(self, now: float) -> tuple[float, dict[str, int]] | None:
+        """``(age_s, inputs since it began per key)`` of the current stall; None without one (or inputs paused)."""
+        with self._lock:
+            if self._since is None or self._last is None or now - self._last > self.idle_s:
+                return None
+            return now - self._since, dict(self._frames)
+
+
+class KeyedThrottle:
+    """A log throttle per key (``("left", "wrong_width")``, ``"rate_mismatch"``, ...), not per call site.
+
+    :meth:`allow` says whether a message of ``key`` may be logged now (at most one per ``period_s`` per
+    key) and how many of that key were held back since its last one. At most ``max_keys`` keys are
+    remembered (the least recently used is forgotten). Thread-safe.
+    """
+
+    def __init__(self, period_s: float, max_keys: int = 1024) -> None:
+        self.period_s = float(period_s)
+        self.max_keys = int(max_keys)
+        self._last: collections.OrderedDict[Any, tuple[float, int]] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def allow(self, key: Any, now: float | None = None) -> int | None:
+        """None if ``key`` was logged less than ``period_s`` ago (counted as held back), else the number
+        held back since its last message (0 the first time)."""
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and t - last[0] < self.period_s:
+                self._last[key] = (last[0], last[1] + 1)
+                return None
+            self._last[key] = (t, 0)
+            self._last.move_to_end(key)
+            while len(self._last) > self.max_keys:
+                self._last.popitem(last=False)
+            return 0 if last is None else last[1]
+
+
+# ================================================================================ faults
+
+
+@dataclass(frozen=True)
+class FaultLimits:
+    """When a fault becomes WARN / ERROR (the ``diagnostics.*`` parameters of ``config/node.yaml``).
+
+    Attributes:
+        min_rate_fraction: a glove's valid-frame rate below this x nominal -> WARN.
+        stall_warn_s: both gloves send but no pair / prediction for this long -> WARN (s).
+        stall_error_s: ... for this long -> ERROR (s).
+        drop_window_s: window of the drop fractions (s).
+        drop_fraction_warn: a glove's drop fraction over the window above this -> WARN.
+        drop_error_after_s: a drop fraction above the threshold for this long -> ERROR (s).
+    """
+
+    min_rate_fraction: float = 0.5
+    stall_warn_s: float = 0.5
+    stall_error_s: float = 5.0
+    drop_window_s: float = 1.0
+    drop_fraction_warn: float = 0.1
+    drop_error_after_s: float = 5.0
+
+    @classmethod
+    def from_params(cls, p: Mapping[str, Any]) -> FaultLimits:
+        """From the node's parameter values (``diagnostics.<name>``)."""
+        return cls(**{k: float(p[f"diagnostics.{k}"]) for k in cls.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class Stall:
+    """An output (pairs, predictions) that has not followed the gloves' frames.
+
+    Attributes:
+        age_s: seconds since the first frame that went unanswered.
+        since_wall_s: that moment on the wall clock (``time.time()`` s).
+        frames: messages received per glove since then.
+        allowance_s: the delay that is normal before the output (a window filling), s.
+        pairs: pairs formed since the last output (predictions only).
+        window_pairs: pairs after which an output is due whatever the time (window + stride; 0: no such rule).
+    """
+
+    age_s: float
+    since_wall_s: float
+    frames: dict[str, int]
+    allowance_s: float = 0.0
+    pairs: int = 0
+    window_pairs: int = 0
+
+    @property
+    def pairs_overdue(self) -> bool:
+        """A whole window of pairs (and a stride) formed since the last output, and still none."""
+        return 0 < self.window_pairs <= self.pairs
+
+    @property
+    def excess_s(self) -> float:
+        """How long the output is overdue: its age once a window of pairs went by, else its age beyond the
+        allowance, s."""
+        return self.age_s if self.pairs_overdue else max(0.0, self.age_s - self.allowance_s)
+
+
+@dataclass(frozen=True)
+class DropWindow:
+    """One glove's frames dropped over the last ``span_s`` seconds.
+
+    Attributes:
+        span_s: the window actually covered (shorter right after start), s.
+        offered: frames offered (received by the node, or given to the synchronizer).
+        dropped: frames dropped per reason (non-zero only).
+        high_for_s: how long the drop fraction has been above the threshold (0: it is not), s.
+    """
+
+    span_s: float = 0.0
+    offered: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    high_for_s: float = 0.0
+
+    @property
+    def total(self) -> int:
+        """Frames dropped, every reason."""
+        return sum(self.dropped.values())
+
+    @property
+    def fraction(self) -> float:
+        """Dropped / offered (0..1; 1 when nothing was offered but something was dropped)."""
+        if self.offered <= 0:
+            return 1.0 if self.total else 0.0
+        return min(1.0, self.total / self.offered)
+
+    def describe(self, side: str) -> str:
+        """``"left 30 of 60 frames in 1.0 s (50%: wrong_width 30)"``."""
+        reasons = ", ".join(f"{r} {n}" for r, n in sorted(self.dropped.items(), key=lambda kv: -kv[1]))
+        return (f"{side} {self.total} of {self.offered} frames in {self.span_s:.1f} s "
+                f"({100 * self.fraction:.0f}%: {reasons})")
+
+
+class FaultMonitor:
+    """The node's fault picture: stalls of pairs and predictions, drop fractions over a window.
+
+    The node calls :meth:`received` for every glove message (before decoding), :meth:`paired` when the
+    pipeline formed a pair, :meth:`published` when a prediction went out (worker thread), and
+    :meth:`sample` with its cumulative counters from a periodic timer. Times are monotonic seconds.
+
+    Args:
+        limits: the thresholds.
+        active_s: a glove that sent a message within this long is sending (the stale timeout), s.
+        now: start time.
+    """
+
+    def __init__(self, limits: FaultLimits, active_s: float, now: float) -> None:
+        self.limits = limits
+        self.pairs = StallTimer(active_s)
+        self.predictions = StallTimer(active_s)
+        self._last_msg: dict[str, float | None] = {s: None for s in HANDS}
+        self._windows = WindowedCounts(limits.drop_window_s)
+        self._high_since: dict[tuple[str, str], float] = {}
+        self._pairs_since_output = 0
+        self.frame_window: dict[str, DropWindow] = {s: DropWindow() for s in HANDS}
+        self.sync_window: dict[str, DropWindow] = {s: DropWindow() for s in HANDS}
+        self.set_limits(limits, active_s)
+
+    def set_limits(self, limits: FaultLimits, active_s: float) -> None:
+        """Apply changed thresholds (parameter change)."""
+        self.limits = limits
+        self.active_s = float(active_s)
+        self.pairs.idle_s = self.predictions.idle_s = self.active_s
+        self._windows.window_s = limits.drop_window_s
+
+    def sending(self, now: float) -> dict[str, bool]:
+        """Per glove: a message within ``active_s``."""
+        return {s: (t := self._last_msg[s]) is not None and now - t <= self.active_s for s in HANDS}
+
+    def received(self, side: str, now: float, held: bool = False) -> None:
+        """A message of ``side`` arrived. Pairs and predictions are due while both gloves send; predictions
+        also when ``held`` (the other glove is stale and its last frame is held: ``flag`` policy)."""
+        self._last_msg[side] = now
+        both = all(self.sending(now).values())
+        if both:
+            self.pairs.feed(now, side)
+        if both or held:
+            self.predictions.feed(now, side)
+
+    def paired(self, now: float, n: int = 1) -> None:
+        """The pipeline formed ``n`` pair(s)."""
+        self.pairs.done(now)
+        self._pairs_since_output += int(n)
+
+    def published(self, now: float) -> None:
+        """A prediction was published."""
+        self.predictions.done(now)
+        self._pairs_since_output = 0
+
+    def sample(self, now: float, received: Mapping[str, int], frame_drops: Mapping[str, Mapping[str, int]],
+               sync: Mapping[str, Any]) -> None:
+        """Record the cumulative counters (per glove: messages received, frame drops by reason; the
+        synchronizer's ``SyncStats.as_dict()``) and update the windows and how long each was too high."""
+        counts: dict[str, int] = {}
+        for s in HANDS:
+            counts[f"in.{s}"] = int(received.get(s, 0))
+            for reason, n in frame_drops.get(s, {}).items():
+                counts[f"drop.{s}.{reason}"] = int(n)
+            counts[f"sync_in.{s}"] = int(sync.get("received", {}).get(s, 0))
+            for reason, n in sync.get("dropped", {}).get(s, {}).items():
+                if reason in SYNC_FRACTION_REASONS:
+                    counts[f"sync_drop.{s}.{reason}"] = int(n)
+        self._windows.sample(now, counts)
+        delta, span = self._windows.delta()
+        for s in HANDS:
+            self.frame_window[s] = self._window(now, (s, "frames"), span, delta.get(f"in.{s}", 0),
+                                                _with_prefix(delta, f"drop.{s}."))
+            self.sync_window[s] = self._window(now, (s, "sync"), span, delta.get(f"sync_in.{s}", 0),
+                                               _with_prefix(delta, f"sync_drop.{s}."))
+
+    def _window(self, now: float, key: tuple[str, str], span: float, offered: int,
+                dropped: dict[str, int]) -> DropWindow:
+        w = DropWindow(span, offered, dropped)
+        if w.fraction > self.limits.drop_fraction_warn:
+            since = self._high_since.setdefault(key, now)
+            return DropWindow(span, offered, dropped, max(now - since, 1e-9))
+        self._high_since.pop(key, None)
+        return w
+
+    def stalls(self, now: float, fill_s: float, window_pairs: int) -> tuple[Stall | None, Stall | None]:
+        """``(pairs, predictions)`` stalls now.
+
+        Args:
+            now: monotonic s.
+            fill_s: the normal delay before a prediction (a window filling), s.
+            window_pairs: pairs after which a prediction is due whatever the time (window + stride).
+        """
+        wall = time.time()
+        pair, pred = self.pairs.stall(now), self.predictions.stall(now)
+        return (None if pair is None else Stall(pair[0], wall - pair[0], pair[1]),
+                None if pred is None else Stall(pred[0], wall - pred[0], pred[1], fill_s, self._pairs_since_output,
+                                                int(window_pairs)))
+
+
+def _with_prefix(d: Mapping[str, int], prefix: str) -> dict[str, int]:
+    return {k[len(prefix):]: v for k, v in d.items() if k.startswith(prefix) and v > 0}
+
+
+# ================================================================================ the DiagnosticArray
+
+
 @dataclass
 class NodeHealth:
     """Everything the node reports, gathered once per diagnostics period."""
@@ -126,6 +467,18 @@ class NodeHealth:
     last_reload: str
     reload_failed: bool
     extra: dict[str, str] = field(default_factory=dict)
+    limits: FaultLimits = field(default_factory=FaultLimits)
+    frame_window: dict[str, DropWindow] = field(default_factory=lambda: {s: DropWindow() for s in HANDS})
+    sync_window: dict[str, DropWindow] = field(default_factory=lambda: {s: DropWindow() for s in HANDS})
+    pair_stall: Stall | None = None
+    inference_stall: Stall | None = None
+    pair_rate_hz: float | None = None
+    model_rate_hz: float | None = None
+    rate_tolerance: float | None = None
+    rate_problem: str | None = None
+    pair_dt: dict[str, Any] = field(default_factory=dict)
+    type_mismatches: dict[str, list[str]] = field(default_factory=dict)
+    last_failure: str = ""
 
 
 def _kv(values: Mapping[str, Any]) -> list[KeyValue]:
@@ -133,36 +486,95 @@ def _kv(values: Mapping[str, Any]) -> list[KeyValue]:
     for k, v in values.items():
         if isinstance(v, float):
             text = "nan" if v != v else f"{v:.3f}"
+        elif v is None:
+            text = "n/a"
         else:
             text = str(v)
         out.append(KeyValue(key=str(k), value=text))
     return out
 
 
-def _status(name: str, level: bytes, message: str, values: Mapping[str, Any], hardware_id: str) -> DiagnosticStatus:
+def _status(name: str, problems: list[tuple[bytes, str]], ok_message: str, values: Mapping[str, Any],
+            hardware_id: str) -> DiagnosticStatus:
+    """One status: the worst problem's level; the message lists every problem, most severe first."""
+    if problems:
+        ranked = sorted(problems, key=lambda p: -level_int(p[0]))
+        level, message = ranked[0][0], "; ".join(text for _, text in ranked)
+    else:
+        level, message = OK, ok_message
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id, values=_kv(values))
+
+
+def _drop_problems(windows: Mapping[str, DropWindow], limits: FaultLimits, what: str) -> list[tuple[bytes, str]]:
+    out = []
+    for s in HANDS:
+        w = windows[s]
+        if w.high_for_s <= 0:
+            continue
+        level = ERROR if w.high_for_s >= limits.drop_error_after_s else WARN
+        since = wall_clock(time.time() - w.high_for_s)
+        out.append((level, f"{what} {w.describe(s)} > {100 * limits.drop_fraction_warn:g}% for "
+                           f"{w.high_for_s:.1f} s (since {since})"))
+    return out
+
+
+def _stall_problem(st: Stall | None, limits: FaultLimits, what: str, during: str) -> list[tuple[bytes, str]]:
+    if st is None or st.excess_s < limits.stall_warn_s:
+        return []
+    level = ERROR if st.excess_s >= limits.stall_error_s else WARN
+    frames = ", ".join(f"{s} {st.frames.get(s, 0)}" for s in HANDS)
+    text = (f"no {what} for {st.age_s:.1f} s while {during} (since {wall_clock(st.since_wall_s)}; "
+            f"{sum(st.frames.values())} frames since: {frames})")
+    if st.pairs_overdue:
+        text += f"; {st.pairs} pairs formed since, a window needs {st.window_pairs}"
+    elif st.allowance_s > 0:
+        text += f"; a window fills in {st.allowance_s:.1f} s"
+    return [(level, text)]
+
+
+def _window_values(prefix: str, w: DropWindow) -> dict[str, Any]:
+    # ".drop." / "drop_total", never ".dropped.": consumers sum the "<side>.dropped.<reason>" totals
+    v: dict[str, Any] = {f"{prefix}.offered": w.offered, f"{prefix}.drop_total": w.total,
+                         f"{prefix}.drop_fraction": w.fraction, f"{prefix}.high_for_s": w.high_for_s}
+    for reason, n in w.dropped.items():
+        v[f"{prefix}.drop.{reason}"] = n
+    return v
 
 
 def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
     """The node's ``DiagnosticArray`` for one snapshot (see the module docstring for the contents)."""
     hw = "biview_touch_gloves"
+    lim = h.limits
     out = DiagnosticArray()
     out.header.stamp = ns_to_stamp(max(0, h.stamp_ns))
+    recent = f"last_{lim.drop_window_s:g}s"
 
     # inputs
-    low = [s for s in HANDS if h.rates_hz[s] < h.min_rate_fraction * h.nominal_rate_hz]
-    values: dict[str, Any] = {"nominal_rate_hz": h.nominal_rate_hz}
+    values: dict[str, Any] = {"nominal_rate_hz": h.nominal_rate_hz, "pair_rate_hz": h.pair_rate_hz,
+                              "model_rate_hz": h.model_rate_hz, "rate_tolerance": h.rate_tolerance}
     for s in HANDS:
         values[f"{s}.rate_hz"] = h.rates_hz[s]
         values[f"{s}.received"] = h.received[s]
         for reason, n in h.frame_drops[s].items():
             values[f"{s}.dropped.{reason}"] = n
-    level, msg = DiagnosticStatus.OK, "inputs at nominal rate"
+        values.update(_window_values(f"{s}.{recent}", h.frame_window[s]))
+    problems: list[tuple[bytes, str]] = []
+    for topic, found in h.type_mismatches.items():
+        side = next((s for s in HANDS if topic.rstrip("/").endswith(f"{s}/taxels")), "")
+        level = ERROR if side and h.frame_window.get(side, DropWindow()).offered == 0 else WARN
+        problems.append((level, f"type mismatch on {topic}: {'; '.join(found)}"))
+        values[f"type_mismatch.{topic}"] = "; ".join(found)
+    problems += _drop_problems(h.frame_window, lim, "dropped")
+    if h.rate_problem:
+        problems.append((WARN, h.rate_problem))
+    low = [s for s in HANDS if h.rates_hz[s] < h.min_rate_fraction * h.nominal_rate_hz]
     if low:
-        level = DiagnosticStatus.WARN
-        msg = "low input rate: " + ", ".join(f"{s} {h.rates_hz[s]:.1f} Hz" for s in low)
-        msg += f" (nominal {h.nominal_rate_hz:g} Hz)"
-    out.status.append(_status(f"{h.node_name}: inputs", level, msg, values, hw))
+        problems.append((WARN, "low input rate: " + ", ".join(f"{s} {h.rates_hz[s]:.1f} Hz" for s in low)
+                         + f" (nominal {h.nominal_rate_hz:g} Hz)"))
+    ok = "inputs at nominal rate"
+    if h.pair_rate_hz is not None and h.model_rate_hz is not None:
+        ok += f" (paired {h.pair_rate_hz:.1f} Hz, model {h.model_rate_hz:g} Hz)"
+    out.status.append(_status(f"{h.node_name}: inputs", problems, ok, values, hw))
 
     # sync
     sv: dict[str, Any] = {"pairs": h.sync.get("pairs", 0), "resets": h.sync.get("resets", 0)}
@@ -170,7 +582,15 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         for reason, n in h.sync.get("dropped", {}).get(s, {}).items():
             sv[f"{s}.dropped.{reason}"] = n
         sv[f"{s}.queued"] = h.sync.get("queued", {}).get(s, 0)
-    out.status.append(_status(f"{h.node_name}: sync", DiagnosticStatus.OK, f"{sv['pairs']} pairs", sv, hw))
+        sv.update(_window_values(f"{s}.{recent}", h.sync_window[s]))
+    for k, v in h.pair_dt.items():
+        sv[f"pair_dt.{k}"] = v
+    problems = _stall_problem(h.pair_stall, lim, "pair", "both gloves send")
+    problems += _drop_problems(h.sync_window, lim, "synchronizer dropped")
+    ok = f"{sv['pairs']} pairs"
+    if h.pair_dt.get("n"):
+        ok += f", dt (left - right) median {h.pair_dt.get('median_ms', float('nan')):.2f} ms"
+    out.status.append(_status(f"{h.node_name}: sync", problems, ok, sv, hw))
 
     # inference
     iv: dict[str, Any] = {
@@ -179,6 +599,7 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         "window_dropped_latest_only": h.slot_dropped,
         "discarded_after_reset": h.discarded_after_reset,
         "failures": h.inference_failures,
+        "last_failure": h.last_failure or "(none)",
         "buffer_fill.left": f"{h.buffer_fill['left']}/{h.window}",
         "buffer_fill.right": f"{h.buffer_fill['right']}/{h.window}",
         "stride": h.stride,
@@ -189,15 +610,21 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         "pipeline_resets": h.pipeline_resets,
         "last_reset_reason": h.last_reset_reason or "(none)",
         "last_reload": h.last_reload or "(none)",
+        "stall_s": h.inference_stall.age_s if h.inference_stall is not None else 0.0,
     }
     iv.update(h.extra)
+    problems = []
     if h.model_id is None:
-        level, msg = DiagnosticStatus.ERROR, "no model loaded"
-    elif h.reload_failed:
-        level, msg = DiagnosticStatus.WARN, f"model reload refused, still serving {h.model_id}"
+        problems.append((ERROR, "no model loaded"))
     else:
-        level, msg = DiagnosticStatus.OK, f"serving {h.model_id}"
-    out.status.append(_status(f"{h.node_name}: inference", level, msg, iv, hw))
+        stall = _stall_problem(h.inference_stall, lim, "prediction", "frames arrive")
+        if stall and h.inference_failures:
+            stall[0] = (stall[0][0], f"{stall[0][1]}; {h.inference_failures} inference failure(s), last: "
+                        f"{h.last_failure}")
+        problems += stall
+        if h.reload_failed:
+            problems.append((WARN, f"model reload refused, still serving {h.model_id}"))
+    out.status.append(_status(f"{h.node_name}: inference", problems, f"serving {h.model_id}", iv, hw))
 
     # staleness
     stv: dict[str, Any] = {"policy": h.stale_policy}
@@ -208,14 +635,13 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         stv[f"{s}.since_last_frame_s"] = float("nan") if since is None else since
     stale = [s for s in HANDS if h.stale[s]]
     waiting = [s for s in HANDS if h.waiting[s]]
+    problems = []
     if stale:
         action = "outputs stopped" if h.stale_policy == "stop" else "outputs flagged"
-        level, msg = DiagnosticStatus.WARN, f"stale glove(s): {', '.join(stale)} ({action})"
+        problems.append((WARN, f"stale glove(s): {', '.join(stale)} ({action})"))
     elif waiting:
-        level, msg = DiagnosticStatus.WARN, f"no frame yet from: {', '.join(waiting)}"
-    else:
-        level, msg = DiagnosticStatus.OK, "both gloves live"
-    out.status.append(_status(f"{h.node_name}: staleness", level, msg, stv, hw))
+        problems.append((WARN, f"no frame yet from: {', '.join(waiting)}"))
+    out.status.append(_status(f"{h.node_name}: staleness", problems, "both gloves live", stv, hw))
     return out
 
 
@@ -223,8 +649,7 @@ def diagnostics_to_dict(msg: DiagnosticArray) -> dict[str, dict[str, Any]]:
     """``DiagnosticArray`` -> ``{status name: {"level": int, "message": str, <key>: <value str>}}`` (consumers)."""
     out: dict[str, dict[str, Any]] = {}
     for st in msg.status:
-        level = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)
-        entry: dict[str, Any] = {"level": int(level), "message": st.message}
+        entry: dict[str, Any] = {"level": level_int(st.level), "message": st.message}
         entry.update({kv.key: kv.value for kv in st.values})
         out[st.name] = entry
     return out

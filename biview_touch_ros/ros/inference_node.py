@@ -20,7 +20,19 @@ Data path: subscription callback (executor thread) -> decode + validate -> share
 the :class:`~biview_touch_ros.stream_settings.StreamSettings` of the current parameters) -> every
 ``stride`` pairs a window job goes into a latest-only slot -> one worker thread runs the Predictor
 and publishes. A burst replaces pending work instead of queueing it. Bad frames (encoding, width,
-NaN/inf) are dropped, counted per reason and logged throttled.
+NaN/inf, and the pipeline's own ``duplicate`` / ``bad_stamp`` drops) are dropped, counted per reason
+and logged throttled per glove and reason (``log_throttle_s``; held-back messages are counted in the
+next one). Every pipeline reset is logged once with its reason. No bad message stops the node.
+
+Faults (``/diagnostics``, :mod:`biview_touch_ros.ros.diagnostics`): both gloves send but no pair forms,
+or no prediction goes out beyond the time a window takes to fill (WARN after
+``diagnostics.stall_warn_s``, ERROR after ``diagnostics.stall_error_s``); a glove's drop fraction over
+the last ``diagnostics.drop_window_s`` above ``diagnostics.drop_fraction_warn``, per reason (ERROR
+once sustained for ``diagnostics.drop_error_after_s``); the paired input rate (from the pair stamps)
+off the model's frame rate beyond ``frame_rate_tolerance`` (WARN naming both rates,
+:func:`~biview_touch_ros.stream.rate_mismatch`); a publisher of another message type on an input
+topic (named with its type and node). Each status level change is logged once; pair dt
+(left - right) statistics are in the ``sync`` status.
 
 Lifecycle: configure loads the layout and model (``torch.set_num_threads`` once per process,
 warm-up forwards) and creates publishers and the reload service; activate subscribes and starts
@@ -59,23 +71,35 @@ from std_msgs.msg import Float32MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from biview_touch_ros.frame_faults import FRAME_DROP_REASONS, FrameError
+from biview_touch_ros.frame_faults import FRAME_DROP_REASONS, DropCounts, FrameError
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
-from biview_touch_ros.ros.diagnostics import NodeHealth, RateMeter, SampleStats, build_diagnostics
+from biview_touch_ros.ros.diagnostics import (
+    LEVEL_NAMES,
+    FaultLimits,
+    FaultMonitor,
+    KeyedThrottle,
+    NodeHealth,
+    RateMeter,
+    SampleStats,
+    build_diagnostics,
+    level_int,
+)
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle
 from biview_touch_ros.ros.messages import (
+    INPUT_MSG_TYPES,
+    image_stamp_ns,
     image_to_frame,
     joint_state_names,
     multiarray_to_frame,
     prediction_to_joint_state,
-    stamp_to_ns,
+    type_mismatches,
 )
 from biview_touch_ros.ros.staleness import StaleTracker
 from biview_touch_ros.ros.worker import InferenceWorker, LoadRequest, ModelLoader
 from biview_touch_ros.schema import ConfigError
-from biview_touch_ros.stream import StreamPipeline, WindowJob
+from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch
 from biview_touch_ros.stream_settings import STREAM_PARAMS, StreamSettings
 from biview_touch_ros.sync import SIDES
 
@@ -124,6 +148,9 @@ class InferenceNode(LifecycleNode):
         self._serving_request: dict[str, str] = {}
         self.last_reload = ""
         self.reload_failed = False
+        self._throttle = KeyedThrottle(float(self.p["log_throttle_s"]))
+        self._levels: dict[str, int] = {}  # status name -> level last published (transitions are logged)
+        self._type_mismatches: dict[str, list[str]] = {}
         self._reset_counters()
         self.add_on_set_parameters_callback(self._validate_params)
         self.add_post_set_parameters_callback(self._apply_params)
@@ -139,8 +166,33 @@ class InferenceNode(LifecycleNode):
         self._inferences = 0
         self._discarded = 0
         self._failures = 0
+        self._last_failure = ""
         self._live = StaleTracker(float(self.p["stale.timeout_s"]), time.monotonic())
+        self._faults = self._new_fault_monitor()
+        self._pipe_drops_base = DropCounts(SIDES)  # drops of pipelines replaced by a parameter change
+        self._pipe_drops_seen = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
         self._last_marker = 0.0
+
+    def _new_fault_monitor(self) -> FaultMonitor:
+        return FaultMonitor(FaultLimits.from_params(self.p), float(self.p["stale.timeout_s"]), time.monotonic())
+
+    def _log_throttled(self, key: Any, level: str, text: str) -> None:
+        """Log ``text`` unless a message of ``key`` went out less than ``log_throttle_s`` ago (then counted)."""
+        held = self._throttle.allow(key)
+        if held is None:
+            return
+        if held:
+            text += f" (+{held} more of these since the last such message)"
+        self._log(level, text)
+
+    def _log(self, level: str, text: str) -> None:
+        # one call site per severity: rclpy refuses a call site whose severity changes between calls
+        if level == "error":
+            self.get_logger().error(text)
+        elif level == "warning":
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
 
     @property
     def model_id(self) -> str | None:
@@ -230,8 +282,14 @@ class InferenceNode(LifecycleNode):
         if changed & set(_RELOAD_KEYS) and not self._suppress_reload:
             self._request_reload()
         if changed & set(STREAM_PARAMS) and self._pipeline is not None:
+            self._pipe_drops_base.merge(self._pipeline.drops)
+            self._pipe_drops_seen = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
             self._pipeline = self._make_pipeline()
             self.get_logger().info(f"pipeline rebuilt after parameter change: {sorted(changed & set(STREAM_PARAMS))}")
+        if any(k.startswith("diagnostics.") or k == "stale.timeout_s" for k in changed):
+            self._faults.set_limits(FaultLimits.from_params(self.p), float(self.p["stale.timeout_s"]))
+        if "log_throttle_s" in changed:
+            self._throttle.period_s = float(self.p["log_throttle_s"])
         if any(k.startswith("markers.") for k in changed) and self._layout is not None:
             self._markers = HandMarkers(self._layout, self._marker_style())
 
@@ -242,7 +300,14 @@ class InferenceNode(LifecycleNode):
 
     def _make_pipeline(self) -> StreamPipeline:
         assert self._layout is not None
-        return StreamPipeline.from_settings(self.stream_settings(), self._layout.num_taxels)
+        pipe = StreamPipeline.from_settings(self.stream_settings(), self._layout.num_taxels)
+        pipe.on_reset = lambda reason, p=pipe: self._on_pipeline_reset(p, reason)
+        return pipe
+
+    def _on_pipeline_reset(self, pipe: StreamPipeline, reason: str) -> None:
+        """Every reset of the pipeline, logged once with its reason (executor thread)."""
+        self.get_logger().warning(f"pipeline reset #{pipe.resets}: {reason}; the windows restart empty "
+                                  f"(generation {pipe.generation})")
 
     def _marker_style(self) -> MarkerStyle:
         return MarkerStyle(
@@ -296,12 +361,15 @@ class InferenceNode(LifecycleNode):
         self._io_timers = [self.create_timer(float(self.p["stale.check_period_s"]), self._check_stale,
                                              clock=self._steady)]
         self._live = StaleTracker(float(self.p["stale.timeout_s"]), time.monotonic())
+        self._faults = self._new_fault_monitor()
         topics = ", ".join(s.topic_name for s in self._subs)
         self.get_logger().info(f"active: subscribed to {topics} ({self.p['input_type']}, {self.p['qos.profile']})")
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_io()
+        self._faults = self._new_fault_monitor()  # no inputs now: nothing can stall
+        self._type_mismatches = {}
         if self._pipeline is not None:
             self._pipeline.reset("deactivated")
         self.get_logger().info("inactive: unsubscribed")
@@ -355,46 +423,89 @@ class InferenceNode(LifecycleNode):
         pipeline, layout = self._pipeline, self._layout
         if pipeline is None or layout is None:
             return
+        now = time.monotonic()
         self._received[side] += 1
+        other = "right" if side == "left" else "left"
+        held = bool(self._live.stale[other] and self.p["stale.policy"] == "flag")
+        self._faults.received(side, now, held)
         topic = f"{side}/taxels"
         try:
             if isinstance(msg, Image):
                 frame = image_to_frame(msg, layout.num_taxels, topic)
-                stamp = stamp_to_ns(msg.header.stamp)
+                stamp = image_stamp_ns(msg, topic)
             else:
                 frame = multiarray_to_frame(msg, layout.num_taxels, topic)
                 stamp = self.get_clock().now().nanoseconds
         except FrameError as exc:
             self._frame_drops[side][exc.reason] += 1
-            self.get_logger().warning(
-                f"dropped a {side} frame ({exc.reason}): {exc} [{self._frame_drops[side][exc.reason]} so far]",
-                throttle_duration_sec=float(self.p["log_throttle_s"]),
-            )
+            self._log_drop(side, exc.reason, str(exc), self._frame_drops[side][exc.reason])
             return
-        now = time.monotonic()
-        self._rates[side].tick(now)
+        except Exception as exc:  # noqa: BLE001 - no message may stop the node
+            self._frame_drops[side]["undecodable"] += 1
+            self._log_drop(side, "undecodable", f"{topic}: {type(exc).__name__}: {exc}",
+                           self._frame_drops[side]["undecodable"])
+            return
         if self._live.arrived(side, now):
+            self.get_logger().info(f"{side} glove live again")
             pipeline.restart_windows(f"{side} glove recovered")
-            self.get_logger().info(f"{side} glove live again: windows restarted")
-        other = "right" if side == "left" else "left"
-        if self._live.stale[other] and self.p["stale.policy"] == "flag":
-            jobs = pipeline.add_held(side, stamp, frame)
+        pairs_before = pipeline.pairs_pushed
+        drops_before = pipeline.drops.get(side)
+        try:
+            jobs = pipeline.add_held(side, stamp, frame) if held else pipeline.add(side, stamp, frame)
+        except Exception as exc:  # noqa: BLE001 - no message may stop the node; counted and logged instead
+            self._frame_drops[side]["undecodable"] += 1
+            self._log_drop(side, "undecodable", f"{topic}: the stream pipeline refused the frame stamped {stamp} ns: "
+                           f"{type(exc).__name__}: {exc}", self._frame_drops[side]["undecodable"])
+            return
+        if pipeline.drops.get(side) != drops_before:
+            self._log_pipeline_drops(pipeline, side, stamp)
         else:
-            jobs = pipeline.add(side, stamp, frame)
+            self._rates[side].tick(now)
+        if pipeline.pairs_pushed != pairs_before:
+            self._faults.paired(now, pipeline.pairs_pushed - pairs_before)
         worker = self._worker
         if worker is not None:
             for job in jobs:
                 worker.submit(job)
 
+    def _log_drop(self, side: str, reason: str, text: str, so_far: int) -> None:
+        self._log_throttled(("drop", side, reason), "warning",
+                            f"dropped a {side} frame ({reason}): {text} [{so_far} {reason} so far]")
+
+    def _log_pipeline_drops(self, pipeline: StreamPipeline, side: str, stamp: int) -> None:
+        seen = self._pipe_drops_seen[side]
+        for reason in FRAME_DROP_REASONS:
+            n = pipeline.drops.get(side, reason)
+            if n != seen[reason]:
+                seen[reason] = n
+                what = ("its stamp equals the previous one" if reason == "duplicate"
+                        else "its stamp cannot be a sample time (0, or far from the glove's other stamps)")
+                total = n + self._pipe_drops_base.get(side, reason)
+                self._log_drop(side, reason, f"{side}/taxels: frame stamped {stamp} ns: {what}", total)
+
+    def _frame_drop_counts(self) -> dict[str, dict[str, int]]:
+        """Per glove and reason: frames dropped by decoding plus by the stream pipeline (every pipeline so far)."""
+        pipe = self._pipeline
+        out = {}
+        for s in SIDES:
+            out[s] = {r: self._frame_drops[s][r] + self._pipe_drops_base.get(s, r)
+                      + (pipe.drops.get(s, r) if pipe is not None else 0) for r in FRAME_DROP_REASONS}
+        return out
+
     def _check_stale(self) -> None:
+        """Steady timer (``stale.check_period_s``): staleness transitions, and a sample for the fault windows."""
+        now = time.monotonic()
         self._live.timeout_s = float(self.p["stale.timeout_s"])
         policy = self.p["stale.policy"]
-        for side, silent in self._live.check(time.monotonic()):
-            if self._pipeline is not None and policy == "stop":
-                self._pipeline.restart_windows(f"{side} glove stale")
+        for side, silent in self._live.check(now):
             action = "outputs stop" if policy == "stop" else "outputs continue flagged"
             self.get_logger().warning(
                 f"{side} glove stale: no frame for {silent:.2f} s > {self._live.timeout_s:g} s ({action})")
+            if self._pipeline is not None and policy == "stop":
+                self._pipeline.restart_windows(f"{side} glove stale")
+        pipeline = self._pipeline
+        sync = pipeline.sync.stats.as_dict() if pipeline is not None else {}
+        self._faults.sample(now, self._received, self._frame_drop_counts(), sync)
 
     # ================================================================== worker thread
     def _infer(self, job: WindowJob) -> None:
@@ -422,6 +533,7 @@ class InferenceNode(LifecycleNode):
             return
         pub.publish(msg)
         self._inferences += 1
+        self._faults.published(time.monotonic())
         self._latency_ms.add((self.get_clock().now().nanoseconds - job.stamp_ns) / 1e6)
         self._maybe_publish_markers(job, out)
 
@@ -443,17 +555,29 @@ class InferenceNode(LifecycleNode):
         if not self.context.ok():  # publishing raced the shutdown: not an inference failure
             return
         self._failures += 1
-        self.get_logger().error(
-            f"inference failed on the window ending {getattr(job, 'stamp_ns', '?')} ns: {type(exc).__name__}: {exc}",
-            throttle_duration_sec=float(self.p["log_throttle_s"]),
-        )
+        self._last_failure = f"{type(exc).__name__}: {exc}"
+        self._log_throttled(("inference_failure", type(exc).__name__), "error",
+                            f"inference failed on the window ending {getattr(job, 'stamp_ns', '?')} ns: "
+                            f"{self._last_failure} [{self._failures} failures so far]")
 
     # ================================================================== diagnostics
+    def model_rate_hz(self) -> float | None:
+        """The serving model's frame rate (Hz): the rate its checkpoint was trained at (``Predictor.frame_rate_hz``)."""
+        pred = self._predictor
+        return None if pred is None else float(pred.frame_rate_hz)
+
     def health(self) -> NodeHealth:
         """A snapshot of the node's counters (what /diagnostics reports)."""
         now = time.monotonic()
         pipeline = self._pipeline
         worker = self._worker
+        model_hz = self.model_rate_hz()
+        pair_hz = pipeline.pair_rate_hz() if pipeline is not None else None
+        tolerance = float(self.p["frame_rate_tolerance"])
+        rate_problem = rate_mismatch(pair_hz, model_hz, tolerance) if model_hz is not None else None
+        window_pairs = int(self.p["window"]) + int(self.p["stride"])
+        pair_stall, inference_stall = self._faults.stalls(now, window_pairs / float(self.p["frame_rate_hz"]),
+                                                          window_pairs)
         return NodeHealth(
             node_name=self.get_name(),
             stamp_ns=self.get_clock().now().nanoseconds,
@@ -461,7 +585,7 @@ class InferenceNode(LifecycleNode):
             min_rate_fraction=float(self.p["diagnostics.min_rate_fraction"]),
             rates_hz={s: self._rates[s].rate(now) for s in SIDES},
             received=dict(self._received),
-            frame_drops={s: dict(v) for s, v in self._frame_drops.items()},
+            frame_drops=self._frame_drop_counts(),
             sync=pipeline.sync.stats.as_dict() if pipeline is not None else {},
             buffer_fill=pipeline.fill if pipeline is not None else {s: 0 for s in SIDES},
             window=int(self.p["window"]),
@@ -483,12 +607,65 @@ class InferenceNode(LifecycleNode):
             reload_failed=self.reload_failed,
             extra={"windows_emitted": str(pipeline.emitted if pipeline is not None else 0),
                    "lifecycle_active": str(bool(self._subs))},
+            limits=self._faults.limits,
+            frame_window=dict(self._faults.frame_window),
+            sync_window=dict(self._faults.sync_window),
+            pair_stall=pair_stall,
+            inference_stall=inference_stall,
+            pair_rate_hz=pair_hz,
+            model_rate_hz=model_hz,
+            rate_tolerance=tolerance,
+            rate_problem=rate_problem,
+            pair_dt=pipeline.pair_dt.summary() if pipeline is not None else {},
+            type_mismatches={k: list(v) for k, v in self._type_mismatches.items()},
+            last_failure=self._last_failure,
         )
+
+    def _check_input_types(self) -> None:
+        """Publishers of another message type on the input topics: named (type and node) and logged once."""
+        expected = INPUT_MSG_TYPES[str(self.p["input_type"])]
+        found: dict[str, list[str]] = {}
+        for sub in self._subs:
+            topic = sub.topic_name
+            try:
+                lines = type_mismatches(expected, self.get_publishers_info_by_topic(topic))
+            except Exception as exc:  # noqa: BLE001 - a graph query failing must not stop diagnostics
+                self._log_throttled(("graph", topic), "warning", f"could not list the publishers of {topic}: {exc}")
+                continue
+            if lines:
+                found[topic] = lines
+            for line in lines:
+                if line not in self._type_mismatches.get(topic, []):
+                    self.get_logger().error(
+                        f"type mismatch on {topic}: a publisher sends {line}; its messages never reach this node "
+                        f"(input_type {self.p['input_type']}): publish {expected} there or set input_type")
+        self._type_mismatches = found
+
+    def _log_transitions(self, arr: DiagnosticArray) -> None:
+        """Log each status whose level changed since the last publish (once per change)."""
+        for st in arr.status:
+            level, prev = level_int(st.level), self._levels.get(st.name, 0)
+            self._levels[st.name] = level
+            if level == prev:
+                continue
+            name = LEVEL_NAMES.get(level, str(level))
+            if level == 0:
+                self._log("info", f"{st.name}: back to OK ({st.message})")
+            else:
+                self._log("error" if level >= 2 else "warning", f"{st.name}: {name}: {st.message}")
 
     def _publish_diagnostics(self) -> None:
         pub = self._diag_pub
-        if pub is not None:
-            pub.publish(build_diagnostics(self.health()))
+        if pub is None:
+            return
+        if self._subs:
+            self._check_input_types()
+        health = self.health()
+        if health.rate_problem:
+            self._log_throttled("rate_mismatch", "warning", f"input rate: {health.rate_problem}")
+        arr = build_diagnostics(health)
+        pub.publish(arr)
+        self._log_transitions(arr)
 
     # ================================================================== start-up
     def autostart(self) -> bool:

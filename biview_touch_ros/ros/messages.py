@@ -12,6 +12,10 @@ payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one o
 :data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS` (the vocabulary the node, ``replay`` and
 ``windows`` share) so drops are counted per reason.
 
+The node's input type (``input_type`` parameter) and the ROS type names it expects on the glove
+topics: :data:`INPUT_MSG_TYPES`; :func:`type_mismatches` names the publishers of any other type
+(their messages never reach the node: DDS does not match them).
+
 Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped values:
 ``name`` = :func:`joint_state_names` (the Predictor's ``prediction_names`` followed by
 :data:`STATUS_NAMES`), ``position`` = the values in the same order, ``velocity``/``effort`` empty.
@@ -34,6 +38,10 @@ IMAGE_ENCODING = "32FC1"
 STATUS_NAMES = ("status/left_stale", "status/right_stale")
 
 
+#: ``input_type`` parameter -> the ROS type name of the glove messages it subscribes
+INPUT_MSG_TYPES = {"image": "sensor_msgs/msg/Image", "float32_multiarray": "std_msgs/msg/Float32MultiArray"}
+
+
 # ----------------------------------------------------------------------------- time
 
 
@@ -48,6 +56,46 @@ def ns_to_stamp(ns: int) -> Time:
     if ns < 0:
         raise ValueError(f"cannot represent a negative time ({ns} ns) as builtin_interfaces/Time")
     return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
+
+
+def image_stamp_ns(msg: Image, what: str = "frame") -> int:
+    """An Image's ``header.stamp`` in ns.
+
+    Raises:
+        FrameError: ``bad_stamp`` for a negative stamp (not a sample time; stamp 0 and outliers are the
+            stream pipeline's to judge, against the side's other stamps).
+    """
+    ns = stamp_to_ns(msg.header.stamp)
+    if ns < 0:
+        raise FrameError("bad_stamp", f"{what}: stamp {msg.header.stamp.sec} s {msg.header.stamp.nanosec} ns "
+                                      "is negative; expected the sample time")
+    return ns
+
+
+# ----------------------------------------------------------------------------- graph
+
+
+def type_mismatches(expected: str, publishers: Sequence[object]) -> list[str]:
+    """The publishers of a topic whose type is not ``expected``, one line each.
+
+    Args:
+        expected: the subscribed ROS type, e.g. ``sensor_msgs/msg/Image``.
+        publishers: ``TopicEndpointInfo``-like objects (``topic_type``, ``node_name``, ``node_namespace``),
+            as ``Node.get_publishers_info_by_topic`` returns them.
+
+    Returns:
+        e.g. ``["std_msgs/msg/Float32MultiArray from /probe (expected sensor_msgs/msg/Image)"]``; [] if none.
+    """
+    out = []
+    for info in publishers:
+        kind = str(getattr(info, "topic_type", ""))
+        if kind and kind != expected:
+            ns = str(getattr(info, "node_namespace", "") or "/").rstrip("/")
+            node = f"{ns}/{getattr(info, 'node_name', '?')}"
+            line = f"{kind} from {node} (expected {expected})"
+            if line not in out:
+                out.append(line)
+    return out
 
 
 # ----------------------------------------------------------------------------- frames in

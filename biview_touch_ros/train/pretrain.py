@@ -208,6 +208,10 @@ class Pretrainer:
             raise PretrainError(f"model config {base.name!r} expects T={base.window} frames but the cache windows"
                                 f" have T={self.view.window}")
         self.model_cfg = base.replace(decoder=cfg.decoder)
+        # the rate of the windows trained on, recorded in every checkpoint (the node and replay compare
+        # their paired input rate against it); a cache without one: the model config's heads.rate_hz
+        cache_rate = self.view.meta.get("rate_hz")
+        self.frame_rate_hz = float(cache_rate) if cache_rate else float(self.model_cfg.heads.rate_hz)
         try:
             self.total_steps = cfg.total_steps(int(self.train_index.size))
         except ConfigError as exc:
@@ -321,8 +325,9 @@ class Pretrainer:
         tmp = self.run_dir / (STATE_FILE + ".tmp")
         torch.save(self.state_dict(), tmp)
         tmp.replace(self.run_dir / STATE_FILE)
-        save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=self._backbone_provenance(
-            "pretrained backbone", teacher_init_fraction=self.teacher_init_fraction()))
+        prov = self._backbone_provenance("pretrained backbone", teacher_init_fraction=self.teacher_init_fraction())
+        save_checkpoint(self.run_dir / CHECKPOINT_FILE, self.model, self.layout, provenance=prov,
+                        frame_rate_hz=self.frame_rate_hz)
 
     def save_snapshot(self) -> Path | None:
         """Keep a copy of the backbone at this step as ``RUN/snapshots/step_NNNNNN.pt`` (rank 0)."""
@@ -331,7 +336,8 @@ class Pretrainer:
         path = self.run_dir / "snapshots" / f"step_{self.step:06d}.pt"
         path.parent.mkdir(parents=True, exist_ok=True)
         return save_checkpoint(path, self.model, self.layout,
-                               provenance=self._backbone_provenance("pretrained backbone snapshot"))
+                               provenance=self._backbone_provenance("pretrained backbone snapshot"),
+                               frame_rate_hz=self.frame_rate_hz)
 
     # ------------------------------------------------------------------ schedule accounting
     def teacher_init_fraction(self, upto: int | None = None) -> float:

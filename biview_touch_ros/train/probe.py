@@ -529,7 +529,8 @@ def random_init_checkpoint(reference: Path, out: Path, layout: HandLayout, seed:
     prov = {"variant": RANDOM_INIT, "kind": "random-init control (never trained)", "init_seed": int(seed),
             "reference_backbone": str(reference), "objective": ckpt.provenance.get("objective"),
             "train_config": {"steps": 0}}
-    return save_checkpoint(out, model, layout, provenance=prov)
+    return save_checkpoint(out, model, layout, provenance=prov,
+                           frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None)
 
 
 # ---------------------------------------------------------------------------------------- probe run
@@ -863,7 +864,8 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
                 heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
                 heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
                 probe=provenance(cache=view.identity()))
-    return save_checkpoint(path, model, layout, heads=heads, provenance=prov)
+    return save_checkpoint(path, model, layout, heads=heads, provenance=prov,
+                           frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None)
 
 
 # ---------------------------------------------------------------------------------------- CLI
