@@ -1,5 +1,6 @@
 """Install script (ament_python): package, shipped config/models as data files, executables."""
 
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -13,7 +14,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
         (f"share/{package_name}", ["package.xml"]),
-        (f"share/{package_name}/config", sorted(glob("config/*"))),
+        (f"share/{package_name}/config", sorted(f for f in glob("config/*") if os.path.isfile(f))),
+        (f"share/{package_name}/config/layouts", sorted(glob("config/layouts/*.*"))),
         (f"share/{package_name}/models", sorted(glob("models/*.*"))),
         (f"share/{package_name}/models/report", sorted(glob("models/report/*.*"))),
     ],

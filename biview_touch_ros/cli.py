@@ -23,12 +23,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim-glove": ("biview_touch_ros.ros.glove_sim_node", "simulated glove drivers publishing the synthetic corpus"),
     "play": ("biview_touch_ros.ros.bag_player", "publish a bag's topics live with /clock (rate, loop, remap)"),
     "replay": ("biview_touch_ros.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
+    "layout": ("biview_touch_ros.layout_builder", "build + check a hand_layout.yaml (and PNG) from a grid spec or CSV"),
     "demo": ("biview_touch_ros.ros.demo", "simulated gloves + inference node over DDS with a live terminal view"),
 }
 
 
 def add_bag_input_arguments(parser: argparse.ArgumentParser, *, topic_default: str, rate_of: str) -> None:
-    """The bag-reading options ``replay`` and ``windows`` share: topics, ``--strict``, ``--salvage``, ``--accept-rate``.
+    """The bag-reading options ``replay`` and ``windows`` share: topics, ``--strict``, ``--salvage``, ``--accept-rate``,
+    ``--resample``.
 
     Args:
         parser: the subcommand's parser.
@@ -49,7 +51,16 @@ def add_bag_input_arguments(parser: argparse.ArgumentParser, *, topic_default: s
     parser.add_argument("--accept-rate", action="store_true",
                         help=f"proceed when a bag's paired frame rate differs from {rate_of} beyond node.yaml's "
                              "frame_rate_tolerance, recording the warning in the summary (default: an error naming "
-                             "both rates; resampling is not supported)")
+                             "both rates; see --resample)")
+    parser.add_argument("--resample", action="store_true",
+                        help=f"resample each glove to {rate_of} by linear interpolation on stamps before pairing, "
+                             "as the node does with node.yaml's resample: true (default: node.yaml's resample), so "
+                             "a 100 or 200 Hz bag passes the rate check")
+    parser.add_argument("--calibration", default=None, metavar="FILE",
+                        help="calibration YAML of a raw glove whose taxel topics carry ADC counts (UInt8 / UInt16 / "
+                             "Int16MultiArray in wiring order): counts -> the model's input units, canonical order "
+                             "(biview_touch_ros.glove_input; default: node.yaml's calibration_path; required for raw "
+                             "topics)")
 
 
 def bag_topics(args: argparse.Namespace) -> dict[str, str | None]:

@@ -15,10 +15,14 @@ vocabulary).
 Faults, as ``windows`` handles them (the same options, :func:`biview_touch_ros.cli.add_bag_input_arguments`):
 a malformed frame is dropped and counted per topic and reason (``summary.json`` ``frame_drops``,
 one ``frame drops:`` line) and the other frames are used; ``--strict`` aborts on the first one.
-``--salvage`` reads a truncated MCAP up to its intact part (``salvaged``). The paired frame rate is
+``--salvage`` reads a truncated MCAP up to its intact part (``salvaged``). A raw glove's integer
+taxel topics are converted by ``--calibration FILE`` (default: node.yaml's ``calibration_path``),
+the node's conversion (:mod:`biview_touch_ros.glove_input`). The paired frame rate is
 checked against the checkpoint's training frame rate with the one rate rule
 (:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``): a mismatch
 is an error naming both rates unless ``--accept-rate`` (then it is recorded in ``rate``).
+``--resample`` (or node.yaml ``resample: true``) resamples each glove to that rate before pairing,
+as the node does (:class:`~biview_touch_ros.stream.StreamResampler`), so the check passes.
 
 No ROS import here: this module is part of the ML core.
 """
@@ -39,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
+from biview_touch_ros.glove_input import GloveCalibration, offline_calibration
 from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 from biview_touch_ros.stream_settings import StreamSettings, ms_to_ns
 from biview_touch_ros.sync import SIDES
@@ -117,6 +122,7 @@ def replay_bag(
     strict: bool = False,
     salvage: bool = False,
     accept_rate: bool = False,
+    calibration: GloveCalibration | None = None,
 ) -> ReplayResult:
     """Run the node's pipeline and the Predictor over a bag without ROS transport; write the results.
 
@@ -136,6 +142,8 @@ def replay_bag(
         strict: abort on the first malformed frame (default: drop and count it).
         salvage: read a truncated / corrupt MCAP up to its intact part.
         accept_rate: replay even when the bag's paired frame rate is not the model's (recorded in ``rate``).
+        calibration: converts raw (integer) taxel topics, as the node's ``calibration_path`` does
+            (:func:`~biview_touch_ros.glove_input.offline_calibration`); recorded in ``calibration``.
 
     Raises:
         ReplayError: window or frame-rate mismatch; BagError: the bag cannot be used.
@@ -156,8 +164,10 @@ def replay_bag(
                                  left_force_topic=role_topic["left_force"],
                                  right_force_topic=role_topic["right_force"],
                                  left_pose_topic=role_topic["left_pose"], right_pose_topic=role_topic["right_pose"],
-                                 num_taxels=predictor.num_taxels, strict=strict, salvage=salvage)
-    pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True)
+                                 num_taxels=predictor.num_taxels, strict=strict, salvage=salvage,
+                                 calibration=calibration)
+    model_hz = model_rate_hz(predictor)
+    pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True, model_rate_hz=model_hz)
     names = prediction_names(predictor.horizons_ms)
     heads: dict[str, list[np.ndarray]] = {k: [] for k in HEAD_ARRAYS}
     meta: dict[str, list[Any]] = {"index": [], "generation": [], "stamp_ns": [], "pair_index": []}
@@ -185,8 +195,7 @@ def replay_bag(
     run(pending)
 
     pairs = pipe.pair_stamps()
-    measured = span_rate_hz(pairs[:, 2])
-    model_hz = model_rate_hz(predictor)
+    measured = span_rate_hz(pairs[:, 2])  # resampled (config.resample): the model's rate
     warning = rate_mismatch(measured, model_hz, config.rate_tolerance)
     if warning is not None and not accept_rate:
         raise ReplayError(
@@ -202,7 +211,8 @@ def replay_bag(
     stamps = np.asarray(meta["stamp_ns"], dtype=np.int64)
     values = _flat_values(arrays)
     pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
-    labels = _labels(streams, pairs, pair_index, predictor.horizons_ms, bag_path) if n else None
+    labels = (_labels(streams, pairs, pair_index, predictor.horizons_ms, bag_path, pipe.resample_hz is not None)
+              if n else None)
     metrics = replay_metrics(labels, arrays, predictor.horizons_ms) if labels is not None else None
 
     out.mkdir(parents=True, exist_ok=True)
@@ -223,12 +233,14 @@ def replay_bag(
         "reset_log": [[int(st), str(why)] for st, why in pipe.reset_log], "sync": pipe.sync.stats.as_dict(),
         "pair_dt": pipe.pair_dt.summary(),
         "rate": {"measured_hz": None if measured is None else round(measured, 4), "model_hz": model_hz,
-                 "tolerance": config.rate_tolerance, "warning": warning, "accepted": warning is not None},
+                 "tolerance": config.rate_tolerance, "warning": warning, "accepted": warning is not None,
+                 "resampled": pipe.resample_stats()},
         "topics": role_topic,
         "frame_drops": streams.drops.as_dict(), "frame_drops_line": streams.drops.line(),
         "frame_drop_examples": streams.drop_examples(), "pipeline_drops": pipe.drops.as_dict(),
         "failed_bags": [], "salvaged": [r.as_dict() for r in streams.info.salvaged],
         "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate},
+        "calibration": None if calibration is None else calibration.describe(),
         "streams": streams.stats(), "session": streams.info.session and {
             k: streams.info.session.get(k) for k in ("session_id", "task", "participant", "split", "roles")},
         "labels": labels is not None, "label_topics_missing": list(streams.missing),
@@ -243,7 +255,7 @@ HEAD_ARRAYS = ("phase_probs", "contact_prob", "transition_probs", "force", "wris
 
 
 def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms: Sequence[int],
-            bag: Path) -> dict[str, np.ndarray] | None:
+            bag: Path, resampled: bool = False) -> dict[str, np.ndarray] | None:
     """Labels of the replayed windows by the window cache's rules; None when the bag has no force / pose topic.
 
     Args:
@@ -251,6 +263,8 @@ def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms
         pairs: (P, 3) ``[left_stamp, right_stamp, pair_stamp]`` of every pair (:meth:`StreamPipeline.pair_stamps`).
         pair_index: (M, T) pair index of each window's frames.
         horizons_ms: transition horizons of the model (H).
+        bag: the bag (messages).
+        resampled: the frames were resampled to the model's rate (force is interpolated at their stamps).
     """
     from biview_touch_ros.data import labels as L
     from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
@@ -259,7 +273,7 @@ def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms
     if all(getattr(streams, r) is None for r in ("left_force", "right_force", "left_pose", "right_pose")):
         return None
     wcfg = WindowsConfig.load()
-    hands = session_label_inputs(streams, pairs, wcfg, bag)
+    hands = session_label_inputs(streams, pairs, wcfg, bag, resampled)
     return window_labels(pair_index, hands, wcfg, L.horizon_frames(horizons_ms, wcfg.rate_hz), L.default_config())
 
 
@@ -304,11 +318,13 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg = StreamSettings.from_node_config(
             args.node_config, stride=args.stride, window=args.window,
-            slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms))
+            slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms), resample=args.resample or None)
         layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
+        calibration = offline_calibration(args.calibration, args.node_config, layout)
         predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout)
         res = replay_bag(args.bag, args.out, predictor, cfg, batch_size=args.batch_size, topics=bag_topics(args),
-                         strict=args.strict, salvage=args.salvage, accept_rate=args.accept_rate)
+                         strict=args.strict, salvage=args.salvage, accept_rate=args.accept_rate,
+                         calibration=calibration)
     except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError) as exc:
         print(f"biview-touch replay: {exc}", file=sys.stderr)
         return 2

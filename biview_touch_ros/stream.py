@@ -24,6 +24,18 @@ starts a new *generation*; a gap between pair stamps above ``stale_gap_ns`` make
 themselves. No window ever mixes frames from before and after a restart. Every pipeline reset is
 logged in :attr:`StreamPipeline.reset_log` and reported to :attr:`StreamPipeline.on_reset`.
 
+Resampling (``StreamSettings.resample``, the pipeline given the model's frame rate): every frame
+the stamp gate passes on goes through its side's :class:`StreamResampler` before the synchronizer,
+which turns a glove of any rate (100 Hz, 200 Hz, ...) into frames at the model's rate, on one time
+grid shared by both sides (:class:`ResampleGrid`: multiples of the model's period from t = 0 ns,
+rounded to integer ns by one rule), so resampled left and right frames carry identical stamps and
+pair exactly. Each grid stamp's frame is the linear interpolation of the two input frames around it,
+emitted as soon as the input frame after it arrives; there is no extrapolation, and a gap above
+``stale_gap_ns`` (or a stamp regression) is never interpolated across: the side's grid restarts.
+Since both the live :meth:`StreamPipeline.add` and :func:`stream_recording` (both orders) pass
+through the same step, the node, ``replay`` and the window cache resample identically; a frame
+dropped before (decoding, the stamp gate) never reaches the resampler. Memory: one frame per side.
+
 Stamp statistics: :attr:`StreamPipeline.pair_dt` (left - right stamp difference of the pairs: a
 constant offset between the gloves shows here) and :meth:`StreamPipeline.pair_rate_hz` (the paired
 input rate), checked against the model's frame rate by :func:`rate_mismatch`, the one rate rule of
@@ -56,6 +68,7 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import Literal
 
 import numpy as np
@@ -128,6 +141,140 @@ def span_rate_hz(stamps: np.ndarray) -> float | None:
     spans = (st[k:] - st[:-k]) / k
     spans = spans[spans > 0]
     return 1e9 / float(np.median(spans)) if spans.size else None
+
+
+#: largest denominator of a model rate written as a fraction (59.94 Hz -> 2997 / 50 Hz)
+RATE_DENOMINATOR = 1_000_000
+
+
+class ResampleGrid:
+    """The resampling time grid: stamp k is ``k`` model periods after t = 0 ns, rounded to integer ns.
+
+    ``stamp(k) = round(k * 1e9 / rate_hz)`` (halves up), computed exactly in integers with the rate
+    as a fraction (denominator <= :data:`RATE_DENOMINATOR`), so every side, every run and every
+    machine gets the same grid stamps.
+
+    Args:
+        rate_hz: the model's frame rate (Hz), > 0 and at most 1e9 (a period of at least 1 ns).
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        rate = float(rate_hz)
+        if not (np.isfinite(rate) and 0 < rate <= 1e9):
+            raise ValueError(f"ResampleGrid: rate_hz must be a finite rate in (0, 1e9] Hz, got {rate_hz!r}")
+        frac = Fraction(rate).limit_denominator(RATE_DENOMINATOR)
+        if frac <= 0:
+            raise ValueError(f"ResampleGrid: rate_hz {rate_hz!r} is too small")
+        self.rate_hz = rate
+        self._num = frac.numerator  # rate = num / den Hz, so the period is 1e9 * den / num ns
+        self._den = frac.denominator
+
+    @property
+    def period_ns(self) -> float:
+        """The grid period (ns, not rounded)."""
+        return 1e9 * self._den / self._num
+
+    def stamp(self, k: int) -> int:
+        """Grid stamp ``k`` (ns)."""
+        return (2 * int(k) * 10**9 * self._den + self._num) // (2 * self._num)
+
+    def index_at_or_after(self, stamp_ns: int) -> int:
+        """The smallest ``k`` with ``stamp(k) >= stamp_ns``."""
+        t = int(stamp_ns)
+        k = (t * self._num) // (10**9 * self._den)
+        while self.stamp(k) < t:
+            k += 1
+        while self.stamp(k - 1) >= t:
+            k -= 1
+        return k
+
+
+class StreamResampler:
+    """One glove's frames, at any rate, -> frames on a :class:`ResampleGrid` (the model's rate).
+
+    Linear interpolation on stamps: for each grid stamp g with ``t_a < g <= t_b`` between two
+    consecutive input frames (t_a, x_a), (t_b, x_b), the output is
+    ``(1 - w) * x_a + w * x_b`` with ``w = (g - t_a) / (t_b - t_a)`` (computed in float64, returned as
+    (C,) float32; exactly ``x_b`` when ``g == t_b``). A grid stamp is emitted as soon as the input
+    frame after it (or at it) arrives. No extrapolation: grid stamps before the first frame of a
+    run or after its last are not produced. The grid *restarts* (the previous frame is forgotten,
+    nothing is interpolated across) at a forward gap ``t_b - t_a > max_gap_ns`` and at a stamp
+    regression ``t_b < t_a - regression_tolerance_ns`` (a new timeline); a frame stamped at or before
+    the previous one but within the tolerance (out of order, or a repeated stamp) is discarded and
+    counted in :attr:`late`. Memory: the previous frame only. Not thread-safe.
+
+    Args:
+        grid: the time grid (shared by both sides of a pipeline, so their stamps coincide).
+        max_gap_ns: largest input gap that is interpolated across, ns > 0.
+        regression_tolerance_ns: a backward step larger than this is a new timeline, ns >= 0.
+
+    Attributes:
+        received, emitted: input frames offered / grid frames returned.
+        late: input frames discarded as older than (or as old as) the previous one.
+        restarts: grid restarts after a gap or a regression (not counting the first frame).
+    """
+
+    def __init__(self, grid: ResampleGrid, max_gap_ns: int,
+                 regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS) -> None:
+        if int(max_gap_ns) <= 0:
+            raise ValueError(f"StreamResampler: max_gap_ns must be > 0, got {max_gap_ns!r}")
+        self.grid = grid
+        self.max_gap_ns = int(max_gap_ns)
+        self.regression_tolerance_ns = int(regression_tolerance_ns)
+        self.received = 0
+        self.emitted = 0
+        self.late = 0
+        self.restarts = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous frame: the next frame starts the grid anew (counters are kept)."""
+        self._t: int | None = None
+        self._x: np.ndarray | None = None
+        self._k = 0  # index of the next grid stamp to emit
+
+    def add(self, stamp_ns: int, frame: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Offer one (C,) frame stamped ``stamp_ns`` (ns); returns the grid frames now due.
+
+        Returns:
+            ``[(grid stamp ns, (C,) float32 frame)]``, stamps increasing (usually 0 or 1 items; more
+            when the input is slower than the grid).
+        """
+        t = int(stamp_ns)
+        x = np.array(frame, dtype=np.float32)  # a copy: the caller may reuse its buffer
+        self.received += 1
+        grid = self.grid
+        out: list[tuple[int, np.ndarray]] = []
+        if self._t is None or t < self._t - self.regression_tolerance_ns or t - self._t > self.max_gap_ns:
+            if self._t is not None:
+                self.restarts += 1
+            self._k = grid.index_at_or_after(t)
+            if grid.stamp(self._k) == t:
+                out.append((t, x.copy()))
+                self._k += 1
+        elif t <= self._t:
+            self.late += 1
+            return out
+        else:
+            g = grid.stamp(self._k)
+            if g <= t:
+                ta, span = self._t, t - self._t
+                xa, xb = self._x.astype(np.float64), x.astype(np.float64)
+                while g <= t:
+                    if g == t:
+                        out.append((g, x.copy()))
+                    else:
+                        w = (g - ta) / span
+                        out.append((g, ((1.0 - w) * xa + w * xb).astype(np.float32)))
+                    self._k += 1
+                    g = grid.stamp(self._k)
+        self._t, self._x = t, x
+        self.emitted += len(out)
+        return out
+
+    def stats(self) -> dict[str, int]:
+        """``{"received", "emitted", "late", "restarts"}``."""
+        return {"received": self.received, "emitted": self.emitted, "late": self.late, "restarts": self.restarts}
 
 
 class PairDtStats:
@@ -215,6 +362,10 @@ class StreamPipeline:
         outlier_ns: forward stamp jump that makes a frame suspect (:class:`~biview_touch_ros.sync.StampGate`), ns.
         outlier_confirm_frames: consecutive frames that confirm a stamp jump as a new timeline; a
             shorter jump is dropped as ``bad_stamp`` (1: every jump is passed on, the old behaviour).
+        resample_hz: None (default): frames pair as they come. A rate (Hz, the model's): every frame
+            the stamp gate passes on is first resampled onto the one :class:`ResampleGrid` of that
+            rate by its side's :class:`StreamResampler` (a gap above ``stale_gap_ns``, or above
+            ``outlier_ns`` when that is None, is not interpolated across).
 
     Attributes:
         drops: frames the pipeline itself dropped, per side (``"left"`` / ``"right"``): ``duplicate``
@@ -225,6 +376,8 @@ class StreamPipeline:
             increment: a confirmed stamp regression, :meth:`reset`, :meth:`end_epoch`, :meth:`restart_windows`).
         reset_log: the last :data:`RESET_LOG_LEN` resets as ``(stamp_ns, reason)``, oldest first
             (stamp: the frame that caused it, else the last stamp passed to the synchronizer; 0 before any).
+        resample_hz: the resampling rate (Hz), None when not resampling.
+        resamplers: ``{"left": StreamResampler, "right": StreamResampler}`` sharing one grid, or None.
     """
 
     def __init__(
@@ -239,6 +392,7 @@ class StreamPipeline:
         keep_pairs: bool = False,
         outlier_ns: int = DEFAULT_OUTLIER_NS,
         outlier_confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES,
+        resample_hz: float | None = None,
     ) -> None:
         self.num_taxels = int(num_taxels)
         self.window = int(window)
@@ -267,22 +421,39 @@ class StreamPipeline:
         self.on_reset: Callable[[str], None] | None = None
         self.reset_log: list[tuple[int, str]] = []
         self._stamp_now = 0  # the stamp being offered (or the newest one): reset_log's stamp
+        self.resample_hz = None if resample_hz is None else float(resample_hz)
+        self.resamplers: dict[str, StreamResampler] | None = None
+        if self.resample_hz is not None:
+            grid = ResampleGrid(self.resample_hz)
+            gap = outlier_ns if stale_gap_ns is None else stale_gap_ns
+            self.resamplers = {s: StreamResampler(grid, max(1, int(gap)), regression_tolerance_ns) for s in SIDES}
 
     @classmethod
     def from_settings(cls, settings: StreamSettings, num_taxels: int, *, queue_size: int | None = None,
-                      keep_pairs: bool = False) -> StreamPipeline:
-        """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap, outliers).
+                      keep_pairs: bool = False, model_rate_hz: float | None = None) -> StreamPipeline:
+        """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap, outliers,
+        resampling).
 
         Args:
             settings: the stream settings.
             num_taxels: C.
             queue_size: replaces ``settings.queue_size`` (offline: the whole recording, i.e. no bound).
             keep_pairs: remember every pair's stamps (:meth:`pair_stamps`).
+            model_rate_hz: the model's frame rate (Hz: the node's Predictor's ``frame_rate_hz``, the
+                replayed checkpoint's, the window cache's ``rate_hz``): the resampling rate when
+                ``settings.resample``; required then, unused otherwise.
+
+        Raises:
+            ValueError: ``settings.resample`` without a ``model_rate_hz``.
         """
+        if settings.resample and model_rate_hz is None:
+            raise ValueError("StreamPipeline.from_settings: resample is on but no model_rate_hz was given "
+                             "(the rate to resample the gloves to)")
         return cls(num_taxels, settings.window, settings.stride, settings.slop_ns,
                    settings.queue_size if queue_size is None else queue_size, settings.regression_tolerance_ns,
                    settings.stale_gap_ns, keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
-                   outlier_confirm_frames=settings.outlier_confirm_frames)
+                   outlier_confirm_frames=settings.outlier_confirm_frames,
+                   resample_hz=model_rate_hz if settings.resample else None)
 
     # ------------------------------------------------------------------ state
     @property
@@ -316,6 +487,12 @@ class StreamPipeline:
         """The newest frame passed on for ``side`` (held for the ``flag`` staleness policy), or None."""
         return self._last_frame[side]
 
+    def resample_stats(self) -> dict[str, dict[str, int]] | None:
+        """Per side :meth:`StreamResampler.stats`, or None when not resampling."""
+        if self.resamplers is None:
+            return None
+        return {s: r.stats() for s, r in self.resamplers.items()}
+
     def pair_rate_hz(self) -> float | None:
         """Measured paired input rate (Hz) over the recent pairs (:func:`span_rate_hz`); None with too few pairs."""
         return span_rate_hz(np.fromiter(self._pair_times, dtype=np.int64, count=len(self._pair_times)))
@@ -345,9 +522,13 @@ class StreamPipeline:
     def reset(self, reason: str) -> None:
         """Drop queued frames and both windows, forget the stamp history; a new generation starts.
 
-        Frames the stamp gate still held back (an unconfirmed jump) are dropped as ``bad_stamp``.
+        Frames the stamp gate still held back (an unconfirmed jump) are dropped as ``bad_stamp``;
+        the resamplers forget their previous frames (their grids restart).
         """
         self._count_drops(self.gate.clear())
+        if self.resamplers is not None:
+            for r in self.resamplers.values():
+                r.reset()
         self.sync.reset(reason)  # calls _on_sync_reset
 
     def _count_drops(self, dropped: list) -> None:
@@ -371,13 +552,14 @@ class StreamPipeline:
 
         The frame first passes the stamp gate (:class:`~biview_touch_ros.sync.StampGate`): a
         duplicate stamp or an outlier is dropped (:attr:`drops`), a stamp jump is held back until
-        the next frames confirm it, then reaches the synchronizer.
+        the next frames confirm it; what passes is resampled (when :attr:`resample_hz` is set) and
+        reaches the synchronizer.
         """
         return self._offer(side, stamp_ns, frame)[0]
 
     def _offer(self, side: str, stamp_ns: int,
                frame: np.ndarray) -> tuple[list[WindowJob], list[tuple[int, np.ndarray]]]:
-        """:meth:`add`, also returning the ``(stamp, frame)`` the gate passed on to the synchronizer."""
+        """:meth:`add`, also returning the ``(stamp, frame)`` passed on to the synchronizer (resampled, if so)."""
         if side not in SIDES:
             raise ValueError(f"StreamPipeline.add: side must be 'left' or 'right', got {side!r}")
         stamp = int(stamp_ns)
@@ -385,12 +567,31 @@ class StreamPipeline:
         for _, _, reason in dropped:
             self.drops.add(side, reason)
         jobs: list[WindowJob] = []
+        passed: list[tuple[int, np.ndarray]] = []
         for st, fr in released:
-            jobs += self._add_screened(side, st, fr)
-        return jobs, released
+            j, p = self._screened(side, st, fr)
+            jobs += j
+            passed += p
+        return jobs, passed
 
     def _add_screened(self, side: str, stamp: int, frame: np.ndarray) -> list[WindowJob]:
-        """Hand one frame that passed the stamp gate to the synchronizer; push its pairs."""
+        """One frame that passed the stamp gate: resample it (if so), hand the result to the synchronizer."""
+        return self._screened(side, stamp, frame)[0]
+
+    def _screened(self, side: str, stamp: int,
+                  frame: np.ndarray) -> tuple[list[WindowJob], list[tuple[int, np.ndarray]]]:
+        """:meth:`_add_screened`, also returning the ``(stamp, frame)`` handed to the synchronizer."""
+        if self.resamplers is None:
+            return self._to_sync(side, stamp, frame), [(stamp, frame)]
+        self._stamp_now = stamp
+        samples = self.resamplers[side].add(stamp, frame)
+        jobs = []
+        for st, fr in samples:
+            jobs += self._to_sync(side, st, fr)
+        return jobs, samples
+
+    def _to_sync(self, side: str, stamp: int, frame: np.ndarray) -> list[WindowJob]:
+        """Hand one frame to the synchronizer; push its pairs."""
         self._last_frame[side] = frame
         self._stamp_now = stamp
         jobs = []
@@ -405,13 +606,14 @@ class StreamPipeline:
 
         Used while the other glove is stale under the ``flag`` policy; the emitted windows carry
         ``stale = True`` for the held side. The frame is also offered to the synchronizer, so that
-        when the stale glove returns its first frames pair as usual. Returns [] when the other side
-        never sent a frame.
+        when the stale glove returns its first frames pair as usual. When resampling, each grid
+        frame of ``live_side`` makes one held pair. Returns [] when the other side never sent a frame.
         """
         other = "right" if live_side == "left" else "left"
         held = self._last_frame[other]
         # normally no pair: the other side sends nothing. A frame the stamp gate drops or holds
-        # back makes no held pair either (a confirmed jump's frames all make one).
+        # back makes no held pair either (a confirmed jump's frames all make one); resampled, the
+        # grid frames it completes do.
         jobs, passed = self._offer(live_side, stamp_ns, frame)
         if held is None or not passed:
             return jobs

@@ -9,7 +9,8 @@ the ML core, so the replay and the window cache read the file without ROS;
 (:class:`~biview_touch_ros.stream.StreamPipeline`) needs: T frames per window, stride S, the
 synchronizer's slop, queue bound and regression tolerance, the gap that restarts the windows and
 the stamp-outlier rule (``outlier_ns``, ``outlier_confirm_frames``), all in ns, plus the tolerance of
-the paired input rate against the model's frame rate (``rate_tolerance``, relative).
+the paired input rate against the model's frame rate (``rate_tolerance``, relative) and whether each
+glove is first resampled to the model's rate (``resample``).
 :meth:`StreamSettings.from_params` builds it from the inference node's parameter values and is the
 one place where their ms / s become ns (:func:`ms_to_ns`, :func:`s_to_ns`). The live node calls it
 on its current parameters, the replay (:meth:`StreamSettings.from_node_config`) and the window
@@ -26,6 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES
 from biview_touch_ros.schema import ConfigError, Field, Settings
 
 __all__ = [
@@ -36,7 +38,7 @@ __all__ = [
 INFERENCE_NODE = "inference_node"
 GLOVE_SIM_NODE = "glove_sim_node"
 QOS_PROFILES = ("sensor_data", "reliable")
-INPUT_TYPES = ("image", "float32_multiarray")
+INPUT_TYPES = ("image", "float32_multiarray", *INTEGER_INPUT_TYPES)  # the integer ones: raw counts + a calibration
 STALE_POLICIES = ("stop", "flag")
 DTYPES = ("float32", "bfloat16")
 MAX_FRAMES = 100000
@@ -66,6 +68,10 @@ RATE_TOLERANCE = Field("float", lo=0.0, hi=10.0, doc="largest relative deviation
                        "or an error (windows)")
 OUTLIER_CONFIRM = Field("int", lo=1, hi=1000, doc="consecutive frames that confirm a new timeline after a stamp "
                         "jump (a bag loop, a clock reset); fewer are dropped as bad_stamp outliers")
+RESAMPLE = Field("bool", doc="resample each glove to the model's frame rate (the checkpoint's) by linear "
+                 "interpolation on stamps before pairing, onto one time grid for both gloves, so a 100 or 200 Hz "
+                 "glove feeds a 60 Hz model (biview_touch_ros.stream.StreamResampler); false: frames pair as they "
+                 "come and a rate mismatch is a WARN (node) or an error (replay, windows) unless --accept-rate")
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,8 @@ class StreamSettings(Settings):
             once this many consecutive frames of its side confirm it; fewer are dropped as ``bad_stamp``.
         rate_tolerance: relative tolerance of the paired input rate against the model's frame rate
             (:func:`~biview_touch_ros.stream.rate_mismatch`; node, replay and window cache alike).
+        resample: resample each glove onto the model's frame-rate grid before pairing
+            (:class:`~biview_touch_ros.stream.StreamResampler`; the pipeline is given the model's rate).
     """
 
     TABLE: ClassVar = {
@@ -98,6 +106,7 @@ class StreamSettings(Settings):
         "outlier_ns": Field("int", lo=0, doc="forward stamp jump beyond which a frame is a suspected outlier, ns"),
         "outlier_confirm_frames": OUTLIER_CONFIRM,
         "rate_tolerance": RATE_TOLERANCE,
+        "resample": RESAMPLE,
     }
     WHAT: ClassVar[str] = "stream settings"
 
@@ -110,6 +119,7 @@ class StreamSettings(Settings):
     outlier_ns: int
     outlier_confirm_frames: int
     rate_tolerance: float
+    resample: bool
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any], source: str = "inference_node parameters") -> StreamSettings:
@@ -118,7 +128,7 @@ class StreamSettings(Settings):
         Args:
             params: ``{"window": T, "stride": S, "sync.slop_ms": ms, "sync.queue_size": n,
                 "sync.regression_tolerance_ms": ms, "sync.outlier_ms": ms, "sync.outlier_confirm_frames": n,
-                "stale.timeout_s": s, "frame_rate_tolerance": r, ...}`` (other keys ignored).
+                "stale.timeout_s": s, "frame_rate_tolerance": r, "resample": b, ...}`` (other keys ignored).
             source: where the values come from (error messages).
         """
         missing = [k for k in STREAM_PARAMS if k not in params]
@@ -134,6 +144,7 @@ class StreamSettings(Settings):
             "outlier_ns": ms_to_ns(params["sync.outlier_ms"]),
             "outlier_confirm_frames": params["sync.outlier_confirm_frames"],
             "rate_tolerance": params["frame_rate_tolerance"],
+            "resample": params["resample"],
         }, source)
 
     @classmethod
@@ -152,7 +163,7 @@ class StreamSettings(Settings):
 #: the inference node's parameters that make up its :class:`StreamSettings` (a change rebuilds the pipeline)
 STREAM_PARAMS: tuple[str, ...] = ("window", "stride", "sync.slop_ms", "sync.queue_size",
                                   "sync.regression_tolerance_ms", "sync.outlier_ms", "sync.outlier_confirm_frames",
-                                  "stale.timeout_s", "frame_rate_tolerance")
+                                  "stale.timeout_s", "frame_rate_tolerance", "resample")
 
 
 # ------------------------------------------------------------------------------------------ node.yaml
@@ -174,9 +185,18 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
     "stride": STRIDE,
     "frame_rate_hz": _positive("nominal glove frame rate (Hz): the expected input rate in diagnostics"),
     "frame_rate_tolerance": RATE_TOLERANCE,
+    "resample": RESAMPLE,
     "input_type": Field("choice", choices=INPUT_TYPES,
                         doc="glove message type: image (sensor_msgs/Image 32FC1 1xC, stamped) or "
-                            "float32_multiarray (std_msgs/Float32MultiArray, stamped on arrival)"),
+                            "float32_multiarray (std_msgs/Float32MultiArray, stamped on arrival) or raw ADC counts "
+                            "in wiring order, stamped on arrival and converted by calibration_path: "
+                            "uint8_multiarray / uint16_multiarray / int16_multiarray (std_msgs/UInt8MultiArray, "
+                            "UInt16MultiArray, Int16MultiArray)"),
+    "calibration_path": Field("str", empty_ok=True, doc="calibration YAML of a raw glove (counts -> the model's "
+                              "input units per taxel, wiring -> canonical order; biview_touch_ros.glove_input); "
+                              "required for the integer input types, empty = none. Checked at configure (an "
+                              "invalid file fails it naming the key); a runtime change is loaded and checked "
+                              "before it replaces the old one"),
     "qos": _QOS,
     "sync": Field("map", doc="the TimeSynchronizer (biview_touch_ros.sync)", spec={
         "slop_ms": Field("float", lo=0.0, doc="largest |left - right| stamp difference that pairs (ms, inclusive); "
@@ -238,7 +258,11 @@ GLOVE_SIM_NODE_TABLE: dict[str, Field] = {
     "tasks": Field("str", empty_ok=True, doc="comma-separated task names to simulate; empty = all tasks of the corpus"),
     "start_session": Field("int", lo=0, doc="index of the first simulated session in the corpus plan (then the next "
                            "ones, cycling)"),
-    "input_type": Field("choice", choices=INPUT_TYPES, doc="published glove message type"),
+    "input_type": Field("choice", choices=INPUT_TYPES, doc="published glove message type (an integer type: "
+                        "the readings as raw counts in wiring order by calibration_path's inverse)"),
+    "calibration_path": Field("str", empty_ok=True, doc="calibration YAML whose inverse (GloveCalibration.to_raw) "
+                              "turns the readings into raw counts; required for the integer input types, "
+                              "empty = none"),
     "qos": _QOS,
     "publish_force": Field("bool", doc="also publish calibrated force (newtons per taxel) on <hand>/force"),
     "publish_wrist": Field("bool", doc="also publish the wrist tracker's poses on <hand>/wrist_pose"),

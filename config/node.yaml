@@ -15,7 +15,10 @@ inference_node:
     stride: 5                 # paired frames between two inferences
     frame_rate_hz: 60.0       # nominal glove rate (diagnostics compare against it)
     frame_rate_tolerance: 0.05  # paired input rate vs the checkpoint's training rate: beyond 5 % -> WARN
-    input_type: image         # image (sensor_msgs/Image 32FC1 1xC) | float32_multiarray
+    resample: false           # true: resample each glove to the checkpoint's rate (interpolation) before pairing
+    input_type: image         # image (sensor_msgs/Image 32FC1 1xC) | float32_multiarray | raw ADC counts:
+                              # uint8_multiarray | uint16_multiarray | int16_multiarray (need calibration_path)
+    calibration_path: ""      # raw glove calibration YAML (e.g. config/calibration_example.yaml); "" = none
     qos:
       profile: sensor_data    # sensor_data (best effort) | reliable
       depth: 10
@@ -59,7 +62,8 @@ glove_sim_node:
     seed: -1                  # -1 = the corpus config's seed
     tasks: ""                 # comma-separated task names; "" = all
     start_session: 0
-    input_type: image         # image | float32_multiarray
+    input_type: image         # image | float32_multiarray | uint8/uint16/int16_multiarray (raw counts)
+    calibration_path: ""      # for the integer types: readings -> counts by this calibration's inverse
     qos:
       profile: sensor_data
       depth: 10

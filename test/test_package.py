@@ -59,6 +59,7 @@ CORE_MODULES = [
     "biview_touch_ros.stream",
     "biview_touch_ros.replay",
     "biview_touch_ros.frame_faults",
+    "biview_touch_ros.layout_builder",
     "biview_touch_ros.stream_settings",
     "biview_touch_ros.schema",
     "biview_touch_ros.train.pretrain",

@@ -368,3 +368,43 @@ def test_missing_or_mismatched_checkpoint_fails_at_startup(tiny_ckpt: Path, star
     node = start_node("-p", f"model_path:={tiny_ckpt}", "-p", f"layout_path:={other_layout}")
     assert node.wait(60) == 1
     assert "fingerprint" in node.output()
+
+
+def test_raw_uint16_glove_is_calibrated_and_needs_a_valid_calibration(tiny_ckpt: Path, start_node,
+                                                                      probe: GraphProbe, tmp_path: Path) -> None:
+    from biview_touch_ros.glove_input import GloveCalibration
+    from biview_touch_ros.resources import config_path
+
+    example = config_path("calibration_example.yaml")
+    node = start_node("-p", f"model_path:={tiny_ckpt}", "-p", "input_type:=uint16_multiarray")
+    assert node.wait(60) == 1
+    assert "needs a calibration" in node.output() and "calibration_path" in node.output()
+    doc = yaml.safe_load(example.read_text())
+    doc["power_law"]["b"] = -0.5
+    bad = tmp_path / "bad_calibration.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    node = start_node("-p", f"model_path:={tiny_ckpt}", "-p", "input_type:=uint16_multiarray",
+                      "-p", f"calibration_path:={bad}")
+    assert node.wait(60) == 1
+    assert f"{bad}: power_law.b" in node.output() and "out of bounds" in node.output()
+
+    node = start_node("-p", f"model_path:={tiny_ckpt}", "-p", "input_type:=uint16_multiarray",
+                      "-p", f"calibration_path:={example}", "-p", "stride:=10", *RELIABLE)
+    ready(probe, node, input_type="uint16_multiarray")
+    cal = GloveCalibration.load(example)
+    n = T + 12
+    left, right = frames(n, seed=8)
+    raw_left, raw_right = cal.to_raw(left).astype(np.uint16), cal.to_raw(right).astype(np.uint16)
+    raw_left[3, :2] = 4095  # two saturated readings
+    probe.publish_frame("left", raw_left[0][:100], 0, input_type="uint16_multiarray")  # a wrong-width frame
+    probe.publish_pairs(raw_left, raw_right, np.zeros(n, np.int64), rate_hz=60.0, input_type="uint16_multiarray")
+    assert probe.wait_for(lambda: len(probe.snapshot()) >= 2, timeout=20.0), node.output()
+    assert probe.wait_for(lambda: probe.status("inference").get("left.saturated_readings") == "2", timeout=5.0)
+    inf = probe.status("inference")
+    assert "calibration_example.yaml" in inf["calibration"] and inf["right.saturated_readings"] == "0"
+    assert probe.wait_for(lambda: probe.status("inputs").get("left.dropped.wrong_width") == "1", timeout=5.0), \
+        probe.status("inputs")
+    # a runtime change to an invalid calibration is refused with the key path; the old one keeps serving
+    ((ok, reason),) = probe.set_parameters({"calibration_path": str(bad)})
+    assert not ok and "power_law.b" in reason
+    assert "calibration_example.yaml" in probe.status("inference")["calibration"]

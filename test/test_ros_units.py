@@ -35,11 +35,13 @@ from biview_touch_ros.ros.messages import (
     frame_to_multiarray,
     image_stamp_ns,
     image_to_frame,
+    int_multiarray_to_raw,
     joint_state_names,
     joint_state_to_dict,
     multiarray_to_frame,
     ns_to_stamp,
     prediction_to_joint_state,
+    raw_to_int_multiarray,
     stamp_to_ns,
     type_mismatches,
 )
@@ -88,6 +90,57 @@ def test_non_finite_and_multiarray() -> None:
     with pytest.raises(FrameError, match="holds 289 values") as info:
         multiarray_to_frame(frame_to_multiarray(g[:-1]), C)
     assert info.value.reason == "wrong_width"
+
+
+@pytest.mark.parametrize(("input_type", "dtype"), [("uint8_multiarray", np.uint8), ("uint16_multiarray", np.uint16),
+                                                    ("int16_multiarray", np.int16)])
+def test_raw_integer_messages_decode_in_wiring_order_then_calibrate(input_type: str, dtype: type) -> None:
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Int16MultiArray, UInt8MultiArray, UInt16MultiArray
+
+    from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES, GloveCalibration
+    from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, INPUT_MSG_TYPES
+
+    cls = {"uint8_multiarray": UInt8MultiArray, "uint16_multiarray": UInt16MultiArray,
+           "int16_multiarray": Int16MultiArray}[input_type]
+    assert INPUT_MSG_CLASSES[input_type] is cls and INPUT_MSG_TYPES[input_type] == INTEGER_INPUT_TYPES[input_type]
+    info = np.iinfo(dtype)
+    wires = [3, int(info.max), 0, 17, int(info.min) if info.min < 0 else 1]
+    msg = cls()  # hand-made: five counts behind one junk value skipped by data_offset
+    msg.layout.data_offset = 1
+    msg.data = [9, *wires] if input_type != "uint8_multiarray" else bytes([9, *wires])
+    got = deserialize_message(serialize_message(msg), cls)
+    raw = int_multiarray_to_raw(got, 5, "left/taxels")
+    assert raw.dtype == dtype
+    np.testing.assert_array_equal(raw, wires)
+    cal = GloveCalibration.from_dict({
+        "wiring_width": 5, "num_taxels": 3, "index_map": [1, 3, 0],
+        "adc": {"scale": 0.5, "offset": 2.0, "min_count": int(info.min), "max_count": int(info.max)},
+        "linear": {"offset": 2.0, "gain": [1.0, 2.0, 4.0]}, "saturation": None, "dead": []}, "test")
+    frame, saturated = cal.apply_counted(raw)
+    np.testing.assert_allclose(frame, [0.5 * info.max * 1.0, 0.5 * 17 * 2.0, 0.5 * 3 * 4.0], rtol=1e-6)
+    assert saturated == 1  # the top count
+    np.testing.assert_array_equal(int_multiarray_to_raw(raw_to_int_multiarray(raw, input_type), 5), wires)
+    with pytest.raises(FrameError, match="holds 4 counts after data_offset 1, expected 5") as err:
+        int_multiarray_to_raw(_offset(cls, [9, *wires[:4]]), 5, "x")
+    assert err.value.reason == "wrong_width"
+    bad = _offset(cls, [1, 2])
+    bad.layout.data_offset = 3
+    with pytest.raises(FrameError, match="data_offset 3 exceeds") as err:
+        int_multiarray_to_raw(bad, 5)
+    assert err.value.reason == "wrong_width"
+    with pytest.raises(FrameError) as err:
+        int_multiarray_to_raw(frame_to_multiarray(np.zeros(5, np.float32)), 5)
+    assert err.value.reason == "undecodable"
+    with pytest.raises(ValueError, match="do not fit"):
+        raw_to_int_multiarray(np.array([int(info.max) + 1]), input_type)
+
+
+def _offset(cls: type, values: list[int]):
+    msg = cls()
+    msg.layout.data_offset = 1
+    msg.data = bytes(values) if cls.__name__ == "UInt8MultiArray" else values
+    return msg
 
 
 def test_negative_image_stamp_is_a_bad_stamp_and_type_mismatches_are_named() -> None:

@@ -27,6 +27,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "config"
 #: shipped file -> "module:Class" of the Settings class that reads it
 LOADERS: dict[str, str] = {
     "bench.yaml": "biview_touch_ros.bench_settings:BenchSettings",
+    "calibration_example.yaml": "biview_touch_ros.glove_input:GloveCalibration",
     "corpus_small.yaml": "biview_touch_ros.data.corpus.config:CorpusSettings",
     "corpus_train.yaml": "biview_touch_ros.data.corpus.config:CorpusSettings",
     "demo.yaml": "biview_touch_ros.ros.demo:DemoSettings",

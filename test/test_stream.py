@@ -345,3 +345,4 @@ def test_node_yaml_declares_the_outlier_and_rate_settings() -> None:
     p = StreamPipeline.from_settings(s, 4)
     assert (p.gate.outlier_ns, p.gate.regression_tolerance_ns, p.gate.confirm_frames) == (
         1_000_000_000, s.regression_tolerance_ns, 3)
+    assert s.resample is False and p.resamplers is None  # resampling is opt-in (test_resample.py)

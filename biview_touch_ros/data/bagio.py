@@ -14,6 +14,13 @@ Accepted inputs (:func:`open_bag`):
 wrist pose topics) out of a bag in one pass and decodes the CDR payloads in batches with
 :mod:`biview_touch_ros.data.cdr` (no per-message deserialization into Python objects).
 
+Raw gloves: a taxel topic of ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray`` or
+``Int16MultiArray`` holds W ADC counts per message in wiring order (stamped with the log time, as
+Float32MultiArray); it is read as counts and converted to (N, C) frames by the
+:class:`~biview_touch_ros.glove_input.GloveCalibration` given (``calibration=``; the same
+conversion as the node's), saturated readings counted (:attr:`TopicStream.saturated`). Such a topic
+without a calibration is a :class:`CalibrationError` naming the topic and the option.
+
 Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
 
 Malformed frames (skip-and-count): a message that cannot be used as a frame is dropped and counted
@@ -37,13 +44,17 @@ from collections.abc import Iterable, Iterator, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
 
 from biview_touch_ros.data import cdr
 from biview_touch_ros.frame_faults import DropCounts
+from biview_touch_ros.schema import ConfigError
+
+if TYPE_CHECKING:
+    from biview_touch_ros.glove_input import GloveCalibration
 
 SESSION_KEY = "biview_touch/session"
 SUPPORTED_METADATA_VERSIONS = (4, 5, 6, 7, 8, 9)
@@ -52,6 +63,8 @@ IMAGE_TYPE = "sensor_msgs/msg/Image"
 MULTIARRAY_TYPE = "std_msgs/msg/Float32MultiArray"
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 FRAME_TYPES = (IMAGE_TYPE, MULTIARRAY_TYPE)
+#: raw glove counts (taxel topics only; need a calibration)
+INT_FRAME_TYPES = cdr.INT_MULTIARRAY_TYPES
 POSE_TYPES = (POSE_TYPE,)
 
 DEFAULT_TOPICS: dict[str, str] = {
@@ -115,6 +128,10 @@ class NoGloveTopicsError(MissingTopicError):
 
 class UnsupportedMessageTypeError(BagError):
     """A glove / force / pose topic carries a message type we do not decode."""
+
+
+class CalibrationError(UnsupportedMessageTypeError):
+    """A raw (integer) glove topic without a calibration, or with one that does not fit its type."""
 
 
 class MalformedFrameError(BagError):
@@ -873,15 +890,18 @@ class TopicStream:
     Attributes:
         topic, msgtype: where it came from.
         stamps_ns: (N,) int64 sample time: ``header.stamp`` (Image, PoseStamped) or the log time
-            (Float32MultiArray, which has no header); see ``stamp_source``.
+            (the MultiArrays, which have no header); see ``stamp_source``.
         log_ns: (N,) int64 bag log (receive) time.
-        values: (N, C) float32 taxel frames, or (N, 7) float64 poses ``[x, y, z, qx, qy, qz, qw]``.
+        values: (N, C) float32 taxel frames (a raw glove's: calibrated), or (N, 7) float64 poses
+            ``[x, y, z, qx, qy, qz, qw]``.
         stamp_source: ``"header"`` or ``"log_time"``.
         read: messages read from the bag (before dropping malformed ones).
         nonfinite_dropped: messages skipped because they held NaN or inf (= ``drops["non_finite"]``).
         drops: messages skipped, per reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
         drop_examples: per reason, what was wrong with its first dropped message and where.
         dropped_index: (D,) int64 index (among the topic's messages) of every dropped message, ascending.
+        calibration: the calibration file that converted a raw glove's counts (None: not raw).
+        saturated: calibrated taxel readings (of the kept frames) at/above their saturation count.
     """
 
     topic: str
@@ -895,6 +915,8 @@ class TopicStream:
     drops: dict[str, int] = field(default_factory=dict)
     drop_examples: dict[str, str] = field(default_factory=dict)
     dropped_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    calibration: str | None = None
+    saturated: int = 0
 
     def __len__(self) -> int:
         return int(self.stamps_ns.shape[0])
@@ -911,6 +933,8 @@ class TopicStream:
             "stamp_source": self.stamp_source,
             "first_stamp_ns": int(self.stamps_ns[0]) if len(self) else None,
             "last_stamp_ns": int(self.stamps_ns[-1]) if len(self) else None,
+            **({"calibration": self.calibration, "saturated_readings": self.saturated}
+               if self.calibration is not None else {}),
         }
 
 
@@ -967,15 +991,15 @@ class GloveStreams:
         return out
 
 
-def _fault_text(where: str, exc: cdr.CdrError, i: int, bag_idx: int | None, log_ns: int, files: str) -> str:
+def _fault_text(where: str, exc: cdr.CdrError, i: int, bag_idx: int | None, log_ns: int, files: str,
+                width_of: str = "the hand layout's taxel count C") -> str:
     """What is wrong with message ``i`` of a topic, where, and what was expected (one sentence)."""
     if isinstance(exc, cdr.CdrEncodingError):
         return (f"{where}: message #{i} has image encoding {exc.got!r}, expected {exc.expected!r} "
                 "(one float32 per taxel)")
     if isinstance(exc, cdr.CdrShapeError):
         what = "taxel width" if exc.drop_reason == "wrong_width" else "frame shape"
-        return (f"{where}: {what} mismatch at message #{i}: got {exc.got}, expected {exc.expected} "
-                "(the hand layout's taxel count C)")
+        return f"{where}: {what} mismatch at message #{i}: got {exc.got}, expected {exc.expected} ({width_of})"
     if exc.drop_reason == "wrong_shape":
         return f"{where}: frame shape mismatch at message #{i}: {exc.reason}"
     return (f"{where}: cannot decode message #{i} of the topic (#{bag_idx} of those read from the bag, log time "
@@ -983,19 +1007,30 @@ def _fault_text(where: str, exc: cdr.CdrError, i: int, bag_idx: int | None, log_
 
 
 def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], width: int, bag: Bag,
-            pos: list[int], strict: bool, required: bool = False) -> TopicStream:
+            pos: list[int], strict: bool, required: bool = False,
+            calibration: GloveCalibration | None = None) -> TopicStream:
     """Decode one topic's payloads; malformed messages are dropped and counted (``strict``: the first raises).
 
     ``required`` (a taxel topic): a topic none of whose messages is usable raises the first one's error.
+    ``calibration``: converts the counts of a raw (integer) topic into frames.
     """
     where = f"bag {bag.path}, topic {topic} [{msgtype}]"
     logs = np.asarray(log_ns, dtype=np.int64)
+    width_of = "the hand layout's taxel count C"
+    saturated_per_frame = None
     if msgtype == IMAGE_TYPE:
         d = cdr.decode_image_batch(payloads, width=width)
         source = "header"
     elif msgtype == MULTIARRAY_TYPE:
         d = cdr.decode_multiarray_batch(payloads, width=width)
         source = "log_time"
+    elif msgtype in INT_FRAME_TYPES:
+        assert calibration is not None  # read_glove_streams refuses a raw topic without one
+        d = cdr.decode_int_multiarray_batch(payloads, msgtype, width=calibration.wiring_width)
+        values, saturated_per_frame = calibration.apply_counted(d.values)
+        d = cdr.Decoded(None, values, d.bad)
+        source = "log_time"
+        width_of = f"the wiring_width W of the calibration {calibration.source}"
     else:
         d = cdr.decode_pose_batch(payloads)
         source = "header"
@@ -1010,7 +1045,7 @@ def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], 
     faults: dict[int, tuple[str, str]] = {}
     for i, exc in d.bad.items():
         bag_idx = pos[i] if i < len(pos) else None
-        faults[i] = (exc.drop_reason, _fault_text(where, exc, i, bag_idx, int(logs[i]), names))
+        faults[i] = (exc.drop_reason, _fault_text(where, exc, i, bag_idx, int(logs[i]), names, width_of))
     for i in nonfinite.tolist():
         cols = np.flatnonzero(~np.isfinite(values[i]))
         faults[i] = ("non_finite", f"{where}: message #{i} (log time {int(logs[i])} ns) holds {cols.size} NaN/inf "
@@ -1043,8 +1078,10 @@ def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], 
     dropped = np.flatnonzero(~keep).astype(np.int64)
     if dropped.size:
         values, stamps, logs = values[keep], stamps[keep], logs[keep]
+    saturated = 0 if saturated_per_frame is None else int(np.asarray(saturated_per_frame)[keep].sum())
     return TopicStream(topic, msgtype, stamps, logs, values, source, len(payloads), drops.get("non_finite", 0),
-                       drops, examples, dropped)
+                       drops, examples, dropped, None if calibration is None or saturated_per_frame is None
+                       else calibration.source, saturated)
 
 
 def read_glove_streams(
@@ -1059,13 +1096,17 @@ def read_glove_streams(
     num_taxels: int | None = None,
     strict: bool = False,
     salvage: bool = False,
+    calibration: GloveCalibration | None = None,
+    calibration_option: str = "--calibration FILE",
 ) -> GloveStreams:
     """Read the glove taxel topics (required) and force / pose topics (optional) of one bag.
 
     Args:
         path: bag directory, ``.mcap`` or ``.db3`` file.
-        left_topic, right_topic: taxel topics (``sensor_msgs/msg/Image`` 32FC1 1 x C, or
-            ``std_msgs/msg/Float32MultiArray`` of C values).
+        left_topic, right_topic: taxel topics (``sensor_msgs/msg/Image`` 32FC1 1 x C,
+            ``std_msgs/msg/Float32MultiArray`` of C values, or a raw glove's counts:
+            ``std_msgs/msg/UInt8MultiArray`` / ``UInt16MultiArray`` / ``Int16MultiArray`` of W values
+            in wiring order, converted by ``calibration``).
         left_force_topic, right_force_topic: calibrated force topics (same types); ``None`` to skip.
             Absent from the bag -> the stream is ``None`` and the role is listed in ``missing``.
         left_pose_topic, right_pose_topic: wrist ``geometry_msgs/msg/PoseStamped`` topics; ``None`` to skip.
@@ -1073,6 +1114,9 @@ def read_glove_streams(
         strict: raise on the first malformed message (:class:`MalformedFrameError`) instead of
             dropping and counting it.
         salvage: read a truncated / corrupt MCAP file up to its break (``info.salvaged`` says what was lost).
+        calibration: converts raw integer taxel topics (:class:`~biview_touch_ros.glove_input.GloveCalibration`,
+            its ``num_taxels`` = ``num_taxels``); unused for float topics. Required when a taxel topic is raw.
+        calibration_option: how the user gives a calibration (named when one is missing).
 
     Returns:
         :class:`GloveStreams`; malformed frames (wrong encoding / shape / width, truncated, NaN/inf,
@@ -1081,6 +1125,7 @@ def read_glove_streams(
     Raises:
         NoGloveTopicsError: neither taxel topic is in the bag (the message lists what is).
         MissingTopicError: one taxel topic is absent or has no messages.
+        CalibrationError: a raw taxel topic without ``calibration``, or one that does not fit its type / C.
         UnsupportedMessageTypeError, CorruptBagError, ...: the bag as a whole cannot be read.
         MalformedFrameError (WrongEncodingError, TaxelWidthError, NonFiniteFrameError,
             CorruptFrameError): ``strict`` only.
@@ -1099,6 +1144,7 @@ def read_glove_streams(
     }
     with open_bag(path, salvage=salvage) as bag:
         topic_roles = _check_topics(bag, path, roles)
+        _check_calibration(bag, path, topic_roles, calibration, num_taxels, calibration_option)
         payloads: dict[str, list[bytes]] = {t: [] for t in topic_roles}
         logs: dict[str, list[int]] = {t: [] for t in topic_roles}
         positions: dict[str, list[int]] = {t: [] for t in topic_roles}
@@ -1116,7 +1162,7 @@ def read_glove_streams(
         for t, rs in topic_roles.items():
             msgtype = info.topics[t].msgtype
             s = _decode(t, msgtype, payloads[t], logs[t], num_taxels, bag, positions[t], strict,
-                        required=bool({"left", "right"} & set(rs)))
+                        required=bool({"left", "right"} & set(rs)), calibration=calibration)
             for r in rs:
                 streams[r] = s
             payloads[t] = []
@@ -1154,7 +1200,8 @@ def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> d
             raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages{lost}")
     for r, t in present.items():
         msgtype = info.topics[t].msgtype
-        allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES
+        allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES + INT_FRAME_TYPES if r in ("left", "right") \
+            else FRAME_TYPES
         if msgtype not in allowed:
             raise UnsupportedMessageTypeError(
                 f"bag {path}: topic {t} ({r.replace('_', ' ')}) has message type {msgtype!r}, expected one of "
@@ -1166,6 +1213,30 @@ def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> d
     return topic_roles
 
 
+def _check_calibration(bag: Bag, path: str | Path, topic_roles: dict[str, list[str]],
+                       calibration: GloveCalibration | None, num_taxels: int, option: str) -> None:
+    """A raw (integer) taxel topic needs a calibration that fits its type and the taxel count C."""
+    from biview_touch_ros.glove_input import INTEGER_MSG_TYPES
+
+    for t in topic_roles:
+        msgtype = bag.info.topics[t].msgtype
+        if msgtype not in INT_FRAME_TYPES:
+            continue
+        if calibration is None:
+            raise CalibrationError(
+                f"bag {path}: topic {t} carries raw ADC counts ({msgtype}); a calibration is needed to turn them "
+                f"into the model's input units: pass {option} (a calibration YAML, e.g. "
+                "config/calibration_example.yaml) or set calibration_path in the node parameters")
+        try:
+            calibration.check_input_type(INTEGER_MSG_TYPES[msgtype], f"topic {t}")
+        except ConfigError as exc:
+            raise CalibrationError(f"bag {path}: {exc}") from None
+        if calibration.num_taxels != num_taxels:
+            raise CalibrationError(
+                f"bag {path}: topic {t}: calibration {calibration.source} gives num_taxels {calibration.num_taxels} "
+                f"taxels, expected {num_taxels} (the hand layout's taxel count C)")
+
+
 __all__ = [
     "DEFAULT_TOPICS",
     "SESSION_KEY",
@@ -1173,6 +1244,7 @@ __all__ = [
     "BagError",
     "BagInfo",
     "BagNotFoundError",
+    "CalibrationError",
     "CorruptBagError",
     "CorruptFrameError",
     "GloveStreams",

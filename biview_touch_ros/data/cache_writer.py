@@ -35,6 +35,8 @@ Faults (skip-and-count; ``strict=True`` restores abort-on-first-error):
   (:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``) against
   ``rate_hz``: a mismatch fails the bag unless ``accept_rate`` (then it is recorded in ``rate_warnings``);
 * ``salvage=True`` reads a truncated MCAP up to its intact part (``salvaged`` says what was lost).
+* ``calibration`` converts a raw glove's integer taxel topics (the node's conversion,
+  :mod:`biview_touch_ros.glove_input`); a raw topic without one fails its bag (``CalibrationError``).
 
 Staging: the cache is built in the hidden sibling ``.<out name>.partial-<pid>`` (with an ``OWNER``
 file naming the process) and renamed into place at the end. A run killed before that leaves the
@@ -54,12 +56,15 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, read_glove_streams
+
+if TYPE_CHECKING:
+    from biview_touch_ros.glove_input import GloveCalibration
 from biview_touch_ros.data.cache_format import (
     CACHE_FORMAT,
     CACHE_VERSION,
@@ -201,17 +206,22 @@ def _open_writers(tmp: Path, T: int, C: int, H: int) -> _Writers:
     return _Writers({k: NpyStreamWriter(tmp / f"{k}.npy", dt, shp) for k, (dt, shp) in array_specs(T, C, H).items()})
 
 
-def session_pipeline(cfg: WindowsConfig, num_taxels: int, frames: int) -> StreamPipeline:
+def session_pipeline(cfg: WindowsConfig, num_taxels: int, frames: int, resample: bool | None = None) -> StreamPipeline:
     """The :class:`~biview_touch_ros.stream.StreamPipeline` that windows one session.
 
     Args:
         cfg: windows config; its :attr:`~WindowsConfig.stream` (T, stride S, the node's synchronizer
-            slop / regression tolerance and restart gap) configures the pipeline.
+            slop / regression tolerance and restart gap, resampling) configures the pipeline.
         num_taxels: C.
         frames: N_L + N_R frames of the session, used as the synchronizer's queue bound, i.e. no
             bound (offline the whole recording is at hand; the live bound only guards the node's memory).
+        resample: resample each glove to ``cfg.rate_hz`` before pairing (None: ``cfg.stream.resample``).
     """
-    return StreamPipeline.from_settings(cfg.stream, num_taxels, queue_size=max(1, int(frames)), keep_pairs=True)
+    settings = cfg.stream
+    if resample is not None and bool(resample) != settings.resample:
+        settings = settings.replace(f"{cfg.source} (resample={bool(resample)})", resample=bool(resample))
+    return StreamPipeline.from_settings(settings, num_taxels, queue_size=max(1, int(frames)), keep_pairs=True,
+                                        model_rate_hz=cfg.rate_hz)
 
 
 def _write_windows(jobs: Iterator[WindowJob], T: int, C: int, chunk: int, writers: _Writers) -> np.ndarray:
@@ -238,7 +248,8 @@ def _write_windows(jobs: Iterator[WindowJob], T: int, C: int, chunk: int, writer
 def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.LabelConfig,
                  horizons: tuple[int, ...], writers: _Writers, session_row: int,
                  tables: dict[str, list[str]], seen: dict[str, str], *, strict: bool = False,
-                 salvage: bool = False, accept_rate: bool = False) -> dict[str, Any]:
+                 salvage: bool = False, accept_rate: bool = False, resample: bool | None = None,
+                 calibration: GloveCalibration | None = None) -> dict[str, Any]:
     """Append one bag's windows and labels to the writers; returns its sessions-table record.
 
     ``tables`` (task / participant / split name lists) and ``seen`` (session id -> bag) are updated.
@@ -249,7 +260,7 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         bag, t.left or DEFAULT_TOPICS["left"], t.right or DEFAULT_TOPICS["right"],
         left_force_topic=t.left_force, right_force_topic=t.right_force,
         left_pose_topic=t.left_pose, right_pose_topic=t.right_pose, num_taxels=layout.num_taxels,
-        strict=strict, salvage=salvage,
+        strict=strict, salvage=salvage, calibration=calibration,
     )
     rec = session_fields(g.info.session, bag)
     sid = rec["session_id"]
@@ -264,13 +275,13 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         if rec[key] not in tables[key]:
             tables[key].append(rec[key])
         ids[key] = tables[key].index(rec[key])
-    pipe = session_pipeline(cfg, layout.num_taxels, len(g.left) + len(g.right))
+    pipe = session_pipeline(cfg, layout.num_taxels, len(g.left) + len(g.right), resample)
     jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs")
     win_idx = _write_windows(jobs, cfg.window, layout.num_taxels, cfg.write_chunk_windows, writers)
     pairs = pipe.pair_stamps()
     pst = pairs[:, 2]
     P = int(pst.size)
-    measured = measured_rate_hz(pst)
+    measured = measured_rate_hz(pst)  # resampled (resample on): rate_hz
     tolerance = cfg.stream.rate_tolerance
     warning = rate_mismatch(measured, cfg.rate_hz, tolerance)
     if warning is not None and not accept_rate:
@@ -279,7 +290,7 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
             "rate_hz to the glove's frame rate, or pass --accept-rate to build the cache anyway (the warning is "
             "recorded in meta.json)"
         )
-    hands = session_label_inputs(g, pairs, cfg, bag)
+    hands = session_label_inputs(g, pairs, cfg, bag, resampled=pipe.resample_hz is not None)
     M = win_idx.shape[0]
     ends = win_idx[:, -1] if M else np.zeros(0, np.int64)
     writers.arrays["end_stamp_ns"].append(pst[ends])
@@ -296,7 +307,8 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         "windows": M,
         "measured_rate_hz": None if measured is None else round(measured, 4),
         "rate": {"measured_hz": None if measured is None else round(measured, 4), "expected_hz": cfg.rate_hz,
-                 "tolerance": tolerance, "warning": warning, "accepted": warning is not None},
+                 "tolerance": tolerance, "warning": warning, "accepted": warning is not None,
+                 "resampled": pipe.resample_stats()},
         "window_resets": pipe.window_restarts,
         "pipeline_resets": pipe.resets,
         "reset_log": [[int(st), str(why)] for st, why in pipe.reset_log],
@@ -504,7 +516,8 @@ def format_label_stats(stats: dict[str, Any]) -> str:
 def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, config: WindowsConfig | None = None, *,
                 layout: HandLayout | None = None, label_config: L.LabelConfig | None = None, overwrite: bool = False,
                 log: Callable[[str], None] | None = None, strict: bool = False, salvage: bool = False,
-                accept_rate: bool = False) -> dict[str, Any]:
+                accept_rate: bool = False, resample: bool | None = None,
+                calibration: GloveCalibration | None = None) -> dict[str, Any]:
     """Build a window cache from bags; returns its ``meta.json`` content.
 
     Args:
@@ -520,6 +533,10 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
         salvage: read truncated / corrupt MCAP files up to their intact part (``salvaged`` reports the loss).
         accept_rate: build even when a bag's paired frame rate is not ``rate_hz`` (the one rate rule,
             :func:`~biview_touch_ros.stream.rate_mismatch`); the warning goes to ``rate_warnings``.
+        resample: resample each glove to ``rate_hz`` before pairing (the node's ``resample``; the rate
+            check then sees the resampled rate); None: node_config's ``resample``.
+        calibration: converts raw (integer) taxel topics into frames (C must be the layout's);
+            None: a bag with raw taxel topics fails (``failed_bags``). Recorded in ``calibration``.
 
     Raises:
         WindowsError, BagError, LabelError: bad inputs, with what / where / expected (no bag usable,
@@ -527,6 +544,8 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
     """
     cfg = config or WindowsConfig.load()
     layout = layout or HandLayout.default()
+    if calibration is not None:
+        calibration = calibration.check_layout(layout)  # C, and the layout file's index_map
     lcfg = label_config or L.default_config()
     say = log or (lambda _msg: None)
     out = Path(out)
@@ -564,7 +583,8 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
             saved = ({key: list(v) for key, v in tables.items()}, dict(seen))
             try:
                 rec = _process_bag(bag, cfg, layout, lcfg, horizons, writers, len(sessions), tables, seen,
-                                   strict=strict, salvage=salvage, accept_rate=accept_rate)
+                                   strict=strict, salvage=salvage, accept_rate=accept_rate, resample=resample,
+                                   calibration=calibration)
             except (BagError, WindowsError, L.LabelError) as exc:
                 if strict:
                     raise
@@ -629,8 +649,10 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
             "salvaged": [dict(s, bag=r["bag"]) for r in sessions for s in r["salvaged"]],
             "rate_warnings": [{"bag": r["bag"], "warning": r["rate"]["warning"]} for r in sessions
                               if r["rate"]["warning"]],
-            "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate},
+            "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate,
+                        "resample": cfg.stream.resample if resample is None else bool(resample)},
             "stale_staging_removed": stale,
+            "calibration": None if calibration is None else calibration.describe(),
         }
         del arrays
         (tmp / OWNER_FILE).unlink()

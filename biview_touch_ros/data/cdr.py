@@ -5,6 +5,10 @@ building a Python object per message or per field:
 
 * ``sensor_msgs/msg/Image`` (32FC1, 1 x C) -> stamps (N,) int64 ns, frames (N, C) float32
 * ``std_msgs/msg/Float32MultiArray`` (headerless) -> frames (N, C) float32
+* ``std_msgs/msg/UInt8MultiArray`` / ``UInt16MultiArray`` / ``Int16MultiArray`` (raw gloves,
+  headerless) -> counts (N, W) uint8 / uint16 / int16 in wiring order
+  (:func:`decode_int_multiarray_batch`; :class:`~biview_touch_ros.glove_input.GloveCalibration` turns
+  them into frames)
 * ``geometry_msgs/msg/PoseStamped`` -> stamps (N,) int64 ns, poses (N, 7) float64
   ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion)
 
@@ -19,7 +23,8 @@ Errors are :class:`CdrError` (a ``ValueError``) carrying the index of the offend
 the batch and its frame-drop reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`:
 ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``bad_stamp``, ``undecodable``);
 :mod:`biview_touch_ros.data.bagio` adds topic and file. The ``*_batch`` decoders
-(:func:`decode_image_batch`, :func:`decode_multiarray_batch`, :func:`decode_pose_batch`) never raise
+(:func:`decode_image_batch`, :func:`decode_multiarray_batch`, :func:`decode_int_multiarray_batch`,
+:func:`decode_pose_batch`) never raise
 on a bad message: they decode every good one and return the bad ones with their error
 (:class:`Decoded`), so one malformed frame costs that frame only; :func:`decode_images` /
 :func:`decode_float32_multiarrays` / :func:`decode_poses` raise the first one instead.
@@ -41,6 +46,15 @@ _CDR_ORIGIN = 4  # CDR alignment is relative to the end of the 4-byte encapsulat
 _NS_PER_S = 1_000_000_000
 IMAGE_ENCODING_32FC1 = "32FC1"
 POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+#: ROS type name of a MultiArray -> its element (numpy dtype kind + size, byte order added per message)
+MULTIARRAY_ELEMENTS: dict[str, str] = {
+    "std_msgs/msg/Float32MultiArray": "f4",
+    "std_msgs/msg/UInt8MultiArray": "u1",
+    "std_msgs/msg/UInt16MultiArray": "u2",
+    "std_msgs/msg/Int16MultiArray": "i2",
+}
+INT_MULTIARRAY_TYPES: tuple[str, ...] = ("std_msgs/msg/UInt8MultiArray", "std_msgs/msg/UInt16MultiArray",
+                                         "std_msgs/msg/Int16MultiArray")
 
 
 class CdrError(ValueError):
@@ -84,8 +98,9 @@ class Decoded:
     """A decoded batch of N messages and the ones that could not be decoded.
 
     Attributes:
-        stamps: (N,) int64 header stamps (ns), or ``None`` for a headerless type (Float32MultiArray).
-        values: (N, C) frames (float32) or (N, 7) poses (float64); the rows of bad messages are zeros.
+        stamps: (N,) int64 header stamps (ns), or ``None`` for a headerless type (the MultiArrays).
+        values: (N, C) frames (float32), (N, W) raw counts (uint8 / uint16 / int16) or (N, 7) poses
+            (float64); the rows of bad messages are zeros.
         bad: message index -> its :class:`CdrError`, ascending by index.
     """
 
@@ -244,13 +259,13 @@ def parse_image_layout(buf: Buffer, index: int | None = None) -> ImageLayout:
 
 @dataclass(frozen=True)
 class MultiArrayLayout:
-    """Field offsets of one serialized ``std_msgs/msg/Float32MultiArray``.
+    """Field offsets of one serialized ``std_msgs/msg/*MultiArray`` (Float32 by default; UInt8, UInt16, Int16).
 
     Attributes:
         endian: CDR byte order.
         dims: ``(label, size, stride)`` per layout dimension.
         data_offset_field: the ``layout.data_offset`` value (elements skipped at the front of data).
-        count: number of float32 elements in ``data``.
+        count: number of elements in ``data``.
         data_start: byte offset of ``data[0]`` in the payload.
     """
 
@@ -266,8 +281,8 @@ class MultiArrayLayout:
         return self.count - self.data_offset_field
 
 
-def parse_multiarray_layout(buf: Buffer, index: int | None = None) -> MultiArrayLayout:
-    """Parse the layout prefix of one serialized Float32MultiArray."""
+def parse_multiarray_layout(buf: Buffer, index: int | None = None, itemsize: int = 4) -> MultiArrayLayout:
+    """Parse the layout prefix of one serialized MultiArray whose elements are ``itemsize`` bytes (4: Float32)."""
     end = _endian(buf, index)
     cur = _Cursor(buf, end, index)
     ndim = cur.u32("layout.dim length")
@@ -281,11 +296,11 @@ def parse_multiarray_layout(buf: Buffer, index: int | None = None) -> MultiArray
         dims.append((label, size, stride))
     data_offset = cur.u32("layout.data_offset")
     count = cur.u32("data length")
-    start = _align(cur.pos, 4)
-    if start + 4 * count > len(buf):
+    start = _align(cur.pos, itemsize)
+    if start + itemsize * count > len(buf):
         raise CdrError(
-            f"payload truncated: data needs {4 * count} bytes at offset {start}, payload is {len(buf)} bytes", index,
-            "truncated",
+            f"payload truncated: data needs {itemsize * count} bytes at offset {start}, payload is {len(buf)} bytes",
+            index, "truncated",
         )
     if data_offset > count:
         raise CdrError(f"layout.data_offset {data_offset} exceeds the {count} data elements", index, "wrong_width")
@@ -495,10 +510,10 @@ def decode_images(
 # ----------------------------------------------------------------------------- Float32MultiArray
 
 
-def _check_multiarray(lay: MultiArrayLayout, width: int | None, index: int) -> int:
+def _check_multiarray(lay: MultiArrayLayout, width: int | None, index: int, per: str = "one per taxel") -> int:
     if width is not None and lay.values != width:
         extra = f" (data has {lay.count}, layout.data_offset {lay.data_offset_field})" if lay.data_offset_field else ""
-        raise CdrShapeError(f"{lay.values} values{extra}", f"{width} values (one per taxel)", index)
+        raise CdrShapeError(f"{lay.values} values{extra}", f"{width} values ({per})", index)
     return lay.values
 
 
@@ -513,30 +528,60 @@ def decode_multiarray_batch(payloads: Sequence[Buffer], *, width: int | None = N
         :class:`Decoded` with ``stamps`` None (the message has no stamp; use the log time) and
         frames (N, C) float32 in input order.
     """
+    return _decode_multiarrays(payloads, "f4", width, "one per taxel")
+
+
+def decode_int_multiarray_batch(payloads: Sequence[Buffer], msgtype: str, *, width: int | None = None) -> Decoded:
+    """Decode serialized raw-glove integer MultiArrays (``data[data_offset:]``: W counts); bad ones are reported.
+
+    Args:
+        payloads: N serialized messages of ``msgtype``.
+        msgtype: ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray`` or ``Int16MultiArray``.
+        width: required counts per message W (a calibration's ``wiring_width``; ``None``: the first good
+            message's count).
+
+    Returns:
+        :class:`Decoded` with ``stamps`` None (headerless: use the log time) and counts (N, W) of the
+        type's dtype (uint8 / uint16 / int16, native byte order) in wiring order; the drop reasons are
+        those of the Float32MultiArray (``wrong_width``, ``truncated``, ``undecodable``).
+
+    Raises:
+        ValueError: ``msgtype`` is not an integer MultiArray.
+    """
+    if msgtype not in INT_MULTIARRAY_TYPES:
+        raise ValueError(f"decode_int_multiarray_batch decodes {list(INT_MULTIARRAY_TYPES)}, got {msgtype!r}")
+    return _decode_multiarrays(payloads, MULTIARRAY_ELEMENTS[msgtype], width,
+                               "raw counts per message: the calibration's wiring_width")
+
+
+def _decode_multiarrays(payloads: Sequence[Buffer], elem: str, width: int | None, per: str) -> Decoded:
+    """The MultiArray batch decoder for elements ``elem`` (``"f4"``, ``"u1"``, ``"u2"``, ``"i2"``)."""
+    size = int(elem[1:])
     n = len(payloads)
     bad: dict[int, CdrError] = {}
     if width is None:
-        width = _first_good(payloads, lambda b, i: _check_multiarray(parse_multiarray_layout(b, i), None, i), bad)
-    frames = np.empty((n, width), np.float32)
+        width = _first_good(
+            payloads, lambda b, i: _check_multiarray(parse_multiarray_layout(b, i, size), None, i, per), bad)
+    out = np.empty((n, width), np.dtype(elem).newbyteorder("="))
     if n == 0:
-        return Decoded(None, frames, bad)
+        return Decoded(None, out, bad)
 
     def one(i: int) -> None:
         try:
-            lay = parse_multiarray_layout(payloads[i], i)
-            _check_multiarray(lay, width, i)
+            lay = parse_multiarray_layout(payloads[i], i, size)
+            _check_multiarray(lay, width, i, per)
         except CdrError as exc:
             bad[i] = exc
             return
-        off = lay.data_start + 4 * lay.data_offset_field
-        frames[i] = np.frombuffer(payloads[i], dtype=lay.endian + "f4", count=width, offset=off)
+        off = lay.data_start + size * lay.data_offset_field
+        out[i] = np.frombuffer(payloads[i], dtype=lay.endian + elem, count=width, offset=off)
 
     lengths = _lengths(payloads)
     for idx in _groups(lengths):
         i0 = int(idx[0])
         try:
-            lay = parse_multiarray_layout(payloads[i0], i0)
-            _check_multiarray(lay, width, i0)
+            lay = parse_multiarray_layout(payloads[i0], i0, size)
+            _check_multiarray(lay, width, i0, per)
         except CdrError:
             for i in idx.tolist():
                 if i not in bad:
@@ -545,13 +590,13 @@ def decode_multiarray_batch(payloads: Sequence[Buffer], *, width: int | None = N
         mat = _matrix(payloads, idx, int(lengths[i0]))
         same = _same_as_first(mat, [(0, lay.data_start)])
         fast, slow = idx[same], idx[~same]
-        start = lay.data_start + 4 * lay.data_offset_field
+        start = lay.data_start + size * lay.data_offset_field
         if fast.size:
             sub = mat[same] if slow.size else mat
-            frames[fast] = _floats_from(sub, start, width, lay.endian + "f4")
+            out[fast] = _floats_from(sub, start, width, lay.endian + elem)
         for i in slow.tolist():
             one(i)
-    return _finish(None, frames, bad)
+    return _finish(None, out, bad)
 
 
 def decode_float32_multiarrays(payloads: Sequence[Buffer], *, width: int | None = None) -> np.ndarray:

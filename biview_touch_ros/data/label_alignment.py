@@ -5,7 +5,8 @@ The one implementation of the label rules on recorded sessions, used by the wind
 (:func:`biview_touch_ros.replay.replay_bag`), so cache labels and replay metrics agree:
 
 1. :func:`session_label_inputs` matches each hand's calibrated force samples to its frames by
-   stamp (within ``force_match_ms``) and resamples the wrist poses at the pair stamps (linear
+   stamp (within ``force_match_ms``; frames resampled to the model's rate get the force
+   interpolated at their stamps instead) and resamples the wrist poses at the pair stamps (linear
    position, normalized-lerp rotation, only between samples at most ``pose_max_gap_ms`` apart).
 2. :func:`window_labels` applies :mod:`biview_touch_ros.data.labels` to every window. Anything not
    measurable is -1 (:data:`~biview_touch_ros.data.cache_format.MISSING`), never invented.
@@ -108,9 +109,48 @@ class HandLabelInputs:
     notes: list[str] = field(default_factory=list)
 
 
+def interpolate_track(stamps: np.ndarray, values: np.ndarray, query: np.ndarray, max_gap_ns: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation of a scalar track at query stamps, only between samples at most ``max_gap_ns`` apart.
+
+    Args:
+        stamps: (N,) int64 sorted sample stamps (ns).
+        values: (N,) float64 samples.
+        query: (P,) int64 stamps to evaluate at.
+        max_gap_ns: largest bracketing interval interpolated across (ns).
+
+    Returns:
+        ((P,) float64 values (0 where invalid), (P,) bool valid: inside the track and the bracket <= max gap).
+        A query equal to a sample stamp takes that sample.
+    """
+    q = np.asarray(query, dtype=np.int64)
+    out, ok = np.zeros(q.size), np.zeros(q.size, bool)
+    if stamps.size == 0 or q.size == 0:
+        return out, ok
+    hi = np.searchsorted(stamps, q, side="left")
+    exact = (hi < stamps.size) & (stamps[np.minimum(hi, stamps.size - 1)] == q)
+    out[exact], ok[exact] = values[hi[exact]], True
+    inner = ~exact & (hi > 0) & (hi < stamps.size)
+    lo_i, hi_i = hi[inner] - 1, hi[inner]
+    span = stamps[hi_i] - stamps[lo_i]
+    good = span <= max_gap_ns
+    w = (q[inner] - stamps[lo_i]) / np.maximum(span, 1)
+    vals = values[lo_i] + w * (values[hi_i] - values[lo_i])
+    idx = np.flatnonzero(inner)
+    out[idx[good]], ok[idx[good]] = vals[good], True
+    return out, ok
+
+
 def hand_label_inputs(force: TopicStream | None, pose: TopicStream | None, frame_stamps: np.ndarray,
-                      pair_stamps: np.ndarray, cfg: WindowsConfig, hand: str, bag: Path) -> HandLabelInputs:
+                      pair_stamps: np.ndarray, cfg: WindowsConfig, hand: str, bag: Path,
+                      resampled: bool = False) -> HandLabelInputs:
     """Match one hand's force samples and resample its wrist poses onto the session's pairs.
+
+    Frames at their recorded stamps take the force sample stamped within ``force_match_ms``. Frames
+    the stream path resampled onto the model's grid (``resampled``) lie between force samples: the
+    total hand force is then interpolated linearly at each frame stamp (between samples at most
+    ``pose_max_gap_ms`` apart, the windows config's interpolation bound), and the force track of
+    the labels is that per-frame series (so transition horizons count model frames).
 
     Args:
         force: the hand's calibrated force stream ((Nf, C') newtons), or None.
@@ -139,10 +179,17 @@ def hand_label_inputs(force: TopicStream | None, pose: TopicStream | None, frame
             raise WindowsError(
                 f"bag {bag}: force topic {force.topic} is not a calibrated force (newtons >= 0): {exc}"
             ) from None
-        fidx, fok = match_stamps(fst, frame_stamps, ms_to_ns(cfg.force_match_ms))
-        if P and not fok.all():
-            notes.append(f"{int((~fok).sum())} of {P} {hand} frames have no force sample within "
-                         f"{cfg.force_match_ms:g} ms: windows holding them get -1 force labels")
+        if resampled:
+            total, fok = interpolate_track(fst, total, frame_stamps, ms_to_ns(cfg.pose_max_gap_ms))
+            fidx = np.arange(P, dtype=np.int64)
+            if P and not fok.all():
+                notes.append(f"{int((~fok).sum())} of {P} resampled {hand} frames lie outside the force track (or "
+                             f"in gaps > {cfg.pose_max_gap_ms:g} ms): windows holding them get -1 force labels")
+        else:
+            fidx, fok = match_stamps(fst, frame_stamps, ms_to_ns(cfg.force_match_ms))
+            if P and not fok.all():
+                notes.append(f"{int((~fok).sum())} of {P} {hand} frames have no force sample within "
+                             f"{cfg.force_match_ms:g} ms: windows holding them get -1 force labels")
     if pose is None or len(pose) == 0:
         notes.append(f"no {hand} wrist poses: wrist labels are -1")
         poses, pok = np.zeros((P, 7)), np.zeros(P, bool)
@@ -155,7 +202,7 @@ def hand_label_inputs(force: TopicStream | None, pose: TopicStream | None, frame
 
 
 def session_label_inputs(streams: GloveStreams, pairs: np.ndarray, cfg: WindowsConfig,
-                         bag: Path) -> dict[str, HandLabelInputs]:
+                         bag: Path, resampled: bool = False) -> dict[str, HandLabelInputs]:
     """Both hands' :class:`HandLabelInputs` of one session.
 
     Args:
@@ -164,15 +211,17 @@ def session_label_inputs(streams: GloveStreams, pairs: np.ndarray, cfg: WindowsC
             order (:meth:`~biview_touch_ros.stream.StreamPipeline.pair_stamps`).
         cfg: windows config.
         bag: the bag (for messages).
+        resampled: the frames were resampled onto the model's grid (force is interpolated, not matched).
 
     Returns:
         ``{"left": ..., "right": ...}``.
     """
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 3)
     return {
-        "left": hand_label_inputs(streams.left_force, streams.left_pose, pairs[:, 0], pairs[:, 2], cfg, "left", bag),
+        "left": hand_label_inputs(streams.left_force, streams.left_pose, pairs[:, 0], pairs[:, 2], cfg, "left", bag,
+                                  resampled),
         "right": hand_label_inputs(streams.right_force, streams.right_pose, pairs[:, 1], pairs[:, 2], cfg, "right",
-                                   bag),
+                                   bag, resampled),
     }
 
 

@@ -9,8 +9,10 @@ Faults: malformed frames are dropped and counted per topic and reason (one ``fra
 ``failed_bags``) and the others are kept. Exit code 0 when at least one bag produced windows, 1
 when none did (every bag failed, or the kept ones were too short) or on a bad argument / config.
 ``--strict`` aborts on the first malformed frame or failing bag; ``--salvage`` reads a truncated
-MCAP up to its intact part; ``--accept-rate`` builds from a bag whose frame rate is not ``rate_hz``
-(the shared options: :func:`biview_touch_ros.cli.add_bag_input_arguments`).
+MCAP up to its intact part; ``--accept-rate`` builds from a bag whose frame rate is not ``rate_hz``;
+``--resample`` resamples each glove to ``rate_hz`` before pairing; ``--calibration FILE`` converts
+a raw glove's integer taxel topics (default: the ``calibration_path`` of ``node_config``; the shared
+options: :func:`biview_touch_ros.cli.add_bag_input_arguments`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import BagError
 from biview_touch_ros.data.cache_format import WindowsError
 from biview_touch_ros.data.cache_writer import build_cache, format_label_stats
-from biview_touch_ros.data.windows_config import load_windows_config
+from biview_touch_ros.data.windows_config import load_windows_config, shipped_or_path
+from biview_touch_ros.glove_input import offline_calibration
 from biview_touch_ros.layout import HandLayout, LayoutError
 from biview_touch_ros.resources import config_path
 from biview_touch_ros.schema import ConfigError
@@ -93,11 +96,14 @@ def main(args: argparse.Namespace) -> int:
     try:
         cfg = load_windows_config(args.config, stride=args.stride, window=args.window, topics=bag_topics(args))
         layout = HandLayout.from_file(config_path("hand_layout.yaml", args.layout))
+        calibration = offline_calibration(args.calibration, shipped_or_path(cfg.node_config, "node_config",
+                                                                            cfg.source), layout)
         lcfg = L.LabelConfig.from_file(args.labels_config)
         with _sigterm_as_exit():
             meta = build_cache(args.bags, args.out, cfg, layout=layout, label_config=lcfg, overwrite=args.overwrite,
                                log=None if args.quiet else print, strict=args.strict, salvage=args.salvage,
-                               accept_rate=args.accept_rate)
+                               accept_rate=args.accept_rate, resample=args.resample or None,
+                               calibration=calibration)
     except (BagError, WindowsError, ConfigError, L.LabelError, LayoutError, OSError) as exc:
         print(f"biview-touch windows: error: {exc}", file=sys.stderr)
         return 1

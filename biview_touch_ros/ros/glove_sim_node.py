@@ -9,7 +9,11 @@ subscriber just as from a real rig.
 Publishes (relative names, remappable):
 
 * ``left/taxels``, ``right/taxels``: ``sensor_msgs/Image`` 32FC1 1 x C raw readings (pre-serialized
-  CDR, published as bytes), or ``std_msgs/Float32MultiArray`` with ``input_type: float32_multiarray``;
+  CDR, published as bytes), or ``std_msgs/Float32MultiArray`` with ``input_type: float32_multiarray``,
+  or a raw glove's ADC counts in wiring order (``input_type: uint8_multiarray`` / ``uint16_multiarray``
+  / ``int16_multiarray``): the readings through the inverse of the calibration ``calibration_path``
+  names (:meth:`~biview_touch_ros.glove_input.GloveCalibration.to_raw`), so an inference node with
+  the same calibration sees the readings again (up to quantization, saturation and dead taxels);
 * ``left/force``, ``right/force`` (``publish_force``): calibrated newtons per taxel, Image;
 * ``left/wrist_pose``, ``right/wrist_pose`` (``publish_wrist``): ``geometry_msgs/PoseStamped``;
 * ``~/ground_truth``: ``sensor_msgs/JointState`` per glove frame, stamped like that frame, names
@@ -29,11 +33,12 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float32MultiArray, String
+from std_msgs.msg import String
 
+from biview_touch_ros.glove_input import RAW_DTYPES, is_integer_input, load_calibration
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, run_node
-from biview_touch_ros.ros.messages import frame_to_multiarray, ns_to_stamp
+from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, frame_to_multiarray, ns_to_stamp, raw_to_int_multiarray
 from biview_touch_ros.ros.sim_source import SIDES, SimSession, SimulatedGloves
 
 _TOPIC = {"taxels": "taxels", "force": "force", "pose": "wrist_pose"}
@@ -56,12 +61,18 @@ class GloveSimNode(Node):
         self.kinds = ("taxels",) + (("force",) if self.p["publish_force"] else ()) + (
             ("pose",) if self.p["publish_wrist"] else ())
         qos = P.make_qos(str(self.p["qos.profile"]), int(self.p["qos.depth"]))
-        self.multiarray = self.p["input_type"] == "float32_multiarray"
+        self.input_type = str(self.p["input_type"])
+        self.multiarray = self.input_type == "float32_multiarray"
+        self.calibration = load_calibration(str(self.p["calibration_path"]), input_type=self.input_type,
+                                            layout=self.gloves.layout)
+        if not is_integer_input(self.input_type):
+            self.calibration = None
+        self._raw: dict[str, np.ndarray] = {}  # the session's counts per side (integer input types)
         self._pubs = {}
         for side in SIDES:
             for kind in self.kinds:
                 msg_type = PoseStamped if kind == "pose" else (
-                    Float32MultiArray if kind == "taxels" and self.multiarray else Image)
+                    INPUT_MSG_CLASSES[self.input_type] if kind == "taxels" else Image)
                 self._pubs[(side, kind)] = self.create_publisher(msg_type, f"{side}/{_TOPIC[kind]}", qos)
         self._gt_pub = self.create_publisher(JointState, "~/ground_truth", qos)
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -76,12 +87,15 @@ class GloveSimNode(Node):
         self.create_timer(1.0 / float(self.p["tick_hz"]), self._tick)
         self.get_logger().info(
             f"simulating {len(self.gloves.plans)} corpus session(s) of {self.p['corpus_config']} at "
-            f"{self.gloves.rate_hz:g} Hz ({'Float32MultiArray' if self.multiarray else 'Image'}; "
+            f"{self.gloves.rate_hz:g} Hz ({INPUT_MSG_CLASSES[self.input_type].__name__}; "
             f"streams: {', '.join(self.kinds)})"
         )
 
     def _begin(self, start_ns: int) -> None:
         self._session = self.gloves.session(self._k, start_ns, self.kinds)
+        if self.calibration is not None:
+            dtype = RAW_DTYPES[self.input_type]
+            self._raw = {side: self.calibration.to_raw(self._session.taxels[side]).astype(dtype) for side in SIDES}
         self._cursor = 0
         self._k += 1
         self.sessions_played += 1
@@ -115,6 +129,8 @@ class GloveSimNode(Node):
         pub = self._pubs[(side, kind)]
         if kind == "taxels" and self.multiarray:
             pub.publish(frame_to_multiarray(s.taxels[side][row]))
+        elif kind == "taxels" and self.calibration is not None:
+            pub.publish(raw_to_int_multiarray(self._raw[side][row], self.input_type))
         else:
             pub.publish(s.payloads[stream][row].tobytes())
         self.published += 1
@@ -132,7 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: argparse.Namespace | list[str] | None = None) -> int:
-    """Console script ``glove_sim_node``; returns the exit code (2: a bad parameter or task name)."""
+    """Console script ``glove_sim_node``; returns the exit code (2: a bad parameter, task name or calibration)."""
     return run_node("glove_sim_node", argv, GloveSimNode, refuse=(ValueError,))
 
 

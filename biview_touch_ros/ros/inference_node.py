@@ -8,7 +8,13 @@ Interface (all names relative, remappable):
 
 * subscribes ``left/taxels``, ``right/taxels``: ``sensor_msgs/Image`` 32FC1 1 x C stamped with the
   sample time, or (``input_type: float32_multiarray``) ``std_msgs/Float32MultiArray`` stamped on
-  arrival with the node clock; sensor-data QoS by default (``qos.profile``);
+  arrival with the node clock, or a raw glove's ADC counts in wiring order (``input_type:
+  uint8_multiarray`` / ``uint16_multiarray`` / ``int16_multiarray``: ``std_msgs/UInt8MultiArray``,
+  ``UInt16MultiArray``, ``Int16MultiArray``), stamped on arrival and converted to the model's units
+  in canonical order by the calibration ``calibration_path`` names
+  (:class:`~biview_touch_ros.glove_input.GloveCalibration`, loaded and checked against the layout at
+  configure; saturated readings are counted in ``/diagnostics``); sensor-data QoS by default
+  (``qos.profile``);
 * publishes ``~/prediction`` (``sensor_msgs/JointState`` as named values, ``header.stamp`` = stamp of
   the window's last frame, names = :func:`~biview_touch_ros.inference.prediction_names` then
   ``status/left_stale``, ``status/right_stale``), ``~/markers`` (``visualization_msgs/MarkerArray``)
@@ -67,11 +73,12 @@ from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32MultiArray, Int16MultiArray, UInt8MultiArray, UInt16MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from biview_touch_ros.frame_faults import FRAME_DROP_REASONS, DropCounts, FrameError
+from biview_touch_ros.glove_input import GloveCalibration, is_integer_input, load_calibration
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
@@ -88,9 +95,11 @@ from biview_touch_ros.ros.diagnostics import (
 )
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle
 from biview_touch_ros.ros.messages import (
+    INPUT_MSG_CLASSES,
     INPUT_MSG_TYPES,
     image_stamp_ns,
     image_to_frame,
+    int_multiarray_to_raw,
     joint_state_names,
     multiarray_to_frame,
     prediction_to_joint_state,
@@ -134,6 +143,8 @@ class InferenceNode(LifecycleNode):
         self._predictor: Any = None
         self._names: list[str] = []
         self._layout: HandLayout | None = None
+        self._calibration: GloveCalibration | None = None  # raw integer input only
+        self._checked_calibration: tuple[str, GloveCalibration | None] | None = None  # validated, not yet applied
         self._pipeline: StreamPipeline | None = None
         self._markers: HandMarkers | None = None
         self._worker: InferenceWorker | None = None
@@ -160,6 +171,7 @@ class InferenceNode(LifecycleNode):
         n = int(self.p["diagnostics.latency_samples"])
         self._rates = {s: RateMeter() for s in SIDES}
         self._received = {s: 0 for s in SIDES}
+        self._saturated = {s: 0 for s in SIDES}  # calibrated taxel readings at/above their saturation count
         self._frame_drops = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
         self._infer_ms = SampleStats(n)
         self._latency_ms = SampleStats(n)
@@ -271,7 +283,23 @@ class InferenceNode(LifecycleNode):
             reason = P.check_value(spec, prm.value)
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
+            if prm.name == "calibration_path":
+                try:
+                    cal = self._load_calibration(str(prm.value))
+                except ConfigError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+                self._checked_calibration = (str(prm.value), cal)
         return SetParametersResult(successful=True)
+
+    def _load_calibration(self, path: str) -> GloveCalibration | None:
+        """The calibration ``path`` names for this node's input type (and layout, once configured); None: none.
+
+        Raises:
+            ConfigError: required but missing, invalid (naming the file and key path), or not fitting.
+        """
+        input_type = str(self.p["input_type"])
+        cal = load_calibration(path, input_type=input_type, layout=self._layout)
+        return cal if is_integer_input(input_type) else None
 
     def _apply_params(self, params: list[Parameter]) -> None:
         changed = set()
@@ -279,6 +307,16 @@ class InferenceNode(LifecycleNode):
             if prm.name in self._specs:
                 self.p[prm.name] = prm.value
                 changed.add(prm.name)
+        if "calibration_path" in changed and self._layout is not None:
+            checked = self._checked_calibration
+            path = str(self.p["calibration_path"])
+            self._checked_calibration = None
+            try:
+                self._calibration = checked[1] if checked is not None and checked[0] == path else \
+                    self._load_calibration(path)
+                self.get_logger().info(f"calibration now {self._calibration_text()}")
+            except ConfigError as exc:  # validated a moment ago; the file changed since: keep the old one
+                self.get_logger().error(f"calibration {path} refused, keeping {self._calibration_text()}: {exc}")
         if changed & set(_RELOAD_KEYS) and not self._suppress_reload:
             self._request_reload()
         if changed & set(STREAM_PARAMS) and self._pipeline is not None:
@@ -299,8 +337,10 @@ class InferenceNode(LifecycleNode):
         return StreamSettings.from_params(self.p, f"{self.get_name()} parameters")
 
     def _make_pipeline(self) -> StreamPipeline:
+        """The pipeline of the current parameters; with ``resample`` it resamples to the serving model's rate."""
         assert self._layout is not None
-        pipe = StreamPipeline.from_settings(self.stream_settings(), self._layout.num_taxels)
+        pipe = StreamPipeline.from_settings(self.stream_settings(), self._layout.num_taxels,
+                                            model_rate_hz=self.model_rate_hz())
         pipe.on_reset = lambda reason, p=pipe: self._on_pipeline_reset(p, reason)
         return pipe
 
@@ -324,12 +364,16 @@ class InferenceNode(LifecycleNode):
         try:
             path = self.p["layout_path"]
             self._layout = HandLayout.from_file(path) if path else HandLayout.default()
+            self._calibration = self._load_calibration(str(self.p["calibration_path"]))
+            if self.p["calibration_path"] and self._calibration is None:
+                self.get_logger().warning(f"calibration_path {self.p['calibration_path']} is valid but unused: "
+                                          f"input_type {self.p['input_type']} is not raw integer counts")
             set_torch_threads_once(int(self.p["torch_threads"]))
             req = LoadRequest(str(self.p["model_path"]), str(self.p["device"]), str(self.p["dtype"]), token=0)
             pred = self._build_predictor(req)
         except Exception as exc:  # noqa: BLE001 - every failure becomes a clear configure error
             self.get_logger().error(f"configure failed: {type(exc).__name__}: {exc}")
-            self._layout = None
+            self._layout = self._calibration = None
             return TransitionCallbackReturn.FAILURE
         self._install_predictor(pred, req)
         self.last_reload, self.reload_failed = f"loaded {pred.model_id} at configure", False
@@ -348,12 +392,20 @@ class InferenceNode(LifecycleNode):
         self.get_logger().info(
             f"configured: {pred.model_id} (window {pred.window}, {self._layout.num_taxels} taxels, "
             f"{self.p['device']}, {self.p['dtype']}), stride {self.p['stride']}"
+            + (f"; calibration {self._calibration_text()}" if self._calibration is not None else "")
         )
         return TransitionCallbackReturn.SUCCESS
 
+    def _calibration_text(self) -> str:
+        cal = self._calibration
+        if cal is None:
+            return "none"
+        return (f"{cal.source} ({cal.name or 'unnamed'}, {cal.model}, {cal.wiring_width} wiring values -> "
+                f"{cal.num_taxels} taxels, {len(cal.dead)} dead)")
+
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         qos = P.make_qos(str(self.p["qos.profile"]), int(self.p["qos.depth"]))
-        msg_type = Image if self.p["input_type"] == "image" else Float32MultiArray
+        msg_type = INPUT_MSG_CLASSES[str(self.p["input_type"])]
         self._subs = [
             self.create_subscription(msg_type, f"{side}/taxels", lambda m, s=side: self._on_frame(s, m), qos)
             for side in SIDES
@@ -419,10 +471,17 @@ class InferenceNode(LifecycleNode):
         self._layout = None
 
     # ================================================================== input path (executor thread)
-    def _on_frame(self, side: str, msg: Image | Float32MultiArray) -> None:
+    def _on_frame(self, side: str,
+                  msg: Image | Float32MultiArray | UInt8MultiArray | UInt16MultiArray | Int16MultiArray) -> None:
         pipeline, layout = self._pipeline, self._layout
         if pipeline is None or layout is None:
             return
+        model_hz = self.model_rate_hz() if pipeline.resample_hz is not None else None
+        if model_hz is not None and model_hz != pipeline.resample_hz:  # a hot-swapped model of another rate
+            self._pipe_drops_base.merge(pipeline.drops)
+            self._pipe_drops_seen = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
+            pipeline = self._pipeline = self._make_pipeline()
+            self.get_logger().info(f"pipeline rebuilt: resampling to the new model's {pipeline.resample_hz:g} Hz")
         now = time.monotonic()
         self._received[side] += 1
         other = "right" if side == "left" else "left"
@@ -433,8 +492,16 @@ class InferenceNode(LifecycleNode):
             if isinstance(msg, Image):
                 frame = image_to_frame(msg, layout.num_taxels, topic)
                 stamp = image_stamp_ns(msg, topic)
-            else:
+            elif isinstance(msg, Float32MultiArray):
                 frame = multiarray_to_frame(msg, layout.num_taxels, topic)
+                stamp = self.get_clock().now().nanoseconds
+            else:
+                cal = self._calibration
+                if cal is None:
+                    raise FrameError("undecodable", f"{topic}: raw counts but no calibration (calibration_path)")
+                raw = int_multiarray_to_raw(msg, cal.wiring_width, topic)
+                frame, saturated = cal.apply_counted(raw)  # finite by construction (checked at load)
+                self._saturated[side] += int(saturated)
                 stamp = self.get_clock().now().nanoseconds
         except FrameError as exc:
             self._frame_drops[side][exc.reason] += 1
@@ -576,8 +643,8 @@ class InferenceNode(LifecycleNode):
         tolerance = float(self.p["frame_rate_tolerance"])
         rate_problem = rate_mismatch(pair_hz, model_hz, tolerance) if model_hz is not None else None
         window_pairs = int(self.p["window"]) + int(self.p["stride"])
-        pair_stall, inference_stall = self._faults.stalls(now, window_pairs / float(self.p["frame_rate_hz"]),
-                                                          window_pairs)
+        fill_hz = (pipeline.resample_hz if pipeline is not None else None) or float(self.p["frame_rate_hz"])
+        pair_stall, inference_stall = self._faults.stalls(now, window_pairs / fill_hz, window_pairs)
         return NodeHealth(
             node_name=self.get_name(),
             stamp_ns=self.get_clock().now().nanoseconds,
@@ -606,7 +673,10 @@ class InferenceNode(LifecycleNode):
             last_reload=self.last_reload,
             reload_failed=self.reload_failed,
             extra={"windows_emitted": str(pipeline.emitted if pipeline is not None else 0),
-                   "lifecycle_active": str(bool(self._subs))},
+                   "lifecycle_active": str(bool(self._subs)),
+                   **({"calibration": self._calibration_text(),
+                       **{f"{s}.saturated_readings": str(self._saturated[s]) for s in SIDES}}
+                      if self._calibration is not None else {})},
             limits=self._faults.limits,
             frame_window=dict(self._faults.frame_window),
             sync_window=dict(self._faults.sync_window),

@@ -6,6 +6,10 @@ Glove frames (one hand, one sample, C taxels in the layout's canonical order):
   sample time. Big-endian pixel data (``is_bigendian = 1``) is accepted and byte-swapped.
 * ``std_msgs/msg/Float32MultiArray``: C values after ``layout.data_offset``; headerless, so the
   caller stamps it (the node uses the arrival time on its clock).
+* ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray``, ``Int16MultiArray`` (raw gloves): W raw
+  ADC counts in wiring order after ``layout.data_offset``, headerless too;
+  :func:`int_multiarray_to_raw` returns the counts, which a
+  :class:`~biview_touch_ros.glove_input.GloveCalibration` turns into a (C,) frame.
 
 Decoding never trusts the sender: a frame with the wrong encoding, shape or width, a truncated
 payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one of
@@ -24,13 +28,15 @@ Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped valu
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+from std_msgs.msg import Float32MultiArray, Int16MultiArray, MultiArrayDimension, UInt8MultiArray, UInt16MultiArray
 
 from biview_touch_ros.frame_faults import FrameError
+from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES, RAW_DTYPES
 
 NS_PER_S = 1_000_000_000
 IMAGE_ENCODING = "32FC1"
@@ -39,7 +45,15 @@ STATUS_NAMES = ("status/left_stale", "status/right_stale")
 
 
 #: ``input_type`` parameter -> the ROS type name of the glove messages it subscribes
-INPUT_MSG_TYPES = {"image": "sensor_msgs/msg/Image", "float32_multiarray": "std_msgs/msg/Float32MultiArray"}
+INPUT_MSG_TYPES = {"image": "sensor_msgs/msg/Image", "float32_multiarray": "std_msgs/msg/Float32MultiArray",
+                   **INTEGER_INPUT_TYPES}
+#: ``input_type`` -> the rclpy message class of the glove messages
+INPUT_MSG_CLASSES: dict[str, type] = {"image": Image, "float32_multiarray": Float32MultiArray,
+                                      "uint8_multiarray": UInt8MultiArray, "uint16_multiarray": UInt16MultiArray,
+                                      "int16_multiarray": Int16MultiArray}
+#: integer message class -> its ``input_type``
+_INT_INPUT_OF: dict[type, str] = {UInt8MultiArray: "uint8_multiarray", UInt16MultiArray: "uint16_multiarray",
+                                  Int16MultiArray: "int16_multiarray"}
 
 
 # ----------------------------------------------------------------------------- time
@@ -162,6 +176,43 @@ def multiarray_to_frame(msg: Float32MultiArray, num_taxels: int, what: str = "fr
     return _check_finite(frame, what)
 
 
+def int_multiarray_to_raw(msg: UInt8MultiArray | UInt16MultiArray | Int16MultiArray, expected_width: int,
+                          what: str = "frame") -> np.ndarray:
+    """Decode one raw integer glove message (W counts after ``layout.data_offset``) into (W,) counts.
+
+    Args:
+        msg: a UInt8MultiArray, UInt16MultiArray or Int16MultiArray.
+        expected_width: W, the calibration's ``wiring_width``.
+        what: a name for the source (topic) used in error messages.
+
+    Returns:
+        (W,) counts in wiring order, the message's integer dtype (uint8 / uint16 / int16), a copy.
+
+    Raises:
+        FrameError: ``wrong_width`` (another count, or ``data_offset`` beyond the data), ``undecodable``
+            (not an integer glove message, data that are not integers of its type).
+    """
+    input_type = _INT_INPUT_OF.get(type(msg))
+    if input_type is None:
+        raise FrameError("undecodable", f"{what}: a {type(msg).__name__} is not a raw integer glove message "
+                                        f"(expected one of {', '.join(INTEGER_INPUT_TYPES.values())})")
+    offset = int(msg.layout.data_offset)
+    total = len(msg.data)
+    if offset > total:
+        raise FrameError("wrong_width", f"{what}: layout.data_offset {offset} exceeds the {total} data values; "
+                                        f"expected {expected_width} counts (the calibration's wiring_width)")
+    n = total - offset
+    if n != expected_width:
+        raise FrameError("wrong_width", f"{what}: array holds {n} counts after data_offset {offset}, expected "
+                                        f"{expected_width} (the calibration's wiring_width)")
+    dtype = RAW_DTYPES[input_type]
+    try:
+        raw = np.asarray(msg.data, dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise FrameError("undecodable", f"{what}: data are not {dtype} counts: {exc}") from None
+    return raw[offset:].copy()
+
+
 # ----------------------------------------------------------------------------- frames out
 
 
@@ -190,6 +241,28 @@ def frame_to_multiarray(frame: np.ndarray, label: str = "taxels") -> Float32Mult
     msg = Float32MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=label, size=int(f.shape[0]), stride=int(f.shape[0]))]
     msg.data = f
+    return msg
+
+
+def raw_to_int_multiarray(counts: np.ndarray, input_type: str, label: str = "taxels") -> Any:
+    """(W,) raw counts in wiring order -> the integer MultiArray of ``input_type`` (one dimension ``label``).
+
+    Raises:
+        ValueError: not an integer input type, not (W,), or counts outside the type's range.
+    """
+    if input_type not in RAW_DTYPES:
+        raise ValueError(f"raw_to_int_multiarray: {input_type!r} is not one of {list(INTEGER_INPUT_TYPES)}")
+    c = np.asarray(counts)
+    if c.ndim != 1:
+        raise ValueError(f"raw_to_int_multiarray: expected (W,) counts, got shape {c.shape}")
+    dtype = RAW_DTYPES[input_type]
+    info = np.iinfo(dtype)
+    if c.size and (int(c.min()) < info.min or int(c.max()) > info.max):
+        raise ValueError(f"raw_to_int_multiarray: counts in [{int(c.min())}, {int(c.max())}] do not fit {dtype}")
+    msg = INPUT_MSG_CLASSES[input_type]()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=int(c.size), stride=int(c.size))]
+    data = np.ascontiguousarray(c, dtype=dtype)
+    msg.data = data.tobytes() if input_type == "uint8_multiarray" else data
     return msg
 
 

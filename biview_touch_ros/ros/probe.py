@@ -32,15 +32,17 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float32MultiArray, String
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from biview_touch_ros.ros.diagnostics import diagnostics_to_dict
 from biview_touch_ros.ros.messages import (
+    INPUT_MSG_CLASSES,
     frame_to_image,
     frame_to_multiarray,
     joint_state_to_dict,
+    raw_to_int_multiarray,
     stamp_to_ns,
 )
 
@@ -210,7 +212,7 @@ class GraphProbe:
         topic = topic or f"/{side}/taxels"
         key = (topic, input_type)
         if key not in self._pubs:
-            msg_type = Image if input_type == "image" else Float32MultiArray
+            msg_type = INPUT_MSG_CLASSES[input_type]
             self._pubs[key] = self.node.create_publisher(msg_type, topic, self.qos)
         return self._pubs[key]
 
@@ -228,9 +230,11 @@ class GraphProbe:
         return self.wait_for(ready, timeout, period=0.05)
 
     def publish_frame(self, side: str, frame: np.ndarray, stamp_ns: int, input_type: str = "image") -> None:
-        """Publish one (C,) frame on ``side`` stamped ``stamp_ns`` (Image) or unstamped (Float32MultiArray)."""
+        """Publish one (C,) frame on ``side`` stamped ``stamp_ns`` (Image) or unstamped (Float32MultiArray; an
+        integer input type: ``frame`` is (W,) raw counts)."""
         pub = self.publisher(side, input_type)
-        msg = frame_to_image(frame, stamp_ns, f"{side}_glove") if input_type == "image" else frame_to_multiarray(frame)
+        msg = frame_to_image(frame, stamp_ns, f"{side}_glove") if input_type == "image" else frame_to_multiarray(
+            frame) if input_type == "float32_multiarray" else raw_to_int_multiarray(frame, input_type)
         pub.publish(msg)
 
     def publish_pairs(

@@ -615,6 +615,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("cache", help="window cache directory (from `biview-touch windows`)")
     parser.add_argument("--out", required=True, help="run directory (checkpoint, state, metrics, plots)")
     parser.add_argument("--config", default="small", help="train settings: name (config/train_<name>.yaml) or path")
+    parser.add_argument("--layout", default=None,
+                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
     parser.add_argument("--variant", choices=("cross", "dense", "within", "no_sync", "no_layout"),
                         help="override the settings' variant")
     parser.add_argument("--steps", type=int, help="override the run length in optimizer steps")
@@ -647,8 +649,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     ctx = dist_glue.init_distributed(args.device)
     try:
-        trainer = Pretrainer(args.cache, args.out, cfg, resume=args.resume, ctx=ctx, progress=not args.no_progress,
-                             compile=args.compile)
+        layout = HandLayout.from_file(args.layout) if args.layout else None
+        trainer = Pretrainer(args.cache, args.out, cfg, layout=layout, resume=args.resume, ctx=ctx,
+                             progress=not args.no_progress, compile=args.compile)
         budget = None if args.budget_minutes is None else 60.0 * args.budget_minutes
         result = trainer.run(stop_after=args.stop_after, budget_s=budget)
     except (PretrainError, ValueError, FileNotFoundError) as exc:

@@ -891,6 +891,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " --backbone); lets a controls shard run before the backbones are trained")
     parser.add_argument("--merge-parts", action="store_true",
                         help="only join OUT/probe.part-*.json into OUT/probe.json (no training)")
+    parser.add_argument("--layout", default=None,
+                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -911,7 +913,7 @@ def main(args: argparse.Namespace) -> int:
             raise ProbeError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
         if not backbones and not baselines and not args.random_init_from:
             raise ProbeError("nothing to probe: give --backbone NAME=CHECKPOINT and/or --baselines")
-        layout = HandLayout.default()
+        layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
         record = run_probe(args.cache, args.out, backbones, baselines, settings, layout, progress=not args.no_progress,
                            part=args.part, random_init=not args.no_random_init,
                            random_init_from=Path(args.random_init_from) if args.random_init_from else None)
