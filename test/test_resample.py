@@ -380,3 +380,28 @@ def test_the_node_resamples_to_its_models_rate_and_follows_a_model_of_another_ra
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_interpolate_track_matches_hand_computed_values_and_refuses_gaps() -> None:
+    from biview_touch_ros.data.label_alignment import interpolate_track
+
+    st = np.array([0, 10, 20, 100], dtype=np.int64)
+    v = np.array([0.0, 1.0, 3.0, 5.0])
+    q = np.array([-1, 0, 5, 10, 15, 20, 60, 100, 101], dtype=np.int64)
+    out, ok = interpolate_track(st, v, q, max_gap_ns=10)
+    np.testing.assert_array_equal(ok, [False, True, True, True, True, True, False, True, False])
+    np.testing.assert_allclose(out[ok], [0.0, 0.5, 1.0, 2.0, 3.0, 5.0])  # 60 lies in an 80 ns gap: refused
+
+
+def test_resampled_windows_keep_their_force_labels(tmp_path: Path) -> None:
+    """Grid stamps fall between 200 Hz force samples: the force is interpolated, not matched (labels survive)."""
+    from biview_touch_ros.data.cache_reader import WindowCache
+
+    bag = write_session_bag(tmp_path / "bag200", make_session(800, seed=9, rate_hz=200.0), custom=session_json("h"))
+    assert cli.main(["windows", str(bag), "--out", str(tmp_path / "w"), "--resample"]) == 0
+    labels = WindowCache(tmp_path / "w").labels
+    for hand in ("left", "right"):
+        phase = np.asarray(labels[f"phase_{hand}"])
+        assert phase.size > 0 and (phase >= 0).all(), f"{hand}: {int((phase < 0).sum())} of {phase.size} unlabelled"
+        force = np.asarray(labels[f"force_{hand}"])
+        assert np.isfinite(force).all() and (force >= 0).all()
