@@ -462,15 +462,15 @@ def pretraining_summaries(backbones: Mapping[str, str]) -> dict[str, dict[str, A
 
 def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: EvaluateSettings,
                  cache: str | Path | None = None, skip: Sequence[str] = (), report_dir: str | Path | None = None,
-                 log=print) -> dict:
-    """All stages; returns (and writes) the evaluation record."""
+                 log=print, layout: HandLayout | None = None) -> dict:
+    """All stages; returns (and writes) the evaluation record (``layout``: the cache's; default the shipped one)."""
     probe_dir = Path(probe_dir)
     rec_path = probe_dir / PROBE_FILE
     if not rec_path.is_file():
         raise EvaluateError(f"{probe_dir} is not a probe run: no {PROBE_FILE} (run `biview-touch probe` first)")
     record = json.loads(rec_path.read_text())
     out_dir = Path(out_dir) if out_dir else probe_dir / "eval"
-    layout = HandLayout.default()
+    layout = layout or HandLayout.default()
     view = open_cache(cache or record["cache"]["path"], layout)
     methods = record["methods"]
     by_name = {name.split("/")[0]: m["backbone"] for name, m in methods.items() if m["kind"] == "frozen"}
@@ -623,6 +623,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="evaluate settings YAML (default: config/evaluate.yaml)")
     parser.add_argument("--report", default=None, metavar="DIR", help="also write the markdown report + PNGs to DIR")
     parser.add_argument("--skip", nargs="*", default=[], choices=STAGES, help="stages to skip")
+    parser.add_argument("--layout", default=None,
+                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
 
 
@@ -632,7 +634,9 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     try:
         settings = EvaluateSettings.load(args.config)
-        res = run_evaluate(args.probe, args.out, settings, cache=args.cache, skip=args.skip, report_dir=args.report)
+        layout = HandLayout.from_file(args.layout) if args.layout else None
+        res = run_evaluate(args.probe, args.out, settings, cache=args.cache, skip=args.skip, report_dir=args.report,
+                           layout=layout)
     except (EvaluateError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"biview-touch evaluate: {exc}", file=sys.stderr)
         return 2
