@@ -27,3 +27,4 @@ train:
     - {name: compile bf16, dtype: bfloat16, threads: 1, ranks: 1, compile: true}
     - {name: fp32 2 ranks (gloo DDP), dtype: float32, threads: 1, ranks: 2, compile: false}
     - {name: bf16 copies 2 ranks (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: false}
+    - {name: compile bf16 2 ranks (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: true}
