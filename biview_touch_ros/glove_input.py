@@ -58,7 +58,6 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -435,23 +434,9 @@ def _check_index_map(index_map: tuple[int, ...] | list[int], W: int, C: int, sou
 
 
 def layout_index_map(layout: HandLayout) -> tuple[int, ...] | None:
-    """The ``index_map`` key of the hand layout's file (wiring index of each canonical taxel); None when absent.
-
-    Raises:
-        ConfigError: the key is not a list of distinct non-negative integers (naming the file).
-    """
-    from biview_touch_ros.resources import load_yaml
-
-    src = getattr(layout, "source", "")
-    if not src or not Path(src).is_file():
-        return None
-    doc = load_yaml(src, ConfigError)
-    if not isinstance(doc, dict) or doc.get("index_map") is None:
-        return None
-    try:
-        return tuple(check(doc["index_map"], INDEX_MAP, "index_map"))
-    except ConfigError as exc:
-        raise ConfigError(f"{src}: {exc}") from None
+    """The hand layout's ``index_map`` (wiring index of each canonical taxel, read and checked by
+    :class:`~biview_touch_ros.layout.HandLayout`); None when its file has none."""
+    return layout.index_map
 
 
 def load_calibration(path: str | os.PathLike | None, *, input_type: str | None = None,

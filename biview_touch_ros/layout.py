@@ -65,6 +65,9 @@ class HandLayout:
         coordinates: (C, 2) float32 canonical mirrored 2-D coordinates (metres).
         region_centroids: (K, 2) float32 region centroids in the same frame.
         functional_groups: ordered mapping group name -> tuple of region ids.
+        index_map: optional (C,) wiring index of each canonical taxel (the file's ``index_map`` key: a
+            raw glove's array order; see :mod:`biview_touch_ros.glove_input`), or None. Not part of
+            the fingerprint (the model does not depend on the wiring).
     """
 
     name: str
@@ -75,6 +78,7 @@ class HandLayout:
     region_centroids: np.ndarray
     functional_groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
     source: str = ""
+    index_map: tuple[int, ...] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -173,6 +177,15 @@ class HandLayout:
             if len(set(ids)) != len(ids):
                 raise LayoutError(f"{source}: functional group '{gname}' lists a region twice")
             groups[str(gname)] = tuple(ids)
+        index_map = doc.get("index_map")
+        if index_map is not None:
+            if (not isinstance(index_map, list) or len(index_map) != n
+                    or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in index_map)):
+                raise LayoutError(f"{source}: index_map must be a list of {n} wiring indices >= 0 (one per taxel),"
+                                  f" got {index_map!r}")
+            if len(set(index_map)) != n:
+                raise LayoutError(f"{source}: index_map lists a wiring index twice (expected distinct indices)")
+            index_map = tuple(index_map)
         return cls(
             name=str(doc.get("name", "unnamed")),
             region_names=tuple(names),
@@ -182,6 +195,7 @@ class HandLayout:
             region_centroids=cents.astype(np.float32),
             functional_groups=groups,
             source=source,
+            index_map=index_map,
         )
 
     # ------------------------------------------------------------------ derived views

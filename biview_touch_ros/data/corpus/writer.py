@@ -19,17 +19,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from biview_touch_ros.data.bagio import SESSION_KEY, BagError, bag_info
 from biview_touch_ros.data.corpus.cdr import ImageCdr, PoseStampedCdr
 from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.plan import SIDES
 from biview_touch_ros.data.corpus.session import SessionRecording
 
-SESSION_KEY = "biview_touch/session"
 IMAGE = "sensor_msgs/msg/Image"
 POSE = "geometry_msgs/msg/PoseStamped"
 STORAGE = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -120,10 +119,13 @@ def write_session_bag(rec: SessionRecording, out_dir: Path, cfg: CorpusSettings,
 
 
 def read_session_meta(bag: Path) -> dict[str, Any] | None:
-    """The session JSON of a complete bag directory (None if absent or not a complete bag)."""
-    meta = bag / "metadata.yaml"
-    if not meta.exists():
+    """The session JSON of a complete bag directory (None if absent or not a complete bag).
+
+    Read by :func:`~biview_touch_ros.data.bagio.bag_info` (the one reader of bag metadata).
+    """
+    if not (bag / "metadata.yaml").exists():
         return None
-    doc = yaml.safe_load(meta.read_text()) or {}
-    raw = (doc.get("rosbag2_bagfile_information", {}).get("custom_data") or {}).get(SESSION_KEY)
-    return json.loads(raw) if raw else None
+    try:
+        return bag_info(bag).session
+    except BagError:
+        return None
