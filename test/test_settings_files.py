@@ -39,9 +39,11 @@ LOADERS: dict[str, str] = {
     "model_tiny.yaml": "biview_touch_ros.model.config:ModelConfig",
     "node.yaml": "biview_touch_ros.stream_settings:NodeSettings",
     "objective.yaml": "biview_touch_ros.model.losses:ObjectiveConfig",
+    "objective_mask90.yaml": "biview_touch_ros.model.losses:ObjectiveConfig",
     "probe.yaml": "biview_touch_ros.train.probe:ProbeSettings",
     "probe_small.yaml": "biview_touch_ros.train.probe:ProbeSettings",
     "train_small.yaml": "biview_touch_ros.train.config:TrainConfig",
+    "train_small_mask90.yaml": "biview_touch_ros.train.config:TrainConfig",
     "train_tiny.yaml": "biview_touch_ros.train.config:TrainConfig",
     "windows.yaml": "biview_touch_ros.data.windows_config:WindowsConfig",
 }

@@ -32,6 +32,7 @@ from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.embedding import GeometryEmbedding
+from biview_touch_ros.model.guards import value_checks_enabled
 
 
 # ---------------------------------------------------------------------------------------- sub-layers
@@ -128,7 +129,7 @@ def check_permutation(perm: Tensor, batch: int, num_regions: int) -> Tensor:
                          f"got {tuple(perm.shape)}")
     perm = perm.to(torch.long)
     ident = torch.arange(num_regions, device=perm.device)
-    if not torch.compiler.is_compiling() and not bool((perm.sort(dim=-1).values == ident).all()):
+    if value_checks_enabled() and not bool((perm.sort(dim=-1).values == ident).all()):
         raise ValueError(f"source_perm rows must each be a permutation of 0..{num_regions - 1}, got {perm.tolist()}")
     return perm
 
@@ -141,7 +142,7 @@ def check_hand(hand_t: Tensor, batch: int) -> Tensor:
     if tuple(hand_t.shape) != (batch,):
         raise ValueError(f"hand_t must have shape (B={batch},), got {tuple(hand_t.shape)}")
     hand_t = hand_t.to(torch.long)
-    if not torch.compiler.is_compiling() and bool(((hand_t < 0) | (hand_t > 1)).any()):
+    if value_checks_enabled() and bool(((hand_t < 0) | (hand_t > 1)).any()):
         raise ValueError(f"hand_t values must be 0 (left) or 1 (right), got {hand_t.tolist()}")
     return hand_t
 

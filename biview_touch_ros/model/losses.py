@@ -24,6 +24,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from biview_touch_ros.model.guards import value_checks_enabled
 from biview_touch_ros.schema import Field, Settings, fail
 
 __all__ = ["ObjectiveConfig", "biview_objective", "branch_error", "collapse_stats"]
@@ -117,7 +118,7 @@ def branch_error(z_hat: Tensor, z_t: Tensor, primary: Tensor) -> Tensor:
     if primary.dtype != torch.bool:
         raise ValueError(f"branch_error: primary must be a bool mask, got dtype {primary.dtype}")
     counts = primary.sum(dim=(1, 2))  # (B,)
-    if not torch.compiler.is_compiling() and bool((counts == 0).any()):
+    if value_checks_enabled() and bool((counts == 0).any()):
         empty = torch.nonzero(counts == 0).flatten()[:10].tolist()
         raise ValueError(f"branch_error: sample(s) {empty} have no primary masked token (|Omega_b| = 0)")
     cos = (z_hat.float() * z_t.detach().float()).sum(dim=-1)  # (B, P, K)
