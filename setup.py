@@ -19,7 +19,7 @@ setup(
         (f"share/{package_name}/models", sorted(glob("models/*.*"))),
         (f"share/{package_name}/models/report", sorted(glob("models/report/*.*"))),
     ],
-    install_requires=["setuptools", "numpy", "pyyaml"],
+    install_requires=["setuptools", "numpy", "pyyaml", "openvino"],
     zip_safe=True,
     maintainer="BiView-Touch maintainers",
     maintainer_email="maintainers@biview-touch.invalid",

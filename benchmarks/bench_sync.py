@@ -31,18 +31,23 @@ def merged(left: list[int], right: list[int]) -> list[tuple[str, int]]:
 
 
 def bench_live(name: str, events: list[tuple[str, int]], slop_ns: int, **kwargs: int) -> None:
+    """Throughput of add() over ``events``, and how many pairs came out of the add() of their own second frame
+    (no wait for a later frame: the rate-aware rule's point)."""
     sync = TimeSynchronizer(slop_ns, **kwargs)
     frame = np.zeros(290, np.float32)
     t0 = time.perf_counter()
-    pairs = 0
+    pairs = at_once = 0
     for side, stamp in events:
-        pairs += len(sync.add(side, stamp, frame))
+        out = sync.add(side, stamp, frame)
+        pairs += len(out)
+        at_once += sum(1 for p in out if stamp == max(p.left_stamp_ns, p.right_stamp_ns))
     pairs += len(sync.flush())
     dt = time.perf_counter() - t0
     st = sync.stats
     print(
-        f"{name:<38} {pairs:>8d} pairs  {pairs / dt:>11,.0f} pairs/s  {len(events) / dt:>11,.0f} frames/s"
-        f"  dropped={st.dropped_total()}"
+        f"{name:<44} {pairs:>8d} pairs  {pairs / dt:>11,.0f} pairs/s  {len(events) / dt:>11,.0f} frames/s"
+        f"  on arrival {100 * at_once / max(1, pairs):5.1f} %  dropped={st.dropped_total()}"
+        f"  spacing violations={sum(st.spacing_violations.values())}"
     )
 
 
@@ -57,6 +62,9 @@ def main() -> None:
     right = jittered(n, period, 3 * MS, 2 * MS, rng)
     print(f"TimeSynchronizer / RollingWindow / StreamPipeline, {args.seconds:g} s of 60 Hz glove frames per case")
     bench_live("live add(), 60 Hz + 60 Hz, stamp order", merged(left, right), slop_ns=8 * MS)
+    # the jitter above is in [0, 2) ms: consecutive stamps are > period - 2 ms apart
+    bench_live("live add(), rate-aware (period - 2 ms)", merged(left, right), slop_ns=8 * MS,
+               min_spacing_ns=period - 2 * MS)
     bench_live(
         "live add(), reorder window 1 frame", merged(left, right), slop_ns=8 * MS, reorder_ns=period
     )
@@ -71,7 +79,7 @@ def main() -> None:
         windows = sum(1 for _ in stream_recording(pipe, np.asarray(left), frames_l, np.asarray(right), frames_r,
                                                   order=order))
         dt = time.perf_counter() - t0
-        print(f"{f'StreamPipeline T=60 S=10, {order} order':<38} {pipe.pairs_pushed:>8d} pairs  "
+        print(f"{f'StreamPipeline T=60 S=10, {order} order':<44} {pipe.pairs_pushed:>8d} pairs  "
               f"{pipe.pairs_pushed / dt:>11,.0f} pairs/s  {2 * n / dt:>11,.0f} frames/s  {windows} windows")
 
     win = RollingWindow(60, 290, stride=10)
@@ -83,7 +91,7 @@ def main() -> None:
         if win.push(frames[k & 255], k):
             due += int(win.latest().shape[0] == 60)
     dt = time.perf_counter() - t0
-    print(f"{'RollingWindow(60, 290, stride 10)':<38} {pushes:>8d} push   {pushes / dt:>11,.0f} push/s   {due} windows")
+    print(f"{'RollingWindow(60, 290, stride 10)':<44} {pushes:>8d} push   {pushes / dt:>11,.0f} push/s   {due} windows")
 
 
 if __name__ == "__main__":

@@ -12,9 +12,24 @@ from typing import ClassVar
 
 from biview_touch_ros.schema import Field, Settings, fail
 
-__all__ = ["DTYPES", "BenchSettings", "Candidate", "TrainBenchSettings"]
+__all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
 DTYPES = ("float32", "bfloat16")
+#: runtime names of biview_touch_ros.runtime_settings.RUNTIME_NAMES (repeated here: no torch import)
+RUNTIMES = ("torch", "torch-compile", "openvino")
+
+
+@dataclass(frozen=True)
+class RuntimeCell(Settings):
+    """One runtime x dtype of ``biview-touch bench`` (one entry of ``cells``)."""
+
+    TABLE: ClassVar = {
+        "runtime": Field("choice", choices=RUNTIMES, doc="torch (eager) | torch-compile | openvino"),
+        "dtype": Field("choice", choices=DTYPES, doc="compute dtype (torch: bfloat16 = autocast)"),
+    }
+
+    runtime: str
+    dtype: str
 
 
 @dataclass(frozen=True)
@@ -77,7 +92,12 @@ class BenchSettings(Settings):
     TABLE: ClassVar = {
         "configs": Field("list", item=Field("str"), min_len=1,
                          doc="model configs (config/model_<name>.yaml) to measure"),
-        "dtypes": Field("list", item=Field("choice", choices=DTYPES), min_len=1, doc="compute dtypes to measure"),
+        "cells": Field("list", item=Field("map", record=RuntimeCell), min_len=1,
+                       doc="runtime x dtype cells, each measured for every config, thread count and batch size"),
+        "threads": Field("list", item=Field("int", lo=1), min_len=1,
+                         doc="thread counts (torch intra-op / OpenVINO INFERENCE_NUM_THREADS); the first is the"
+                             " baseline of the ratios"),
+        "rounds": Field("int", lo=1, doc="interleaved timing rounds over all cells"),
         "batch_sizes": Field("list", item=Field("int", lo=1), min_len=1,
                              doc="batch 1 = online latency; > 1 = offline throughput"),
         "warmup_iters": Field("int", lo=0, doc="untimed calls per cell"),
@@ -92,7 +112,9 @@ class BenchSettings(Settings):
     WHAT: ClassVar[str] = "bench settings"
 
     configs: tuple[str, ...]
-    dtypes: tuple[str, ...]
+    cells: tuple[RuntimeCell, ...]
+    threads: tuple[int, ...]
+    rounds: int
     batch_sizes: tuple[int, ...]
     warmup_iters: int
     min_iters: int
@@ -102,6 +124,13 @@ class BenchSettings(Settings):
     train: TrainBenchSettings | None
 
     def validate(self, source: str) -> None:
-        """The ``train:`` section's own rules (unique candidate names)."""
+        """Cells unique; eager fp32 is measured (the ratios' baseline); the ``train:`` section's own rules."""
+        seen: list[tuple[str, str]] = []
+        for i, c in enumerate(self.cells):
+            if (c.runtime, c.dtype) in seen:
+                raise fail(source, f"cells[{i}]", f"{c.runtime}/{c.dtype} is repeated (expected unique cells)")
+            seen.append((c.runtime, c.dtype))
+        if len(set(self.threads)) != len(self.threads):
+            raise fail(source, "threads", f"{list(self.threads)} repeats a thread count")
         if self.train is not None:
             self.train.validate(source, "train.")

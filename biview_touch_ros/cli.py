@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("biview_touch_ros.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
     "layout": ("biview_touch_ros.layout_builder", "build + check a hand_layout.yaml (and PNG) from a grid spec or CSV"),
     "demo": ("biview_touch_ros.ros.demo", "simulated gloves + inference node over DDS with a live terminal view"),
+    "export": ("biview_touch_ros.export", "checkpoint -> OpenVINO IR / ONNX (frozen model, sidecar JSON, checked)"),
+    "reference": ("biview_touch_ros.reference", "embed a reference window (+ eager fp32 outputs) into a checkpoint"),
 }
 
 

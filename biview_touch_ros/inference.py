@@ -3,22 +3,39 @@
 Input windows are raw glove readings in the layout's canonical taxel order: ``left`` and
 ``right`` of shape (T, C) float32 (or (N, T, C) for :meth:`Predictor.predict_batch`). The model
 normalizes them with the input statistics stored in the checkpoint.
+
+The forward pass is one :class:`~biview_touch_ros.frozen.FrozenBiView` run by an inference runtime
+(:mod:`biview_touch_ros.runtimes`: ``torch``, ``torch-compile``, ``openvino`` or ``auto``), chosen in
+:meth:`Predictor.from_checkpoint` and checked there against eager fp32 on the checkpoint's
+reference window (:mod:`biview_touch_ros.reference`); :meth:`Predictor.from_export` loads a
+directory written by ``biview-touch export`` (OpenVINO, no checkpoint needed). Input validation
+(:meth:`Predictor.check_windows`) runs before the runtime.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+from biview_touch_ros.frozen import OUTPUT_NAMES, FrozenBiView
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES, probabilities
+from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.resources import model_path
+
+if TYPE_CHECKING:
+    from biview_touch_ros.reference import Reference
+    from biview_touch_ros.runtime_settings import RuntimeSettings
+    from biview_touch_ros.runtimes import Runtime, RuntimeCheck, Selection
+
+log = logging.getLogger("biview_touch.inference")
 
 DEFAULT_CHECKPOINT = "biview_small.pt"
 HANDS = ("left", "right")
@@ -27,6 +44,27 @@ _DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bf
 
 class InputError(ValueError):
     """A window handed to the Predictor has the wrong shape, dtype or non-finite values."""
+
+
+def frozen_from_checkpoint(ckpt: Checkpoint, layout: HandLayout | None = None) -> FrozenBiView:
+    """The checkpoint's backbone + readout heads as one :class:`FrozenBiView` (CPU, fp32, eval).
+
+    Raises:
+        CheckpointError: a layout mismatch, weights that do not fit, no readout heads.
+    """
+    lay = layout or HandLayout.default()
+    return FrozenBiView(build_model(ckpt, lay), build_heads(ckpt))
+
+
+def checkpoint_reference(ckpt: Checkpoint, frozen: FrozenBiView) -> Reference:
+    """The checkpoint's stored reference window, else one derived from its input statistics (logged)."""
+    from biview_touch_ros.reference import derived_reference
+
+    if ckpt.reference is not None:
+        return ckpt.reference
+    ref = derived_reference(frozen)
+    log.info("%s has no reference window; using one %s", ckpt.path, ref.source)
+    return ref
 
 
 def resolve_dtype(dtype: str | torch.dtype) -> torch.dtype:
@@ -128,12 +166,19 @@ class BatchPrediction:
 
 
 class Predictor:
-    """Frozen backbone + readout heads; thread-compatible (one call at a time per instance).
+    """Frozen backbone + readout heads behind one inference runtime; thread-compatible (one call at a
+    time per instance).
 
     Attributes:
         frame_rate_hz: the frame rate (Hz) the model was trained at (the checkpoint's recorded
             rate; the model config's ``heads.rate_hz`` for older checkpoints or when built directly):
             the paired input rate the windows should have (:func:`biview_touch_ros.stream.rate_mismatch`).
+        runtime: the :class:`~biview_touch_ros.runtimes.Runtime` running the forward pass.
+        runtime_check: its :class:`~biview_touch_ros.runtimes.RuntimeCheck` against eager fp32 on the
+            reference window (max abs difference per output); None when built directly.
+        selection: how the runtime was chosen (``auto``: every candidate); None when built directly.
+        reference: the reference window it was checked on; None when built directly.
+        model, heads: the torch modules (None for an exported model, :meth:`from_export`).
     """
 
     def __init__(
@@ -145,25 +190,57 @@ class Predictor:
         dtype: str | torch.dtype = "float32",
         model_id: str = "",
         frame_rate_hz: float | None = None,
+        *,
+        runtime: Runtime | None = None,
+        selection: Selection | None = None,
+        reference: Reference | None = None,
     ) -> None:
-        self.device = torch.device(device)
-        self.dtype = resolve_dtype(dtype)
+        """Eager torch (``dtype`` float32 or bfloat16 autocast) unless ``runtime`` is given (then
+        ``dtype`` is the runtime's); see :meth:`from_checkpoint` for the other runtimes."""
+        from biview_touch_ros.runtimes import TorchRuntime
+
+        device = torch.device(device)
+        self.model = model.to(device).eval()
+        self.heads = heads.to(device).eval()
+        if runtime is None:
+            frozen = FrozenBiView(self.model, self.heads)
+            runtime = TorchRuntime(frozen, str(resolve_dtype(dtype)).removeprefix("torch."), device)
+        self._setup(layout, model.cfg, runtime, model_id, frame_rate_hz, selection, reference)
+
+    def _setup(self, layout: HandLayout, cfg: Any, runtime: Runtime, model_id: str, frame_rate_hz: float | None,
+               selection: Selection | None, reference: Reference | None) -> None:
         self.layout = layout
-        self.model = model.to(self.device).eval()
-        self.heads = heads.to(self.device).eval()
-        for p in list(self.model.parameters()) + list(self.heads.parameters()):
-            p.requires_grad_(False)
-        self.cfg = model.cfg
-        self.window = int(self.cfg.window)
+        self.cfg = cfg
+        self.runtime = runtime
+        self.device = runtime.device
+        self.dtype = resolve_dtype(runtime.dtype)
+        self.selection = selection
+        self.runtime_check: RuntimeCheck | None = None if selection is None else selection.check
+        self.requested_runtime = runtime.name if selection is None else selection.requested
+        self.reference = reference
+        self.window = int(cfg.window)
         self.num_taxels = layout.num_taxels
-        self.horizons_ms = tuple(int(h) for h in self.cfg.heads.horizons_ms)
-        self.frame_rate_hz = float(self.cfg.heads.rate_hz if frame_rate_hz is None else frame_rate_hz)
+        self.horizons_ms = tuple(int(h) for h in cfg.heads.horizons_ms)
+        self.frame_rate_hz = float(cfg.heads.rate_hz if frame_rate_hz is None else frame_rate_hz)
         if not (np.isfinite(self.frame_rate_hz) and self.frame_rate_hz > 0):
             raise ValueError(f"frame_rate_hz must be a finite number of Hz > 0, got {frame_rate_hz!r}")
-        self.model_id = model_id or f"{self.cfg.name}:{layout.fingerprint()}"
-        missing = {"phase", "contact", "transition", "wrist", "force"} - set(heads.task_names)
-        if missing:
-            raise ValueError(f"readout heads lack task(s) {sorted(missing)}; the Predictor needs all five")
+        self.model_id = model_id or f"{cfg.name}:{layout.fingerprint()}"
+
+    @property
+    def runtime_name(self) -> str:
+        """The runtime running the forward pass: ``torch`` | ``torch-compile`` | ``openvino``."""
+        return self.runtime.name
+
+    @property
+    def max_abs_diff(self) -> dict[str, float]:
+        """Per output, the max abs difference from eager fp32 on the reference window ({} if unchecked)."""
+        return {} if self.runtime_check is None else dict(self.runtime_check.max_abs_diff)
+
+    def runtime_summary(self) -> str:
+        """One line: runtime, dtype, how it was chosen, its check."""
+        if self.selection is None:
+            return f"{self.runtime.describe()} (not checked)"
+        return self.selection.summary()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -173,18 +250,81 @@ class Predictor:
         device: str | torch.device = "cpu",
         dtype: str | torch.dtype = "float32",
         layout: HandLayout | None = None,
-    ) -> "Predictor":
-        """Load a checkpoint (default: the shipped ``models/biview_small.pt``).
+        *,
+        runtime: str = "torch",
+        cache_dir: str | os.PathLike | None = None,
+        threads: int | None = None,
+        settings: RuntimeSettings | str | os.PathLike | None = None,
+    ) -> Predictor:
+        """Load a checkpoint (default: the shipped ``models/biview_small.pt``) onto an inference runtime.
 
-        Raises ``CheckpointError`` for a missing, truncated, foreign or mismatched file.
+        A directory written by ``biview-touch export`` is loaded by :meth:`from_export` (``device`` and
+        ``cache_dir`` do not apply to it).
+
+        Args:
+            dtype: ``float32`` | ``bfloat16`` | ``auto`` (bf16 where the runtime and CPU compute it
+                natively; for ``runtime="auto"``, each candidate's own dtype).
+            runtime: ``torch`` (eager, the default) | ``torch-compile`` | ``openvino`` | ``auto`` (the
+                fastest that passes the check; candidates and tolerances in ``config/runtimes.yaml``).
+            cache_dir: where conversions / compilations are cached (None: ``$BIVIEW_TOUCH_CACHE_DIR``,
+                ``runtimes.yaml``, ``~/.cache/biview_touch_ros``).
+            threads: OpenVINO's inference threads (None: torch's current count); for the torch
+                runtimes a value sets torch's process-wide intra-op threads.
+            settings: ``config/runtimes.yaml`` or another file / loaded settings.
+
+        Raises:
+            CheckpointError: a missing, truncated, foreign or mismatched file (or export directory).
+            RuntimeCheckError: the runtime's outputs differ from eager fp32 on the reference window
+                beyond its tolerance (never a silent fallback). RuntimeBuildError: it cannot run here.
         """
+        from biview_touch_ros.runtimes import prepare_runtime
+
         p = model_path(DEFAULT_CHECKPOINT) if path is None or str(path) == "" else Path(path)
+        if p.is_dir():
+            from biview_touch_ros.export import SIDECAR
+
+            if (p / SIDECAR).is_file():
+                return cls.from_export(p, dtype=dtype, layout=layout, runtime=runtime, threads=threads,
+                                       settings=settings)
         ckpt: Checkpoint = load_checkpoint(p)
         lay = layout or HandLayout.default()
-        model = build_model(ckpt, lay)
-        heads = build_heads(ckpt)
-        return cls(model, heads, lay, device=device, dtype=dtype, model_id=ckpt.model_id,
-                   frame_rate_hz=ckpt.frame_rate_hz)
+        frozen = frozen_from_checkpoint(ckpt, lay)
+        reference = checkpoint_reference(ckpt, frozen)
+        sel = prepare_runtime(runtime, frozen.to(device), reference, dtype=dtype, device=device, threads=threads,
+                              cache_dir=cache_dir, settings=settings)
+        return cls(frozen.model, frozen.heads, lay, device=device, dtype=sel.runtime.dtype, model_id=ckpt.model_id,
+                   frame_rate_hz=ckpt.frame_rate_hz, runtime=sel.runtime, selection=sel, reference=reference)
+
+    @classmethod
+    def from_export(
+        cls,
+        path: str | os.PathLike,
+        dtype: str | torch.dtype = "auto",
+        layout: HandLayout | None = None,
+        *,
+        runtime: str = "openvino",
+        threads: int | None = None,
+        settings: RuntimeSettings | str | os.PathLike | None = None,
+    ) -> Predictor:
+        """Load a directory written by ``biview-touch export`` (OpenVINO IR or ONNX) on the openvino runtime.
+
+        The sidecar's layout fingerprint must match ``layout`` (default: the shipped one), as for a
+        checkpoint; the model is checked against the reference outputs stored next to it.
+
+        Raises:
+            CheckpointError: (``ExportError``) a bad directory, sidecar or layout; RuntimeCheckError:
+                the model disagrees with its reference outputs beyond the tolerance.
+        """
+        from biview_touch_ros.export import load_export
+
+        lay = layout or HandLayout.default()
+        exported = load_export(path, lay)
+        sel = exported.prepare(dtype=dtype, runtime=runtime, threads=threads, settings=settings)
+        obj = cls.__new__(cls)
+        obj.model = obj.heads = None
+        obj._setup(lay, exported.config, sel.runtime, exported.model_id, exported.frame_rate_hz, sel,
+                   exported.reference)
+        return obj
 
     # ------------------------------------------------------------------ validation
     def check_windows(self, x: np.ndarray | torch.Tensor, name: str, batched: bool) -> torch.Tensor:
@@ -213,10 +353,8 @@ class Predictor:
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
     def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
-            r_lr, r_rl = self.model.features(left, right)
-            out = self.heads(r_lr, r_rl)
-        return {k: v.float() for k, v in probabilities(out).items()}
+        """Validated (B, T, C) windows -> ``{output name: (B, ...) float32}`` through the runtime."""
+        return dict(zip(OUTPUT_NAMES, self.runtime(left, right), strict=True))
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         """One bimanual window: ``left``, ``right`` (T, C) float32 raw readings -> :class:`Prediction`."""
@@ -238,9 +376,10 @@ class Predictor:
 
     def warmup(self, iterations: int = 2) -> None:
         """Run a few forwards on zeros so the first real inference is not the slow one."""
-        z = torch.zeros(1, self.window, self.num_taxels, device=self.device)
+        shape = (1, self.window, self.num_taxels)
+        left, right = torch.zeros(shape, device=self.device), torch.zeros(shape, device=self.device)
         for _ in range(max(0, iterations)):
-            self._forward(z, z)
+            self._forward(left, right)
 
     def _to_batch(self, out: dict[str, torch.Tensor]) -> BatchPrediction:
         return BatchPrediction(

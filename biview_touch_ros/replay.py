@@ -44,6 +44,7 @@ import numpy as np
 
 from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
 from biview_touch_ros.glove_input import GloveCalibration, offline_calibration
+from biview_touch_ros.runtime_settings import RUNTIME_CHOICES
 from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 from biview_touch_ros.stream_settings import StreamSettings, ms_to_ns
 from biview_touch_ros.sync import SIDES
@@ -298,7 +299,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="checkpoint (default: the shipped models/biview_small.pt)")
     parser.add_argument("--layout", default=None, help="hand layout file (default: the shipped one)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "auto"),
+                        help="compute dtype (auto: bf16 where the runtime and CPU compute it natively; with "
+                             "--runtime auto, each candidate's own dtype)")
+    parser.add_argument("--runtime", default="torch", choices=RUNTIME_CHOICES,
+                        help="inference runtime (default: torch, eager); auto = the fastest that passes the check "
+                             "against eager fp32 on the checkpoint's reference window (config/runtimes.yaml)")
+    parser.add_argument("--runtime-cache-dir", default=None, metavar="DIR",
+                        help="where converted / compiled models are cached (default: $BIVIEW_TOUCH_CACHE_DIR or "
+                             "~/.cache/biview_touch_ros)")
     parser.add_argument("--stride", type=int, default=None, help="override the node's stride")
     parser.add_argument("--window", type=int, default=None, help="override the node's window T (must match the model)")
     parser.add_argument("--slop-ms", type=float, default=None, help="override the node's sync slop (ms)")
@@ -313,6 +322,7 @@ def main(args: argparse.Namespace) -> int:
     from biview_touch_ros.inference import Predictor
     from biview_touch_ros.layout import HandLayout, LayoutError
     from biview_touch_ros.model.checkpoint import CheckpointError
+    from biview_touch_ros.runtimes import RuntimeBuildError, RuntimeCheckError
     from biview_touch_ros.schema import ConfigError
 
     try:
@@ -321,11 +331,14 @@ def main(args: argparse.Namespace) -> int:
             slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms), resample=args.resample or None)
         layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
         calibration = offline_calibration(args.calibration, args.node_config, layout)
-        predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout)
+        predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout,
+                                              runtime=args.runtime, cache_dir=args.runtime_cache_dir)
+        print(f"runtime: {predictor.runtime_summary()}")
         res = replay_bag(args.bag, args.out, predictor, cfg, batch_size=args.batch_size, topics=bag_topics(args),
                          strict=args.strict, salvage=args.salvage, accept_rate=args.accept_rate,
                          calibration=calibration)
-    except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError) as exc:
+    except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError, RuntimeBuildError,
+            RuntimeCheckError) as exc:
         print(f"biview-touch replay: {exc}", file=sys.stderr)
         return 2
     print(f"{res.windows} windows from {res.summary['pairs']} paired frames -> {res.out_dir}/predictions.csv")

@@ -14,8 +14,10 @@ P pairs pushed so far, N_L / N_R frames of a recorded left / right stream. Stamp
 from its side's stamps -- 0, +1 h -- is dropped as ``bad_stamp`` and resets nothing; a stamp jump
 that the next ``outlier_confirm_frames`` frames confirm is a new timeline and passes on; counts in
 :attr:`StreamPipeline.drops`), then is offered to the shared
-:class:`~biview_touch_ros.sync.TimeSynchronizer`; each pair it releases is pushed into two
-:class:`~biview_touch_ros.window.RollingWindow` rings (one per hand, (T, C) float32) plus one
+:class:`~biview_touch_ros.sync.TimeSynchronizer` (rate-aware when ``StreamSettings.min_spacing_ns``
+> 1: a pair is released as soon as no frame that can still arrive could change it); each pair it
+releases is pushed into two :class:`~biview_touch_ros.window.RollingWindow` rings (one per hand,
+(T, C) float32) plus one
 (T, 3) int64 ring (each pair's left frame stamp, right frame stamp and pair index), and every S pairs a
 :class:`WindowJob` with copies of both (T, C) windows is emitted. A stamp regression seen by the
 synchronizer (bag loop, clock reset), an explicit :meth:`StreamPipeline.reset`,
@@ -29,7 +31,9 @@ the stamp gate passes on goes through its side's :class:`StreamResampler` before
 which turns a glove of any rate (100 Hz, 200 Hz, ...) into frames at the model's rate, on one time
 grid shared by both sides (:class:`ResampleGrid`: multiples of the model's period from t = 0 ns,
 rounded to integer ns by one rule), so resampled left and right frames carry identical stamps and
-pair exactly. Each grid stamp's frame is the linear interpolation of the two input frames around it,
+pair exactly (on arrival, with no wait: equal stamps settle at once; a rate-aware pipeline gives
+the synchronizer the grid's spacing, which the resampled streams respect exactly). Each grid
+stamp's frame is the linear interpolation of the two input frames around it,
 emitted as soon as the input frame after it arrives; there is no extrapolation, and a gap above
 ``stale_gap_ns`` (or a stamp regression) is never interpolated across: the side's grid restarts.
 Since both the live :meth:`StreamPipeline.add` and :func:`stream_recording` (both orders) pass
@@ -76,6 +80,7 @@ import numpy as np
 from biview_touch_ros.frame_faults import DropCounts
 from biview_touch_ros.stream_settings import StreamSettings
 from biview_touch_ros.sync import (
+    DEFAULT_MIN_SPACING_NS,
     DEFAULT_OUTLIER_CONFIRM_FRAMES,
     DEFAULT_OUTLIER_NS,
     DEFAULT_QUEUE_SIZE,
@@ -173,6 +178,11 @@ class ResampleGrid:
     def period_ns(self) -> float:
         """The grid period (ns, not rounded)."""
         return 1e9 * self._den / self._num
+
+    @property
+    def min_spacing_ns(self) -> int:
+        """The least spacing of two grid stamps (ns): the period rounded down (stamps are rounded to ns)."""
+        return (10**9 * self._den) // self._num
 
     def stamp(self, k: int) -> int:
         """Grid stamp ``k`` (ns)."""
@@ -366,6 +376,11 @@ class StreamPipeline:
             the stamp gate passes on is first resampled onto the one :class:`ResampleGrid` of that
             rate by its side's :class:`StreamResampler` (a gap above ``stale_gap_ns``, or above
             ``outlier_ns`` when that is None, is not interpolated across).
+        min_spacing_ns: least spacing of two consecutive stamps of one glove (ns >= 1), the
+            synchronizer's rate-aware settling (:mod:`biview_touch_ros.sync`); 1 (default): none.
+            When resampling, a rate-aware pipeline (``min_spacing_ns`` > 1) gives the synchronizer the
+            grid's own spacing (:attr:`ResampleGrid.min_spacing_ns`) instead: the grid is exactly
+            periodic whatever the glove's rate and jitter.
 
     Attributes:
         drops: frames the pipeline itself dropped, per side (``"left"`` / ``"right"``): ``duplicate``
@@ -393,12 +408,16 @@ class StreamPipeline:
         outlier_ns: int = DEFAULT_OUTLIER_NS,
         outlier_confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES,
         resample_hz: float | None = None,
+        min_spacing_ns: int = DEFAULT_MIN_SPACING_NS,
     ) -> None:
         self.num_taxels = int(num_taxels)
         self.window = int(window)
         self.stride = int(stride)
+        grid = None if resample_hz is None else ResampleGrid(float(resample_hz))
+        if grid is not None and int(min_spacing_ns) > DEFAULT_MIN_SPACING_NS:
+            min_spacing_ns = grid.min_spacing_ns  # the resampled stream's spacing, not the glove's
         self.sync = TimeSynchronizer(slop_ns, queue_size=queue_size, on_reset=self._on_sync_reset,
-                                     regression_tolerance_ns=regression_tolerance_ns)
+                                     regression_tolerance_ns=regression_tolerance_ns, min_spacing_ns=min_spacing_ns)
         self._frames = {s: RollingWindow(window, num_taxels, stride, stale_after_ns=stale_gap_ns) for s in SIDES}
         # per pair: [left frame stamp, right frame stamp, pair index]; same stamps, so always in step
         self._pair_ring = RollingWindow(window, 3, stride, dtype=np.int64, stale_after_ns=stale_gap_ns)
@@ -423,8 +442,7 @@ class StreamPipeline:
         self._stamp_now = 0  # the stamp being offered (or the newest one): reset_log's stamp
         self.resample_hz = None if resample_hz is None else float(resample_hz)
         self.resamplers: dict[str, StreamResampler] | None = None
-        if self.resample_hz is not None:
-            grid = ResampleGrid(self.resample_hz)
+        if grid is not None:
             gap = outlier_ns if stale_gap_ns is None else stale_gap_ns
             self.resamplers = {s: StreamResampler(grid, max(1, int(gap)), regression_tolerance_ns) for s in SIDES}
 
@@ -432,7 +450,7 @@ class StreamPipeline:
     def from_settings(cls, settings: StreamSettings, num_taxels: int, *, queue_size: int | None = None,
                       keep_pairs: bool = False, model_rate_hz: float | None = None) -> StreamPipeline:
         """The pipeline ``settings`` describe (T, S, slop, queue bound, regression tolerance, restart gap, outliers,
-        resampling).
+        minimum frame spacing, resampling).
 
         Args:
             settings: the stream settings.
@@ -453,7 +471,7 @@ class StreamPipeline:
                    settings.queue_size if queue_size is None else queue_size, settings.regression_tolerance_ns,
                    settings.stale_gap_ns, keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
                    outlier_confirm_frames=settings.outlier_confirm_frames,
-                   resample_hz=model_rate_hz if settings.resample else None)
+                   resample_hz=model_rate_hz if settings.resample else None, min_spacing_ns=settings.min_spacing_ns)
 
     # ------------------------------------------------------------------ state
     @property

@@ -7,7 +7,8 @@ the ML core, so the replay and the window cache read the file without ROS;
 
 :class:`StreamSettings` is what the frame -> pair -> window path
 (:class:`~biview_touch_ros.stream.StreamPipeline`) needs: T frames per window, stride S, the
-synchronizer's slop, queue bound and regression tolerance, the gap that restarts the windows and
+synchronizer's slop, queue bound, regression tolerance and minimum frame spacing (rate-aware
+settling), the gap that restarts the windows and
 the stamp-outlier rule (``outlier_ns``, ``outlier_confirm_frames``), all in ns, plus the tolerance of
 the paired input rate against the model's frame rate (``rate_tolerance``, relative) and whether each
 glove is first resampled to the model's rate (``resample``).
@@ -22,6 +23,7 @@ No ROS import here.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -32,7 +34,8 @@ from biview_touch_ros.schema import ConfigError, Field, Settings
 
 __all__ = [
     "DTYPES", "GLOVE_SIM_NODE", "INFERENCE_NODE", "INPUT_TYPES", "NODE_TABLES", "QOS_PROFILES", "STALE_POLICIES",
-    "STREAM_PARAMS", "NodeSettings", "StreamSettings", "flat_table", "flatten", "ms_to_ns", "s_to_ns",
+    "SAMPLE_STAMPED", "STREAM_PARAMS", "NodeSettings", "StreamSettings", "flat_table", "flatten", "frame_spacing_ns",
+    "ms_to_ns", "s_to_ns",
 ]
 
 INFERENCE_NODE = "inference_node"
@@ -41,6 +44,9 @@ QOS_PROFILES = ("sensor_data", "reliable")
 INPUT_TYPES = ("image", "float32_multiarray", *INTEGER_INPUT_TYPES)  # the integer ones: raw counts + a calibration
 STALE_POLICIES = ("stop", "flag")
 DTYPES = ("float32", "bfloat16")
+#: input types whose frames carry their sample time (``header.stamp``); the others are stamped on arrival, so their
+#: spacing has no bound (transport and executor jitter, bursts after a stall) and rate-aware settling is off for them
+SAMPLE_STAMPED = ("image",)
 MAX_FRAMES = 100000
 
 
@@ -52,6 +58,30 @@ def ms_to_ns(ms: float) -> int:
 def s_to_ns(s: float) -> int:
     """Seconds -> integer nanoseconds (rounded)."""
     return int(round(float(s) * 1e9))
+
+
+def frame_spacing_ns(frame_rate_hz: float, jitter_ms: float, source: str = "inference_node parameters") -> int:
+    """Least spacing of two consecutive stamps of one glove (ns): the nominal period minus the jitter bound.
+
+    ``floor(1e9 / frame_rate_hz) - ms_to_ns(jitter_ms)``, the period rounded down so that a stream on
+    an exact ``frame_rate_hz`` grid (integer ns stamps) respects the bound with ``jitter_ms`` = 0.
+
+    Raises:
+        ConfigError: ``jitter_ms`` not below the period (naming ``sync.jitter_ms``, ``frame_rate_hz`` and ``source``).
+    """
+    rate, jitter = float(frame_rate_hz), float(jitter_ms)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ConfigError(f"{source}: frame_rate_hz = {frame_rate_hz!r}: expected a finite rate > 0 Hz")
+    if not (math.isfinite(jitter) and jitter >= 0):
+        raise ConfigError(f"{source}: sync.jitter_ms = {jitter_ms!r}: expected a finite number of ms >= 0")
+    period_ns = math.floor(1e9 / rate)
+    jitter_ns = ms_to_ns(jitter)
+    if jitter_ns >= period_ns:
+        raise ConfigError(
+            f"{source}: sync.jitter_ms = {float(jitter_ms):g} ms is not below the frame period "
+            f"{period_ns / 1e6:.3f} ms of frame_rate_hz = {float(frame_rate_hz):g} Hz; expected a jitter bound in "
+            f"[0, {period_ns / 1e6:.3f}) ms with sync.rate_aware: true (or sync.rate_aware: false)")
+    return period_ns - jitter_ns
 
 
 def _positive(doc: str) -> Field:
@@ -90,6 +120,11 @@ class StreamSettings(Settings):
             (as is a stamp older by more than ``regression_tolerance_ns``, e.g. a stamp of 0), ns.
         outlier_confirm_frames: a jump is a new timeline (a regression resets, as a bag loop should)
             once this many consecutive frames of its side confirm it; fewer are dropped as ``bad_stamp``.
+        min_spacing_ns: least spacing of two consecutive stamps of one glove, ns >= 1: the synchronizer's
+            rate-aware settling (:mod:`biview_touch_ros.sync`; ``sync.rate_aware``: period - ``sync.jitter_ms``,
+            :func:`frame_spacing_ns`, for sample-stamped input only: :data:`SAMPLE_STAMPED`); 1 = no rate
+            knowledge (a pair waits for the next frame). With
+            ``resample`` the pipeline uses the resampled grid's own spacing instead (exactly periodic).
         rate_tolerance: relative tolerance of the paired input rate against the model's frame rate
             (:func:`~biview_touch_ros.stream.rate_mismatch`; node, replay and window cache alike).
         resample: resample each glove onto the model's frame-rate grid before pairing
@@ -105,6 +140,8 @@ class StreamSettings(Settings):
         "stale_gap_ns": Field("int", lo=0, doc="pair-stamp gap above which the windows restart, ns"),
         "outlier_ns": Field("int", lo=0, doc="forward stamp jump beyond which a frame is a suspected outlier, ns"),
         "outlier_confirm_frames": OUTLIER_CONFIRM,
+        "min_spacing_ns": Field("int", lo=1, doc="least spacing of two consecutive stamps of one glove (rate-aware "
+                                "settling; 1 = none), ns"),
         "rate_tolerance": RATE_TOLERANCE,
         "resample": RESAMPLE,
     }
@@ -118,6 +155,7 @@ class StreamSettings(Settings):
     stale_gap_ns: int
     outlier_ns: int
     outlier_confirm_frames: int
+    min_spacing_ns: int
     rate_tolerance: float
     resample: bool
 
@@ -128,8 +166,13 @@ class StreamSettings(Settings):
         Args:
             params: ``{"window": T, "stride": S, "sync.slop_ms": ms, "sync.queue_size": n,
                 "sync.regression_tolerance_ms": ms, "sync.outlier_ms": ms, "sync.outlier_confirm_frames": n,
+                "sync.rate_aware": b, "sync.jitter_ms": ms, "frame_rate_hz": Hz, "input_type": t,
                 "stale.timeout_s": s, "frame_rate_tolerance": r, "resample": b, ...}`` (other keys ignored).
             source: where the values come from (error messages).
+
+        Raises:
+            ConfigError: a missing key, an invalid value, or (``sync.rate_aware``) ``sync.jitter_ms`` not
+                below the period of ``frame_rate_hz``.
         """
         missing = [k for k in STREAM_PARAMS if k not in params]
         if missing:
@@ -143,6 +186,8 @@ class StreamSettings(Settings):
             "stale_gap_ns": s_to_ns(params["stale.timeout_s"]),
             "outlier_ns": ms_to_ns(params["sync.outlier_ms"]),
             "outlier_confirm_frames": params["sync.outlier_confirm_frames"],
+            "min_spacing_ns": (frame_spacing_ns(params["frame_rate_hz"], params["sync.jitter_ms"], source)
+                               if params["sync.rate_aware"] and params["input_type"] in SAMPLE_STAMPED else 1),
             "rate_tolerance": params["frame_rate_tolerance"],
             "resample": params["resample"],
         }, source)
@@ -163,6 +208,7 @@ class StreamSettings(Settings):
 #: the inference node's parameters that make up its :class:`StreamSettings` (a change rebuilds the pipeline)
 STREAM_PARAMS: tuple[str, ...] = ("window", "stride", "sync.slop_ms", "sync.queue_size",
                                   "sync.regression_tolerance_ms", "sync.outlier_ms", "sync.outlier_confirm_frames",
+                                  "sync.rate_aware", "sync.jitter_ms", "frame_rate_hz", "input_type",
                                   "stale.timeout_s", "frame_rate_tolerance", "resample")
 
 
@@ -180,10 +226,18 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
     "device": Field("str", pattern=r"cpu|cuda(:\d+)?|mps",
                     doc="torch device: cpu, cuda, cuda:N or mps (changing it reloads the model)"),
     "dtype": Field("choice", choices=DTYPES, doc="inference precision (changing it reloads the model)"),
+    # choices: biview_touch_ros.runtime_settings.RUNTIME_CHOICES (a test checks they agree)
+    "runtime": Field("choice", choices=("torch", "torch-compile", "openvino", "auto"),
+                     doc="inference runtime: torch (eager), torch-compile, openvino, or auto = the fastest that "
+                         "passes the check against eager fp32 on the checkpoint's reference window "
+                         "(config/runtimes.yaml; changing it reloads the model)"),
+    "runtime_cache_dir": Field("str", empty_ok=True, doc="where converted / compiled models are cached; empty = "
+                               "$BIVIEW_TOUCH_CACHE_DIR, else ~/.cache/biview_touch_ros"),
     "torch_threads": Field("int", lo=0, hi=1024, doc="torch intra-op threads, set once at start-up; 0 = torch default"),
     "window": WINDOW,
     "stride": STRIDE,
-    "frame_rate_hz": _positive("nominal glove frame rate (Hz): the expected input rate in diagnostics"),
+    "frame_rate_hz": _positive("nominal glove frame rate (Hz): the expected input rate in diagnostics, and with "
+                               "sync.rate_aware the period the synchronizer's minimum frame spacing comes from"),
     "frame_rate_tolerance": RATE_TOLERANCE,
     "resample": RESAMPLE,
     "input_type": Field("choice", choices=INPUT_TYPES,
@@ -209,6 +263,16 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
                             "(ms); a jump (or a regression) that fewer than outlier_confirm_frames consecutive "
                             "frames confirm is an outlier, dropped and counted as bad_stamp, and resets nothing"),
         "outlier_confirm_frames": OUTLIER_CONFIRM,
+        "rate_aware": Field("bool", doc="rate-aware settling: a pair is released as soon as no frame that can still "
+                            "arrive could be nearer, knowing that one glove's consecutive stamps are at least "
+                            "1 / frame_rate_hz - jitter_ms apart (gloves within a fraction of a period pair on the "
+                            "second frame's arrival instead of the next frame's); false: no rate knowledge, one "
+                            "period of added latency. Same pairs for streams within the bound; closer frames are "
+                            "counted (spacing_violations). Only for input stamped with its sample time (input_type "
+                            "image): frames stamped on arrival have no such bound"),
+        "jitter_ms": Field("float", lo=0.0, doc="how much shorter than the nominal period (1 / frame_rate_hz) the "
+                           "spacing of two consecutive stamps of one glove may be (ms); must be below the period "
+                           "when rate_aware"),
     }),
     "stale": Field("map", doc="a glove that stops sending", spec={
         "timeout_s": _positive("a glove with no frame for this long (steady clock, s) is stale; a gap this long "
@@ -330,6 +394,8 @@ class NodeSettings(Settings):
         """Validate every node's parameters against its table; raises :class:`ConfigError` naming ``source``."""
         obj = super().from_dict(doc, source)
         object.__setattr__(obj, "source", source)
+        if obj.inference_node is not None:
+            obj.stream()  # the rules across keys (sync.jitter_ms below the period of frame_rate_hz)
         return obj
 
     def parameters(self, node: str) -> dict[str, Any]:

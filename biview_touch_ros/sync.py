@@ -9,14 +9,36 @@ neighbours over the whole streams; equal distances go to the earlier frame) **an
 cross, so emitted pairs are strictly increasing in both stamps.
 
 Online, a pair is released only once it is *settled*, i.e. no frame that can still arrive could
-change it: the nearest opposite frame of ``x`` is settled as soon as the opposite side has shown a
-stamp ``>= x + reorder_ns`` (later frames are farther away). Hence for in-order streams the
-output is identical for every arrival interleaving (as long as no queue overflows), and equal to
-the offline mutual-nearest matching (recorded streams are fed in stamp order by
-:func:`biview_touch_ros.stream.stream_recording`). Latency: with
-``reorder_ns`` = 0 a pair is released when each side has a frame at or after the other's stamp,
-i.e. usually on the next frame of the side that is behind in stamp (immediately when both stamps
-are equal); ``reorder_ns`` adds up to that much.
+change it. What can still arrive on a side is bounded below by that side's **earliest admissible
+stamp** ``lo``: every frame stamped ``<= known = max_seen - reorder_ns`` has arrived (``max_seen``:
+the side's newest stamp so far), and consecutive frames of one side are at least ``min_spacing_ns``
+apart (the glove's nominal period minus its jitter bound; ``StreamSettings.min_spacing_ns``), so
+``lo = max(known + 1, s + min_spacing_ns)`` with ``s`` the side's newest seen stamp ``<= known``
+(``lo = max_seen + min_spacing_ns`` for ``reorder_ns`` = 0). The nearest frame on a side to a stamp
+``x`` is settled once ``lo > x`` and the best seen candidate (distance ``d``) cannot be beaten by a
+frame at ``lo``: ``lo - x > d``, or ``lo - x == d`` with the candidate earlier than ``lo`` (ties go to
+the earlier frame). Hence for in-order streams that respect the bound the output is identical for
+every arrival interleaving (as long as no queue overflows), and equal to the offline
+mutual-nearest matching (recorded streams are fed in stamp order by
+:func:`biview_touch_ros.stream.stream_recording`).
+
+Latency: with ``min_spacing_ns`` = 1 (the default, no rate knowledge) a pair is released when each
+side has a frame at or after the other's stamp, i.e. usually on the *next* frame of the side that is
+behind in stamp, one frame period later (immediately when both stamps are equal). Rate-aware
+(``min_spacing_ns`` = period - jitter), a pair whose stamps are at most ``min_spacing_ns / 2`` apart
+(gloves within a fraction of a period of each other) is released on the arrival of its second frame,
+with no wait; a wider pair waits for the frame that settles it, as before. ``reorder_ns`` adds up
+to that much.
+
+Spacing violations: a frame closer than ``min_spacing_ns`` to a neighbouring frame of its side
+(a faster glove, more jitter than declared) breaks the assumption. It is counted
+(``SyncStats.spacing_violations``, per side) and processed like any other frame; the bound of
+*both* sides is lowered to the spacing just seen (:attr:`SyncStats.min_spacing_ns`, kept for the
+synchronizer's lifetime, resets included: stamps that broke the bound once are not trusted to it
+again, and a burst, e.g. of stamps taken on arrival after a stall, compresses both gloves at once),
+so later decisions hold again for a glove that is faster than declared. Pairs released before the
+violation stay released (they may differ from the offline matching near the violating frame), and
+since pairs are only ever taken from the queue fronts they never cross.
 
 Entries that can no longer pair are dropped and counted by :class:`DropReason`; per-side queues
 hold at most ``queue_size`` entries (a stopped partner stream makes the other queue fill and drop
@@ -67,6 +89,8 @@ _OTHER = {"left": "right", "right": "left"}
 DEFAULT_QUEUE_SIZE = 120
 #: Default tolerance for backwards stamps before they count as a regression (bag loop / clock reset).
 DEFAULT_REGRESSION_TOLERANCE_NS = 500_000_000
+#: Default minimum spacing of one side's consecutive stamps (ns): 1 = no rate knowledge (any two distinct stamps).
+DEFAULT_MIN_SPACING_NS = 1
 
 
 class DropReason(str, Enum):
@@ -116,6 +140,10 @@ class SyncStats:
         dropped: per side, per :class:`DropReason`, frames that never became part of a pair.
         resets: queue resets (stamp regressions and explicit reset() calls).
         queued: entries waiting in each side's queue at snapshot time.
+        spacing_violations: per side, frames that arrived closer than the side's minimum spacing to a
+            neighbouring frame of that side (module docstring, "Spacing violations"); 0 with ``min_spacing_ns`` = 1.
+        min_spacing_ns: per side, the minimum spacing in force at snapshot time (ns): the declared one,
+            or lower after a violation.
     """
 
     received: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
@@ -123,6 +151,8 @@ class SyncStats:
     dropped: dict[str, dict[DropReason, int]] = field(default_factory=_zero_drops)
     resets: int = 0
     queued: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
+    spacing_violations: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
+    min_spacing_ns: dict[str, int] = field(default_factory=lambda: {s: DEFAULT_MIN_SPACING_NS for s in SIDES})
 
     def dropped_total(self, reason: DropReason | None = None, side: str | None = None) -> int:
         """Dropped frames, summed over sides and/or reasons not given."""
@@ -138,6 +168,8 @@ class SyncStats:
             "dropped": {s: {r.value: n for r, n in self.dropped[s].items()} for s in SIDES},
             "resets": self.resets,
             "queued": dict(self.queued),
+            "spacing_violations": dict(self.spacing_violations),
+            "min_spacing_ns": dict(self.min_spacing_ns),
         }
 
 
@@ -195,6 +227,9 @@ class TimeSynchronizer:
         reorder_ns: how far out of stamp order a frame may arrive (a frame arrives before its side
             has shown a stamp more than this newer) and still be paired exactly as if in order.
             Decisions wait that much longer; 0 (default) assumes in-order streams, the lowest latency.
+        min_spacing_ns: the least spacing of two consecutive stamps of one side, ns >= 1 (rate-aware
+            settling, module docstring: the nominal period minus the jitter bound). 1 (default) knows
+            nothing of the rate: a pair waits for the next frame of the side behind in stamp.
     """
 
     def __init__(
@@ -205,8 +240,10 @@ class TimeSynchronizer:
         on_reset: Callable[[str], None] | None = None,
         regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
         reorder_ns: int = 0,
+        min_spacing_ns: int = DEFAULT_MIN_SPACING_NS,
     ) -> None:
         self.slop_ns = _check_int("slop_ns", slop_ns, 0)
+        self.min_spacing_ns = _check_int("min_spacing_ns", min_spacing_ns, 1)
         self.queue_size = _check_int("queue_size", queue_size, 1)
         self.regression_tolerance_ns = _check_int("regression_tolerance_ns", regression_tolerance_ns, 0)
         self.reorder_ns = _check_int("reorder_ns", reorder_ns, 0)
@@ -221,7 +258,8 @@ class TimeSynchronizer:
         self._on_pair = on_pair
         self._on_reset = on_reset
         self._lock = threading.Lock()
-        self._stats = SyncStats()
+        self._stats = SyncStats(min_spacing_ns={s: self.min_spacing_ns for s in SIDES})
+        self._spacing = self._stats.min_spacing_ns  # per side, in force (lowered by a violation)
         self._q = {s: _SideQueue(self.queue_size) for s in SIDES}
         self._outbox: collections.deque[tuple[str, Any]] = collections.deque()
         self._delivering = False
@@ -236,11 +274,12 @@ class TimeSynchronizer:
         """Build from a config mapping (e.g. the ``sync:`` block of a YAML file).
 
         Keys: ``slop_ms`` (float, required), ``queue_size`` (int), ``regression_tolerance_ms``
-        (float), ``reorder_ms`` (float); absent optional keys take the constructor defaults.
+        (float), ``reorder_ms`` (float), ``min_spacing_ms`` (float > 0; rounded to ns, at least 1 ns);
+        absent optional keys take the constructor defaults.
         """
         if not isinstance(cfg, Mapping):
             raise TypeError(f"TimeSynchronizer.from_config: expected a mapping, got {type(cfg).__name__}")
-        known = {"slop_ms", "queue_size", "regression_tolerance_ms", "reorder_ms"}
+        known = {"slop_ms", "queue_size", "regression_tolerance_ms", "reorder_ms", "min_spacing_ms"}
         unknown = sorted(set(cfg) - known)
         if unknown:
             raise ValueError(
@@ -262,6 +301,8 @@ class TimeSynchronizer:
             kwargs["regression_tolerance_ns"] = checked_ns("regression_tolerance_ms")
         if "reorder_ms" in cfg:
             kwargs["reorder_ns"] = checked_ns("reorder_ms")
+        if "min_spacing_ms" in cfg:
+            kwargs["min_spacing_ns"] = max(DEFAULT_MIN_SPACING_NS, checked_ns("min_spacing_ms"))
         return cls(on_pair=on_pair, on_reset=on_reset, **kwargs)
 
     # ------------------------------------------------------------------ public API
@@ -340,6 +381,15 @@ class TimeSynchronizer:
             stats.dropped[side][DropReason.LATE] += 1
             return []
         i = bisect.bisect_right(q.stamps, stamp)
+        spacing = self._spacing[side]
+        if spacing > 1:
+            prev = q.stamps[i - 1] if i > 0 else q.floor  # the side's seen neighbours (floor: newest removed)
+            gap = min(stamp - prev if prev is not None else spacing,
+                      q.stamps[i] - stamp if i < len(q.stamps) else spacing)
+            if gap < spacing:  # the bound does not hold: count it; both sides settle on the spacing seen
+                stats.spacing_violations[side] += 1
+                for s in SIDES:
+                    self._spacing[s] = min(self._spacing[s], max(DEFAULT_MIN_SPACING_NS, gap))
         q.stamps.insert(i, stamp)
         q.data.insert(i, data)
         if q.max_seen is None or stamp > q.max_seen:
@@ -350,33 +400,54 @@ class TimeSynchronizer:
             stats.dropped[side][DropReason.OVERFLOW] += excess
         return self._resolve(final=False)
 
+    def _earliest_unseen(self, side: str) -> int | None:
+        """The earliest stamp a frame of ``side`` that has not arrived yet can have (``lo``, ns; module
+        docstring); None before the side's first frame (anything may still arrive)."""
+        q = self._q[side]
+        if q.max_seen is None:
+            return None
+        known = q.max_seen - self.reorder_ns  # every frame stamped <= known has arrived
+        spacing = self._spacing[side]
+        if spacing <= 1:
+            return known + 1
+        if self.reorder_ns == 0:
+            return known + spacing  # the newest seen stamp <= known is max_seen itself
+        # the newest seen stamp <= known (a removed one above the floor cannot be told: then known + 1)
+        j = bisect.bisect_right(q.stamps, known)
+        newest = q.stamps[j - 1] if j > 0 else None
+        if q.floor is not None and q.floor <= known and (newest is None or q.floor > newest):
+            newest = q.floor
+        return known + 1 if newest is None else max(known + 1, newest + spacing)
+
     def _nearest(self, x: int, side: str, final: bool) -> tuple[bool, int | None]:
         """Nearest frame to stamp ``x`` on ``side``: (settled, queue index or None if it is gone).
 
-        Every frame of ``side`` with a stamp <= ``known`` = newest - reorder_ns has arrived; a frame
-        above ``known`` may still arrive, so the answer is settled only if no such frame could win.
+        A frame that has not arrived yet is stamped >= ``lo`` (:meth:`_earliest_unseen`), so the
+        answer is settled only if no frame at or after ``lo`` could win (final: nothing can arrive).
         """
         q = self._q[side]
-        known = None
+        lo = None
         if not final:
-            if q.max_seen is None or q.max_seen - self.reorder_ns < x:
+            lo = self._earliest_unseen(side)
+            if lo is None or lo <= x:
                 return False, None  # a frame at or before x may still arrive
-            known = q.max_seen - self.reorder_ns
         if q.floor is not None and q.floor >= x:
             return True, None  # both neighbours of x were already removed
         st = q.stamps
         j = bisect.bisect_left(st, x)
         after = st[j] if j < len(st) else None
         before = st[j - 1] if j > 0 else q.floor
-        if known is not None and (after is None or after > known):
-            # an unseen frame in (known, after) could be nearer, unless `before` is at least as near
-            if before is None or x - before > known + 1 - x:
-                return False, None
         if after is None and before is None:
-            return True, None
+            return final, None
         if after is None or (before is not None and x - before <= after - x):
-            return True, (j - 1 if j > 0 else None)
-        return True, j
+            best, dist, index = before, x - before, (j - 1 if j > 0 else None)
+        else:
+            best, dist, index = after, after - x, j
+        # an unseen frame at lo > x wins if nearer, or as near and earlier (an unseen frame at a seen
+        # stamp counts as earlier: conservative, and exactly the rule of min_spacing_ns = 1)
+        if lo is not None and (lo - x < dist or (lo - x == dist and lo <= best)):
+            return False, None
+        return True, index
 
     def _resolve(self, final: bool) -> list[Pair]:
         """Emit every settled mutual-nearest pair and drop every settled loser, fronts first."""

@@ -1,10 +1,17 @@
-# `biview-touch bench` defaults (inference latency / throughput benchmark).
+# `biview-touch bench` defaults (inference latency / throughput of every runtime, biview_touch_ros/bench.py).
 configs: [paper, small]     # model configs (config/model_<name>.yaml) to measure
-dtypes: [float32, bfloat16]
+cells:                      # runtime x dtype (biview_touch_ros/runtimes.py), each for every config, thread count, batch
+  - {runtime: torch, dtype: float32}          # eager fp32: the baseline of the ratios
+  - {runtime: torch, dtype: bfloat16}         # eager bf16 autocast
+  - {runtime: torch-compile, dtype: bfloat16} # inductor (compiled at build: minutes for the paper config)
+  - {runtime: openvino, dtype: float32}
+  - {runtime: openvino, dtype: bfloat16}      # INFERENCE_PRECISION_HINT bf16 (AMX / AVX512-BF16 CPUs)
+threads: [1, 2]             # the first is the ratios' baseline (eager fp32 at 1 thread)
 batch_sizes: [1, 8]         # batch 1 = online latency; >1 = offline throughput
-warmup_iters: 3
-min_iters: 5
-max_seconds: 4.0            # per cell: stop after this much measured time once min_iters ran
+rounds: 3                   # interleaved timing rounds over all cells (the machine is shared and noisy)
+warmup_iters: 3             # untimed calls per cell and batch after the build
+min_iters: 6                # timed calls per cell and batch, at least (split over the rounds)
+max_seconds: 4.0            # per cell and batch: measured time (split over the rounds) once min_iters ran
 roofline_matmul_n: 1024     # square matmul size for the measured fp32 / bf16 roofline
 roofline_seconds: 1.0
 

@@ -2,14 +2,19 @@
 # These are also the defaults the nodes declare: every parameter is listed here, none is
 # hard-coded. Meaning, units and constraints: biview_touch_ros/stream_settings.py (also shown by
 # `ros2 param describe`). Topics are remapped with `-r`, e.g. `-r left/taxels:=/my_glove/left`.
-# The inference node's window, stride, sync.* and stale.timeout_s are its StreamSettings, shared
-# with `biview-touch replay` and the window cache (config/windows.yaml node_config).
+# The inference node's window, stride, sync.* (with frame_rate_hz: the minimum frame spacing of
+# rate-aware settling) and stale.timeout_s are its StreamSettings, shared with `biview-touch replay`
+# and the window cache (config/windows.yaml node_config).
 inference_node:
   ros__parameters:
     model_path: ""            # "" = the shipped models/biview_small.pt; runtime change = hot swap
     layout_path: ""           # "" = the shipped config/hand_layout.yaml (another glove: its own file)
     device: cpu               # cpu | cuda | cuda:N | mps
     dtype: float32            # float32 | bfloat16
+    runtime: torch            # torch | torch-compile | openvino | auto: the fastest runtime at this dtype that
+                              # passes the check vs eager fp32 on the checkpoint's reference window
+                              # (config/runtimes.yaml); e.g. auto + bfloat16 -> OpenVINO bf16 on AMX CPUs
+    runtime_cache_dir: ""     # converted / compiled models; "" = $BIVIEW_TOUCH_CACHE_DIR or ~/.cache/biview_touch_ros
     torch_threads: 1          # set once at start-up; 0 = torch default
     window: 60                # T frames; must equal the checkpoint's window
     stride: 5                 # paired frames between two inferences
@@ -28,6 +33,8 @@ inference_node:
       regression_tolerance_ms: 500.0  # older than the side's newest by more -> regression (reset once confirmed)
       outlier_ms: 1000.0      # newer than the side's newest by more -> a jump (a stamp of +1 h)
       outlier_confirm_frames: 3   # a jump / regression is real after 3 consecutive frames; fewer -> bad_stamp
+      rate_aware: true        # release a pair once no admissible later frame can be nearer (no one-period wait)
+      jitter_ms: 4.0          # a glove's consecutive stamps are >= 1/frame_rate_hz - 4 ms apart (12.7 ms at 60 Hz)
     stale:
       timeout_s: 0.5          # no frame for 0.5 s -> that glove is stale
       policy: stop            # stop | flag

@@ -311,6 +311,7 @@ def _strip_temperatures(src: Path, dst: Path) -> Path:
     blob = torch.load(src, map_location="cpu", weights_only=True)
     blob["heads"]["state_dict"] = {k: v for k, v in blob["heads"]["state_dict"].items()
                                    if not k.startswith("temperature_")}
+    blob.pop("reference", None)  # computed with the temperatures; files from before calibration had none
     torch.save(blob, dst)
     return dst
 

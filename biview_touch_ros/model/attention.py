@@ -1,35 +1,178 @@
-"""Transformer building blocks: multi-head attention, feed-forward MLP, init.
+"""Transformer building blocks: multi-head attention, feed-forward MLP, residual add, init.
 
-Every attention in the model goes through :func:`attend`: fp32 uses
-:func:`torch.nn.functional.scaled_dot_product_attention`; bf16 uses two matmuls with an fp32
-softmax, because the CPU flash kernel is slow on the model's many tiny sequences in bf16 (measured
-on the small config's shapes, 1 thread, forward + backward: 210 ms SDPA vs 83 ms matmul for
-13,920 sequences of length 6; 278 ms vs 45 ms for the router read-back).
+Every attention in the model goes through :func:`attend`, which takes one of two paths chosen by
+:func:`attention_path` from static shapes, the dtype and the grad mode only -- never tensor values,
+so eager, ``torch.compile``, ``torch.export`` and ``torch.jit.trace`` (``openvino.convert_model``)
+all see one graph per shape (a captured graph is treated as inference):
+
+* ``sdpa``: :func:`torch.nn.functional.scaled_dot_product_attention` on the strided head views of
+  the fused projection (no head-split copies; its output layout makes the head merge a view);
+* ``matmul``: the head views copied once to (N*H, L, E), scores by one ``baddbmm`` (the 1/sqrt(E)
+  scale is its ``alpha``; a boolean (Lq, Lk) mask becomes an additive bias inside it), the softmax
+  written out as detached row max, exp, row sum and divide (:func:`softmax_short`; in place when no
+  gradient is recorded; bf16 scores are soft-maxed in fp32), then one ``bmm`` with the values.
+
+The rule (``SHORT_KEYS`` = 32, ``MIN_ROWS`` = 32768):
+
+    fp32                       -> sdpa
+    bf16 / fp16, training      -> matmul                       (autograd records: the old bf16 rule)
+    bf16 / fp16, inference     -> matmul if Lk <= 32 and N*H*Lq >= 32768, else sdpa
+
+Why. The model runs thousands of tiny sequences (paper, one bimanual window: 2B*C = 580 per-taxel
+time sequences x 8 heads of P = 12; the router read-back is 24 x 8 sequences of 290 queries over
+R = 10 keys), so attention cost is per-row overhead, not arithmetic. ATen's CPU softmax over a last
+dim of 10-12 took 24 ms for 668 k scores, against 0.6 ms for the same count over rows of 132 and
+~2 ms written out (amax 0.6, sub 0.4, exp 0.2, sum 0.4, div 0.5 ms); the bf16 flash kernel pays a
+similar per-(sequence, head) price. Measured per call site (``benchmarks/profile_stages.py
+--attention --clock cpu``: 1 thread of this 2-core Xeon, the other core running a training job, 9
+interleaved rounds, median ms, inputs as the model passes them), SDPA / matmul (ratio < 1: matmul
+faster):
+
+    paper, batch 1          N x H     Lq -> Lk    fp32 fwd      fp32 fwd+bwd  bf16 fwd      bf16 fwd+bwd
+    time attention          580 x 8   12 -> 12    15.4 / 17.6   46.6 / 94.7   21.2 / 14.0   97.0 / 48.0
+    router send             24 x 8    10 -> 290   4.0 / 9.3     20.3 / 33.9   4.0 / 7.7     41.9 / 28.8
+    router read-back        24 x 8    290 -> 10   11.0 / 9.3    25.8 / 27.0   14.1 / 8.2    150.5 / 26.2
+    region pooling (mask)   24 x 8    11 -> 290   4.5 / 13.4    19.3 / 38.0   3.8 / 11.8    41.1 / 33.1
+    region-layer time       22 x 8    12 -> 12    0.85 / 1.38   2.5 / 4.6     1.08 / 1.35   4.9 / 3.6
+    region-layer regions    24 x 8    11 -> 11    0.77 / 1.13   2.3 / 4.3     1.06 / 1.42   4.5 / 3.6
+    decoder self / cross    2 x 8     132 -> 132  0.91 / 1.83   2.9 / 7.3     1.02 / 2.35   13.8 / 8.2
+    small, batch 1
+    time attention          580 x 2   6 -> 6      1.77 / 2.10   5.5 / 12.3    2.58 / 2.43   10.2 / 7.4
+    router read-back        12 x 2    290 -> 6    1.34 / 1.43   3.1 / 4.2     1.13 / 1.38   16.3 / 4.7
+    router send             12 x 2    6 -> 290    0.58 / 1.51   2.5 / 4.6     0.48 / 1.43   5.1 / 4.6
+    region pooling (mask)   12 x 2    11 -> 290   0.85 / 2.02   2.9 / 5.7     0.72 / 2.06   5.5 / 5.3
+
+* fp32: SDPA is faster or equal at every site (the one exception, the paper read-back forward at
+  0.85x, is slower with backward), so fp32 keeps SDPA -- the tiny-sequence cost in fp32 is in the
+  projections, not in the kernel.
+* bf16 with backward (training compute copies): the matmul path wins at every site that matters
+  (0.17x-0.98x; 1.04x-1.73x only on sub-ms small-config region / decoder sites), as before.
+* bf16 inference: matmul wins only with many short rows (paper time attention 0.66x, read-back
+  0.58x: 55,680 score rows each); with few rows (small config at batch 1: 6,960 rows, 0.94x /
+  1.22x; region layers: 2,112 rows, 1.25x-1.33x) or many keys (send, pooling, decoder: 1.9x-3.1x)
+  SDPA's fused kernel is faster.
+
+Effect on the whole model (paper, 1 thread, CPU time, interleaved against the implementation
+before this change with the same state dict; batch 1 / batch 8): bf16 weights cast once 234 -> 173
+/ 2332 -> 1811 ms (batch 1: time attention 59 -> 38 ms, cross-taxel 59 -> 34 ms, region pooling
+12.7 -> 8.0 ms), bf16 autocast 280 -> 219 / 3059 -> 2424 ms, fp32 415 -> 390 / 3998 -> 3633 ms
+(fp32 from the in-place shortcuts below, not from the attention path); max abs feature difference
+in fp32 2.6e-6. Re-measure with ``benchmarks/profile_stages.py --baseline DIR``.
+
+In fp32 without autograd recording, in plain eager execution only (:func:`inplace_ok`), the GELU of
+:class:`FeedForward`, :func:`residual` adds and the softmax run in place on the module's own fresh
+intermediates: fewer large allocations (the paper encoder MLP hidden: 5.3 M values per bimanual call)
+and page faults. Measured on (24, 290, 192) / (24, 290, 768) tensors and 8x those, 1 thread:
+fp32 add 1.0 -> 0.75 ms and 23.6 -> 7.0 ms, GELU 5.1 -> 4.9 ms and 96 -> 33 ms (fresh large
+outputs fault in every page); in bf16 ATen's in-place kernels were slower (add 1.0 -> 1.7 ms, GELU
+3.8 -> 5.7 ms at batch 1), so bf16 stays out of place.
+
 Shapes: N independent sequences, Lq query tokens, Lk key/value tokens, width d, H heads, E = d / H.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from biview_touch_ros.model.guards import capturing, eager_shortcuts_enabled
 
-def attend(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None = None, dropout_p: float = 0.0) -> Tensor:
-    """Scaled dot-product attention: q (..., Lq, E), k / v (..., Lk, E) -> (..., Lq, E).
+#: Largest key count for which :func:`attend` may use the batched-matmul path (see the module docstring).
+SHORT_KEYS = 32
+#: Fewest score rows (sequences x heads x queries) for which inference in bf16 uses the matmul path.
+MIN_ROWS = 32768
 
-    ``attn_mask``: bool, True = may attend (broadcastable to (..., Lq, Lk)). fp32 (and anything but
-    bf16) goes to SDPA; bf16 to matmuls with the softmax in fp32 (same result to bf16 rounding).
+PATHS = ("matmul", "sdpa")
+
+
+def attention_path(lq: int, lk: int, dtype: torch.dtype = torch.float32, grad: bool = False,
+                   rows: int | None = None) -> str:
+    """The path :func:`attend` takes for ``lq`` queries over ``lk`` keys (the rule; measurements in the
+    module docstring). Shapes, dtype and grad mode only -- never tensor values:
+
+    * fp32 (fp64): ``"sdpa"``;
+    * bf16 / fp16 while autograd records (``grad``, training): ``"matmul"``;
+    * bf16 / fp16 inference: ``"matmul"`` iff lk <= :data:`SHORT_KEYS` and ``rows`` (sequences x
+      heads x lq; default lq) >= :data:`MIN_ROWS`, else ``"sdpa"``.
     """
-    if q.dtype != torch.bfloat16:
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
-    scores = torch.matmul(q, k.transpose(-1, -2)).float() * (q.shape[-1] ** -0.5)
-    if attn_mask is not None:
-        scores = scores.masked_fill(~attn_mask, float("-inf"))
-    probs = scores.softmax(dim=-1)
+    if dtype == torch.float32 or dtype == torch.float64:
+        return "sdpa"
+    if grad:
+        return "matmul"
+    return "matmul" if lk <= SHORT_KEYS and (lq if rows is None else rows) >= MIN_ROWS else "sdpa"
+
+
+def recording_grad(*tensors: Tensor) -> bool:
+    """True when autograd records an op on ``tensors`` (then no in-place rewrites of intermediates)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def inplace_ok(*tensors: Tensor) -> bool:
+    """In-place rewrites of fp32 intermediates computed from ``tensors`` are allowed: plain eager
+    execution (:func:`~biview_touch_ros.model.guards.eager_shortcuts_enabled`), no gradient recorded,
+    all fp32 (in bf16 ATen's in-place add / GELU measured slower than out-of-place: module docstring)."""
+    return (eager_shortcuts_enabled() and not recording_grad(*tensors)
+            and all(t.dtype == torch.float32 for t in tensors))
+
+
+def softmax_short(scores: Tensor, inplace: bool) -> Tensor:
+    """Softmax over the last dim, written out (row max, exp, row sum, divide): fast for short rows.
+
+    The row max is detached (softmax is shift-invariant, so the gradient is unchanged). ``inplace``
+    overwrites ``scores`` (only for a fresh intermediate when no gradient is recorded).
+    """
+    m = scores.detach().amax(dim=-1, keepdim=True)
+    if inplace:
+        e = scores.sub_(m).exp_()
+        return e.div_(e.sum(dim=-1, keepdim=True))
+    e = (scores - m).exp()
+    return e / e.sum(dim=-1, keepdim=True)
+
+
+def _attend_matmul(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None, dropout_p: float) -> Tensor:
+    batch = torch.broadcast_shapes(q.shape[:-2], k.shape[:-2])
+    Lq, Lk, E = q.shape[-2], k.shape[-2], q.shape[-1]
+    q3 = q.expand(*batch, Lq, E).reshape(-1, Lq, E)  # one copy of the head views (none if already laid out)
+    k3 = k.expand(*batch, Lk, E).reshape(-1, Lk, E)
+    v3 = v.expand(*batch, Lk, v.shape[-1]).reshape(-1, Lk, v.shape[-1])
+    scale = E ** -0.5
+    if attn_mask is not None and attn_mask.dim() <= 2:  # (Lq, Lk) or (Lk,): an additive bias inside the GEMM
+        bias = torch.zeros(attn_mask.shape, dtype=q3.dtype, device=q3.device).masked_fill(~attn_mask, float("-inf"))
+        scores = torch.baddbmm(bias.expand(q3.shape[0], Lq, Lk), q3, k3.transpose(1, 2), alpha=scale)
+    else:
+        scores = torch.baddbmm(q3.new_zeros(()).expand(q3.shape[0], Lq, Lk), q3, k3.transpose(1, 2),
+                               beta=0.0, alpha=scale)
+        if attn_mask is not None:
+            scores = scores.view(*batch, Lq, Lk).masked_fill(~attn_mask, float("-inf")).view(-1, Lq, Lk)
+    scores = scores.float()  # bf16 scores are soft-maxed in fp32; either way a fresh tensor of ours
+    probs = softmax_short(scores, inplace=inplace_ok(scores))
     if dropout_p > 0.0:
         probs = F.dropout(probs, dropout_p)
-    return torch.matmul(probs.to(v.dtype), v)
+    return torch.bmm(probs.to(v3.dtype), v3).view(*batch, Lq, v.shape[-1])
+
+
+def attend(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None = None, dropout_p: float = 0.0,
+           path: str | None = None) -> Tensor:
+    """Scaled dot-product attention: q (..., Lq, E), k / v (..., Lk, E) -> (..., Lq, E).
+
+    Args:
+        q, k, v: any strides (e.g. head views of a fused projection); same dtype.
+        attn_mask: bool, True = may attend, broadcastable to (..., Lq, Lk).
+        dropout_p: dropout on the attention probabilities (pass 0 in eval).
+        path: ``"matmul"`` | ``"sdpa"`` to force a path; default :func:`attention_path` (shapes only).
+    """
+    if path is None:  # a captured graph (export, trace) is an inference graph: grad does not enter
+        grad = recording_grad(q, k, v) and not capturing()
+        rows = math.prod(torch.broadcast_shapes(q.shape[:-1], k.shape[:-2] + q.shape[-2:-1]))
+        path = attention_path(q.shape[-2], k.shape[-2], q.dtype, grad, rows)
+    if path == "sdpa":
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+    if path != "matmul":
+        raise ValueError(f"attend: path must be one of {PATHS} or None, got {path!r}")
+    return _attend_matmul(q, k, v, attn_mask, dropout_p)
 
 
 class MultiHeadAttention(nn.Module):
@@ -39,6 +182,10 @@ class MultiHeadAttention(nn.Module):
     key, value), so a caller can add positional or geometric terms to the query and key inputs while
     the value input stays pure content (the decoder relies on this). When inputs are the same tensor
     object, their projections are computed in one matmul (self-attention fast path).
+
+    Queries may be shared: ``q_in`` of shape (Lq, d) is used by all N sequences, and ``q_in`` of shape
+    (G, Lq, d) with N = B * G sequences gives sequence b * G + g the queries of group g (the router
+    tokens of one patch for every window). Shared queries are projected once, not once per sequence.
 
     Args:
         dim: model width d.
@@ -57,18 +204,20 @@ class MultiHeadAttention(nn.Module):
     def _project(self, x: Tensor, first: int, count: int) -> Tensor:
         """Apply row blocks ``first .. first+count-1`` (0 = q, 1 = k, 2 = v) of ``in_proj`` to x (..., d)."""
         d = self.dim
+        if first == 0 and count == 3:
+            return self.in_proj(x)
         rows = slice(first * d, (first + count) * d)
         return F.linear(x, self.in_proj.weight[rows], self.in_proj.bias[rows])
 
     def _split(self, x: Tensor) -> Tensor:
-        """(..., L, d) -> (..., H, L, E)."""
+        """(..., L, d) -> (..., H, L, E) (a strided view)."""
         return x.unflatten(-1, (self.heads, -1)).transpose(-2, -3)
 
     def forward(self, q_in: Tensor, k_in: Tensor, v_in: Tensor, attn_mask: Tensor | None = None) -> Tensor:
         """Attend.
 
         Args:
-            q_in: (N, Lq, d) queries, or (Lq, d) learned queries shared by all N sequences.
+            q_in: (N, Lq, d) queries, or shared queries: (Lq, d) for all N, or (G, Lq, d) with N % G == 0.
             k_in: (N, Lk, d) key inputs.
             v_in: (N, Lk, d) value inputs.
             attn_mask: optional bool (Lq, Lk) or broadcastable to (N, H, Lq, Lk); True = may attend.
@@ -85,8 +234,12 @@ class MultiHeadAttention(nn.Module):
         else:
             q, k, v = self._project(q_in, 0, 1), self._project(k_in, 1, 1), self._project(v_in, 2, 1)
         q, k, v = self._split(q), self._split(k), self._split(v)
-        if q.dim() < k.dim():  # shared queries: broadcast over the N sequences without copying
-            q = q.unsqueeze(0).expand(k.shape[0], *q.shape)
+        n = k.shape[0]
+        if q.dim() < k.dim():  # (H, Lq, E) shared by all N sequences: broadcast without copying
+            q = q.unsqueeze(0).expand(n, *q.shape)
+        elif q.shape[0] != n:  # (G, H, Lq, E) per group of sequences: sequence b * G + g uses group g
+            g = q.shape[0]
+            q = q.unsqueeze(0).expand(n // g, *q.shape).reshape(n, *q.shape[1:])
         if q.dtype != k.dtype:  # e.g. fp32 learned queries against bf16 keys under autocast
             q = q.to(k.dtype)
         drop = self.dropout if self.training else 0.0
@@ -94,8 +247,21 @@ class MultiHeadAttention(nn.Module):
         return self.out_proj(out.transpose(-2, -3).flatten(-2))
 
 
+def residual(x: Tensor, update: Tensor) -> Tensor:
+    """x + update, the same value and dtype as ``x + update``; written into ``x`` (which the caller must
+    own) when no gradient is recorded, ``update`` broadcasts to ``x`` and the promoted dtype is x's."""
+    if (not inplace_ok(x, update) or torch.result_type(x, update) != x.dtype
+            or torch.broadcast_shapes(x.shape, update.shape) != x.shape):
+        return x + update
+    return x.add_(update)
+
+
 class FeedForward(nn.Module):
-    """Position-wise MLP: Linear(d, h) -> GELU -> Dropout -> Linear(h, d) -> Dropout, h = round(d * ratio)."""
+    """Position-wise MLP: Linear(d, h) -> GELU -> Dropout -> Linear(h, d) -> Dropout, h = round(d * ratio).
+
+    Without autograd recording (inference, the EMA teacher) the GELU runs in place on the hidden
+    activation, which saves the largest allocation of the encoder (tokens x h) per call.
+    """
 
     def __init__(self, dim: int, ratio: float, dropout: float = 0.0, out_dim: int | None = None,
                  in_dim: int | None = None) -> None:
@@ -111,7 +277,15 @@ class FeedForward(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """(..., in_dim) -> (..., out_dim)."""
-        return self.net(x)
+        fc1, act, drop1, fc2, drop2 = self.net
+        if self.training or not inplace_ok(x, fc1.weight):
+            return self.net(x)
+        h = fc1(x)
+        if act.approximate == "none" and h.dtype in (torch.float32, torch.bfloat16):
+            h = torch.ops.aten.gelu_(h)
+        else:
+            h = act(h)
+        return fc2(h)
 
 
 def init_transformer_weights(module: nn.Module) -> None:

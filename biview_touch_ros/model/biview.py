@@ -5,6 +5,17 @@ both hands go through the encoder in one batched call and both directions throug
 one batched call. Hand ids: 0 = left, 1 = right.
 
 Shapes: B batch, T frames, C taxels, P patches, K regions, d_e / d_d widths.
+
+Cost (paper config: 27.3 GFLOP per bimanual window, 60 % of it in the four encoder MLPs; measured
+with ``benchmarks/profile_stages.py --clock cpu`` on one core of this 2-core Xeon while the other
+ran a training job): eager fp32 ~390 ms at batch 1 (~70 GFLOP/s: 48 % of the fp32 GEMM roofline
+of ~145 GFLOP/s, and about what the model's own GEMM shapes, M = 6960, K = 192, reach alone), so
+fp32 is GEMM-bound and its floor on two cores is ~95 ms. Eager bf16 with weights cast once ~173
+ms (~160 GFLOP/s, 12 % of the ~1.1-1.3 TFLOP/s AMX roofline, whose floor would be ~22 ms): the
+rest is element-wise work eager PyTorch cannot fuse into the GEMMs -- exact GELU over 4 x 5.3 M
+values, 27 LayerNorms, the bias copy ATen's bf16 ``addmm`` writes before each GEMM, residual adds,
+head split / merge copies, attention kernels at ~10 % of roofline. A fusing runtime (OpenVINO
+bf16, torch.compile) is what can reach the issue's 50 ms on two cores; eager cannot.
 """
 
 from __future__ import annotations
@@ -128,14 +139,19 @@ def _cpu_sdpa_flops(query_shape: torch.Size, key_shape: torch.Size, value_shape:
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
+def flop_counter() -> FlopCounterMode:
+    """A ``FlopCounterMode`` that also counts the CPU flash-attention kernel (every FLOP count of the model)."""
+    return FlopCounterMode(display=False, custom_mapping={
+        torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops,
+    })
+
+
 def count_inference_flops(model: BiViewTouch, batch: int = 1) -> int:
     """FLOPs (2 x multiply-accumulates, ``torch.utils.flop_counter`` convention) of ``batch`` bimanual
     inferences through :meth:`BiViewTouch.features`: matmuls and attention; element-wise ops excluded."""
     p = next(model.parameters())
     x = torch.zeros(batch, model.cfg.window, model.num_taxels, device=p.device, dtype=p.dtype)
-    counter = FlopCounterMode(display=False, custom_mapping={
-        torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops,
-    })
+    counter = flop_counter()
     with torch.no_grad(), counter:
         model.features(x, x)
     return int(counter.get_total_flops())

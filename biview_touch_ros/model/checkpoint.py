@@ -17,6 +17,10 @@ File layout (a plain dict of tensors and primitives)::
     provenance: {created, command, git, data, ...}   # free-form, JSON-like
     frame_rate_hz: float   # the frame rate of the windows the backbone was trained on (the cache's
                            # rate_hz); files written before it existed: the model config's heads.rate_hz
+    reference: {version, left, right, outputs, source, torch_version}   # optional, needs heads: a raw
+                           # (1, T, C) window and the eager fp32 outputs on it, that every inference
+                           # runtime and export is checked against (biview_touch_ros/reference.py);
+                           # files without one get a window derived from their input statistics
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import torch
 
 from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model.config import ConfigError, ModelConfig
+from biview_touch_ros.reference import Reference, reference_from_blob
 
 FORMAT_NAME = "biview_touch_checkpoint"
 FORMAT_VERSION = 1
@@ -57,6 +62,8 @@ class Checkpoint:
     frame_rate_hz: float = 0.0
     #: whether the file recorded :attr:`frame_rate_hz` (False: it is the model config's fallback)
     frame_rate_recorded: bool = False
+    #: the stored reference window and its eager fp32 outputs; None: the file has none
+    reference: Reference | None = None
 
     @property
     def model_id(self) -> str:
@@ -71,15 +78,31 @@ def save_checkpoint(
     heads: torch.nn.Module | None = None,
     provenance: dict[str, Any] | None = None,
     frame_rate_hz: float | None = None,
+    reference: Reference | None = None,
 ) -> Path:
     """Write ``model`` (a BiViewTouch) and optional readout ``heads`` to ``path`` atomically.
 
     Args:
         frame_rate_hz: frame rate (Hz) of the windows the model was trained on (the window cache's
             ``rate_hz``); None leaves it out (readers then use the model config's ``heads.rate_hz``).
+        reference: the reference window and the eager fp32 outputs of ``model`` + ``heads`` on it
+            (:func:`biview_touch_ros.reference.compute_reference`); shippable checkpoints carry one.
+
+    Raises:
+        ValueError: a bad frame rate, a reference without heads or one that does not fit the model.
     """
     if frame_rate_hz is not None:
         frame_rate_hz = _check_rate(frame_rate_hz, f"save_checkpoint({path})")
+    ref_blob = None
+    if reference is not None:
+        if heads is None:
+            raise ValueError(f"save_checkpoint({path}): a reference window needs readout heads (its outputs are "
+                             "the heads' probabilities)")
+        ref_blob = reference.to_blob()
+        try:
+            reference_from_blob(ref_blob, model.cfg.window, layout.num_taxels, len(model.cfg.heads.horizons_ms))
+        except ValueError as exc:
+            raise ValueError(f"save_checkpoint({path}): {exc}") from None
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     prov = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
@@ -105,6 +128,8 @@ def save_checkpoint(
     }
     if frame_rate_hz is not None:
         blob["frame_rate_hz"] = frame_rate_hz
+    if ref_blob is not None:
+        blob["reference"] = ref_blob
     tmp = p.with_name(p.name + ".tmp")
     torch.save(blob, tmp)
     os.replace(tmp, p)
@@ -143,6 +168,15 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         rate = _check_rate(blob["frame_rate_hz"] if recorded else cfg.heads.rate_hz, "frame_rate_hz")
     except ValueError as exc:
         raise CheckpointError(f"{p}: invalid checkpoint: {exc}") from exc
+    reference = None
+    if blob.get("reference") is not None:
+        if not blob.get("heads"):
+            raise CheckpointError(f"{p}: invalid reference window: the checkpoint has a reference but no readout heads")
+        try:
+            reference = reference_from_blob(blob["reference"], cfg.window, int(blob["layout"].get("num_taxels", -1)),
+                                            len(cfg.heads.horizons_ms))
+        except ValueError as exc:
+            raise CheckpointError(f"{p}: invalid reference window: {exc}") from None
     return Checkpoint(
         path=p,
         config=cfg,
@@ -152,6 +186,7 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
         provenance=dict(blob.get("provenance") or {}),
         frame_rate_hz=rate,
         frame_rate_recorded=recorded,
+        reference=reference,
     )
 
 

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights
+from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights, residual
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.embedding import GeometryEmbedding
 from biview_touch_ros.model.guards import value_checks_enabled
@@ -99,10 +99,10 @@ class DecoderBlock(nn.Module):
 
     def forward(self, x: Tensor, g_t: Tensor, c: Tensor | None = None, g_s: Tensor | None = None) -> Tensor:
         """x, g_t (B, N, d); c, g_s (B, N, d) or None (within-hand) -> (B, N, d)."""
-        x = self.self_attn(x, g_t)
+        x = self.self_attn(x, g_t)  # a new tensor: the in-place residual below never touches the input
         if self.source is not None:
             x = self.source(x, g_t, c, g_s)
-        return x + self.mlp(self.mlp_norm(x))
+        return residual(x, self.mlp(self.mlp_norm(x)))
 
 
 # ---------------------------------------------------------------------------------------- helpers

@@ -53,6 +53,10 @@ class GeometryEmbedding(nn.Module):
     """Decoder geometry g^h_{p,r} = LN(e_time_p + e_hand_h + MLP[u_r, gamma(u_r)]) (seed eq. 2).
 
     ``u_r`` is region r's canonical 2-D centroid divided by ``extent`` (metres); gamma its Fourier map.
+    ``[u_r, gamma(u_r)]`` depends on the layout only: it is computed once in float32 (the same values
+    the per-call fp32 computation gave) and kept as a non-persistent buffer (``centroid_features``),
+    so a call does no sin / cos, and a bf16 copy of the module only rounds features in [-1, 1] instead
+    of computing angles up to 2^(bands-1) * pi * |u| in bf16 (which lost the upper octaves' phase).
 
     Args:
         num_patches: P.
@@ -70,6 +74,9 @@ class GeometryEmbedding(nn.Module):
             raise ValueError(f"GeometryEmbedding: centroids must be (K, 2), got {tuple(centroids.shape)}")
         self.bands = bands
         self.register_buffer("centroids", centroids.detach().to(torch.float32) / extent, persistent=False)
+        u = self.centroids
+        self.register_buffer("centroid_features", torch.cat([u, fourier_features(u, bands)], dim=-1),
+                             persistent=False)  # (K, 2 + 4 * bands)
         self.time = nn.Parameter(torch.zeros(num_patches, dim))
         self.hand = nn.Parameter(torch.zeros(2, dim))
         self.centroid_mlp = FeedForward(dim, mlp_ratio, in_dim=2 + 4 * bands)
@@ -79,8 +86,7 @@ class GeometryEmbedding(nn.Module):
 
     def table(self) -> Tensor:
         """(2, P, K, d): geometry for hand 0 (left) and hand 1 (right) at every patch and region."""
-        u = self.centroids.to(self.time.dtype)  # the buffer stays fp32 under a bf16 compute copy
-        region = self.centroid_mlp(torch.cat([u, fourier_features(u, self.bands)], dim=-1))  # (K, d)
+        region = self.centroid_mlp(self.centroid_features.to(self.time.dtype))  # (K, d)
         g = self.time[None, :, None, :] + self.hand[:, None, None, :] + region[None, None, :, :]
         return self.norm(g)
 

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights
+from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights, residual
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.embedding import DSWEmbedding
 from biview_touch_ros.model.region import RegionEncoder
@@ -54,8 +54,9 @@ class RouterCrossTaxel(nn.Module):
 
     def forward(self, h: Tensor, batch: int) -> Tensor:
         """h (B*P, C, d) normalized taxel tokens -> (B*P, C, d) update."""
-        routers = self.routers.expand(batch, *self.routers.shape).flatten(0, 1)  # (B*P, R, d)
-        buffer = self.send(routers, h, h)
+        # the (P, R, d) routers are shared queries: sequence b * P + p reads patch p's routers, which
+        # are projected once per call instead of once per window (no (B*P, R, d) copy either)
+        buffer = self.send(self.routers, h, h)  # (B*P, R, d)
         return self.receive(h, buffer, buffer)
 
 
@@ -90,15 +91,27 @@ class TwoStageAttentionBlock(nn.Module):
         self.taxel_mlp = FeedForward(d, cfg.mlp_ratio, drop)
 
     def forward(self, s: Tensor) -> Tensor:
-        """(B, P, C, d) -> (B, P, C, d)."""
+        """(B, P, C, d) -> (B, P, C, d).
+
+        Two layout changes per block ((B, P, C) -> (B, C, P) and back), each one copy; the first
+        residual allocates (``t`` may be a view of the input ``s``), the later ones are in place
+        when no gradient is recorded (:func:`~biview_touch_ros.model.attention.residual`).
+
+        Kept after measuring: the two copies (paper, batch 1: 1.3 M values each, 1-2 ms of the
+        block's ~75 ms bf16 / ~157 ms fp32 on one core). Any other token layout leaves one of the
+        two stages with batch dims that do not collapse into one (so its batched matmuls would
+        copy the same bytes), and running the block depth-first over chunks of sequences to stay
+        in L2 was slower (fp32 157 -> 177-208 ms, bf16 76 -> 74-108 ms for chunks of 32-290
+        taxel sequences: the GEMMs lose more with the smaller M than the memory traffic saves).
+        """
         B, P, C, d = s.shape
         t = s.transpose(1, 2).reshape(B * C, P, d)  # stage 1: sequences over time, one per taxel
         h = self.time_norm(t)
         t = t + self.time_attn(h, h, h)
-        t = t + self.time_mlp(self.time_mlp_norm(t))
-        x = t.reshape(B, C, P, d).transpose(1, 2).reshape(B * P, C, d)  # stage 2: over taxels, one per patch
-        x = x + self.cross_taxel(self.taxel_norm(x), B)
-        x = x + self.taxel_mlp(self.taxel_mlp_norm(x))
+        t = residual(t, self.time_mlp(self.time_mlp_norm(t)))
+        x = t.view(B, C, P, d).transpose(1, 2).reshape(B * P, C, d)  # stage 2: over taxels, one per patch
+        x = residual(x, self.cross_taxel(self.taxel_norm(x), B))
+        x = residual(x, self.taxel_mlp(self.taxel_mlp_norm(x)))
         return x.reshape(B, P, C, d)
 
 
@@ -126,12 +139,13 @@ class TaxelEncoder(nn.Module):
         A masked (p, k) replaces the patch tokens of all of region k's taxels at patch p by the mask
         token before any embedding is added, so the hidden values cannot reach the output.
         """
-        tokens = self.dsw(x_n)  # (B, P, C, d)
+        tokens = self.dsw(x_n)  # (B, P, C, d), a fresh tensor
         if mask is not None:
             hidden = mask.index_select(2, self.region_of_taxel).unsqueeze(-1)  # (B, P, C, 1)
             tokens = torch.where(hidden, self.mask_token.to(tokens.dtype), tokens)
         position = self.taxel_embed + self.region_embed[self.region_of_taxel]  # (C, d)
-        tokens = tokens + position + self.time_embed[:, None, :]
+        position = position + self.time_embed[:, None, :]  # (P, C, d): one pass over the tokens, not two
+        tokens = residual(tokens, position)
         for block in self.blocks:
             tokens = block(tokens)
         return tokens

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention
+from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, residual
 
 
 class FactorizedRegionLayer(nn.Module):
@@ -36,8 +36,8 @@ class FactorizedRegionLayer(nn.Module):
         t = t + self.time_attn(h, h, h)
         r = t.reshape(B, K, P, d).transpose(1, 2).reshape(B * P, K, d)
         h = self.region_norm(r)
-        r = r + self.region_attn(h, h, h)
-        r = r + self.mlp(self.mlp_norm(r))
+        r = residual(r, self.region_attn(h, h, h))  # r is ours (t was allocated above)
+        r = residual(r, self.mlp(self.mlp_norm(r)))
         return r.reshape(B, P, K, d)
 
 

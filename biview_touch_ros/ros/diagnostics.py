@@ -19,11 +19,17 @@ since when), most severe first, and takes the level of the worst one:
   model's beyond ``frame_rate_tolerance``, a publisher of the wrong type (ERROR while that glove
   sends nothing the node can read).
 * ``sync``      pairs, synchronizer drops by reason per side, resets, queued entries, pair dt
-  (left - right stamp) statistics. WARN: both gloves send but no pair formed for ``stall_warn_s``
-  (ERROR after ``stall_error_s``); a glove's synchronizer drop fraction over the window above
-  ``drop_fraction_warn`` (ERROR when sustained, as for inputs).
+  (left - right stamp) statistics, per side the minimum frame spacing in force (``min_spacing_ms``,
+  rate-aware settling) and the frames that violated it (``spacing_violations``). WARN: both gloves
+  send but no pair formed for ``stall_warn_s`` (ERROR after ``stall_error_s``); a glove's
+  synchronizer drop fraction over the window above ``drop_fraction_warn`` (ERROR when sustained, as
+  for inputs); spacing violations over the last ``drop_window_s`` (the declared jitter bound or
+  frame rate does not hold).
 * ``inference`` model id, inferences, windows dropped by the latest-only slot, window buffer fill,
-  inference ms p50/p99, stamp->publish latency ms p50/p99, pipeline resets, last model (re)load.
+  inference ms p50/p99, stamp->publish latency ms p50/p99, stamp->publish minus inference ms
+  p50/p99 (``latency_minus_inference_ms``: what the node and transport add) and where it goes, per
+  window, p50/p99 of each stage of :data:`LATENCY_STAGES` (``stage_ms.<stage>.p50``), pipeline
+  resets, last model (re)load.
   ERROR: no model. WARN: frames arrive but no prediction went out for ``stall_warn_s`` beyond the
   time a window takes to fill, or beyond the first unanswered frame once ``window + stride`` pairs
   formed without one (ERROR at ``stall_error_s``); the last reload was refused.
@@ -50,6 +56,17 @@ OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.E
 LEVEL_NAMES = {OK[0]: "OK", WARN[0]: "WARN", ERROR[0]: "ERROR"}
 #: synchronizer drop reasons that count towards its drop fraction (``reset`` drops come with a logged reset)
 SYNC_FRACTION_REASONS = ("unmatched", "duplicate", "late", "overflow")
+#: where a window's stamp -> publish latency goes, in path order (ms each; monotonic clock except ``transport``):
+#: ``transport`` stamp -> callback entry of the later-arriving frame of the window's last pair (sensor, DDS,
+#: executor; the ROS clock of the stamp against the node's monotonic clock); ``sync_wait`` that frame's arrival
+#: -> the callback entry of the frame whose arrival released the pair (0: released by its own second frame);
+#: ``callback`` -> the pipeline returned the window (decoding, stamp gate, synchronizer, windows);
+#: ``queue`` -> the window is in the worker's latest-only slot; ``handoff`` -> the worker thread started
+#: on it (the thread wake-up, plus the wait for the window before when the worker was still busy);
+#: ``prepare`` -> inference starts; ``inference``; ``message`` -> the JointState is built;
+#: ``publish`` -> ``publish()`` returned. They add up to the stamp -> publish latency.
+LATENCY_STAGES = ("transport", "sync_wait", "callback", "queue", "handoff", "prepare", "inference", "message",
+                  "publish")
 
 
 def level_int(level: bytes | int) -> int:
@@ -351,6 +368,7 @@ class FaultMonitor:
         self._pairs_since_output = 0
         self.frame_window: dict[str, DropWindow] = {s: DropWindow() for s in HANDS}
         self.sync_window: dict[str, DropWindow] = {s: DropWindow() for s in HANDS}
+        self.spacing_window: dict[str, int] = {s: 0 for s in HANDS}  # synchronizer spacing violations
         self.set_limits(limits, active_s)
 
     def set_limits(self, limits: FaultLimits, active_s: float) -> None:
@@ -397,6 +415,7 @@ class FaultMonitor:
             for reason, n in sync.get("dropped", {}).get(s, {}).items():
                 if reason in SYNC_FRACTION_REASONS:
                     counts[f"sync_drop.{s}.{reason}"] = int(n)
+            counts[f"spacing.{s}"] = int(sync.get("spacing_violations", {}).get(s, 0))
         self._windows.sample(now, counts)
         delta, span = self._windows.delta()
         for s in HANDS:
@@ -404,6 +423,7 @@ class FaultMonitor:
                                                 _with_prefix(delta, f"drop.{s}."))
             self.sync_window[s] = self._window(now, (s, "sync"), span, delta.get(f"sync_in.{s}", 0),
                                                _with_prefix(delta, f"sync_drop.{s}."))
+            self.spacing_window[s] = delta.get(f"spacing.{s}", 0)
 
     def _window(self, now: float, key: tuple[str, str], span: float, offered: int,
                 dropped: dict[str, int]) -> DropWindow:
@@ -479,6 +499,12 @@ class NodeHealth:
     pair_dt: dict[str, Any] = field(default_factory=dict)
     type_mismatches: dict[str, list[str]] = field(default_factory=dict)
     last_failure: str = ""
+    #: stamp -> publish latency minus inference time, per window: (p50, p99) ms
+    overhead_ms: tuple[float, float] = (float("nan"), float("nan"))
+    #: per stage of :data:`LATENCY_STAGES`: (p50, p99) ms over the recent windows
+    stage_ms: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: per glove: synchronizer spacing violations over the last ``drop_window_s``
+    spacing_window: dict[str, int] = field(default_factory=dict)
 
 
 def _kv(values: Mapping[str, Any]) -> list[KeyValue]:
@@ -585,8 +611,19 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         sv.update(_window_values(f"{s}.{recent}", h.sync_window[s]))
     for k, v in h.pair_dt.items():
         sv[f"pair_dt.{k}"] = v
+    spacing = h.sync.get("min_spacing_ns", {})
+    for s in HANDS:
+        sv[f"{s}.spacing_violations"] = h.sync.get("spacing_violations", {}).get(s, 0)
+        sv[f"{s}.min_spacing_ms"] = spacing[s] / 1e6 if s in spacing else None
     problems = _stall_problem(h.pair_stall, lim, "pair", "both gloves send")
     problems += _drop_problems(h.sync_window, lim, "synchronizer dropped")
+    recent_violations = {s: n for s in HANDS if (n := h.spacing_window.get(s, 0)) > 0}
+    if recent_violations:
+        problems.append((WARN, "frames closer than the minimum spacing in the last "
+                         f"{lim.drop_window_s:g} s: " + ", ".join(
+                             f"{s} {n} (now settling on {spacing.get(s, 0) / 1e6:.3f} ms)"
+                             for s, n in recent_violations.items())
+                         + "; the gloves jitter more than sync.jitter_ms or run faster than frame_rate_hz"))
     ok = f"{sv['pairs']} pairs"
     if h.pair_dt.get("n"):
         ok += f", dt (left - right) median {h.pair_dt.get('median_ms', float('nan')):.2f} ms"
@@ -607,6 +644,9 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         "inference_ms.p99": h.inference_ms[1],
         "latency_ms.p50": h.latency_ms[0],
         "latency_ms.p99": h.latency_ms[1],
+        "latency_minus_inference_ms.p50": h.overhead_ms[0],
+        "latency_minus_inference_ms.p99": h.overhead_ms[1],
+        **{f"stage_ms.{k}.p{q}": v[i] for k, v in h.stage_ms.items() for i, q in enumerate((50, 99))},
         "pipeline_resets": h.pipeline_resets,
         "last_reset_reason": h.last_reset_reason or "(none)",
         "last_reload": h.last_reload or "(none)",

@@ -25,7 +25,12 @@ Data path: subscription callback (executor thread) -> decode + validate -> share
 :class:`~biview_touch_ros.stream.StreamPipeline` (TimeSynchronizer + two RollingWindows, configured by
 the :class:`~biview_touch_ros.stream_settings.StreamSettings` of the current parameters) -> every
 ``stride`` pairs a window job goes into a latest-only slot -> one worker thread runs the Predictor
-and publishes. A burst replaces pending work instead of queueing it. Bad frames (encoding, width,
+and publishes. A burst replaces pending work instead of queueing it. The synchronizer is rate-aware
+(``sync.rate_aware``, ``sync.jitter_ms``): gloves within a fraction of a period of each other pair on
+the arrival of the second frame, not one period later. Every published window's way through the node
+is timed (monotonic clock: arrival of its last pair's frames, pair release, slot, worker start,
+inference, message, publish) and ``/diagnostics`` gives p50 / p99 of each stage and of stamp ->
+publish minus inference (:data:`~biview_touch_ros.ros.diagnostics.LATENCY_STAGES`). Bad frames (encoding, width,
 NaN/inf, and the pipeline's own ``duplicate`` / ``bad_stamp`` drops) are dropped, counted per reason
 and logged throttled per glove and reason (``log_throttle_s``; held-back messages are counted in the
 next one). Every pipeline reset is logged once with its reason. No bad message stops the node.
@@ -61,9 +66,11 @@ live again; ``flag``: predictions continue with the stale glove's last frame hel
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -83,6 +90,7 @@ from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
 from biview_touch_ros.ros.diagnostics import (
+    LATENCY_STAGES,
     LEVEL_NAMES,
     FaultLimits,
     FaultMonitor,
@@ -112,7 +120,7 @@ from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch
 from biview_touch_ros.stream_settings import STREAM_PARAMS, StreamSettings
 from biview_touch_ros.sync import SIDES
 
-_RELOAD_KEYS = ("model_path", "device", "dtype")
+_RELOAD_KEYS = ("model_path", "device", "dtype", "runtime")
 _torch_threads_set = False
 
 
@@ -128,6 +136,30 @@ def set_torch_threads_once(n: int) -> None:
     _torch_threads_set = True
 
 
+@dataclass(slots=True)
+class TimedJob:
+    """A window on its way to the worker, with the monotonic times (``time.monotonic()`` s) it passed so far.
+
+    Attributes:
+        job: the window.
+        arrival: callback entry of the later-arriving frame of the window's last pair.
+        callback: callback entry of the frame whose offer released the window (>= ``arrival``).
+        release: the stream pipeline returned the window.
+        queued: the window went into the worker's latest-only slot.
+    """
+
+    job: WindowJob
+    arrival: float
+    callback: float
+    release: float
+    queued: float = 0.0
+
+    @property
+    def stamp_ns(self) -> int:
+        """The window's stamp (ns)."""
+        return self.job.stamp_ns
+
+
 class InferenceNode(LifecycleNode):
     """The managed inference node; see the module docstring.
 
@@ -139,6 +171,7 @@ class InferenceNode(LifecycleNode):
         super().__init__(node_name, **kwargs)
         self._specs = P.spec_table(P.INFERENCE_SPECS)
         self.p: dict[str, Any] = P.declare_params(self, P.INFERENCE_SPECS, P.load_defaults(P.INFERENCE_NODE))
+        self.stream_settings()  # the rules across parameters (sync.jitter_ms below the frame period): ConfigError
         self._lock = threading.Lock()
         self._predictor: Any = None
         self._names: list[str] = []
@@ -175,6 +208,14 @@ class InferenceNode(LifecycleNode):
         self._frame_drops = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
         self._infer_ms = SampleStats(n)
         self._latency_ms = SampleStats(n)
+        self._overhead_ms = SampleStats(n)  # stamp -> publish minus inference, per window
+        self._stage_ms = {k: SampleStats(n) for k in LATENCY_STAGES}
+        # per glove: (stamp, callback entry) of the recent frames offered to the pipeline, for the arrival of
+        # each window's last pair; a frame still undecided is among the side's last queue_size frames (plus
+        # the ones the stamp gate holds back)
+        recent = int(self.p["sync.queue_size"]) + int(self.p["sync.outlier_confirm_frames"])
+        self._arrivals: dict[str, collections.deque[tuple[int, float]]] = {
+            s: collections.deque(maxlen=recent) for s in SIDES}
         self._inferences = 0
         self._discarded = 0
         self._failures = 0
@@ -218,7 +259,10 @@ class InferenceNode(LifecycleNode):
         from biview_touch_ros.inference import Predictor
 
         layout = self._layout or HandLayout.default()
-        pred = Predictor.from_checkpoint(req.path or None, device=req.device, dtype=req.dtype, layout=layout)
+        pred = Predictor.from_checkpoint(req.path or None, device=req.device, dtype=req.dtype, layout=layout,
+                                         runtime=str(self.p["runtime"]),
+                                         cache_dir=str(self.p["runtime_cache_dir"]) or None)
+        self.get_logger().info(f"inference runtime: {pred.runtime_summary()}")
         window = int(self.p["window"])
         if pred.window != window:
             raise ValueError(
@@ -234,7 +278,8 @@ class InferenceNode(LifecycleNode):
         names = joint_state_names(prediction_names(pred.horizons_ms))
         with self._lock:
             self._predictor, self._names = pred, names  # the atomic swap the worker sees
-            self._serving_request = {"model_path": req.path, "device": req.device, "dtype": req.dtype}
+            self._serving_request = {"model_path": req.path, "device": req.device, "dtype": req.dtype,
+                                     "runtime": pred.requested_runtime}
 
     def _on_loaded(self, req: LoadRequest, pred: Any | None, error: str | None) -> None:
         """Loader-thread callback: swap in the new model, or refuse it and restore the parameters."""
@@ -289,6 +334,12 @@ class InferenceNode(LifecycleNode):
                 except ConfigError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
                 self._checked_calibration = (str(prm.value), cal)
+        changed = {prm.name: prm.value for prm in params if prm.name in self._specs}
+        if set(changed) & set(STREAM_PARAMS):  # the rules across keys, on the values as they would be
+            try:
+                StreamSettings.from_params({**self.p, **changed}, f"{self.get_name()} parameters")
+            except ConfigError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
     def _load_calibration(self, path: str) -> GloveCalibration | None:
@@ -473,6 +524,7 @@ class InferenceNode(LifecycleNode):
     # ================================================================== input path (executor thread)
     def _on_frame(self, side: str,
                   msg: Image | Float32MultiArray | UInt8MultiArray | UInt16MultiArray | Int16MultiArray) -> None:
+        now = time.monotonic()  # callback entry: the frame's arrival (latency stages)
         pipeline, layout = self._pipeline, self._layout
         if pipeline is None or layout is None:
             return
@@ -482,7 +534,6 @@ class InferenceNode(LifecycleNode):
             self._pipe_drops_seen = {s: {r: 0 for r in FRAME_DROP_REASONS} for s in SIDES}
             pipeline = self._pipeline = self._make_pipeline()
             self.get_logger().info(f"pipeline rebuilt: resampling to the new model's {pipeline.resample_hz:g} Hz")
-        now = time.monotonic()
         self._received[side] += 1
         other = "right" if side == "left" else "left"
         held = bool(self._live.stale[other] and self.p["stale.policy"] == "flag")
@@ -515,6 +566,7 @@ class InferenceNode(LifecycleNode):
         if self._live.arrived(side, now):
             self.get_logger().info(f"{side} glove live again")
             pipeline.restart_windows(f"{side} glove recovered")
+        self._arrivals[side].append((stamp, now))
         pairs_before = pipeline.pairs_pushed
         drops_before = pipeline.drops.get(side)
         try:
@@ -528,12 +580,37 @@ class InferenceNode(LifecycleNode):
             self._log_pipeline_drops(pipeline, side, stamp)
         else:
             self._rates[side].tick(now)
-        if pipeline.pairs_pushed != pairs_before:
-            self._faults.paired(now, pipeline.pairs_pushed - pairs_before)
+        if not jobs:
+            if pipeline.pairs_pushed != pairs_before:
+                self._faults.paired(now, pipeline.pairs_pushed - pairs_before)
+            return
+        released = time.monotonic()
         worker = self._worker
         if worker is not None:
             for job in jobs:
-                worker.submit(job)
+                timed = TimedJob(job, self._pair_arrival(job, now), now, released)
+                timed.queued = time.monotonic()
+                worker.submit(timed)
+        if pipeline.pairs_pushed != pairs_before:
+            self._faults.paired(now, pipeline.pairs_pushed - pairs_before)
+
+    def _pair_arrival(self, job: WindowJob, now: float) -> float:
+        """Callback entry (monotonic s) of the later-arriving frame of ``job``'s last pair; ``now`` if unknown.
+
+        A synchronizer stamp's frame is the side's first offered frame stamped at or after it: the frame
+        itself, or (resampling) the input frame that completed that grid stamp. A held side (``flag``
+        policy) has none and does not count.
+        """
+        latest = None
+        for side, stamp in (("left", int(job.left_stamps[-1])), ("right", int(job.right_stamps[-1]))):
+            found = None
+            for st, t in reversed(self._arrivals[side]):
+                if st < stamp:
+                    break
+                found = t
+            if found is not None and (latest is None or found > latest):
+                latest = found
+        return now if latest is None else min(latest, now)
 
     def _log_drop(self, side: str, reason: str, text: str, so_far: int) -> None:
         self._log_throttled(("drop", side, reason), "warning",
@@ -575,7 +652,9 @@ class InferenceNode(LifecycleNode):
         self._faults.sample(now, self._received, self._frame_drop_counts(), sync)
 
     # ================================================================== worker thread
-    def _infer(self, job: WindowJob) -> None:
+    def _infer(self, timed: TimedJob) -> None:
+        started = time.monotonic()
+        job = timed.job
         with self._lock:
             pred, names = self._predictor, self._names
         pipeline = self._pipeline
@@ -587,22 +666,40 @@ class InferenceNode(LifecycleNode):
         if self.p["stale.policy"] == "stop" and self._live.any_stale:
             self._discarded += 1
             return
-        t0 = time.perf_counter()
+        t0 = time.monotonic()
         out = pred.predict(job.left, job.right)
-        self._infer_ms.add((time.perf_counter() - t0) * 1e3)
+        t1 = time.monotonic()
+        self._infer_ms.add((t1 - t0) * 1e3)
         if job.generation != pipeline.generation:  # reset while inferring: the result is from old data
             self._discarded += 1
             return
         stale = (job.stale[0] or self._live.stale["left"], job.stale[1] or self._live.stale["right"])
         msg = prediction_to_joint_state(names, out.values(), job.stamp_ns, stale=stale)
+        built = time.monotonic()
         pub = self._pred_pub
         if pub is None or not self.context.ok():  # shutting down
             return
         pub.publish(msg)
+        done = time.monotonic()
+        latency_ms = (self.get_clock().now().nanoseconds - job.stamp_ns) / 1e6
         self._inferences += 1
-        self._faults.published(time.monotonic())
-        self._latency_ms.add((self.get_clock().now().nanoseconds - job.stamp_ns) / 1e6)
+        self._faults.published(done)
+        self._record_latency(timed, latency_ms, (started, t0, t1, built, done))
         self._maybe_publish_markers(job, out)
+
+    def _record_latency(self, timed: TimedJob, latency_ms: float, times: tuple[float, ...]) -> None:
+        """One published window's stamp -> publish latency (ms) and its stages (:data:`LATENCY_STAGES`).
+
+        ``times``: the worker's monotonic times (s): started, inference start, inference end, message built,
+        publish returned.
+        """
+        path = (timed.arrival, timed.callback, timed.release, timed.queued, *times)
+        stages = {name: (b - a) * 1e3 for name, a, b in zip(LATENCY_STAGES[1:], path[:-1], path[1:], strict=True)}
+        stages["transport"] = latency_ms - (path[-1] - timed.arrival) * 1e3  # the ROS clock's part: before arrival
+        self._latency_ms.add(latency_ms)
+        self._overhead_ms.add(latency_ms - stages["inference"])
+        for name, ms in stages.items():
+            self._stage_ms[name].add(ms)
 
     def _maybe_publish_markers(self, job: WindowJob, out: Any) -> None:
         markers, pub = self._markers, self._marker_pub
@@ -664,6 +761,9 @@ class InferenceNode(LifecycleNode):
             inference_failures=self._failures,
             inference_ms=self._infer_ms.percentiles(50, 99),  # type: ignore[arg-type]
             latency_ms=self._latency_ms.percentiles(50, 99),  # type: ignore[arg-type]
+            overhead_ms=self._overhead_ms.percentiles(50, 99),  # type: ignore[arg-type]
+            stage_ms={k: v.percentiles(50, 99) for k, v in self._stage_ms.items()},  # type: ignore[misc]
+            spacing_window=dict(self._faults.spacing_window),
             stale=dict(self._live.stale),
             waiting=self._live.waiting(now),
             since_last_frame_s=self._live.since_last(now),

@@ -14,7 +14,10 @@ choices, bounds, pattern) and its file check, and returns a reason string or ``N
 uses it twice: once on the values it starts with (an invalid value ->
 :class:`~biview_touch_ros.schema.ConfigError`, the process exits non-zero with the reason) and in
 its on-set-parameters callback, so a bad runtime change is refused with the reason while the node
-keeps its old value. ``read_only`` parameters (those needing a restart: topics, QoS, input type,
+keeps its old value. Rules across parameters (``sync.jitter_ms`` below the period of
+``frame_rate_hz`` when ``sync.rate_aware``) are :meth:`~biview_touch_ros.stream_settings.StreamSettings.from_params`'s;
+the node applies them at start-up and to every change of a stream parameter, on the values as they
+would be. ``read_only`` parameters (those needing a restart: topics, QoS, input type,
 layout, window, thread count) are enforced by rclpy through the descriptor.
 """
 

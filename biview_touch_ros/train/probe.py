@@ -864,8 +864,17 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
                 heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
                 heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
                 probe=provenance(cache=view.identity()))
+    # the reference window every inference runtime / export is checked against (biview_touch_ros/reference.py)
+    from biview_touch_ros.frozen import FrozenBiView
+    from biview_touch_ros.reference import compute_reference, default_window_index
+
+    frozen = FrozenBiView(model, heads)
+    ref_index = default_window_index(view.cache, frozen)
+    reference = compute_reference(frozen, view.left[ref_index], view.right[ref_index],
+                                  f"window {ref_index} of cache {view.path}")
     return save_checkpoint(path, model, layout, heads=heads, provenance=prov,
-                           frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None)
+                           frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None,
+                           reference=reference)
 
 
 # ---------------------------------------------------------------------------------------- CLI
