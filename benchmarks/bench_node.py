@@ -86,7 +86,7 @@ def feed(probe: GraphProbe, rate_hz: float, stop: threading.Event, channels: int
 
 def run_cell(cfg_name: str, dtype: str, rate: float, stride: int, seconds: float, warmup: float,
              workdir: Path, domain: int, rule: str = "rate_aware", offset_ms: float = 0.0,
-             jitter_ms: float | None = None) -> dict:
+             jitter_ms: float | None = None, runtime: str = "torch", threads: int = 1) -> dict:
     """One measurement (``rule``: a key of :data:`RULES`; ``offset_ms``: right glove after left, ms); its figures."""
     layout = HandLayout.default()
     ckpt = workdir / f"{cfg_name}.pt"
@@ -94,7 +94,8 @@ def run_cell(cfg_name: str, dtype: str, rate: float, stride: int, seconds: float
         pred = build_predictor(ModelConfig.load(cfg_name), layout, "float32")
         save_checkpoint(ckpt, pred.model, layout, pred.heads, provenance={"command": "bench_node (random init)"})
     samples = max(MIN_LATENCY_SAMPLES, int(round(seconds * rate / stride)))
-    extra = [*RULES[rule], *(["-p", f"sync.jitter_ms:={jitter_ms}"] if jitter_ms is not None else [])]
+    extra = [*RULES[rule], *(["-p", f"sync.jitter_ms:={jitter_ms}"] if jitter_ms is not None else []),
+             "-p", f"runtime:={runtime}", "-p", f"torch_threads:={threads}"]
     node = ManagedProcess([*executable("inference_node"), "--ros-args", "-p", f"model_path:={ckpt}",
                            "-p", f"dtype:={dtype}", "-p", f"stride:={stride}", "-p", f"frame_rate_hz:={rate}",
                            "-p", "diagnostics.period_s:=0.5", "-p", "markers.enabled:=true",
@@ -160,6 +161,9 @@ def main() -> int:
                     help="synchronizer rules to compare (rate_aware: sync.rate_aware true; next_frame: false)")
     ap.add_argument("--jitter-ms", type=float, default=None,
                     help="sync.jitter_ms of the rate-aware rule (default: config/node.yaml's)")
+    ap.add_argument("--runtime", default="torch", help="the node's runtime parameter (torch | torch-compile | openvino"
+                                                       " | auto)")
+    ap.add_argument("--threads", type=int, default=1, help="the node's torch_threads parameter")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = ap.parse_args()
     domain = pick_free_domain(120, 232, probe_s=0.5, attempts=6)
@@ -170,7 +174,9 @@ def main() -> int:
                 for rate in args.rates:
                     for rule in args.rules:
                         row = run_cell(cfg, dtype, rate, args.stride, args.seconds, args.warmup, Path(tmp), domain,
-                                       rule=rule, offset_ms=args.offset_ms, jitter_ms=args.jitter_ms)
+                                       rule=rule, offset_ms=args.offset_ms, jitter_ms=args.jitter_ms,
+                                       runtime=args.runtime, threads=args.threads)
+                        row["runtime"], row["threads"] = args.runtime, args.threads
                         rows.append(row)
                         print(json.dumps(row), flush=True)
     hdr = (f"{'config':7} {'dtype':9} {'Hz':>5} {'rule':10} {'lat p50':>8} {'lat p99':>8} {'recv p50':>8} "
