@@ -10,13 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+from biview_touch_ros.runtime_settings import RUNTIME_NAMES
 from biview_touch_ros.schema import Field, Settings, fail
 
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
 DTYPES = ("float32", "bfloat16")
-#: runtime names of biview_touch_ros.runtime_settings.RUNTIME_NAMES (repeated here: no torch import)
-RUNTIMES = ("torch", "torch-compile", "openvino")
+RUNTIMES = RUNTIME_NAMES  #: the runtimes a cell may name (one list: runtime_settings.py, no torch import)
 
 
 @dataclass(frozen=True)
