@@ -12,6 +12,7 @@ from typing import ClassVar
 
 from biview_touch_ros.runtime_settings import RUNTIME_NAMES
 from biview_touch_ros.schema import Field, Settings, fail
+from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import either
 
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
@@ -42,6 +43,9 @@ class Candidate(Settings):
         "threads": Field("int", lo=1, doc="intra-op threads per process"),
         "ranks": Field("int", lo=1, doc="DDP processes (gloo)"),
         "compile": Field("bool", doc="torch.compile the student step and the teacher"),
+        "delta_source": Field("choice", choices=DELTA_SOURCES, optional=True, default="independent",
+                              doc="Delta-source sampler (train settings' delta_source): independent | batch_partner;"
+                                  " losses are compared with an eager fp32 run of the same sampler"),
     }
 
     name: str
@@ -49,6 +53,12 @@ class Candidate(Settings):
     threads: int
     ranks: int
     compile: bool
+    delta_source: str
+
+    @property
+    def is_loss_reference(self) -> bool:
+        """Eager fp32 in one process (any threads): what the losses of its sampler's candidates are compared with."""
+        return self.dtype == "float32" and not self.compile and self.ranks == 1
 
 
 @dataclass(frozen=True)
@@ -63,7 +73,9 @@ class TrainBenchSettings(Settings):
         "rounds": Field("int", lo=1, doc="interleaved repetitions (median reported)"),
         "timeout_s": Field("float", lo=0.0, lo_open=True, doc="per candidate process, seconds"),
         "candidates": Field("list", item=Field("map", record=Candidate), min_len=1,
-                            doc="execution paths; the first is the baseline of the ratios and of the loss agreement"),
+                            doc="execution paths; the first is the baseline of the ratios; losses are compared with"
+                                " the first eager fp32 1-rank candidate of the same delta_source (one is added, run"
+                                " once, when the list has none)"),
     }
     WHAT: ClassVar[str] = "bench train settings"
 

@@ -17,7 +17,9 @@ roofline_seconds: 1.0
 
 # `biview-touch bench --train CACHE`: pretraining throughput per execution path (train/trainbench.py).
 # Each candidate runs in a fresh process on the same cache, seed and batches; rounds are interleaved.
-# The first candidate is the baseline of the ratios and of the loss agreement.
+# The first candidate is the baseline of the ratios. delta_source (default independent) picks the Delta
+# sampler (train settings' delta_source); each loss is compared with the first eager fp32 1-rank candidate of
+# the same delta_source (batch_partner draws other Delta sources, so other losses).
 train:
   config: small             # train settings (config/train_<name>.yaml) the candidates run
   batch_size: 16
@@ -35,3 +37,10 @@ train:
     - {name: fp32 2 ranks (gloo DDP), dtype: float32, threads: 1, ranks: 2, compile: false}
     - {name: bf16 copies 2 ranks (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: false}
     - {name: compile bf16 2 ranks (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: true}
+    - {name: eager fp32 batch-partner, dtype: float32, threads: 1, ranks: 1, compile: false, delta_source: batch_partner}
+    - {name: bf16 copies batch-partner, dtype: bfloat16, threads: 1, ranks: 1, compile: false,
+       delta_source: batch_partner}
+    - {name: compile bf16 batch-partner, dtype: bfloat16, threads: 1, ranks: 1, compile: true,
+       delta_source: batch_partner}
+    - {name: compile bf16 2 ranks batch-partner (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: true,
+       delta_source: batch_partner}

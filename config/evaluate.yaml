@@ -46,3 +46,6 @@ claims:                       # claims.json (train/claims.py): holds is computed
   coupling_metric: phase.bacc
   no_gain_margin: 2.0         # pp: "no gain on uncoupled tasks" holds when the CI's upper end is below this
   calibration_tasks: [phase, contact, transition, wrist]
+  hidden_load_metric: hidden_load.r2  # the hidden-load claims (probe-only task hidden_load; R² differences)
+  hidden_load_visibilities: [region]  # masked visibilities the hidden-load claims are made at (one entry each)
+  hidden_load_no_gain_margin: 0.02    # R²: "no hidden-load gain on uncoupled tasks" holds when the CI's upper end is below this

@@ -16,6 +16,8 @@ warmup_steps: 30          # linear LR warm-up from 0, then cosine decay to min_l
 min_lr_ratio: 0.05        # final LR as a fraction of the peak
 grad_clip: 1.0            # global gradient-norm clip (0 = off)
 delta_min_shift_frames: 60    # Delta source: same session, window end at least this many frames away
+delta_source: independent     # independent (per window and step, encoded separately: 3B encoder windows) |
+                              # batch_partner (same-session pairs in the batch: a partner's + source, 2B windows)
 stats_windows: 512        # training windows used for the per-taxel input mean / std
 std_floor_ratio: 0.01      # per-taxel std floor = this * median taxel std (dead taxels never divide by ~0)
 log_every: 5              # steps between metrics-log lines

@@ -15,6 +15,7 @@ warmup_steps: 2
 min_lr_ratio: 0.1
 grad_clip: 1.0
 delta_min_shift_frames: 20
+delta_source: independent
 stats_windows: 64
 std_floor_ratio: 0.01
 log_every: 2

@@ -2,7 +2,8 @@
 
 Both take ``left_n, right_n`` (B, T, C) normalized windows and return the same output dict as the
 readout heads (``phase`` (B, 2, 6), ``contact`` (B, 2), ``transition`` (B, 2, H), ``wrist`` (B, 4),
-``force`` (B, 2) in newtons), so the probe trains and scores them with the same code and on the same
+``force`` (B, 2) in newtons; the probe-only ``hidden_load`` (B, 2) in raw reading units, see
+``train/readouts.py``), so the probe trains and scores them with the same code and on the same
 label subsets.
 
 * :class:`RawMLP` (the seed's "capacity-matched raw MLP"): one network per task, each sized to the
@@ -27,6 +28,7 @@ from torch import Tensor, nn
 
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.heads import ALL_TASKS, PHASE_CLASSES, WRIST_CLASSES, fill_force_normalization
+from biview_touch_ros.train.readouts import REGRESSION_TASKS, _check_tasks, _rescale, register_regression_buffers
 
 __all__ = ["BASELINES", "DualBranchCNN", "RawMLP", "build_baseline", "task_output_shapes"]
 
@@ -36,25 +38,27 @@ BASELINES = ("raw_mlp", "dual_cnn")
 def task_output_shapes(horizons: int) -> dict[str, tuple[int, ...]]:
     """Per-sample output shape of every task (hand axis first for per-hand tasks)."""
     return {"phase": (2, len(PHASE_CLASSES)), "contact": (2,), "transition": (2, horizons),
-            "wrist": (len(WRIST_CLASSES),), "force": (2,)}
+            "wrist": (len(WRIST_CLASSES),), "force": (2,), "hidden_load": (2,)}
 
 
 class _ForceScale(nn.Module):
-    """Force outputs in newtons: ``mean + std * raw`` with two non-trained buffers."""
+    """Force outputs in newtons: ``mean + std * raw`` with two non-trained buffers (the same for the
+    probe-only regression tasks of ``tasks``, ``train/readouts.py``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, tasks: Sequence[str] = ()) -> None:
         super().__init__()
         self.register_buffer("force_mean", torch.zeros(()))
         self.register_buffer("force_std", torch.ones(()))
+        register_regression_buffers(self, tasks)
 
     @torch.no_grad()
     def set_force_normalization(self, mean: float, std: float) -> None:
         """Fit on (target - mean) / std while predicting newtons."""
         fill_force_normalization(self, mean, std)
 
-    def scale(self, y: Tensor) -> Tensor:
-        """raw -> newtons."""
-        return self.force_mean + self.force_std * y
+    def scale(self, y: Tensor, task: str = "force") -> Tensor:
+        """raw -> newtons (or the units of regression task ``task``)."""
+        return _rescale(self, task, y)
 
 
 def _check_pair(left_n: Tensor, right_n: Tensor, window: int, taxels: int, who: str) -> None:
@@ -78,10 +82,11 @@ class RawMLP(_ForceScale):
 
     def __init__(self, cfg: ModelConfig, num_taxels: int, token_dim: int, tasks: Sequence[str] = ALL_TASKS,
                  seed: int | None = None) -> None:
-        super().__init__()
+        tasks = _check_tasks(tasks, "RawMLP")
+        super().__init__(tasks)
         self.window, self.patch_len, self.num_taxels = cfg.window, cfg.patch_len, int(num_taxels)
         self.num_patches = cfg.num_patches
-        self._tasks = tuple(tasks)
+        self._tasks = tasks
         self._shapes = task_output_shapes(len(cfg.heads.horizons_ms))
         budget, C, h = cfg.heads.param_budget, self.num_taxels, int(token_dim)
         if h < 1:
@@ -127,7 +132,7 @@ class RawMLP(_ForceScale):
             net = self.nets[t]
             h = self.act(net["token"](x)).flatten(1)
             y = net["out"](self.act(net["hidden"](h))).view(B, *self._shapes[t])
-            out[t] = self.scale(y) if t == "force" else y
+            out[t] = self.scale(y, t) if t in REGRESSION_TASKS else y
         return out
 
 
@@ -163,7 +168,8 @@ class DualBranchCNN(_ForceScale):
 
     def __init__(self, cfg: ModelConfig, num_taxels: int, channels: Sequence[int], kernel: int, fusion_hidden: int,
                  tasks: Sequence[str] = ALL_TASKS, seed: int | None = None) -> None:
-        super().__init__()
+        tasks = _check_tasks(tasks, "DualBranchCNN")
+        super().__init__(tasks)
         if len(channels) != 2 or min(channels) < 1 or kernel < 1 or kernel % 2 == 0 or fusion_hidden < 1:
             raise ValueError(f"DualBranchCNN: need channels=[c1, c2] >= 1, an odd kernel and fusion_hidden >= 1; got "
                              f"channels={list(channels)}, kernel={kernel}, fusion_hidden={fusion_hidden}")
@@ -196,7 +202,7 @@ class DualBranchCNN(_ForceScale):
         out: dict[str, Tensor] = {}
         for t in self._tasks:
             y = self.outputs[t](f).view(f.shape[0], *self._shapes[t])
-            out[t] = self.scale(y) if t == "force" else y
+            out[t] = self.scale(y, t) if t in REGRESSION_TASKS else y
         return out
 
 

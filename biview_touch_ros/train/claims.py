@@ -11,6 +11,12 @@ its own (a Spearman rho, an ECE change); ``holds`` follows from the interval onl
   is bounded above by a practically irrelevant margin, ``claims.no_gain_margin`` in
   ``config/evaluate.yaml``).
 
+The hidden-load claims (``cross_completes_hidden_load_on_coupled``, ``pretrained_completes_hidden_load``,
+``no_hidden_load_gain_on_uncoupled``) use the probe-only ``hidden_load`` task (the load of the target
+hand's hidden regions, ``data/hidden_load.py``, which on coupled tasks only the other hand can supply)
+at the claims' split / visibility / budget; their values are R² differences (R² units, not pp) and
+the no-gain margin is ``claims.hidden_load_no_gain_margin``.
+
 A claim whose inputs are missing (method not probed, stage skipped) is reported with
 ``holds: null`` and the reason in ``detail``; it is never dropped.
 """
@@ -32,7 +38,8 @@ __all__ = ["CLAIM_IDS", "build_claims"]
 
 CLAIM_IDS = ("pretrained_beats_random_init", "cross_beats_within_on_coupled", "no_gain_on_uncoupled",
              "l_sync_gives_shift_sensitivity", "permutation_hurts_more_than_substitution",
-             "dependence_maps_recover_coupling", "calibration_ece")
+             "dependence_maps_recover_coupling", "calibration_ece", "cross_completes_hidden_load_on_coupled",
+             "pretrained_completes_hidden_load", "no_hidden_load_gain_on_uncoupled")
 
 
 def _claim(cid: str, question: str, method: str, reference: str, metric: str, stat: Mapping | None, rule: str,
@@ -125,13 +132,7 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
             paired_difference(res, main, ctrl, split, vis, budget, metric), "greater"))
     refs = [r for r in settings.reference_methods if r in res.get("methods", {})]
     metric = cs.coupling_metric
-    best_ref, best_mean = None, -math.inf
-    for r in refs:  # the strongest within-hand reference on coupled tasks
-        st = res.get("label_efficiency_by_task", {}).get(r, {}).get(split, {}).get(vis, {}).get(budget, {})
-        mu = st.get("coupled", {}).get(metric, {}).get("mean", float("nan"))
-        if math.isfinite(mu) and mu > best_mean:
-            best_ref, best_mean = r, mu
-    best_ref = best_ref or (refs[0] if refs else "within")
+    best_ref = _best_reference(res, refs, split, vis, budget, metric)
     claims.append(_claim(
         "cross_beats_within_on_coupled",
         f"On tasks with cross-hand coupling, do cross-hand features beat the best within-hand reference "
@@ -166,6 +167,7 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
             f"visibility)?", main_name, "cross_session_matched_phase",
             f"{metric} drop(region_permutation) - drop(cross_session_matched_phase) (pp), {isplit}, {v}", stat,
             "greater", detail="paired by (draw, head seed)"))
+    claims += _hidden_load_claims(res, settings, main, ctrl, refs)
     dep = (res.get("dependence") or {}).get(main_name, [])
     rhos = [d["rho"] for d in dep if d.get("coupled") and d.get("rho") is not None and math.isfinite(d["rho"])]
     claims.append(_claim(
@@ -186,6 +188,51 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
             main, "uncalibrated (T = 1)", f"{task} ECE after - before", st.get("ece_change") if st else None,
             "less", detail=detail))
     return claims
+
+
+def _best_reference(res: Mapping, refs: Sequence[str], split: str, vis: str, budget: str, metric: str) -> str:
+    """The strongest within-hand reference on coupled tasks by ``metric`` (higher is better)."""
+    best_ref, best_mean = None, -math.inf
+    for r in refs:
+        st = res.get("label_efficiency_by_task", {}).get(r, {}).get(split, {}).get(vis, {}).get(budget, {})
+        mu = st.get("coupled", {}).get(metric, {}).get("mean", float("nan"))
+        if mu is not None and math.isfinite(mu) and mu > best_mean:
+            best_ref, best_mean = r, mu
+    return best_ref or (refs[0] if refs else "within")
+
+
+def _hidden_load_claims(res: Mapping, settings: EvaluateSettings, main: str, ctrl: str,
+                        refs: Sequence[str]) -> list[dict[str, Any]]:
+    """The three hidden-load claims per ``claims.hidden_load_visibilities`` entry (R² differences,
+    paired by (draw, seed), clustered by draw)."""
+    cs = settings.claims
+    split, budget = cs.split, f"{cs.budget:g}"
+    metric = cs.hidden_load_metric
+    out: list[dict[str, Any]] = []
+    for vis in cs.hidden_load_visibilities:
+        where = f"{split}, {vis}, budget {budget}"
+        pct = f"{float(budget) * 100:g} % labels, {vis}-masked target"
+        best_ref = _best_reference(res, refs, split, vis, budget, metric)
+        out += [
+            _claim("cross_completes_hidden_load_on_coupled",
+                   f"On coupled tasks, do cross-hand features predict the load of the target hand's hidden regions "
+                   f"better than the best within-hand reference ({metric}, {pct})?",
+                   main, best_ref, f"{metric} difference (R²) on coupled tasks, {where}",
+                   paired_difference(res, main, best_ref, split, vis, budget, metric, "coupled", scale=1.0),
+                   "greater"),
+            _claim("pretrained_completes_hidden_load",
+                   f"Do the pretrained frozen features predict the hidden-region load better than a random-init "
+                   f"frozen backbone of the same architecture ({metric}, all tasks, {pct})?",
+                   main, ctrl, f"{metric} difference (R²), all tasks, {where}",
+                   paired_difference(res, main, ctrl, split, vis, budget, metric, "all", scale=1.0), "greater"),
+            _claim("no_hidden_load_gain_on_uncoupled",
+                   f"On tasks without coupling, is the hidden-load gain over the within-hand reference below "
+                   f"{cs.hidden_load_no_gain_margin:g} R² (nothing to complete from the other hand there; {pct})?",
+                   main, best_ref, f"{metric} difference (R²) on uncoupled tasks, {where}",
+                   paired_difference(res, main, best_ref, split, vis, budget, metric, "uncoupled", scale=1.0),
+                   "no_gain", margin=cs.hidden_load_no_gain_margin),
+        ]
+    return out
 
 
 def claims_table(claims: Sequence[Mapping[str, Any]]) -> list[list[str]]:

@@ -12,10 +12,11 @@ from typing import Any, ClassVar
 
 from biview_touch_ros.schema import ConfigError, Field, Settings, fail
 
-__all__ = ["DTYPES", "VARIANTS", "ConfigError", "TrainConfig"]
+__all__ = ["DELTA_SOURCES", "DTYPES", "VARIANTS", "ConfigError", "TrainConfig"]
 
 VARIANTS = ("cross", "dense", "within", "no_sync", "no_layout")
 DTYPES = ("float32", "bfloat16")
+DELTA_SOURCES = ("independent", "batch_partner")  #: the Delta-source samplers of train/batches.py
 
 
 @dataclass(frozen=True)
@@ -27,8 +28,15 @@ class TrainConfig(Settings):
     contralateral input, so only L_comp), ``no_sync`` / ``no_layout`` (cross decoder without
     L_sync / L_layout).
 
+    ``delta_source`` picks how L_sync's time-shifted source is sampled (``train/batches.py``):
+    ``independent`` (default; drawn per window and step, encoded separately: 3B encoder windows) or
+    ``batch_partner`` (the same constraint drawn jointly with the batch: same-session pairs >=
+    ``delta_min_shift_frames`` apart, each member's Delta source is its partner's + source, so the
+    encoder runs over 2B windows). A file without the key means ``independent``.
+
     Cross-field rules: the run length is ``steps`` or ``epochs`` (at least one not null);
-    ``warmup_steps < steps``; ``plateau_patience`` needs the online probe (``probe_every > 0``).
+    ``warmup_steps < steps``; ``plateau_patience`` needs the online probe (``probe_every > 0``);
+    ``batch_partner`` needs an even ``batch_size`` (and an even batch per DDP rank).
     """
 
     TABLE: ClassVar = {
@@ -50,6 +58,9 @@ class TrainConfig(Settings):
         "grad_clip": Field("float", lo=0.0, doc="global gradient-norm clip (0 = off)"),
         "delta_min_shift_frames": Field("int", lo=1, doc="Delta source: same session, window end at least this many"
                                                          " frames away"),
+        "delta_source": Field("choice", choices=DELTA_SOURCES, optional=True, default="independent",
+                              doc="Delta source sampler: independent (per window, 3B encoder windows) |"
+                                  " batch_partner (a same-session batch partner's + source, 2B)"),
         "stats_windows": Field("int", lo=2, doc="training windows used for the per-taxel input mean / std"),
         "std_floor_ratio": Field("float", lo=0.0, hi=1.0, doc="per-taxel std floor = this * median taxel std"),
         "log_every": Field("int", lo=1, doc="steps between metrics-log lines"),
@@ -79,6 +90,7 @@ class TrainConfig(Settings):
     min_lr_ratio: float
     grad_clip: float
     delta_min_shift_frames: int
+    delta_source: str
     stats_windows: int
     std_floor_ratio: float
     log_every: int
@@ -109,6 +121,9 @@ class TrainConfig(Settings):
         if self.plateau_patience and not self.probe_every:
             raise fail(source, "plateau_patience", f"{self.plateau_patience} needs the online probe"
                                                    " ('probe_every' > 0)")
+        if self.delta_source == "batch_partner" and self.batch_size % 2:
+            raise fail(source, "batch_size", f"{self.batch_size} must be even with delta_source batch_partner"
+                                             " (a batch holds whole pairs)")
 
     def total_steps(self, train_windows: int) -> int:
         """Optimizer steps of the run (the length of the LR and EMA schedules).

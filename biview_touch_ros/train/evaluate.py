@@ -16,6 +16,14 @@ trained heads and their predictions). Stages (each can be skipped with ``--skip`
 * ``dependence``: per-region dependence maps vs the corpus's ground-truth coupling (Spearman rho,
   split-half reproducibility).
 
+The probe-only ``hidden_load`` task (``data/hidden_load.py``) is scored as ``hidden_load.r2`` (R²
+relative to the scored samples' own variance) and ``hidden_load.mae`` (raw reading units) wherever a
+run fitted it (masked visibilities only), overall and per coupled / uncoupled task group, with the
+labels recomputed from the cache's raw windows and the probe's masks (``probe.HiddenLoadTargets``);
+the interventions score it too (labels under the interventions' own masks). A probe run without
+the ``full`` visibility or without some tasks is evaluated as far as it goes: a stage (or a
+visibility of a stage) whose heads or tasks were not probed is skipped with a note.
+
 Writes ``OUT/evaluation.json``; ``--report DIR`` also renders the markdown report with plots.
 """
 
@@ -49,7 +57,14 @@ from biview_touch_ros.train.interventions import (
     visibility_mask,
 )
 from biview_touch_ros.train.metrics import mean_ci
-from biview_touch_ros.train.probe import PROBE_FILE, eval_index, load_head
+from biview_touch_ros.train.probe import (
+    PROBE_FILE,
+    HiddenLoadTargets,
+    SampleSet,
+    eval_index,
+    hidden_load_labels,
+    load_head,
+)
 from biview_touch_ros.train.runlog import provenance, read_jsonl, write_json
 from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, score_target_hands
 
@@ -63,7 +78,7 @@ class EvaluateError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------- settings
 #: metrics kept per run for the per-task tables and the paired claims
-RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae")
+RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae", "hidden_load.r2", "hidden_load.mae")
 
 
 def _names(doc: str, choices: Sequence[str] | None = None) -> Field:
@@ -142,6 +157,15 @@ CLAIMS_TABLE: dict[str, Field] = {
     "no_gain_margin": Field("float", lo=0.0, doc="pp: 'no gain on uncoupled tasks' holds when the CI's upper end"
                                                  " is below this"),
     "calibration_tasks": _names("tasks of the calibration claims", ("phase", "contact", "transition", "wrist")),
+    "hidden_load_metric": Field("choice", choices=("hidden_load.r2",), optional=True, default="hidden_load.r2",
+                                doc="metric of the hidden-load claims (R², difference in R² units)"),
+    "hidden_load_visibilities": Field("list", item=Field("choice", choices=VISIBILITIES[1:]), optional=True,
+                                      default=("region",),
+                                      doc="masked target visibilities the hidden-load claims are made at (one"
+                                          " claim entry per visibility; hand = only the other hand shows the load)"),
+    "hidden_load_no_gain_margin": Field("float", lo=0.0, optional=True, default=0.02,
+                                        doc="R²: 'no hidden-load gain on uncoupled tasks' holds when the CI's upper"
+                                            " end is below this"),
 }
 
 
@@ -242,18 +266,29 @@ def _method_heads(probe_dir: Path, record: Mapping, method: str, budget: float, 
             [int(r.get("draw", 0)) for r in runs])
 
 
-def _prediction_labels(view: CacheView, z: Mapping[str, np.ndarray]) -> tuple[dict, dict, np.ndarray]:
-    """(predictions, target-hand labels, window index) of one saved prediction file."""
+def _prediction_labels(view: CacheView, z: Mapping[str, np.ndarray], hidden: HiddenLoadTargets | None = None,
+                       visibility: str = "full") -> tuple[dict, dict, np.ndarray]:
+    """(predictions, target-hand labels, window index) of one saved prediction file.
+
+    With ``hidden`` (a probe run that fitted ``hidden_load``) and a masked ``visibility`` the labels
+    also carry ``hidden_load`` (n, 2).
+    """
     preds = {k: z[k] for k in z if k not in ("index", "target")}
     index = z["index"]
-    return preds, view.target_labels(index, z.get("target")), index
+    labels = view.target_labels(index, z.get("target"))
+    if hidden is not None and "hidden_load" in preds:
+        hl = hidden.labels(index, z.get("target"), visibility)
+        if hl is not None:
+            labels["hidden_load"] = hl
+    return preds, labels, index
 
 
 def _rows(d: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
     return {k: v[rows] for k, v in d.items()}
 
 
-def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> dict[str, Any]:
+def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView,
+                     layout: HandLayout | None = None) -> dict[str, Any]:
     """Scores of every probe run's saved predictions, with 95 % CIs over draws x head seeds.
 
     Returns:
@@ -268,6 +303,7 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> dict[
     largest = max(record["settings"]["budgets"])
     task_of = np.asarray(view.task_names, dtype=object)[view.task_code]
     coupled = view.task_coupled
+    hidden = HiddenLoadTargets(view, layout or HandLayout.default(), record)
     groups: dict[tuple, list[tuple[int, dict]]] = {}
     run_values: dict = {}
     conf: dict = {}
@@ -278,7 +314,7 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView) -> dict[
         f.append({k: run.get(k) for k in ("draw", "seed", "steps", "best_step", "stopped", "lr", "train_windows")})
         for split, rel in run["predictions"].items():
             with np.load(probe_dir / rel) as z:
-                preds, labels, index = _prediction_labels(view, dict(z))
+                preds, labels, index = _prediction_labels(view, dict(z), hidden, vis)
             rec = score(preds, labels, horizons)
             groups.setdefault((run["method"], split, vis, b, "all"), []).append((draw, rec))
             per_run: dict[str, Any] = {"draw": draw, "seed": run["seed"],
@@ -394,11 +430,17 @@ def run_conditions(model: nn.Module, heads, view: CacheView, layout: HandLayout,
     ``interventions`` section of :class:`EvaluateSettings` (its ``seed``, ``same_task``, ``shift_frames``).
     """
     horizons = view.horizons_ms
-    labels = view.labels(index)
     out: dict = {}
     for vis in visibilities:
         hs, note, draws = heads(vis) if callable(heads) else (heads, "fixed heads", [0] * len(heads))
         mask = visibility_mask(vis, layout, index.size, model.num_patches, iv.seed + 17)
+        labels = view.labels(index)
+        if mask is not None and any("hidden_load" in getattr(h, "task_names", ()) for h in hs):
+            # hidden_load of hand h under this condition's mask (the same mask for either target hand)
+            m_np = mask.numpy()
+            labels["hidden_load"] = np.stack([hidden_load_labels(
+                view, SampleSet(vis, index, np.full(index.size, h, np.int8), m_np), layout,
+                view.window // model.num_patches)[:, h] for h in (0, 1)], axis=1)
         for name in names:
             per_head: list[dict[int, dict]] = [{} for _ in hs]
             found, shift, same = [], [], []
@@ -482,7 +524,7 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     results["pretraining"] = pretraining_summaries(by_name)
     t0 = time.perf_counter()
     if "label_efficiency" not in skip:
-        le = label_efficiency(probe_dir, record, view)
+        le = label_efficiency(probe_dir, record, view, layout)
         results["label_efficiency"], results["confusion"] = le.pop("label_efficiency"), le.pop("confusion")
         results["label_efficiency_by_visibility"] = le["by_visibility"]
         results["label_efficiency_by_task"] = le["by_task"]
@@ -490,7 +532,8 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         results["probe_fit"] = le["fit"]
         results["task_coupled"] = view.task_coupled
         results["timing_s"]["label_efficiency"] = round(time.perf_counter() - t0, 1)
-        log(f"evaluate: label efficiency of {len(results['label_efficiency'])} methods")
+        log(f"evaluate: label efficiency of {len(results['label_efficiency_by_visibility'])} methods"
+            f" ({len(results['label_efficiency'])} at full visibility)")
     loaded: dict[str, tuple] = {}
 
     def backbone(name: str):
@@ -506,6 +549,22 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     iv = settings.interventions
     dtype, bs = settings.dtype, settings.batch_size
     probed_vis = set(record["settings"].get("visibilities", ["full"]))
+    probed_tasks = set(record["settings"].get("tasks", ()))
+
+    def usable(stage: str, vis: Sequence[str]) -> list[str]:
+        """The visibilities of ``vis`` that have heads (their own, or full-visibility stand-ins); notes the rest."""
+        ok = [v for v in vis if v in probed_vis or "full" in probed_vis]
+        if len(ok) < len(vis):
+            results["notes"].append(f"{stage}: visibilities {[v for v in vis if v not in ok]} skipped: the probe run"
+                                    f" has no heads there (probed: {sorted(probed_vis)}) and no full-visibility heads")
+        return ok
+
+    def has_tasks(stage: str, needed: Sequence[str]) -> bool:
+        if probed_tasks & set(needed):
+            return True
+        results["notes"].append(f"{stage}: skipped, the probe run fitted none of {list(needed)} (tasks:"
+                                f" {sorted(probed_tasks)})")
+        return False
 
     def heads_at(method: str, model: nn.Module):
         """visibility -> (heads trained under it, note, draws): every draw x seed of the interventions budget.
@@ -532,7 +591,12 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
                 elif m in by_name and extra not in plan[m][0]:
                     plan[m][0].append(extra)
         results["interventions"] = {}
+        if not has_tasks("interventions", ("phase", "contact", "wrist", "transition", "force", "hidden_load")):
+            plan = {}
         for m, (names, vis) in plan.items():
+            vis = usable(f"interventions on {m}", vis)
+            if not vis:
+                continue
             model, _, _ = backbone(m)
             results["interventions"][m] = {iv.split: run_conditions(
                 model, heads_at(readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
@@ -543,7 +607,9 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         t = time.perf_counter()
         tr = settings.transitions
         index, pool = _subset(view, tr.split, iv.max_windows)
-        if index.size:
+        if not has_tasks("transitions", ("transition",)) or not usable("transitions", ["full"]):
+            pass
+        elif index.size:
             model, _, _ = backbone(main)
             results["transitions"] = {main: {tr.split: run_conditions(
                 model, heads_at(readout_name(main), model), view, layout, index, pool, list(tr.names),
@@ -556,12 +622,13 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         fo = settings.force
         index, pool = _subset(view, fo.split, iv.max_windows)
         results["force"] = {}
-        for m in methods:
+        fvis = usable("force", ["full", *fo.visibilities]) if has_tasks("force", ("force",)) else []
+        for m in methods if fvis else ():
             if methods[m]["kind"] != "frozen":
                 continue
             model, _, _ = backbone(m.split("/")[0])
             results["force"][m] = {fo.split: run_conditions(model, heads_at(m, model), view, layout, index, pool,
-                                                            ["paired"], ["full", *fo.visibilities], iv, bs, dtype)}
+                                                            ["paired"], fvis, iv, bs, dtype)}
         results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
     if "dependence" not in skip:
         t = time.perf_counter()
@@ -598,6 +665,9 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
         wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca.methods
                   or m.split("/")[0] in ca.methods)]
         results["calibration"] = calibration_stage(probe_dir, record, view, wanted, ca.budget, ca.split)
+        if "full" not in probed_vis:
+            results["notes"].append("calibration: no full-visibility heads in the probe run (calibration is fitted on"
+                                    " those); nothing to calibrate")
         results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
         log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca.split})")
     results["provenance"] = provenance()

@@ -11,8 +11,10 @@ Multi-task loss (missing labels, -1, are skipped everywhere):
   subset (capped), the usual remedy for imbalanced classes when the metric is balanced accuracy.
 * ``contact`` and ``transition``: binary cross-entropy with logits, balanced positive weight
   n_neg / n_pos (capped) per hand-pooled target / per horizon.
-* ``force``: mean squared error of the standardized prediction (the head predicts newtons as
-  ``mean + std * raw``; mean/std are the subset's force-target statistics).
+* ``force`` and the probe-only ``hidden_load`` (``train/readouts.py`` ``REGRESSION_TASKS``): mean
+  squared error of the standardized prediction (the head predicts target units as ``mean + std * raw``;
+  mean / std are the training subset's target statistics, set on the module before training). A
+  regression label is missing where it is -1 or NaN (``hidden_load`` of the non-target hand).
 
 Every term is a mean over its labelled entries; the total is the weighted sum over tasks with at
 least one labelled entry in the batch.
@@ -37,7 +39,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES, probabilities
+from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.train.readouts import (
+    REGRESSION_TASKS,
+    probe_probabilities,
+    regression_valid,
+    set_regression_normalization,
+)
 
 __all__ = ["FitSettings", "TaskLoss", "fit_module", "fit_with_lr_choice", "predict_module"]
 
@@ -88,7 +96,7 @@ class TaskLoss:
 
     Args:
         labels: training-subset labels (``phase`` (n, 2), ``contact`` (n, 2), ``transition``
-            (n, 2, H), ``wrist`` (n,), ``force`` (n, 2)).
+            (n, 2, H), ``wrist`` (n,), ``force`` (n, 2), and ``hidden_load`` (n, 2) when trained).
         tasks: the tasks to train.
         settings: fit settings (weighting, cap, per-task loss weights).
     """
@@ -104,9 +112,20 @@ class TaskLoss:
         H = labels["transition"].shape[-1]
         self.transition_pw = (torch.tensor([_pos_weight(labels["transition"][..., j], cap) for j in range(H)])
                               if balanced else torch.ones(H))
-        f = labels["force"][labels["force"] >= 0]
-        self.force_mean = float(f.mean()) if f.size else 0.0
-        self.force_std = float(f.std()) if f.size > 1 and f.std() > 0 else 1.0
+        #: regression task -> (mean, std) of its labelled training targets (the standardization)
+        self.regression_stats: dict[str, tuple[float, float]] = {}
+        for t in REGRESSION_TASKS:
+            if t != "force" and t not in self.tasks:
+                continue
+            if t not in labels:
+                if t in self.tasks:
+                    raise ValueError(f"TaskLoss: task {t!r} is trained but the labels have no {t!r} entry")
+                continue
+            y = np.asarray(labels[t])  # its own dtype: force statistics exactly as before
+            f = y[regression_valid(y)]
+            self.regression_stats[t] = (float(f.mean()) if f.size else 0.0,
+                                        float(f.std()) if f.size > 1 and f.std() > 0 else 1.0)
+        self.force_mean, self.force_std = self.regression_stats.get("force", (0.0, 1.0))
 
     def __call__(self, out: Mapping[str, Tensor], lab: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """(total loss, per-task values) for one batch."""
@@ -128,11 +147,13 @@ class TaskLoss:
         if "transition" in self.tasks:
             terms.update(_masked_bce("transition", out["transition"], lab["transition"],
                                      self.transition_pw.to(out["transition"].device)))
-        if "force" in self.tasks:
-            y = lab["force"]
-            ok = y >= 0
-            if ok.any():
-                terms["force"] = (((out["force"].float() - y) / self.force_std)[ok] ** 2).mean()
+        for t in REGRESSION_TASKS:
+            if t in self.tasks:
+                y = lab[t].float()
+                ok = regression_valid(y)
+                if ok.any():
+                    y = torch.where(ok, y, torch.zeros_like(y))
+                    terms[t] = (((out[t].float() - y) / self.regression_stats[t][1])[ok] ** 2).mean()
         if not terms:
             zero = next(iter(out.values())).sum() * 0.0
             return zero, {}
@@ -196,6 +217,9 @@ def fit_module(module: nn.Module, source: Source, labels: Mapping[str, np.ndarra
     loss_fn = TaskLoss(labels, tasks, settings)
     if hasattr(module, "set_force_normalization"):
         module.set_force_normalization(loss_fn.force_mean, loss_fn.force_std)
+    for t, (mean, std) in loss_fn.regression_stats.items():
+        if t != "force" and t in loss_fn.tasks:
+            set_regression_normalization(module, t, mean, std)
     module.to(dev).train()
     opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=settings.lr,
                             weight_decay=settings.weight_decay)
@@ -277,7 +301,7 @@ def predict_module(module: nn.Module, source: Source, n: int, batch_size: int = 
 
     Returns:
         task -> (n, ...) float32: ``phase`` (n, 2, 6), ``contact`` (n, 2), ``transition`` (n, 2, H),
-        ``wrist`` (n, 4), ``force`` (n, 2) for the module's tasks.
+        ``wrist`` (n, 4), ``force`` (n, 2), ``hidden_load`` (n, 2) for the module's tasks.
     """
     dev = torch.device(device)
     module.to(dev).eval()
@@ -285,7 +309,7 @@ def predict_module(module: nn.Module, source: Source, n: int, batch_size: int = 
     for i in range(0, n, batch_size):
         rows = np.arange(i, min(n, i + batch_size))
         a, b = source(rows)
-        probs = probabilities(module(a.to(dev), b.to(dev)))
+        probs = probe_probabilities(module(a.to(dev), b.to(dev)))
         for k, v in probs.items():
             parts.setdefault(k, []).append(v.float().cpu().numpy())
     return {k: np.concatenate(v) for k, v in parts.items()}

@@ -219,7 +219,7 @@ def intervened_outputs(model: nn.Module, heads: Sequence[nn.Module], view: Cache
         one dict per head: task -> (n, ...) float32 (both hands' outputs; the caller scores the
         target hand's).
     """
-    from biview_touch_ros.model.heads import probabilities
+    from biview_touch_ros.train.readouts import probe_probabilities as probabilities
 
     model.eval()
     for hd in heads:

@@ -14,6 +14,10 @@ Conventions (the same as scikit-learn's where one exists, so numbers are compara
   highest first; tied scores form one threshold (all tied samples enter together), so the result
   does not depend on the order of tied samples. No interpolation.
 * **Spearman rho**: Pearson correlation of average ranks (ties get the mean of their ranks).
+* **R²** (:func:`r2_score`): 1 - SSE / SST with SST the squared deviations from the mean *of the
+  scored targets themselves* (the scored split or group's own variance, not the training mean's):
+  0 = no better than predicting that set's mean, negative = worse. NaN with fewer than two labelled
+  targets or zero variance.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ __all__ = [
     "macro_f1",
     "mae",
     "mean_spread",
+    "r2_score",
     "rankdata",
     "rmse",
     "spearman",
@@ -143,6 +148,20 @@ def rmse(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     """Root mean squared error; targets equal to -1 or NaN are missing and dropped (NaN if none left)."""
     t, p = _regression_pair(y_true, y_pred, "rmse")
     return float(np.sqrt(np.mean((t - p) ** 2))) if t.size else float("nan")
+
+
+def r2_score(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Coefficient of determination relative to the scored targets' own variance (see module docstring).
+
+    Targets equal to -1 or NaN are missing and dropped.
+    """
+    t, p = _regression_pair(y_true, y_pred, "r2_score")
+    if t.size < 2:
+        return float("nan")
+    sst = float(np.sum((t - t.mean()) ** 2))
+    if sst <= 0:
+        return float("nan")
+    return float(1.0 - np.sum((t - p) ** 2) / sst)
 
 
 def _regression_pair(y_true: np.ndarray, y_pred: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ __all__ = [
     "plot_confusion",
     "plot_convergence",
     "plot_dependence_maps",
+    "plot_grouped_bars",
     "plot_intervention_drops",
     "plot_label_efficiency",
     "plot_loss_curve",
@@ -228,4 +229,31 @@ def plot_intervention_drops(drops: Mapping[str, Mapping[str, float]], columns: S
     ax.set_xticks(range(len(columns)), columns, fontsize=8)
     ax.set_yticks(range(len(rows)), rows, fontsize=8)
     ax.set_title(title, fontsize=9)
+    return _save(fig, path)
+
+
+def plot_grouped_bars(values: Mapping[str, Mapping[str, tuple[float, float, float]]], path: str | os.PathLike,
+                      title: str, ylabel: str) -> Path:
+    """Grouped bars with error bars: ``values[group][series] = (mean, ci_low, ci_high)`` (NaN = not run).
+
+    One cluster per group (e.g. coupled / uncoupled tasks), one bar per series (method).
+    """
+    groups = list(values)
+    series = sorted({s for g in groups for s in values[g]}, key=lambda s: list(
+        dict.fromkeys(s2 for g in groups for s2 in values[g])).index(s))
+    width = 0.8 / max(1, len(series))
+    fig, ax = plt.subplots(figsize=(2.0 + 1.1 * len(groups) * max(1, len(series)) * 0.5, 3.6))
+    for j, name in enumerate(series):
+        pts = [values[g].get(name, (np.nan, np.nan, np.nan)) for g in groups]
+        m = np.array([p[0] for p in pts], dtype=float)
+        lo = np.array([p[1] for p in pts], dtype=float)
+        hi = np.array([p[2] for p in pts], dtype=float)
+        err = np.vstack([np.where(np.isfinite(lo), m - lo, 0.0), np.where(np.isfinite(hi), hi - m, 0.0)])
+        ax.bar(np.arange(len(groups)) + (j - (len(series) - 1) / 2) * width, np.nan_to_num(m), width,
+               yerr=err, capsize=3, label=name)
+    ax.axhline(0.0, color="black", linewidth=0.6)
+    ax.set_xticks(range(len(groups)), groups, fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
     return _save(fig, path)

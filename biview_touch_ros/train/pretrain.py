@@ -23,6 +23,13 @@ Run directory (``--out RUN``):
   and ``stop`` (plateau / wall-time budget); ``loss_curve.png``, ``convergence.png``; ``run.json``.
 * ``snapshots/step_NNNNNN.pt``: the backbone every ``snapshot_every`` steps.
 
+Delta sources (``delta_source``, ``train/batches.py``): ``independent`` (default) draws each
+window's time-shifted source on its own and encodes it separately (3B encoder windows per step);
+``batch_partner`` visits the split as same-session pairs >= ``delta_min_shift_frames`` apart and
+uses each partner's + source as the other's Delta source (2B encoder windows; the same constraint,
+drawn jointly with the batch; unpaired windows get an independent, separately encoded one and are
+logged as ``delta_unpaired``).
+
 Run length: ``steps`` or ``epochs`` of the split (the LR and EMA cosines span it). Precision:
 ``dtype: bfloat16`` computes forward and backward on bf16 copies of the student and the teacher,
 with the optimizer, clipping and EMA on fp32 masters (``train/precision.py``).
@@ -238,9 +245,13 @@ class Pretrainer:
             self.ddp = torch.compile(self.ddp)
             self.teacher_fn = torch.compile(self.teacher_fn)
         self.optimizer = build_optimizer(self.model, cfg)
-        self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
-                                         cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
-                                         self.ctx.rank, self.ctx.world_size)
+        try:
+            self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
+                                             cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
+                                             self.ctx.rank, self.ctx.world_size, delta_source=cfg.delta_source)
+        except ValueError as exc:
+            raise PretrainError(str(exc)) from exc
+        self.compiled = bool(compile)
         self.step = 0
         self.probe_history: list[dict[str, Any]] = []
         if resume:
@@ -303,7 +314,10 @@ class Pretrainer:
         if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
             raise PretrainError(f"--resume: {path} is not a BiView-Touch training state")
         for key, want in self.run_identity().items():
-            if st.get(key) != want:
+            saved = st.get(key)
+            if key == "train_config" and isinstance(saved, dict):  # states from before the key existed
+                saved = {"delta_source": "independent", **saved}
+            if saved != want:
                 raise PretrainError(
                     f"--resume: {path} was written with a different {key.replace('_', ' ')}:"
                     f" saved {st.get(key)!r}, now {want!r}; resume needs identical settings and data"
@@ -361,10 +375,26 @@ class Pretrainer:
         target = torch.where(is_left, left, right)
         source = torch.where(is_left, right, left)
         out = {"target": self.model.normalize(target), "source": self.model.normalize(source), "hand": hand}
-        if self.step_module.use_sync:
+        if not self.step_module.use_sync:
+            return out
+        if batch.partner is None:
             sl = torch.from_numpy(gather_windows(self.view.left, batch.shifted)).to(dev)
             sr = torch.from_numpy(gather_windows(self.view.right, batch.shifted)).to(dev)
             out["shifted"] = self.model.normalize(torch.where(is_left, sr, sl))
+            return out
+        # batch_partner: a paired sample's Delta source is its partner's + source (row partner[b]);
+        # an unpaired one's is encoded as an extra source row B + i
+        alone = np.nonzero(batch.partner < 0)[0]
+        B = batch.index.size
+        delta_index = batch.partner.copy()
+        delta_index[alone] = B + np.arange(alone.size)
+        if alone.size:
+            ex = batch.shifted[alone]
+            sl = torch.from_numpy(gather_windows(self.view.left, ex)).to(dev)
+            sr = torch.from_numpy(gather_windows(self.view.right, ex)).to(dev)
+            extra = self.model.normalize(torch.where(is_left[alone], sr, sl))
+            out["source"] = torch.cat([out["source"], extra])
+        out["delta_index"] = torch.from_numpy(delta_index).to(dev)
         return out
 
     def _draws(self, step: int, batch: int):
@@ -417,6 +447,8 @@ class Pretrainer:
                        grad_norm=grad_norm, delta_fallback=batch.delta_fallback,
                        zt_std_ratio=zt_stats["batch_std_ratio"], zhat_std_ratio=zh_stats["batch_std_ratio"],
                        zt_mean_norm=zt_stats["mean_norm"])
+        if batch.partner is not None:
+            metrics["delta_unpaired"] = batch.delta_unpaired
         return metrics
 
     def _forward(self, t: dict[str, torch.Tensor], masks: FunctionalMask, perm: torch.Tensor | None):
@@ -426,8 +458,13 @@ class Pretrainer:
             self.student_copy.pull()
             self.teacher_copy.pull()
         z_t = self.teacher_fn(cast(t["target"])).float()
-        out = self.ddp(cast(t["target"]), cast(t["source"]), cast(t.get("shifted")), t["hand"], masks.masked,
-                       masks.primary, z_t, perm)
+        extra, source = {}, cast(t["source"])
+        if "delta_index" in t:
+            extra["delta_index"] = t["delta_index"]
+            if self.compiled:  # unpaired extras change the source count now and then: one graph for all counts
+                torch._dynamo.mark_dynamic(source, 0)
+        out = self.ddp(cast(t["target"]), source, cast(t.get("shifted")), t["hand"], masks.masked,
+                       masks.primary, z_t, perm, **extra)
         return z_t, out
 
     @torch.no_grad()

@@ -16,6 +16,11 @@ Protocol (every number of it in ``config/probe.yaml``):
   hand, labelled with the target hand's per-hand labels only; the masks depend only on (window,
   target hand, ``visibility_seed``), so every method sees the same hidden tokens (raw baselines
   get the hidden taxel patches zeroed, the normalized mean).
+* **Probe-only task** ``hidden_load`` (``tasks``): the mean raw reading of the target hand's hidden
+  taxel-time cells (``data/hidden_load.py``), computed from the cache's raw windows and the same
+  deterministic masks the features use; fitted like ``force`` (per hand, standardized) under the
+  masked visibilities only (under ``full`` nothing is hidden: the task is left out of those heads).
+  It never enters ``--export`` (the exported heads are always the five shipped tasks).
 * **Fitting**: AdamW with early stopping on the validation sessions' loss (``eval_every``,
   ``patience``, ``max_steps``); the learning rate is chosen from ``lr_grid`` on validation with the
   first head seed of draw 0 for each (method, visibility, budget) and reused for the other draws
@@ -58,7 +63,7 @@ from biview_touch_ros.train.cachedata import CacheView, open_cache
 from biview_touch_ros.train.features import encode_sample_features
 from biview_touch_ros.train.fit import FitSettings, fit_module, fit_with_lr_choice, predict_module
 from biview_touch_ros.train.interventions import VISIBILITIES
-from biview_touch_ros.train.readouts import READOUTS, make_readout
+from biview_touch_ros.train.readouts import PROBE_ONLY_TASKS, PROBE_TASKS, READOUTS, make_readout
 from biview_touch_ros.train.runlog import provenance, write_json
 
 PROBE_FILE = "probe.json"
@@ -105,8 +110,9 @@ class ProbeSettings(Settings):
         "budget_draws": Field("int", lo=1, doc="independent draws of the labelled sessions"),
         "head_seeds": Field("list", item=Field("int", lo=0), min_len=1,
                             doc="independently initialised heads per (method, visibility, draw, budget)"),
-        "tasks": Field("list", item=Field("choice", choices=ALL_TASKS), min_len=1, unique=True,
-                       doc="tasks the heads are trained on (a distinct subset of ALL_TASKS)"),
+        "tasks": Field("list", item=Field("choice", choices=PROBE_TASKS), min_len=1, unique=True,
+                       doc="tasks the heads are trained on (a distinct subset of the shipped ALL_TASKS plus the"
+                           " probe-only hidden_load, which is fitted under masked visibilities only)"),
         "eval_splits": Field("list", item=Field("str"), min_len=1,
                              doc="splits the trained heads are scored on (missing splits are skipped)"),
         "max_eval_windows": Field("int", lo=0, doc="cap per eval split (evenly spaced subset; 0 = all windows)"),
@@ -126,7 +132,7 @@ class ProbeSettings(Settings):
                                  doc="balanced (inverse class frequency in the subset) | none"),
         "class_weight_cap": Field("float", lo=1.0, doc="largest class / positive weight"),
         "loss_weights": Field("map", spec={t: Field("float", lo=0.0, optional=True, default=1.0,
-                                                    doc=f"weight of the {t} loss (default 1)") for t in ALL_TASKS},
+                                                    doc=f"weight of the {t} loss (default 1)") for t in PROBE_TASKS},
                               doc="per-task loss weights (tasks left out weigh 1)"),
         "feature_dtype": Field("choice", choices=("float16", "float32"), doc="storage of the cached frozen features"),
         "feature_batch": Field("int", lo=1, doc="samples per backbone forward when caching features"),
@@ -197,7 +203,11 @@ class ProbeSettings(Settings):
         return obj
 
     def validate(self, source: str) -> None:
-        """Cross-field rules: the dual-branch CNN's kernel is odd."""
+        """Cross-field rules: the dual-branch CNN's kernel is odd; a probe-only task needs a masked visibility."""
+        probe_only = [t for t in self.tasks if t in PROBE_ONLY_TASKS]
+        if probe_only and set(self.visibilities) <= {"full"}:
+            raise fail(source, "tasks", f"{probe_only} need a masked target visibility (region or hand) in"
+                                        f" visibilities, got {list(self.visibilities)}: under full nothing is hidden")
         cnn = self.baselines.dual_cnn
         if cnn is not None and cnn.kernel % 2 == 0:
             raise fail(source, "baselines.dual_cnn.kernel", f"{cnn.kernel} is even, expected an odd kernel size")
@@ -208,7 +218,7 @@ class ProbeSettings(Settings):
         return FitSettings(max_steps=self.max_steps, batch_size=self.batch_size, lr=float(self.lr_grid[0]),
                            weight_decay=self.weight_decay, class_weighting=self.class_weighting,
                            class_weight_cap=self.class_weight_cap,
-                           loss_weights={t: getattr(self.loss_weights, t) for t in ALL_TASKS},
+                           loss_weights={t: getattr(self.loss_weights, t) for t in PROBE_TASKS},
                            eval_every=self.eval_every, patience=self.patience)
 
     @property
@@ -241,6 +251,12 @@ class ProbeSettings(Settings):
     def readouts_for(self, decoder: str) -> tuple[str, ...]:
         """Readout protocols of a backbone with decoder kind ``decoder``."""
         return getattr(self.readouts, decoder)
+
+    def tasks_at(self, visibility: str) -> tuple[str, ...]:
+        """Tasks fitted under ``visibility``: every task, less the probe-only ones under ``full``."""
+        if visibility == "full":
+            return tuple(t for t in self.tasks if t not in PROBE_ONLY_TASKS)
+        return self.tasks
 
     def to_record(self) -> dict[str, Any]:
         """JSON record of the settings (stored in ``probe.json``)."""
@@ -357,13 +373,70 @@ class VisibilityMasks:
             return SampleSet("full", index, np.full(index.size, -1, np.int8), None)
         win = np.concatenate([index, index])
         tgt = np.concatenate([np.zeros(index.size, np.int8), np.ones(index.size, np.int8)])
+        return SampleSet(visibility, win, tgt, self.mask_of(win, tgt, visibility))
+
+    def mask_of(self, window: np.ndarray, target: np.ndarray, visibility: str) -> np.ndarray:
+        """(M, P, K) hidden tokens of the (window, target hand) samples under a masked ``visibility``."""
+        window, target = np.asarray(window, dtype=np.int64), np.asarray(target, dtype=np.int64)
         if visibility == "hand":
-            mask = np.ones((win.size, self.num_patches, self.num_regions), dtype=bool)
-        elif visibility == "region":
-            mask = self._region[win, tgt]
-        else:
-            raise ProbeError(f"unknown target visibility {visibility!r}")
-        return SampleSet(visibility, win, tgt, mask)
+            return np.ones((window.size, self.num_patches, self.num_regions), dtype=bool)
+        if visibility == "region":
+            if window.size and (target.min() < 0 or target.max() > 1):
+                raise ProbeError("region masks need target hands 0 / 1, got a full-visibility sample (-1)")
+            return self._region[window, target]
+        raise ProbeError(f"no mask for target visibility {visibility!r}")
+
+
+def hidden_load_labels(view: CacheView, samples: SampleSet, layout: HandLayout, patch_len: int,
+                       chunk: int = 256) -> np.ndarray:
+    """(M, 2) float32 ``hidden_load`` label of each sample (``data/hidden_load.py``), in raw reading units.
+
+    The target hand's column holds the mean raw reading of its hidden cells under the sample's mask;
+    the other hand's column, every full-visibility sample and a sample with nothing hidden are NaN
+    (missing).
+    """
+    from biview_touch_ros.data.hidden_load import hidden_load
+
+    out = np.full((len(samples), 2), np.nan, dtype=np.float32)
+    if samples.mask is None:
+        return out
+    for hand, side in ((0, view.left), (1, view.right)):
+        rows = np.flatnonzero(samples.target == hand)
+        for i in range(0, rows.size, chunk):
+            r = rows[i:i + chunk]
+            out[r, hand] = hidden_load(gather_windows(side, samples.window[r]), samples.mask[r],
+                                       layout.region_of_taxel, patch_len)
+    return out
+
+
+class HiddenLoadTargets:
+    """``hidden_load`` labels of saved prediction samples (``biview-touch evaluate``), recomputed from the
+    probe record's ``targets.hidden_load`` (patch layout and mask seed) with the probe's own masks and
+    :func:`hidden_load_labels`; memoized per sample set (every run of a split x visibility shares one).
+    """
+
+    def __init__(self, view: CacheView, layout: HandLayout, record: Mapping[str, Any]) -> None:
+        self.view, self.layout = view, layout
+        self.spec = (record.get("targets") or {}).get("hidden_load")
+        self.masks = (VisibilityMasks(layout, len(view), int(self.spec["num_patches"]),
+                                      int(self.spec["visibility_seed"])) if self.spec else None)
+        self._memo: dict[tuple, np.ndarray] = {}
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the probe run fitted ``hidden_load``."""
+        return self.spec is not None
+
+    def labels(self, index: np.ndarray, target: np.ndarray | None, visibility: str) -> np.ndarray | None:
+        """(n, 2) labels of the samples (window ``index``, ``target`` hand), or None (not probed / ``full``)."""
+        if self.masks is None or visibility == "full" or target is None:
+            return None
+        index, target = np.asarray(index, dtype=np.int64), np.asarray(target, dtype=np.int8)
+        key = (visibility, index.tobytes(), target.tobytes())
+        if key not in self._memo:
+            smp = SampleSet(visibility, index, target, self.masks.mask_of(index, target, visibility))
+            self._memo[key] = hidden_load_labels(self.view, smp, self.layout, int(self.spec["patch_len"]))
+        return self._memo[key]
 
 
 def _subset_labels(labels: Mapping[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -569,6 +642,11 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
     lab_samples = {v: masks.samples(labelled, v) for v in settings.visibilities}
     eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
     lab_labels = {v: view.target_labels(smp.window, smp.target) for v, smp in lab_samples.items()}
+    patch_len = view.window // cfg0.num_patches
+    if "hidden_load" in settings.tasks:
+        for v, smp in lab_samples.items():
+            if v != "full":
+                lab_labels[v]["hidden_load"] = hidden_load_labels(view, smp, layout, patch_len)
     record: dict[str, Any] = {
         "cache": view.identity(), "settings": settings.to_record(), "methods": {}, "runs": [],
         "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
@@ -577,6 +655,12 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         "eval_splits": {s: int(i.size) for s, i in evals.items()},
         "provenance": provenance(),
     }
+    if "hidden_load" in settings.tasks:  # what evaluate needs to recompute the labels (no cache change)
+        record["targets"] = {"hidden_load": {
+            "definition": "mean raw reading over the target hand's hidden taxel-time cells (data/hidden_load.py)",
+            "units": "raw sensor reading", "num_patches": int(cfg0.num_patches), "patch_len": int(patch_len),
+            "visibility_seed": int(settings.visibility_seed),
+            "visibilities": [v for v in settings.visibilities if v != "full"]}}
     tasks = settings.tasks
     chosen_lr: dict[tuple[str, str, float], float] = {}
 
@@ -584,10 +668,15 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         """Every (visibility, draw, budget, seed) of method ``m``.
 
         ``fit_source(vis, rows)``: source of rows of the labelled samples; ``eval_source(vis, split)``:
-        source of an eval split's samples; ``build(seed)``: a fresh readout / baseline.
+        source of an eval split's samples; ``build(seed, tasks)``: a fresh readout / baseline.
         """
         for vis in settings.visibilities:
+            tasks = settings.tasks_at(vis)
+            if not tasks:
+                log(f"probe {m.name} {vis}: skipped, {list(settings.tasks)} are not defined under {vis} visibility")
+                continue
             smp, labs = lab_samples[vis], lab_labels[vis]
+            desc = {**feats_desc, "tasks": list(tasks)}
             evs = {s: (smp_e, eval_source(vis, s)) for s, smp_e in eval_samples[vis].items()}
             for d, per in plan.items():
                 for b, p in per.items():
@@ -597,16 +686,16 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
                     for k, seed in enumerate(settings.head_seeds):
                         cell = (m.name, vis, b)
                         if cell not in chosen_lr and k == 0:
-                            module, info = fit_with_lr_choice(lambda s=seed: build(s), *train, tasks, settings.fit,
-                                                              settings.lr_grid, seed, val)
+                            module, info = fit_with_lr_choice(lambda s=seed, t=tasks: build(s, t), *train, tasks,
+                                                              settings.fit, settings.lr_grid, seed, val)
                             chosen_lr[cell] = info["lr"]
                         else:
                             lr = chosen_lr.get(cell, settings.lr_grid[0])
-                            module = build(seed)
+                            module = build(seed, tasks)
                             info = fit_module(module, *train, tasks, settings.fit.with_lr(lr), seed, val=val)
                             info["lr"] = lr
                         val_eval = (smp.subset(val_rows), val[0]) if val is not None else None
-                        rec = _finish_run(out, m, vis, d, b, seed, module, info, feats_desc, evs, val_eval)
+                        rec = _finish_run(out, m, vis, d, b, seed, module, info, desc, evs, val_eval)
                         rec.update(fit_sessions=len(p["fit_sessions"]), val_sessions=len(p["val_sessions"]),
                                    val_windows=int(val_rows.size))
                         record["runs"].append(rec)
@@ -653,7 +742,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
                                                    0).param_counts(),
             }
 
-            def build(seed, readout=readout, cfg=cfg, model=model):
+            def build(seed, tasks, readout=readout, cfg=cfg, model=model):
                 return make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
 
             train_cells(m, build, fit_source, eval_source, {"readout": readout, "tasks": list(tasks),
@@ -673,7 +762,7 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         def raw_eval(vis, split, mean=mean, std=std):
             return raw_source(view, eval_samples[vis][split], mean, std, layout=layout)
 
-        def build(seed, bname=bname, block=block):
+        def build(seed, tasks, bname=bname, block=block):
             return build_baseline(bname, cfg0, view.num_taxels, block, tasks, seed)
 
         train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": block,

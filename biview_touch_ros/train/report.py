@@ -4,10 +4,12 @@ Tables follow the seed's shapes: label efficiency (bAcc % at each budget for pha
 wrist), the L_sync ablation (bAcc at 5 % / 25 % and the whole-source temporal-shift drop), the
 L_layout ablation (region-permutation drop), the intervention grid (bAcc drop vs correct pairing
 per target visibility), future transitions on the held-out task, force regression under target
-masking, and region dependence maps against the ground truth. The "findings" section is rendered
-from the record's claims (``claims.json``: value, 95 % CI, holds, computed by ``train/claims.py``);
-label efficiency is shown per target visibility and per task / coupled vs uncoupled tasks, with the
-probe's steps used and chosen learning rates, and calibration before / after temperature scaling.
+masking, region dependence maps against the ground truth, and the probe-only hidden-region load
+(``hidden_load``: R² / MAE per visibility x budget, overall and on coupled / uncoupled tasks). The
+"findings" section is rendered from the record's claims (``claims.json``: value, 95 % CI, holds,
+computed by ``train/claims.py``); label efficiency is shown per target visibility and per task /
+coupled vs uncoupled tasks, with the probe's steps used and chosen learning rates, and calibration
+before / after temperature scaling.
 
 Label-efficiency cells show ``mean [95 % CI]`` over budget draws x head seeds (CI clustered by
 draw, see ``metrics.mean_ci``); intervention cells ``mean ± std`` over head seeds; percent (bAcc,
@@ -300,6 +302,32 @@ def force_table(res: Mapping) -> str:
                    "RMSE masked hand"], rows)
 
 
+def _has_hidden_load(res: Mapping) -> bool:
+    byv = res.get("label_efficiency_by_visibility", {})
+    return any("hidden_load.r2" in stat for per_s in byv.values() for per_v in per_s.values()
+               for per_b in per_v.values() for stat in per_b.values())
+
+
+def hidden_load_table(res: Mapping, split: str) -> str:
+    """Hidden-region load (probe-only task): R² [95 % CI] all / coupled / uncoupled tasks and MAE, per
+    method x masked visibility x budget (R² relative to each scored set's own variance)."""
+    byv = res.get("label_efficiency_by_visibility", {})
+    bt = res.get("label_efficiency_by_task", {})
+    rows = []
+    for m in _method_order(res):
+        for v in ("region", "hand"):
+            for b in _budget_keys(res):
+                stat = _get(byv, m, split, v, b, "hidden_load.r2")
+                if not stat:
+                    continue
+                rows.append([_label(res, m), v, _pct(b), _ms(stat, 1.0, 3),
+                             _ms(_get(bt, m, split, v, b, "coupled", "hidden_load.r2"), 1.0, 3),
+                             _ms(_get(bt, m, split, v, b, "uncoupled", "hidden_load.r2"), 1.0, 3),
+                             _ms(_get(byv, m, split, v, b, "hidden_load.mae"), 1.0, 4)])
+    return _table(["Method", "Visibility", "Budget", "R² all tasks", "R² coupled", "R² uncoupled",
+                   "MAE all (raw units)"], rows)
+
+
 def dependence_table(res: Mapping) -> str:
     """Dependence maps vs ground truth: Spearman rho and split-half reproducibility."""
     rows = []
@@ -359,6 +387,23 @@ def _plots(res: Mapping, out: Path, split: str) -> list[tuple[str, str]]:
         p = plots.plot_intervention_drops(drops, cols, out / "intervention_drops.png",
                                           f"{main}: bAcc drop vs correct pairing (pp)")
         made.append(("Intervention drops", p.name))
+    if _has_hidden_load(res):
+        cs = settings.claims
+        vis, b = cs.visibility, f"{cs.budget:g}"
+        bt = res.get("label_efficiency_by_task", {})
+        vals: dict[str, dict[str, tuple[float, float, float]]] = {}
+        for g in ("coupled", "uncoupled"):
+            for m in _method_order(res):
+                st = _get(bt, m, split, vis, b, g, "hidden_load.r2")
+                if st:
+                    vals.setdefault(g, {})[m] = (_mean(st), st.get("ci_low") if st.get("ci_low") is not None
+                                                 else float("nan"),
+                                                 st.get("ci_high") if st.get("ci_high") is not None else float("nan"))
+        if vals:
+            p = plots.plot_grouped_bars(vals, out / "hidden_load_r2.png",
+                                        f"hidden-region load R² ({split}, {vis}, {_pct(b)} labels)", "R²")
+            made.append(("Hidden-region load R² (coupled vs uncoupled tasks; mean and 95 % CI over draws x seeds)",
+                         p.name))
     names = list(res.get("region_names") or [])
     for m, maps in (res.get("dependence") or {}).items():
         by_group: dict[str, dict[str, tuple]] = {}
@@ -423,7 +468,13 @@ def render_markdown(res: Mapping, figures: Sequence[tuple[str, str]] = ()) -> st
                   task_table(res, split, "hand", cb),
                   "", "## Probe fitting as run (early stopping on the budget's validation sessions)", "",
                   fit_table(res)]
-    if res.get("calibration"):
+    if _has_hidden_load(res):
+        parts += ["", f"## Hidden-region load (probe-only task `hidden_load`, {split}; R² relative to each scored "
+                      "set's own variance, mean [95 % CI] over draws x head seeds)", "",
+                  "The target is the mean raw reading of the target hand's hidden taxel-time cells "
+                  "(`data/hidden_load.py`); on coupled tasks the other hand carries information about it that the "
+                  "target hand's visible regions lack.", "", hidden_load_table(res, split)]
+    if any((res.get("calibration") or {}).values()):
         parts += ["", "## Calibration (temperature per head fitted on validation sessions; scored on "
                       f"{settings.calibration.split})", "", calibration_table(res)]
     for other in res.get("eval_splits", {}):

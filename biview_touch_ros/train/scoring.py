@@ -12,13 +12,16 @@ class weights, so 0.5 is the balanced operating point). Keys of a record::
     contact.auprc
     transition.<h>ms.bacc  .auprc  .prevalence
     force.mae  force.rmse                       (newtons)
+    hidden_load.r2  hidden_load.mae  hidden_load.rmse   (probe-only task, raw reading units;
+                                                 R² relative to the scored samples' own variance)
 
 and, from :func:`counts`, the labelled samples behind them: ``phase.n`` (same for contact, wrist,
 force) and ``transition.<h>ms.n``. A metric without a labelled sample is NaN.
 
 Shapes (n windows, H horizons): predictions ``phase`` (n, 2, 6), ``contact`` (n, 2), ``transition``
 (n, 2, H), ``wrist`` (n, 4), ``force`` (n, 2) N; labels ``phase`` / ``contact`` (n, 2), ``transition``
-(n, 2, H), ``wrist`` (n,), ``force`` (n, 2) N, -1 = missing (hand axis: 0 = left, 1 = right).
+(n, 2, H), ``wrist`` (n,), ``force`` (n, 2) N, -1 = missing (hand axis: 0 = left, 1 = right);
+``hidden_load`` (n, 2) predictions and labels, NaN = missing (``data/hidden_load.py``).
 
 Aggregated records map each key to :func:`~biview_touch_ros.train.metrics.mean_spread` over seeds.
 """
@@ -40,6 +43,7 @@ from biview_touch_ros.train.metrics import (
     mae,
     mean_ci,
     mean_spread,
+    r2_score,
     rmse,
 )
 
@@ -87,6 +91,10 @@ def score(preds: Mapping[str, np.ndarray], labels: Mapping[str, np.ndarray], hor
     if "force" in preds:
         y, p = labels["force"][:, hs].ravel(), preds["force"][:, hs].ravel()
         out["force.mae"], out["force.rmse"] = mae(y, p), rmse(y, p)
+    if "hidden_load" in preds and "hidden_load" in labels:
+        y, p = labels["hidden_load"][:, hs].ravel(), preds["hidden_load"][:, hs].ravel()
+        out["hidden_load.r2"], out["hidden_load.mae"] = r2_score(y, p), mae(y, p)
+        out["hidden_load.rmse"] = rmse(y, p)
     return out
 
 
@@ -107,9 +115,10 @@ def counts(labels: Mapping[str, np.ndarray], horizons_ms: Sequence[int], hands: 
         tr = np.asarray(labels["transition"])
         for j, h in enumerate(horizons_ms):
             out[f"transition.{h}ms.n"] = int((tr[:, hs, j] >= 0).sum())
-    if "force" in labels:
-        f = np.asarray(labels["force"], dtype=np.float64)[:, hs]
-        out["force.n"] = int(((f != -1) & np.isfinite(f)).sum())
+    for task in ("force", "hidden_load"):
+        if task in labels:
+            f = np.asarray(labels[task], dtype=np.float64)[:, hs]
+            out[f"{task}.n"] = int(((f != -1) & np.isfinite(f)).sum())
     return out
 
 

@@ -10,9 +10,19 @@ source contexts of the seed's counterfactual correspondence objective with share
 
 The encoder runs once over the concatenation [masked target; + source; Delta source] (3B windows)
 and the decoder once over the 3B (target, source, perm) triples, then
-``branch_error`` / ``biview_objective`` give the loss. Branches not used by the objective (``no_sync``,
-``no_layout``, ``within``) are not computed at all. The EMA teacher is *not* part of this module: its
-targets come in as an input (they need no gradient and must not be touched by DDP).
+``branch_error`` / ``biview_objective`` give the loss.
+
+With the ``batch_partner`` Delta sampler (``train/batches.py``) the Delta source of sample b is the
++ source of its batch partner, which is encoded anyway: ``delta_index`` then says, for each sample,
+which row of the source encodings is its Delta source, ``source_n`` holds the B + sources followed
+by the E extra Delta sources of unpaired samples (E is usually 0), and the encoder runs over
+[masked target; sources] = 2B + E windows. The decoder and the loss are unchanged: the same
+computation as the 3B path fed with the partner's source as ``shifted_n``, minus the duplicate
+encoder pass.
+
+Branches not used by the objective (``no_sync``, ``no_layout``, ``within``) are not computed at
+all. The EMA teacher is *not* part of this module: its targets come in as an input (they need no
+gradient and must not be touched by DDP).
 
 Shapes: B batch, T frames, C taxels, P patches, K regions, d = d_d.
 """
@@ -76,18 +86,23 @@ class PretrainStep(nn.Module):
         primary: Tensor,
         z_t: Tensor,
         perm: Tensor | None,
+        delta_index: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Loss terms of one batch.
 
         Args:
             target_n: (B, T, C) normalized target-hand windows (complete; the mask hides regions).
-            source_n: (B, T, C) normalized synchronized source windows.
-            shifted_n: (B, T, C) normalized Delta source windows (needed iff ``use_sync``).
+            source_n: (B, T, C) normalized synchronized source windows; with ``delta_index``
+                (B + E, T, C): the B synchronized sources, then E extra Delta sources.
+            shifted_n: (B, T, C) normalized Delta source windows (needed iff ``use_sync`` and no
+                ``delta_index`` is given; must be None with ``delta_index``).
             hand_t: (B,) long target hand ids (0 = left, 1 = right).
             masked: (B, P, K) bool hidden target tokens (primary + distractors).
             primary: (B, P, K) bool scored tokens (Omega_b).
             z_t: (B, P, K, d) unit-norm EMA targets of the complete target hand.
             perm: (B, K) long source-region derangements (needed iff ``use_layout``).
+            delta_index: (B,) long, ``batch_partner`` only: sample b's Delta source is row
+                ``delta_index[b]`` of ``source_n`` (its partner's + source, or one of the extras).
 
         Returns:
             ``biview_objective`` outputs (``loss``, ``comp``, ``sync``, ``layout``, gaps, hinge
@@ -95,6 +110,12 @@ class PretrainStep(nn.Module):
         """
         B = target_n.shape[0]
         m = self.model
+        if delta_index is not None:
+            if shifted_n is not None:
+                raise ValueError("PretrainStep: give the Delta source as shifted_n or as delta_index, not both")
+            if not self.within:
+                return self._forward_partner(target_n, source_n, delta_index, hand_t, masked, primary, z_t, perm)
+            source_n = source_n[:B]
         if self.use_sync and shifted_n is None:
             raise ValueError("PretrainStep: L_sync is on but no Delta source (shifted_n) was given")
         if self.use_layout and perm is None:
@@ -120,6 +141,39 @@ class PretrainStep(nn.Module):
         if self.use_sync:
             branches.append("delta")
             sources.append(u[2 * B:3 * B])
+            perms.append(ident)
+        if self.use_layout:
+            branches.append("pi")
+            sources.append(u_s)
+            perms.append(perm.to(u.device))
+        n = len(branches)
+        r = m.decode(u_t.repeat(n, 1, 1, 1), torch.cat(sources), hand_t.repeat(n), mask=masked.repeat(n, 1, 1),
+                     source_perm=torch.cat(perms) if self.use_layout else None)
+        z_hat = m.predict_latent(r)
+        errors = {name: branch_error(z_hat[i * B:(i + 1) * B], z_t, primary) for i, name in enumerate(branches)}
+        out = biview_objective(errors["plus"], errors.get("delta"), errors.get("pi"),
+                               **self.objective.objective_kwargs())
+        out.update(e_plus=errors["plus"].detach(), z_hat=z_hat[:B].detach())
+        return out
+
+    def _forward_partner(self, target_n: Tensor, source_n: Tensor, delta_index: Tensor, hand_t: Tensor,
+                         masked: Tensor, primary: Tensor, z_t: Tensor, perm: Tensor | None) -> dict[str, Tensor]:
+        """The ``delta_index`` path: one encoder pass over [masked target; B + E sources]."""
+        B = target_n.shape[0]
+        m = self.model
+        if self.use_layout and perm is None:
+            raise ValueError("PretrainStep: L_layout is on but no source permutation was given")
+        n_src = source_n.shape[0]
+        no_mask = torch.zeros((n_src,) + tuple(masked.shape[1:]), dtype=masked.dtype, device=masked.device)
+        u = m.encode(torch.cat([target_n, source_n]), torch.cat([masked, no_mask]))
+        u_t, u_src = u[:B], u[B:]
+        u_s = u_src[:B]
+        K = masked.shape[-1]
+        ident = torch.arange(K, device=u.device).expand(B, K)
+        branches, sources, perms = ["plus"], [u_s], [ident]
+        if self.use_sync:
+            branches.append("delta")
+            sources.append(u_src.index_select(0, delta_index.to(u.device)))
             perms.append(ident)
         if self.use_layout:
             branches.append("pi")

@@ -1,14 +1,23 @@
 """``biview-touch bench --train``: pretraining throughput of each execution path, side by side, in one run.
 
-Every candidate (compute dtype, intra-op threads, DDP ranks, ``torch.compile``) runs in a fresh
-process (so thread pools and compiled kernels never leak between candidates) on the same cache,
-config and seed: the same initial weights and the same batches. Candidates are interleaved over
-``rounds`` (the machine is shared and noisy: compare ratios measured in one run), and each reports
+Every candidate (compute dtype, intra-op threads, DDP ranks, ``torch.compile``, Delta-source
+sampler) runs in a fresh process (so thread pools and compiled kernels never leak between
+candidates) on the same cache, config and seed: the same initial weights and, per sampler, the
+same batches. Candidates are interleaved over ``rounds`` (the machine is shared and noisy: compare
+ratios measured in one run), and each reports
 
 * training windows/s over ``steps`` timed optimizer steps after ``warmup_steps`` untimed ones
   (median over rounds; ratio to the first candidate, the eager fp32 baseline);
-* the loss after ``warmup_steps + steps`` steps and its difference to the baseline's (all
-  candidates train on identical batches, so the losses agree up to floating-point effects).
+* ``windows_per_cpu_s``: the same windows over rank 0's process CPU time (all its threads): a
+  figure that other load on the same cores barely moves, for comparing 1-thread candidates on a
+  busy machine (it is not a throughput: 2 threads or 2 ranks are not counted twice as fast);
+* the loss after ``warmup_steps + steps`` steps and its difference to the loss of the *loss
+  reference* of its sampler: the first eager fp32 one-process candidate with the same ``delta_source``
+  (candidates of one sampler train on identical batches, so their losses agree up to
+  floating-point effects; a ``batch_partner`` run draws other Delta sources than an
+  ``independent`` one, so its loss is never compared with the other sampler's). A sampler without
+  an eager fp32 candidate gets one added (``eager fp32 (<sampler>) [loss reference]``, 1 thread,
+  1 rank), run in the first round only.
 
 Settings: the ``train:`` section of ``config/bench.yaml``, read by ``bench_settings.BenchSettings`` into
 :class:`TrainBenchSettings`. Pure torch, no ROS.
@@ -52,7 +61,7 @@ def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
     total = spec["warmup_steps"] + spec["steps"]
     base = TrainConfig.load(spec["config"])
     cfg = base.replace(batch_size=spec["batch_size"], dtype=cand.dtype, probe_every=0, snapshot_every=0,
-                       plateau_patience=0, steps=max(total, base.warmup_steps + 1))
+                       plateau_patience=0, steps=max(total, base.warmup_steps + 1), delta_source=cand.delta_source)
     ctx = dist_glue.init_distributed("cpu")
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -63,9 +72,10 @@ def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
                 losses.append(tr.train_step()["loss"])
             warm_s = time.perf_counter() - t_first
             dist_glue.barrier(ctx)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(spec["steps"]):
                 losses.append(tr.train_step()["loss"])
+            cpu_s = time.process_time() - c0
             dist_glue.barrier(ctx)
             seconds = time.perf_counter() - t0
         mean_loss = dist_glue.all_reduce_mean({"loss": losses[-1]}, ctx)["loss"]
@@ -73,6 +83,7 @@ def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
             Path(result).write_text(json.dumps({
                 "windows_per_s": spec["steps"] * cfg.batch_size / seconds, "seconds": seconds,
                 "warmup_seconds": warm_s, "final_loss": mean_loss, "losses_rank0": losses,
+                "cpu_seconds_rank0": cpu_s,
                 "threads": torch.get_num_threads(), "world_size": ctx.world_size}))
     finally:
         dist_glue.shutdown(ctx)
@@ -112,27 +123,54 @@ def _launch(cache: str, settings: TrainBenchSettings, cand: Candidate) -> dict[s
 def run_train_bench(cache: str | os.PathLike, settings: TrainBenchSettings, log=print) -> dict[str, Any]:
     """Every candidate ``rounds`` times, interleaved; returns rows with medians, ratios and loss deltas."""
     cache = str(cache)
-    runs: dict[str, list[dict[str, Any]]] = {c.name: [] for c in settings.candidates}
+    refs, extra = loss_references(settings.candidates)
+    runs: dict[str, list[dict[str, Any]]] = {c.name: [] for c in (*settings.candidates, *extra)}
     for r in range(settings.rounds):
-        for cand in settings.candidates:
+        for cand in (*settings.candidates, *(extra if r == 0 else ())):
             res = _launch(cache, settings, cand)
             runs[cand.name].append(res)
             log(f"bench --train round {r + 1}/{settings.rounds} {cand.name}: {res['windows_per_s']:.2f} windows/s,"
                 f" loss after {settings.warmup_steps + settings.steps} steps {res['final_loss']:.5f}")
     base = settings.candidates[0]
     base_wps = statistics.median(x["windows_per_s"] for x in runs[base.name])
-    base_loss = runs[base.name][0]["final_loss"]
     rows = []
-    for cand in settings.candidates:
+    for cand in (*settings.candidates, *extra):
         wps = [x["windows_per_s"] for x in runs[cand.name]]
         med = statistics.median(wps)
         loss = runs[cand.name][0]["final_loss"]
+        ref = refs[cand.delta_source]
+        ref_loss = runs[ref][0]["final_loss"]
+        rank0_windows = settings.steps * settings.batch_size / cand.ranks
+        per_cpu = statistics.median(rank0_windows / max(x["cpu_seconds_rank0"], 1e-9) for x in runs[cand.name])
         rows.append({**asdict(cand), "windows_per_s": med, "windows_per_s_runs": wps, "ratio": med / base_wps,
-                     "final_loss": loss, "loss_diff": loss - base_loss,
-                     "loss_rel_diff": abs(loss - base_loss) / max(abs(base_loss), 1e-12),
+                     "windows_per_cpu_s": per_cpu,
+                     "final_loss": loss, "loss_reference": ref, "loss_diff": loss - ref_loss,
+                     "loss_rel_diff": abs(loss - ref_loss) / max(abs(ref_loss), 1e-12),
+                     "auto_reference": cand in extra,
                      "warmup_seconds": statistics.median(x["warmup_seconds"] for x in runs[cand.name])})
     return {"settings": settings.to_dict(),
-            "cache": cache, "baseline": base.name, "rows": rows, "cpu_count": os.cpu_count()}
+            "cache": cache, "baseline": base.name, "loss_references": refs, "rows": rows,
+            "cpu_count": os.cpu_count()}
+
+
+def loss_references(candidates: tuple[Candidate, ...]) -> tuple[dict[str, str], list[Candidate]]:
+    """Per Delta-source sampler, the name of its loss reference, and the reference candidates to add.
+
+    The reference of a sampler is its first eager fp32 one-process candidate; a sampler that has none gets
+    ``eager fp32 (<sampler>) [loss reference]`` (1 thread, 1 rank), returned in the list.
+    """
+    refs: dict[str, str] = {}
+    for c in candidates:
+        if c.is_loss_reference and c.delta_source not in refs:
+            refs[c.delta_source] = c.name
+    extra = []
+    for c in candidates:
+        if c.delta_source not in refs:
+            add = Candidate(name=f"eager fp32 ({c.delta_source}) [loss reference]", dtype="float32", threads=1,
+                            ranks=1, compile=False, delta_source=c.delta_source)
+            refs[c.delta_source] = add.name
+            extra.append(add)
+    return refs, extra
 
 
 def format_train_table(result: dict[str, Any]) -> str:
@@ -140,14 +178,18 @@ def format_train_table(result: dict[str, Any]) -> str:
     s = result["settings"]
     lines = [f"pretraining throughput, train config {s['config']!r}, batch {s['batch_size']}, "
              f"{s['steps']} timed steps after {s['warmup_steps']} warm-up steps, median of {s['rounds']} "
-             f"interleaved rounds; loss after {s['warmup_steps'] + s['steps']} steps vs {result['baseline']}",
+             f"interleaved rounds (auto-added loss references: 1 run), ratios vs {result['baseline']}; loss after"
+             f" {s['warmup_steps'] + s['steps']} steps vs the eager fp32 run of the same Delta source (loss ref)",
              "",
-             "| candidate | dtype | threads x ranks | compile | windows/s | vs baseline | loss | loss diff |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| candidate | dtype | threads x ranks | compile | Delta source | windows/s | vs baseline |"
+             " windows/CPU-s (rank 0) | loss | loss diff | loss ref |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
+        ref = "itself" if r["loss_reference"] == r["name"] else r["loss_reference"]
         lines.append(f"| {r['name']} | {r['dtype']} | {r['threads']} x {r['ranks']} | {'yes' if r['compile'] else 'no'}"
-                     f" | {r['windows_per_s']:.2f} | {r['ratio']:.2f}x | {r['final_loss']:.4f} |"
-                     f" {r['loss_diff']:+.2e} |")
+                     f" | {r.get('delta_source', 'independent')} | {r['windows_per_s']:.2f} | {r['ratio']:.2f}x |"
+                     f" {r.get('windows_per_cpu_s', float('nan')):.2f} | {r['final_loss']:.4f} |"
+                     f" {r['loss_diff']:+.2e} | {ref} |")
     return "\n".join(lines)
 
 
