@@ -132,29 +132,8 @@ class PretrainStep(nn.Module):
         no_mask = torch.zeros_like(masked)
         masks = [masked, no_mask] + ([no_mask] if self.use_sync else [])
         u = m.encode(torch.cat(windows), torch.cat(masks))
-        u_t, u_s = u[:B], u[B:2 * B]
-        branches = ["plus"]
-        sources = [u_s]
-        K = masked.shape[-1]
-        ident = torch.arange(K, device=u.device).expand(B, K)
-        perms = [ident]
-        if self.use_sync:
-            branches.append("delta")
-            sources.append(u[2 * B:3 * B])
-            perms.append(ident)
-        if self.use_layout:
-            branches.append("pi")
-            sources.append(u_s)
-            perms.append(perm.to(u.device))
-        n = len(branches)
-        r = m.decode(u_t.repeat(n, 1, 1, 1), torch.cat(sources), hand_t.repeat(n), mask=masked.repeat(n, 1, 1),
-                     source_perm=torch.cat(perms) if self.use_layout else None)
-        z_hat = m.predict_latent(r)
-        errors = {name: branch_error(z_hat[i * B:(i + 1) * B], z_t, primary) for i, name in enumerate(branches)}
-        out = biview_objective(errors["plus"], errors.get("delta"), errors.get("pi"),
-                               **self.objective.objective_kwargs())
-        out.update(e_plus=errors["plus"].detach(), z_hat=z_hat[:B].detach())
-        return out
+        u_delta = u[2 * B:3 * B] if self.use_sync else None
+        return self._decode_and_score(u[:B], u[B:2 * B], u_delta, hand_t, masked, primary, z_t, perm)
 
     def _forward_partner(self, target_n: Tensor, source_n: Tensor, delta_index: Tensor, hand_t: Tensor,
                          masked: Tensor, primary: Tensor, z_t: Tensor, perm: Tensor | None) -> dict[str, Tensor]:
@@ -166,19 +145,31 @@ class PretrainStep(nn.Module):
         n_src = source_n.shape[0]
         no_mask = torch.zeros((n_src,) + tuple(masked.shape[1:]), dtype=masked.dtype, device=masked.device)
         u = m.encode(torch.cat([target_n, source_n]), torch.cat([masked, no_mask]))
-        u_t, u_src = u[:B], u[B:]
-        u_s = u_src[:B]
+        u_src = u[B:]
+        u_delta = u_src.index_select(0, delta_index.to(u.device)) if self.use_sync else None
+        return self._decode_and_score(u[:B], u_src[:B], u_delta, hand_t, masked, primary, z_t, perm)
+
+    def _decode_and_score(self, u_t: Tensor, u_s: Tensor, u_delta: Tensor | None, hand_t: Tensor, masked: Tensor,
+                          primary: Tensor, z_t: Tensor, perm: Tensor | None) -> dict[str, Tensor]:
+        """Decoder over the (target, source, perm) triples of every used branch, then the loss.
+
+        ``u_t`` (B, P, K, d) masked-target encodings, ``u_s`` (B, P, K, d) synchronized-source
+        encodings, ``u_delta`` (B, P, K, d) Delta-source encodings (None iff L_sync is off); both
+        forward paths (3B and batch-partner) end here, so they cannot differ after the encoder.
+        """
+        B = u_t.shape[0]
+        m = self.model
         K = masked.shape[-1]
-        ident = torch.arange(K, device=u.device).expand(B, K)
+        ident = torch.arange(K, device=u_t.device).expand(B, K)
         branches, sources, perms = ["plus"], [u_s], [ident]
         if self.use_sync:
             branches.append("delta")
-            sources.append(u_src.index_select(0, delta_index.to(u.device)))
+            sources.append(u_delta)
             perms.append(ident)
         if self.use_layout:
             branches.append("pi")
             sources.append(u_s)
-            perms.append(perm.to(u.device))
+            perms.append(perm.to(u_t.device))
         n = len(branches)
         r = m.decode(u_t.repeat(n, 1, 1, 1), torch.cat(sources), hand_t.repeat(n), mask=masked.repeat(n, 1, 1),
                      source_perm=torch.cat(perms) if self.use_layout else None)
