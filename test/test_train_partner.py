@@ -2,8 +2,9 @@
 
 Real tiny cache, real tiny model: the paired sampler's contract (each window once per epoch, partners
 same-session and far enough apart, one direction per pair, a pure function of (seed, step), whole
-pairs per DDP rank), the exact equivalence with the 3B path fed the partner's source, exact resume,
-and ``bench --train`` with the new sampler next to the old one.
+pairs per DDP rank), the exact equivalence with the 3B path fed the partner's source, and ``bench --train``
+with the new sampler next to the old one. Exact resume on this sampler is ``test_train_pretrain.py``'s
+exact-resume test, parametrized over the sampler.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from biview_touch_ros.schema import ConfigError
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.batches import WindowPairSampler, gather_windows, session_pairs
 from biview_touch_ros.train.cachedata import open_cache
-from biview_touch_ros.train.runlog import read_jsonl
 
 
 @pytest.fixture(scope="module")
@@ -161,40 +161,6 @@ def test_batch_partner_step_equals_the_3b_step_fed_the_partners_source(cache, tm
         if seen_extra and seen_paired:
             break
     assert seen_extra and seen_paired
-
-
-def _states(tr):
-    out = {f"model.{k}": v for k, v in tr.model.state_dict().items()}
-    out.update({f"teacher.{k}": v for k, v in tr.teacher.state_dict().items() if isinstance(v, torch.Tensor)})
-    for i, st in tr.optimizer.state_dict()["state"].items():
-        out.update({f"opt.{i}.{k}": v for k, v in st.items() if isinstance(v, torch.Tensor)})
-    return out
-
-
-def test_batch_partner_resume_equals_the_uninterrupted_run_bit_for_bit(cache, tmp_path):
-    torch.set_num_threads(1)
-    cfg = tiny_train_config(steps=8, batch_size=4, log_every=1, checkpoint_every=3, delta_source="batch_partner")
-    straight = P.Pretrainer(cache, tmp_path / "a", cfg, progress=False)
-    straight.run()
-    first = P.Pretrainer(cache, tmp_path / "b", cfg, progress=False)
-    assert first.run(stop_after=5).end_step == 5
-    del first
-    resumed = P.Pretrainer(cache, tmp_path / "b", cfg, resume=True, progress=False)
-    assert resumed.step == 5
-    resumed.run()
-    a, b = _states(straight), _states(resumed)
-    assert a.keys() == b.keys()
-    assert not [k for k in a if not torch.equal(a[k], b[k])]
-
-    def steps(run):
-        return [{k: v for k, v in r.items() if k != "windows_per_s"}
-                for r in read_jsonl(tmp_path / run / P.METRICS_FILE) if "loss" in r]
-
-    la = steps("a")
-    assert la == steps("b") and len(la) == 8 and all("delta_unpaired" in r for r in la)
-    # the sampler is part of the run's identity: an independent-Delta resume is refused
-    with pytest.raises(P.PretrainError, match="different train config"):
-        P.Pretrainer(cache, tmp_path / "b", cfg.replace(delta_source="independent"), resume=True, progress=False)
 
 
 def test_state_saved_before_the_delta_source_key_resumes_as_independent(cache, tmp_path):

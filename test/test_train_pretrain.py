@@ -61,10 +61,13 @@ def _states(tr: P.Pretrainer) -> dict[str, torch.Tensor]:
     return out
 
 
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(cache, tmp_path, dtype):
+@pytest.mark.parametrize(("dtype", "delta_source"),
+                         [("float32", "independent"), ("bfloat16", "independent"), ("float32", "batch_partner")])
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(cache, tmp_path, dtype, delta_source):
     torch.set_num_threads(1)
-    cfg = tiny(steps=8, batch_size=2, log_every=1, checkpoint_every=3, dtype=dtype)
+    # batch_partner needs whole same-session pairs: batch 4 = two pairs
+    cfg = tiny(steps=8, batch_size=2 if delta_source == "independent" else 4, log_every=1, checkpoint_every=3,
+               dtype=dtype, delta_source=delta_source)
     straight = P.Pretrainer(cache, tmp_path / "a", cfg, progress=False)
     straight.run()
     first = P.Pretrainer(cache, tmp_path / "b", cfg, progress=False)
@@ -84,12 +87,17 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_run_bit_for_bit(ca
 
     la, lb = steps("a"), steps("b")
     assert la == lb and len(la) == 8
+    assert all(("delta_unpaired" in r) == (delta_source == "batch_partner") for r in la)
     starts = [r["step"] for r in read_jsonl(tmp_path / "b" / P.METRICS_FILE) if r.get("event") == "schedule"]
     assert starts == [0, 5]  # each segment records the run's schedule when it starts
     before = read_jsonl(tmp_path / "b" / P.METRICS_FILE)
     again = P.Pretrainer(cache, tmp_path / "b", cfg, resume=True, progress=False).run()
     assert again.start_step == again.end_step == 8 and again.finished
     assert read_jsonl(tmp_path / "b" / P.METRICS_FILE) == before
+    # the Delta sampler is part of the run's identity: resuming with the other one is refused
+    other = "independent" if delta_source == "batch_partner" else "batch_partner"
+    with pytest.raises(P.PretrainError, match="different train config"):
+        P.Pretrainer(cache, tmp_path / "b", cfg.replace(delta_source=other), resume=True, progress=False)
 
 
 def test_resume_refuses_other_settings_and_missing_state(cache, tmp_path):
