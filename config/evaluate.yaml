@@ -49,3 +49,6 @@ claims:                       # claims.json (train/claims.py): holds is computed
   hidden_load_metric: hidden_load.r2  # the hidden-load claims (probe-only task hidden_load; R² differences)
   hidden_load_visibilities: [region]  # masked visibilities the hidden-load claims are made at (one entry each)
   hidden_load_no_gain_margin: 0.02    # R²: "no hidden-load gain on uncoupled tasks" holds when the CI's upper end is below this
+  # the mechanism claim hidden_load_needs_synchronized_source: R² with the synchronized source minus R² with
+  # each of these sources (entries missing from interventions.names are reported as n/a)
+  hidden_load_source_interventions: [temporal_shift, cross_session_matched_phase]

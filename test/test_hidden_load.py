@@ -188,7 +188,8 @@ def hidden_run(tmp_path_factory):
                           log=lambda *_: None)
     doc = copy.deepcopy(TINY_EVAL)
     doc["claims"].update(visibility="region", budget=0.5)
-    doc["interventions"].update(budget=0.5, visibilities=["region", "hand"], names=["paired", "zero_source"])
+    doc["interventions"].update(budget=0.5, visibilities=["region", "hand"],
+                                names=["paired", "temporal_shift", "zero_source"])
     doc["dependence"].update(methods=[])  # independent of the probe tasks (test_report covers it)
     eset = EV.EvaluateSettings.from_dict(doc, "tiny hidden-load eval")
     res = EV.run_evaluate(root / "probe", root / "eval", eset, report_dir=root / "report", log=lambda *_: None)
@@ -233,7 +234,8 @@ def test_evaluate_scores_hidden_load_with_cis_and_makes_the_claims(hidden_run):
         assert {"coupled", "uncoupled"} <= set(groups)
         assert math.isfinite(groups["coupled"]["hidden_load.r2"]["mean"])
     assert res["label_efficiency"] == {}  # no full visibility was probed
-    claims = {c["id"]: c for c in res["claims"] if "hidden_load" in c["id"]}
+    claims = {c["id"]: c for c in res["claims"] if "hidden_load" in c["id"]
+              and c["id"] != "hidden_load_needs_synchronized_source"}  # its own test below
     assert set(claims) == {"cross_completes_hidden_load_on_coupled", "pretrained_completes_hidden_load",
                            "no_hidden_load_gain_on_uncoupled"} <= set(CLAIM_IDS)
     for c in claims.values():
@@ -261,7 +263,8 @@ def test_hidden_load_claims_are_made_once_per_listed_visibility(hidden_run):
     doc = copy.deepcopy(TINY_EVAL)
     doc["claims"].update(visibility="region", budget=0.5, hidden_load_visibilities=["hand", "region"])
     eset = EV.EvaluateSettings.from_dict(doc, "tiny hidden-load eval, two claim visibilities")
-    made = [c for c in build_claims(res, eset) if "hidden_load" in c["id"]]
+    made = [c for c in build_claims(res, eset) if "hidden_load" in c["id"]
+            and c["id"] != "hidden_load_needs_synchronized_source"]
     assert [c["id"] for c in made] == ["cross_completes_hidden_load_on_coupled", "pretrained_completes_hidden_load",
                                        "no_hidden_load_gain_on_uncoupled"] * 2
     assert [", hand," in c["metric"] for c in made] == [True] * 3 + [False] * 3
@@ -275,6 +278,44 @@ def test_hidden_load_claims_are_made_once_per_listed_visibility(hidden_run):
     doc["claims"]["hidden_load_visibilities"] = ["full"]
     with pytest.raises(ConfigError, match="hidden_load_visibilities"):
         EV.EvaluateSettings.from_dict(doc, "bad claim visibility")
+
+
+def test_source_claim_is_the_paired_drop_of_the_intervention_heads(hidden_run):
+    """hidden_load_needs_synchronized_source: R²(paired) - R²(intervention) per head, one entry per
+    (visibility, listed intervention); an intervention outside the evaluated grid is reported as n/a."""
+    _, _, _, _, res = hidden_run
+    from biview_touch_ros.train.claims import build_claims
+    from biview_touch_ros.train.metrics import mean_ci
+
+    doc = copy.deepcopy(TINY_EVAL)
+    names = ["temporal_shift", "zero_source", "cross_session_mismatched_motion"]  # the last is not evaluated
+    doc["claims"].update(visibility="region", budget=0.5, hidden_load_visibilities=["hand", "region"],
+                         hidden_load_source_interventions=names)
+    doc["interventions"].update(budget=0.5)
+    eset = EV.EvaluateSettings.from_dict(doc, "tiny hidden-load eval, source claims")
+    made = [c for c in build_claims(res, eset) if c["id"] == "hidden_load_needs_synchronized_source"]
+    assert [(c["reference"], c["metric"].split(", ")[2]) for c in made] == [
+        (name, vis) for vis in ("hand", "region") for name in names]
+    iv = res["interventions"]["biview"]["test"]
+    for c in made:
+        vis = c["metric"].split(", ")[2]
+        if c["reference"] == names[-1]:
+            assert c["holds"] is None and not math.isfinite(c["value"]) and c["detail"]
+            continue
+        paired = iv["paired"][vis]["values"]["hidden_load.r2"]
+        other = iv[c["reference"]][vis]["values"]["hidden_load.r2"]
+        assert len(paired) == len(other) == 4  # draws x head seeds of the interventions budget
+        want = mean_ci([a - b for a, b in zip(paired, other, strict=True)], iv["paired"][vis]["draws"])
+        assert c["value"] == pytest.approx(want["mean"]) and c["ci_low"] == pytest.approx(want["ci_low"])
+        assert c["holds"] == (want["ci_low"] > 0) and c["rule"] == "greater" and c["n"] == 4
+        assert c["method"] == "biview" and "(R²)" in c["metric"] and "budget 0.5" in c["metric"]
+    # the evaluation's own default list (temporal_shift, cross_session_matched_phase): the second is not in the grid
+    default = [c for c in res["claims"] if c["id"] == "hidden_load_needs_synchronized_source"]
+    assert [c["reference"] for c in default] == ["temporal_shift", "cross_session_matched_phase"]
+    assert math.isfinite(default[0]["value"]) and default[1]["holds"] is None
+    doc["claims"]["hidden_load_source_interventions"] = ["paired"]
+    with pytest.raises(ConfigError, match="hidden_load_source_interventions"):
+        EV.EvaluateSettings.from_dict(doc, "the paired condition is not an intervention")
 
 
 def test_export_of_a_hidden_load_probe_writes_only_the_shipped_heads(hidden_run, tmp_path):

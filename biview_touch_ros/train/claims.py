@@ -15,7 +15,12 @@ The hidden-load claims (``cross_completes_hidden_load_on_coupled``, ``pretrained
 ``no_hidden_load_gain_on_uncoupled``) use the probe-only ``hidden_load`` task (the load of the target
 hand's hidden regions, ``data/hidden_load.py``, which on coupled tasks only the other hand can supply)
 at the claims' split / visibility / budget; their values are R² differences (R² units, not pp) and
-the no-gain margin is ``claims.hidden_load_no_gain_margin``.
+the no-gain margin is ``claims.hidden_load_no_gain_margin``. ``hidden_load_needs_synchronized_source`` is
+the mechanism test on the same target: the main backbone's hidden-load R² with the synchronized source
+minus its R² when the source is replaced (each of ``claims.hidden_load_source_interventions``: the
+other hand shifted in time, a phase-matched window of another session, ...), per head of the
+interventions budget, paired by (draw, seed). Its control is the same frozen features and heads fed a
+source that carries the task's statistics but not this moment of this session.
 
 A claim whose inputs are missing (method not probed, stage skipped) is reported with
 ``holds: null`` and the reason in ``detail``; it is never dropped.
@@ -39,7 +44,8 @@ __all__ = ["CLAIM_IDS", "build_claims"]
 CLAIM_IDS = ("pretrained_beats_random_init", "cross_beats_within_on_coupled", "no_gain_on_uncoupled",
              "l_sync_gives_shift_sensitivity", "permutation_hurts_more_than_substitution",
              "dependence_maps_recover_coupling", "calibration_ece", "cross_completes_hidden_load_on_coupled",
-             "pretrained_completes_hidden_load", "no_hidden_load_gain_on_uncoupled")
+             "pretrained_completes_hidden_load", "no_hidden_load_gain_on_uncoupled",
+             "hidden_load_needs_synchronized_source")
 
 
 def _claim(cid: str, question: str, method: str, reference: str, metric: str, stat: Mapping | None, rule: str,
@@ -97,14 +103,15 @@ def paired_difference(res: Mapping, method: str, reference: str, split: str, vis
     return mean_ci(diffs, draws) if diffs else None
 
 
-def _intervention_drop(res: Mapping, m: str, split: str, name: str, vis: str, metric: str
+def _intervention_drop(res: Mapping, m: str, split: str, name: str, vis: str, metric: str, scale: float = 100.0
                        ) -> tuple[list[float], list[int]] | None:
-    """Per head (draws x seeds, in (draw, seed) order): bAcc(paired) - bAcc(name) in pp, and the heads' draws."""
+    """Per head (draws x seeds, in (draw, seed) order): ``scale`` x (metric(paired) - metric(name)) (pp for a
+    balanced accuracy at the default scale), and the heads' draws."""
     cond = res.get("interventions", {}).get(m, {}).get(split, {})
     p, x = cond.get("paired", {}).get(vis), cond.get(name, {}).get(vis)
-    if not p or not x or "values" not in p or "values" not in x:
+    if not p or not x or metric not in p.get("values", {}) or metric not in x.get("values", {}):
         return None
-    drops = [100 * (a - b) for a, b in zip(p["values"][metric], x["values"][metric], strict=True)]
+    drops = [scale * (a - b) for a, b in zip(p["values"][metric], x["values"][metric], strict=True)]
     return drops, list(p.get("draws", [0] * len(drops)))
 
 
@@ -232,6 +239,18 @@ def _hidden_load_claims(res: Mapping, settings: EvaluateSettings, main: str, ctr
                    paired_difference(res, main, best_ref, split, vis, budget, metric, "uncoupled", scale=1.0),
                    "no_gain", margin=cs.hidden_load_no_gain_margin),
         ]
+        iv = settings.interventions
+        for name in cs.hidden_load_source_interventions:
+            drop = _intervention_drop(res, settings.main_method, iv.split, name, vis, metric, scale=1.0)
+            out.append(_claim(
+                "hidden_load_needs_synchronized_source",
+                f"Does the hidden-load readout need this moment of the other hand: does its {metric} drop when the "
+                f"synchronized source is replaced by {name} ({vis}-masked target)?",
+                settings.main_method, name,
+                f"{metric} with the synchronized source - with {name} (R²), {iv.split}, {vis}, heads of budget "
+                f"{iv.budget:g}",
+                mean_ci(*drop) if drop else None, "greater",
+                detail="paired by (draw, head seed) of the interventions budget's heads, clustered by draw"))
     return out
 
 

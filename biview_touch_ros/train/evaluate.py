@@ -166,6 +166,11 @@ CLAIMS_TABLE: dict[str, Field] = {
     "hidden_load_no_gain_margin": Field("float", lo=0.0, optional=True, default=0.02,
                                         doc="R²: 'no hidden-load gain on uncoupled tasks' holds when the CI's upper"
                                             " end is below this"),
+    "hidden_load_source_interventions": Field(
+        "list", item=Field("choice", choices=INTERVENTIONS[1:]), optional=True,
+        default=("temporal_shift", "cross_session_matched_phase"),
+        doc="interventions of the hidden_load_needs_synchronized_source claim (one entry per intervention and"
+            " hidden-load visibility): R² with the synchronized source minus R² with this source"),
 }
 
 
