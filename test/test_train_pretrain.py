@@ -124,6 +124,32 @@ def test_checkpoints_record_the_caches_frame_rate(cache, tmp_path):
     assert (control.frame_rate_hz, control.frame_rate_recorded) == (rate, True)
 
 
+def test_random_init_control_is_kept_when_identical(cache, tmp_path):
+    """Re-building the control over an identical one leaves the file (and so the cached features' stamp) alone."""
+    import os
+
+    from biview_touch_ros.train.probe import random_init_checkpoint
+
+    tr = P.Pretrainer(cache, tmp_path / "run", tiny(steps=2, batch_size=2), progress=False)
+    tr.save()
+    ref, out = tmp_path / "run" / P.CHECKPOINT_FILE, tmp_path / "controls" / "random_init.pt"
+    out.parent.mkdir()
+    random_init_checkpoint(ref, out, tr.layout, seed=1)
+    os.utime(out, ns=(1_000_000_000, 1_000_000_000))
+    random_init_checkpoint(ref, out, tr.layout, seed=1)
+    assert out.stat().st_mtime_ns == 1_000_000_000
+    random_init_checkpoint(ref, out, tr.layout, seed=2)          # another seed: other weights, rewritten
+    assert out.stat().st_mtime_ns != 1_000_000_000
+    assert load_checkpoint(out).provenance["init_seed"] == 2
+    os.utime(out, ns=(1_000_000_000, 1_000_000_000))
+    ck = load_checkpoint(ref)
+    tr.model.set_input_stats(ck.model_state["input_mean"] + 1.0, ck.model_state["input_std"])
+    tr.save()                                                    # other input statistics: rewritten
+    random_init_checkpoint(ref, out, tr.layout, seed=2)
+    assert out.stat().st_mtime_ns != 1_000_000_000
+    assert torch.equal(load_checkpoint(out).model_state["input_mean"], ck.model_state["input_mean"] + 1.0)
+
+
 @pytest.mark.parametrize("variant", ["within", "no_sync", "no_layout", "dense"])
 def test_variants_use_their_own_objective_terms(cache, tmp_path, variant):
     cfg = tiny(steps=2, batch_size=4, log_every=1, variant=variant)

@@ -590,7 +590,10 @@ def random_init_checkpoint(reference: Path, out: Path, layout: HandLayout, seed:
     """The random-init control: ``reference``'s architecture and input normalization, fresh weights.
 
     Written as a regular checkpoint (``provenance.variant = "random_init"``) so probing, evaluation
-    and the interventions treat it like any backbone.
+    and the interventions treat it like any backbone. A control already at ``out`` with the same
+    weights, input statistics, layout and frame rate is kept as it is (not rewritten), so that a
+    re-run shard, or a probe directory seeded with a copied control, reuses the features cached
+    for it (the :class:`FeatureStore` stamp is the checkpoint's size and mtime).
     """
     from biview_touch_ros.model.biview import BiViewTouch
 
@@ -599,11 +602,28 @@ def random_init_checkpoint(reference: Path, out: Path, layout: HandLayout, seed:
         torch.manual_seed(int(seed))
         model = BiViewTouch(ckpt.config, layout)
     model.set_input_stats(ckpt.model_state["input_mean"], ckpt.model_state["input_std"])
+    if out.exists() and _same_control(out, model, layout, ckpt, seed):
+        return out
     prov = {"variant": RANDOM_INIT, "kind": "random-init control (never trained)", "init_seed": int(seed),
             "reference_backbone": str(reference), "objective": ckpt.provenance.get("objective"),
             "train_config": {"steps": 0}}
     return save_checkpoint(out, model, layout, provenance=prov,
                            frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None)
+
+
+def _same_control(path: Path, model: nn.Module, layout: HandLayout, reference: Any, seed: int) -> bool:
+    """Whether the checkpoint at ``path`` is the random-init control that would be written now."""
+    try:
+        have = load_checkpoint(path)
+    except CheckpointError:
+        return False
+    want = model.state_dict()
+    rate = reference.frame_rate_hz if reference.frame_rate_recorded else None
+    return (have.provenance.get("variant") == RANDOM_INIT and have.provenance.get("init_seed") == int(seed)
+            and have.config == reference.config and have.layout.get("fingerprint") == layout.fingerprint()
+            and (have.frame_rate_hz if have.frame_rate_recorded else None) == rate
+            and have.model_state.keys() == want.keys()
+            and all(torch.equal(have.model_state[k], want[k]) for k in want))
 
 
 # ---------------------------------------------------------------------------------------- probe run
