@@ -44,3 +44,6 @@ train:
        delta_source: batch_partner}
     - {name: compile bf16 2 ranks batch-partner (gloo DDP), dtype: bfloat16, threads: 1, ranks: 2, compile: true,
        delta_source: batch_partner}
+    # the same path in fp32: the fastest where the CPU has no native bf16 (AVX2-only CPUs emulate it, ~5x slower)
+    - {name: compile fp32 2 ranks batch-partner (gloo DDP), dtype: float32, threads: 1, ranks: 2, compile: true,
+       delta_source: batch_partner}

@@ -23,7 +23,9 @@ std_floor_ratio: 0.01      # per-taxel std floor = this * median taxel std (dead
 log_every: 5              # steps between metrics-log lines
 checkpoint_every: 100     # steps between resumable training-state saves (always at the end)
 snapshot_every: 1000      # steps between kept backbone snapshots RUN/snapshots/step_NNNNNN.pt (0 = none)
-dtype: bfloat16           # float32 | bfloat16 (bf16 compute copies, fp32 master weights: train/precision.py)
+dtype: auto               # auto (bfloat16 where the CPU has AMX-BF16 / AVX512-BF16, else float32: emulated bf16
+                          # trained ~5x slower than fp32 on an AVX2-only CPU) | float32 | bfloat16 (bf16 compute
+                          # copies, fp32 master weights: train/precision.py)
 probe_every: 250          # steps between online probes (linear heads on frozen features; 0 = off)
 probe_windows: 384        # fixed windows of probe_split the online probe uses (train / score by session halves)
 probe_split: val          # cache split of the online probe (never the test split)

@@ -297,13 +297,16 @@ def test_float32_multiarray_input(tiny_ckpt: Path, start_node, probe: GraphProbe
     ready(probe, node, input_type="float32_multiarray")
     n = T + 12  # arrival stamps differ per side: a pair is released on the next frame, so 71 pairs
     left, right = frames(n, seed=7)
-    t_start = time.time_ns()
-    probe.publish_pairs(left, right, np.zeros(n, np.int64), rate_hz=60.0, input_type="float32_multiarray")
+    sent = probe.publish_pairs(left, right, np.zeros(n, np.int64), rate_hz=60.0, input_type="float32_multiarray")
     assert probe.wait_for(lambda: len(probe.snapshot()) >= 2, timeout=20.0), node.output()
     recs = probe.snapshot()
-    # headerless input is stamped on arrival with the node clock (system time here)
-    assert all(t_start <= r.stamp_ns <= time.time_ns() for r in recs)
-    assert recs[1].stamp_ns - recs[0].stamp_ns == pytest.approx(10 * DT_NS, rel=0.5)
+    # headerless input is stamped on arrival with the node clock (system time here): the window ending at
+    # pair j is stamped after pair j - 1 was sent (its sides may pair across neighbouring frames) and before
+    # we read it; load delays arrivals, never advances them, so these bounds hold on a busy machine too
+    ends = expected_ends(n - 1, 10)[:2]  # pairs 59, 69
+    assert [r.stamp_ns for r in recs[:2]] == sorted({r.stamp_ns for r in recs[:2]})  # strictly increasing
+    for rec, end in zip(recs[:2], ends, strict=True):
+        assert sent[end - 1] <= rec.stamp_ns <= time.time_ns(), (end, rec.stamp_ns, sent[end - 1], node.output())
 
 
 def test_reload_swaps_and_refuses_bad_models_and_lifecycle(tiny_ckpt: Path, start_node, probe: GraphProbe,

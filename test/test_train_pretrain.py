@@ -109,6 +109,30 @@ def test_resume_refuses_other_settings_and_missing_state(cache, tmp_path):
         P.Pretrainer(cache, tmp_path / "empty", cfg, resume=True, progress=False)
 
 
+def test_auto_dtype_is_resolved_per_cpu_recorded_and_named_on_a_mismatched_resume(cache, tmp_path, monkeypatch):
+    """``dtype: auto`` trains bf16 only with native bf16 (AMX / AVX512-BF16 flags); the run records what it used."""
+    from biview_touch_ros import runtimes
+    from biview_touch_ros.train.precision import choose_dtype
+
+    assert choose_dtype("auto", native=True) == "bfloat16" and choose_dtype("auto", native=False) == "float32"
+    assert choose_dtype("float32", native=True) == "float32" and choose_dtype("bfloat16", native=False) == "bfloat16"
+    with pytest.raises(ValueError, match="unknown compute dtype 'fp16'"):
+        choose_dtype("fp16")
+    cfg = tiny(steps=4, batch_size=4, dtype="auto")
+    for flags, want in ((frozenset({"avx2", "fma"}), "float32"), (frozenset({"avx512f", "amx_bf16"}), "bfloat16")):
+        monkeypatch.setattr(runtimes, "cpu_flags", lambda flags=flags: flags)
+        tr = P.Pretrainer(cache, tmp_path / want, cfg, progress=False)
+        assert tr.cfg.dtype == want and tr.compute_dtype == getattr(torch, want)
+        assert (tr.student_copy is None) == (want == "float32")
+        tr.run(stop_after=2)
+    # the bf16 run, resumed where auto now picks float32: refused, naming the field and the way on
+    monkeypatch.setattr(runtimes, "cpu_flags", lambda: frozenset({"avx2"}))
+    with pytest.raises(P.PretrainError, match=r"dtype: saved 'bfloat16', now 'float32' .*--dtype bfloat16"):
+        P.Pretrainer(cache, tmp_path / "bfloat16", cfg, resume=True, progress=False)
+    resumed = P.Pretrainer(cache, tmp_path / "bfloat16", cfg.replace(dtype="bfloat16"), resume=True, progress=False)
+    assert resumed.step == 2 and resumed.run().finished
+
+
 def test_checkpoints_record_the_caches_frame_rate(cache, tmp_path):
     """The backbone checkpoint carries the rate of the windows it was trained on; the random-init control keeps it."""
     from biview_touch_ros.train.probe import random_init_checkpoint

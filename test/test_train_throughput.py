@@ -155,6 +155,8 @@ def test_bench_train_runs_every_path_side_by_side_on_the_tiny_config(cache, tmp_
     assert all(r["windows_per_s"] > 0 for r in rows.values())
     assert rows["fp32 2 ranks (gloo DDP)"]["loss_rel_diff"] < 1e-4  # same global batches, reduction order only
     assert rows["bf16 copies"]["loss_rel_diff"] < 5e-2
+    from biview_touch_ros.runtimes import native_bf16  # the CPU facts that decide the winner are recorded, printed
+    assert result["cpu"]["native_bf16"] == native_bf16("torch") and "native bf16: " in text
     args.candidates = ["nope"]
     assert bench.main(args) == 2
     assert "unknown ['nope']" in capsys.readouterr().err

@@ -244,16 +244,22 @@ class GraphProbe:
         stamps_ns: np.ndarray,
         rate_hz: float,
         input_type: str = "image",
-    ) -> None:
-        """Publish (N, C) left/right frames with (N,) stamps at ``rate_hz`` (wall clock)."""
+    ) -> np.ndarray:
+        """Publish (N, C) left/right frames with (N,) stamps at ``rate_hz`` (wall clock).
+
+        Returns: (N,) int64 system time (ns, ``time.time_ns``) just before pair i's left frame was sent.
+        """
         period = 1.0 / rate_hz
         t0 = time.monotonic()
+        sent = np.zeros(len(stamps_ns), dtype=np.int64)
         for i in range(len(stamps_ns)):
+            sent[i] = time.time_ns()
             self.publish_frame("left", left[i], int(stamps_ns[i]), input_type)
             self.publish_frame("right", right[i], int(stamps_ns[i]), input_type)
             delay = t0 + (i + 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        return sent
 
     # ------------------------------------------------------------------ services
     def _call(self, srv_type: Any, name: str, request: Any, timeout: float) -> Any:

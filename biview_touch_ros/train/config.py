@@ -15,7 +15,7 @@ from biview_touch_ros.schema import ConfigError, Field, Settings, fail
 __all__ = ["DELTA_SOURCES", "DTYPES", "VARIANTS", "ConfigError", "TrainConfig"]
 
 VARIANTS = ("cross", "dense", "within", "no_sync", "no_layout")
-DTYPES = ("float32", "bfloat16")
+DTYPES = ("auto", "float32", "bfloat16")
 DELTA_SOURCES = ("independent", "batch_partner")  #: the Delta-source samplers of train/batches.py
 
 
@@ -66,7 +66,9 @@ class TrainConfig(Settings):
         "log_every": Field("int", lo=1, doc="steps between metrics-log lines"),
         "checkpoint_every": Field("int", lo=1, doc="steps between resumable training-state saves"),
         "snapshot_every": Field("int", lo=0, doc="steps between kept backbone snapshots (0 = none)"),
-        "dtype": Field("choice", choices=DTYPES, doc="compute dtype (bf16 compute copies, fp32 master weights)"),
+        "dtype": Field("choice", choices=DTYPES,
+                       doc="compute dtype: auto (bfloat16 where the CPU has AMX-BF16 / AVX512-BF16, else float32)"
+                           " | float32 | bfloat16 (bf16 compute copies, fp32 master weights)"),
         "probe_every": Field("int", lo=0, doc="steps between online probes (0 = off)"),
         "probe_windows": Field("int", lo=8, doc="fixed windows of probe_split the online probe uses"),
         "probe_split": Field("str", doc="cache split of the online probe (never the test split)"),

@@ -22,9 +22,29 @@ import copy
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ComputeCopy", "resolve_dtype"]
+from biview_touch_ros.runtimes import native_bf16
+
+__all__ = ["AUTO", "ComputeCopy", "choose_dtype", "resolve_dtype"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: settings value: bf16 compute copies where the CPU has native bf16 arithmetic, else fp32
+AUTO = "auto"
+
+
+def choose_dtype(name: str, native: bool | None = None) -> str:
+    """The compute dtype a run uses for the settings value ``name``.
+
+    ``"auto"`` -> ``"bfloat16"`` where the CPU computes bf16 natively (AMX-BF16 / AVX512-BF16 in
+    ``/proc/cpuinfo``, :func:`biview_touch_ros.runtimes.native_bf16`), else ``"float32"``: without
+    them bf16 is emulated and pretraining the small config ran ~5x *slower* than fp32 (Zen 3, AVX2
+    only: 2.3 vs 11.0 windows/s within-hand, one core). ``native`` overrides the CPU check (tests).
+    ``"float32"`` / ``"bfloat16"`` pass through; anything else is a ValueError.
+    """
+    if name == AUTO:
+        has_bf16 = native_bf16("torch") if native is None else bool(native)
+        return "bfloat16" if has_bf16 else "float32"
+    resolve_dtype(name)
+    return name
 
 
 def resolve_dtype(name: str) -> torch.dtype:

@@ -31,7 +31,8 @@ drawn jointly with the batch; unpaired windows get an independent, separately en
 logged as ``delta_unpaired``).
 
 Run length: ``steps`` or ``epochs`` of the split (the LR and EMA cosines span it). Precision:
-``dtype: bfloat16`` computes forward and backward on bf16 copies of the student and the teacher,
+``dtype: bfloat16`` computes forward and backward on bf16 copies of the student and the teacher
+(``auto``: bfloat16 only where the CPU has native bf16, else float32; the resolved dtype is recorded),
 with the optimizer, clipping and EMA on fp32 masters (``train/precision.py``).
 
 Multi-process: ``torchrun --nproc-per-node N -m biview_touch_ros.cli pretrain ...`` (or the
@@ -73,10 +74,10 @@ from biview_touch_ros.train.batches import (
     step_seed,
 )
 from biview_touch_ros.train.cachedata import CacheView, open_cache
-from biview_touch_ros.train.config import TrainConfig
+from biview_touch_ros.train.config import DTYPES, TrainConfig
 from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
 from biview_touch_ros.train.plots import plot_convergence, plot_loss_curve
-from biview_touch_ros.train.precision import ComputeCopy, resolve_dtype
+from biview_touch_ros.train.precision import AUTO, ComputeCopy, choose_dtype, resolve_dtype
 from biview_touch_ros.train.runlog import MetricsLog, provenance, read_jsonl, write_json
 from biview_touch_ros.train.step import PretrainStep, random_derangements
 
@@ -93,6 +94,17 @@ TEACHER_INIT_LIMIT = 0.01  # a run whose EMA keeps more of the teacher's random 
 
 class PretrainError(RuntimeError):
     """Pretraining cannot start or resume (bad cache, mismatched state file, ...)."""
+
+
+def _identity_difference(saved: Any, now: Any) -> str:
+    """What differs between a saved and the current identity entry, key by key where both are mappings."""
+    if not (isinstance(saved, dict) and isinstance(now, dict)):
+        return f"saved {saved!r}, now {now!r}"
+    keys = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    text = "; ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in keys)
+    if "dtype" in keys:
+        text += f" (dtype {AUTO!r} picks per CPU: pass --dtype {saved.get('dtype')} to continue this run)"
+    return text
 
 
 # ---------------------------------------------------------------------------------------- pieces
@@ -197,6 +209,8 @@ class Pretrainer:
     def __init__(self, cache: str | Path, run_dir: str | Path, cfg: TrainConfig, layout: HandLayout | None = None,
                  resume: bool = False, ctx: dist_glue.DistContext | None = None, progress: bool = True,
                  compile: bool = False) -> None:
+        # the settings' dtype as this run computes it (auto: per this CPU), recorded in the run's identity
+        cfg = cfg.replace(dtype=choose_dtype(cfg.dtype))
         self.cfg = cfg
         self.ctx = ctx or dist_glue.init_distributed("cpu")
         self.layout = layout or HandLayout.default()
@@ -318,10 +332,8 @@ class Pretrainer:
             if key == "train_config" and isinstance(saved, dict):  # states from before the key existed
                 saved = {"delta_source": "independent", **saved}
             if saved != want:
-                raise PretrainError(
-                    f"--resume: {path} was written with a different {key.replace('_', ' ')}:"
-                    f" saved {st.get(key)!r}, now {want!r}; resume needs identical settings and data"
-                )
+                raise PretrainError(f"--resume: {path} was written with a different {key.replace('_', ' ')}:"
+                                    f" {_identity_difference(saved, want)}; resume needs identical settings and data")
         if st.get("world_size") != self.ctx.world_size:
             log.warning("resuming a %s-process run with %s processes: batches are identical, floating-point "
                         "reduction order is not", st.get("world_size"), self.ctx.world_size)
@@ -660,7 +672,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=float, help="override the run length in epochs of the split")
     parser.add_argument("--batch-size", type=int, help="override the global batch size")
     parser.add_argument("--seed", type=int, help="override the seed")
-    parser.add_argument("--dtype", choices=("float32", "bfloat16"), help="override the compute dtype")
+    parser.add_argument("--dtype", choices=DTYPES,
+                        help="override the compute dtype (auto: bfloat16 where the CPU has native bf16, else float32)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
     parser.add_argument("--stop-after", type=int, metavar="STEP",
                         help="stop at this step (schedules still span the run; continue later with --resume)")
@@ -700,7 +713,7 @@ def main(args: argparse.Namespace) -> int:
     if ctx.is_main:
         state = ("finished" if result.finished else
                  f"stopped at step {result.end_step}/{result.total_steps} ({result.stop_reason})")
-        print(f"pretrain {cfg.variant}: {state}; steps {result.start_step}->{result.end_step} in "
+        print(f"pretrain {cfg.variant} ({trainer.cfg.dtype}): {state}; steps {result.start_step}->{result.end_step} in "
               f"{result.seconds:.1f} s ({result.windows_per_s:.2f} windows/s); loss "
               f"{result.final.get('loss', float('nan')):.4f}; collapse warnings {result.collapse_warnings};"
               f" checkpoint {Path(args.out) / CHECKPOINT_FILE}")

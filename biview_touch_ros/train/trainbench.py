@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from biview_touch_ros.bench_settings import Candidate, TrainBenchSettings
+from biview_touch_ros.runtimes import ISA_FLAGS, cpu_flags, native_bf16
 
 __all__ = ["Candidate", "TrainBenchError", "TrainBenchSettings", "format_train_table", "run_train_bench"]
 
@@ -150,7 +151,22 @@ def run_train_bench(cache: str | os.PathLike, settings: TrainBenchSettings, log=
                      "warmup_seconds": statistics.median(x["warmup_seconds"] for x in runs[cand.name])})
     return {"settings": settings.to_dict(),
             "cache": cache, "baseline": base.name, "loss_references": refs, "rows": rows,
-            "cpu_count": os.cpu_count()}
+            "cpu_count": os.cpu_count(), "cpu": cpu_facts()}
+
+
+def cpu_facts() -> dict[str, Any]:
+    """What decides which candidate wins here: the CPU model, its vector / matrix ISA flags, native bf16."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+                break
+    except OSError:
+        pass
+    return {"model": model, "isa": sorted(f for f in ISA_FLAGS if f in cpu_flags()),
+            "native_bf16": native_bf16("torch")}
 
 
 def loss_references(candidates: tuple[Candidate, ...]) -> tuple[dict[str, str], list[Candidate]]:
@@ -180,6 +196,7 @@ def format_train_table(result: dict[str, Any]) -> str:
              f"{s['steps']} timed steps after {s['warmup_steps']} warm-up steps, median of {s['rounds']} "
              f"interleaved rounds (auto-added loss references: 1 run), ratios vs {result['baseline']}; loss after"
              f" {s['warmup_steps'] + s['steps']} steps vs the eager fp32 run of the same Delta source (loss ref)",
+             *_cpu_line(result.get("cpu")),
              "",
              "| candidate | dtype | threads x ranks | compile | Delta source | windows/s | vs baseline |"
              " windows/CPU-s (rank 0) | loss | loss diff | loss ref |",
@@ -191,6 +208,13 @@ def format_train_table(result: dict[str, Any]) -> str:
                      f" {r.get('windows_per_cpu_s', float('nan')):.2f} | {r['final_loss']:.4f} |"
                      f" {r['loss_diff']:+.2e} | {ref} |")
     return "\n".join(lines)
+
+
+def _cpu_line(cpu: dict[str, Any] | None) -> list[str]:
+    if not cpu:
+        return []
+    return [f"CPU: {cpu.get('model') or 'unknown'}; native bf16: {'yes' if cpu.get('native_bf16') else 'no'}"
+            f" (flags: {', '.join(cpu.get('isa', [])) or 'none'})"]
 
 
 def main(argv: list[str] | None = None) -> int:
