@@ -358,6 +358,13 @@ def test_same_seed_same_bytes_different_seed_different(tmp_path: Path, small_cor
         assert [p for _, p in a[k]] != [p for _, p in c[k]], k
 
 
+#: _content_digest of the a4f0c83 generator's corpus_small (bar_lift, dual_inserts), per CPU it was measured on
+PRE_REFACTOR_DIGESTS = {
+    "AVX-512 (the machines of the sessions before 2026-12-23)": "5f4bd006a2f02aa7",
+    "AVX2 only (AMD EPYC, Zen 3; a4f0c83 re-run there on 2026-12-23)": "57dd4ea0ebe93398",
+}
+
+
 def _content_digest(out: Path) -> str:
     """Short sha256 of what a corpus holds: each session's metadata, every message (topic, log time, bytes) in
     bag order, and corpus_stats.json (not the storage files, whose framing belongs to rosbags)."""
@@ -377,8 +384,10 @@ def _content_digest(out: Path) -> str:
 def test_generated_content_matches_the_pre_refactor_generator(tmp_path: Path) -> None:
     # Regression pin, measured with the generator of commit a4f0c83 (before the corpus config became
     # CorpusSettings and the task openings one function): the same config must write the same corpus.
+    # The bytes depend on the CPU class (a4f0c83 itself writes other last bits on an AVX2-only CPU than on
+    # the AVX-512 ones; most likely numpy's CPU-dispatched kernels), so the pin is its digest per class.
     generate_corpus("corpus_small.yaml", tmp_path, tasks=["bar_lift", "dual_inserts"], progress=False)
-    assert _content_digest(tmp_path) == "5f4bd006a2f02aa7"
+    assert _content_digest(tmp_path) in PRE_REFACTOR_DIGESTS.values()
 
 
 def test_interrupted_write_leaves_no_bag_and_resume_keeps_complete_bags(tmp_path: Path,

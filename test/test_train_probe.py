@@ -250,10 +250,18 @@ def test_a_controls_shard_can_run_before_the_backbones_and_must_share_their_inpu
                  part="backbones", random_init=False)
     merged = PR.merge_parts(out, log=lambda *_: None)
     assert {"random_init", "raw_mlp", "biview"} == set(merged["methods"])
-    # a backbone trained with other input statistics cannot be compared with that control
+    # statistics equal up to float rounding (a corpus generated on another CPU class) still match the control
     other = pretrain_tiny(cache, tmp_path / "other_stats", "cross")
     ck = torch.load(other, weights_only=True)
-    ck["model"]["input_std"] = ck["model"]["input_std"] * 2.0
+    stats = {k: ck["model"][k].clone() for k in ("input_mean", "input_std")}
+    ck["model"]["input_mean"] = stats["input_mean"] * (1.0 + 1e-7)
+    torch.save(ck, other)
+    (out / "probe.part-backbones.json").unlink()
+    PR.run_probe(cache, out, {"biview": other}, [], cheap, progress=False, log=lambda *_: None,
+                 part="backbones", random_init=False)
+    assert "biview" in PR.merge_parts(out, log=lambda *_: None)["methods"]
+    # a backbone trained with other input statistics cannot be compared with that control
+    ck["model"]["input_std"] = stats["input_std"] * (1.0 + 10 * PR.STATS_RTOL)
     torch.save(ck, other)
     (out / "probe.part-backbones.json").unlink()
     PR.run_probe(cache, out, {"biview": other}, [], cheap, progress=False, log=lambda *_: None,

@@ -67,6 +67,10 @@ from biview_touch_ros.train.readouts import PROBE_ONLY_TASKS, PROBE_TASKS, READO
 from biview_touch_ros.train.runlog import provenance, write_json
 
 PROBE_FILE = "probe.json"
+#: relative tolerance of the control-vs-backbone input-statistics check: the same cache split, seed and
+#: stats_windows give the same statistics up to float rounding, but a corpus generated on another CPU class
+#: (AVX2 vs AVX-512) differs in the last bits (measured: ~1e-7 relative in the statistics)
+STATS_RTOL = 1e-5
 RANDOM_INIT = "random_init"
 
 
@@ -844,7 +848,7 @@ def _check_control_stats(methods: Mapping[str, Any]) -> None:
             continue
         other = load_checkpoint(m["backbone"])
         for key in ("input_mean", "input_std"):
-            if not torch.equal(ref.model_state[key], other.model_state[key]):
+            if not torch.allclose(ref.model_state[key], other.model_state[key], rtol=STATS_RTOL, atol=0.0):
                 raise ProbeError(f"the random-init control ({control[0]['backbone']}) has another {key} than"
                                  f" backbone {name!r} ({m['backbone']}): build the control from a checkpoint"
                                  " trained on the same cache split, seed and stats_windows")
