@@ -127,18 +127,28 @@ class RuntimeCheckError(ValueError):
 
 
 # ============================================================================== machine facts
-@functools.lru_cache(maxsize=1)
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags from ``/proc/cpuinfo`` (empty where there is none)."""
+@functools.lru_cache(maxsize=4)
+def _cpuinfo_field(*keys: str) -> str:
+    """The first ``/proc/cpuinfo`` value of any of ``keys`` ("" where there is none)."""
     try:
         text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
     except OSError:
-        return frozenset()
+        return ""
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            return frozenset(value.split())
-    return frozenset()
+        if key.strip() in keys:
+            return value.strip()
+    return ""
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from ``/proc/cpuinfo`` (empty where there is none)."""
+    return frozenset(_cpuinfo_field("flags", "Features").split())
+
+
+def cpu_model() -> str:
+    """The CPU's model name from ``/proc/cpuinfo`` ("" where there is none)."""
+    return _cpuinfo_field("model name")
 
 
 @functools.lru_cache(maxsize=1)

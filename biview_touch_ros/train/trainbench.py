@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from biview_touch_ros.bench_settings import Candidate, TrainBenchSettings
-from biview_touch_ros.runtimes import ISA_FLAGS, cpu_flags, native_bf16
+from biview_touch_ros.runtimes import ISA_FLAGS, cpu_flags, cpu_model, native_bf16
 
 __all__ = ["Candidate", "TrainBenchError", "TrainBenchSettings", "format_train_table", "run_train_bench"]
 
@@ -156,16 +156,7 @@ def run_train_bench(cache: str | os.PathLike, settings: TrainBenchSettings, log=
 
 def cpu_facts() -> dict[str, Any]:
     """What decides which candidate wins here: the CPU model, its vector / matrix ISA flags, native bf16."""
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                model = value.strip()
-                break
-    except OSError:
-        pass
-    return {"model": model, "isa": sorted(f for f in ISA_FLAGS if f in cpu_flags()),
+    return {"model": cpu_model(), "isa": sorted(f for f in ISA_FLAGS if f in cpu_flags()),
             "native_bf16": native_bf16("torch")}
 
 
