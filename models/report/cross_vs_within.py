@@ -55,7 +55,8 @@ def main() -> str:
     coupled = ev.get("task_coupled", {})
     tasks = sorted(t for t in lab["biview"][SPLIT][vis][bud] if t not in GROUPS)
     out += [f"## phase bAcc difference per task ({vis}, budget {bud})", "",
-            "| task | coupled | " + " | ".join(f"{a} − {b}" for a, b in PAIRS) + " |", "|---|---|" + "---|" * len(PAIRS)]
+            "| task | coupled | " + " | ".join(f"{a} − {b}" for a, b in PAIRS) + " |",
+            "|---|---|" + "---|" * len(PAIRS)]
     for t in tasks:
         cells = [cell(paired_difference(ev, a, b, SPLIT, vis, bud, "phase.bacc", t, scale=100.0)) for a, b in PAIRS]
         out.append(f"| {t} | {'yes' if coupled.get(t) else 'no'} | " + " | ".join(cells) + " |")

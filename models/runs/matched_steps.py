@@ -76,7 +76,7 @@ def main(argv: list[str], root: Path = HERE) -> int:
         lines.append("| random-init control | " + " | ".join(fmt(v) for v in ctrl) + " |" + " |" * (len(runs) - 1))
         final = [mean([p[key] for p in data[r] if ranges[-1][0] < p["step"] <= ranges[-1][1]]) for r in runs]
         gains = ", ".join(f"{r} {fmt(None if f is None or c is None else f - c, True)}"
-                          for r, f, c in zip(runs, final, ctrl))
+                          for r, f, c in zip(runs, final, ctrl, strict=True))
         lines += ["", f"Gain over its own random-init control in the last range: {gains}.", ""]
     (root / "matched_steps.md").write_text("\n".join(lines) + "\n")
     _plot(data, runs, root)
@@ -91,7 +91,7 @@ def _plot(data: dict, runs: list[str], root: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(TASKS), figsize=(6 * len(TASKS), 4))
-    for ax, task in zip(axes, TASKS):
+    for ax, task in zip(axes, TASKS, strict=True):
         key = f"probe_{task}"
         for i, r in enumerate(runs):
             pts = data[r]
