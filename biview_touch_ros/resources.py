@@ -77,13 +77,13 @@ def model_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
 
 
 def load_yaml(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
-    """Parse a YAML file; a syntax error becomes ``error("<path>: not valid YAML: ...")``."""
+    """Parse a UTF-8 YAML file; a syntax error or undecodable bytes become ``error("<path>: not valid YAML: ...")``."""
     import yaml
 
     p = Path(path)
     try:
-        return yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
+        return yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise error(f"{p}: not valid YAML: {exc}") from exc
 
 

@@ -51,6 +51,7 @@ import yaml
 
 from biview_touch_ros.data import cdr
 from biview_touch_ros.frame_faults import DropCounts
+from biview_touch_ros.resources import load_yaml
 from biview_touch_ros.schema import ConfigError
 
 if TYPE_CHECKING:
@@ -684,10 +685,7 @@ def _load_metadata_yaml(bagdir: Path) -> dict[str, Any]:
             f"bag directory {bagdir} has no metadata.yaml (expected a rosbag2 bag directory; contents: "
             f"{present or 'empty'}){hint}"
         )
-    try:
-        doc = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise MetadataError(f"{meta_path} is not valid YAML ({exc})") from None
+    doc = load_yaml(meta_path, MetadataError)
     if not isinstance(doc, dict) or not isinstance(doc.get("rosbag2_bagfile_information"), dict):
         raise MetadataError(f"{meta_path}: expected a top-level 'rosbag2_bagfile_information' mapping")
     info = doc["rosbag2_bagfile_information"]
