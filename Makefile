@@ -27,8 +27,9 @@ lint: venv
 	$(BIN)/ruff check .
 
 # pytest exit code 5 means "no tests collected": that is a failure here, never a success.
+# --durations=20 lists the slowest tests at the end of every run (where the suite's time goes).
 test: lint
-	$(BIN)/python -m pytest -q -rs $(PYTEST_ARGS) test; rc=$$?; \
+	$(BIN)/python -m pytest -q -rs --durations=20 $(PYTEST_ARGS) test; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 clean:

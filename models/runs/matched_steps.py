@@ -1,6 +1,6 @@
 """Matched-step comparison of the runs' online probes (writes matched_steps.md / .png next to this file).
 
-usage: python models/runs/matched_steps.py [RUN ...]     (default: cross20 within20, the first is the reference)
+usage: python models/runs/matched_steps.py [RUN ...]   (default: cross20 nosync20 within20; the first is the reference)
 
 Every cell is read from the runs' ``metrics.jsonl`` (``online_probe`` events, written by
 ``biview-touch pretrain``; nothing typed in). The online probe is a ridge head on frozen pooled
@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-RUNS = ["cross20", "within20"]
+RUNS = ["cross20", "nosync20", "within20"]
 TASKS = ["phase", "contact"]
 N_RANGES = 4
 

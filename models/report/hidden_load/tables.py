@@ -17,9 +17,10 @@ from biview_touch_ros.train.claims import paired_difference
 
 HERE = Path(__file__).resolve().parent
 SPLIT = "test"
-METHODS = ["biview", "within/bilateral", "within/per_hand", "random_init", "raw_mlp"]
+METHODS = ["biview", "no_sync", "within/bilateral", "within/per_hand", "random_init", "raw_mlp"]
+# no_sync (the length-matched no-L_sync ablation) where the evaluation has it: does the readout need L_sync?
 PAIRS = [("biview", "within/bilateral"), ("biview", "random_init"), ("within/bilateral", "random_init"),
-         ("biview", "raw_mlp")]
+         ("biview", "raw_mlp"), ("biview", "no_sync"), ("no_sync", "within/bilateral")]
 VISIBILITIES = ["hand", "region"]
 BUDGETS = ["0.05", "0.25"]
 GROUPS = ["all", "coupled", "uncoupled"]
