@@ -179,6 +179,9 @@ def test_bench_train_runs_batch_partner_candidates_against_a_same_sampler_refere
     yaml_path.write_text(
         "extends: bench.yaml\n"
         "train:\n"
+        "  batch_size: 4\n"  # fewer, smaller steps than the shipped settings (suite time); 2 pairs per batch
+        "  warmup_steps: 1\n"
+        "  steps: 2\n"
         "  candidates:\n"
         "    - {name: eager fp32, dtype: float32, threads: 1, ranks: 1, compile: false}\n"
         "    - {name: bf16 partner, dtype: bfloat16, threads: 1, ranks: 1, compile: false,"

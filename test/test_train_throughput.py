@@ -143,9 +143,12 @@ def test_online_probe_scores_by_session_halves(cache):
 
 def test_bench_train_runs_every_path_side_by_side_on_the_tiny_config(cache, tmp_path, capsys):
     out = tmp_path / "train_bench.json"
-    args = argparse.Namespace(bench_config=None, configs=None, dtypes=None, batch_sizes=None, max_seconds=None,
-                              checkpoint=None, threads=None, json=str(out), train=str(cache), train_config="tiny",
-                              rounds=1, candidates=["eager fp32", "bf16 copies", "fp32 2 ranks (gloo DDP)"])
+    yaml_path = tmp_path / "bench_small_steps.yaml"  # the shipped bench.yaml with fewer, smaller steps (suite time)
+    yaml_path.write_text("extends: bench.yaml\ntrain:\n  batch_size: 4\n  warmup_steps: 1\n  steps: 2\n")
+    args = argparse.Namespace(bench_config=str(yaml_path), configs=None, dtypes=None, batch_sizes=None,
+                              max_seconds=None, checkpoint=None, threads=None, json=str(out), train=str(cache),
+                              train_config="tiny", rounds=1,
+                              candidates=["eager fp32", "bf16 copies", "fp32 2 ranks (gloo DDP)"])
     assert bench.main(args) == 0
     text = capsys.readouterr().out
     assert "| eager fp32 |" in text and "| fp32 2 ranks (gloo DDP) |" in text
