@@ -77,10 +77,9 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import yaml
 
 from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import load_settings
+from biview_touch_ros.resources import load_settings, parse_yaml
 from biview_touch_ros.schema import ConfigError, Field, Settings, fail
 
 __all__ = [
@@ -689,8 +688,8 @@ def build_from_csv(path: str | os.PathLike, hand: str = "left", name: str | None
 def _scalar(s: str) -> str:
     """A YAML plain scalar if it reads back as the same string, else double-quoted."""
     try:
-        plain_ok = yaml.safe_load(f"k: {s}") == {"k": s} and not any(ch in s for ch in ",[]{}#")
-    except yaml.YAMLError:
+        plain_ok = parse_yaml(f"k: {s}", "a layout scalar") == {"k": s} and not any(ch in s for ch in ",[]{}#")
+    except ValueError:
         plain_ok = False
     return s if plain_ok else '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 

@@ -76,15 +76,27 @@ def model_path(name: str, explicit: str | os.PathLike | None = None) -> Path:
     return find_share_file(Path("models") / name, explicit)
 
 
-def load_yaml(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
-    """Parse a UTF-8 YAML file; a syntax error or undecodable bytes become ``error("<path>: not valid YAML: ...")``."""
+def parse_yaml(text: str, where: str, error: type[Exception] = ValueError) -> Any:
+    """Parse YAML text, the project's one YAML parser: a syntax error becomes ``error("<where>: not valid YAML: ...")``.
+
+    ``where`` names the text's origin (a file, a bag's embedded metadata) for the message.
+    """
     import yaml
 
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise error(f"{where}: not valid YAML: {exc}") from exc
+
+
+def load_yaml(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
+    """Parse a UTF-8 YAML file; a syntax error or undecodable bytes become ``error("<path>: not valid YAML: ...")``."""
     p = Path(path)
     try:
-        return yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
         raise error(f"{p}: not valid YAML: {exc}") from exc
+    return parse_yaml(text, str(p), error)
 
 
 def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -524,3 +524,11 @@ def test_all_errors_are_bag_errors() -> None:
     for cls in (BagNotFoundError, CorruptBagError, MissingMetadataError, MissingTopicError, NoGloveTopicsError,
                 TaxelWidthError, UnsupportedBagError, UnsupportedMessageTypeError, WrongEncodingError):
         assert issubclass(cls, bagio.BagError) and issubclass(cls, ValueError)
+
+
+def test_embedded_metadata_yaml_goes_through_the_one_parser_and_names_its_origin():
+    """A file's embedded rosbag2 metadata is parsed by resources.parse_yaml: errors say where, as MetadataError."""
+    text = yaml.safe_dump({"rosbag2_bagfile_information": {"version": 9, "custom_data": {"k": "v"}}})
+    assert bagio._custom_from_yaml_text(text, "x.mcap") == (9, {"k": "v"})
+    with pytest.raises(bagio.MetadataError, match=r"^x\.mcap: embedded rosbag2 metadata: not valid YAML"):
+        bagio._custom_from_yaml_text("a: [1,", "x.mcap")

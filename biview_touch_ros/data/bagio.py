@@ -47,11 +47,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
 
 from biview_touch_ros.data import cdr
 from biview_touch_ros.frame_faults import DropCounts
-from biview_touch_ros.resources import load_yaml
+from biview_touch_ros.resources import load_yaml, parse_yaml
 from biview_touch_ros.schema import ConfigError
 
 if TYPE_CHECKING:
@@ -297,10 +296,7 @@ def _parse_session(custom: dict[str, str], where: str) -> dict[str, Any] | None:
 
 def _custom_from_yaml_text(text: str, where: str) -> tuple[int | None, dict[str, str]]:
     """(version, custom_data) from a serialized rosbag2 metadata YAML (embedded in a file)."""
-    try:
-        doc = yaml.safe_load(text) or {}
-    except yaml.YAMLError as exc:
-        raise MetadataError(f"{where}: embedded rosbag2 metadata is not valid YAML ({exc})") from None
+    doc = parse_yaml(text, f"{where}: embedded rosbag2 metadata", MetadataError) or {}
     if isinstance(doc, dict) and "rosbag2_bagfile_information" in doc:
         doc = doc["rosbag2_bagfile_information"]
     if not isinstance(doc, dict):
