@@ -28,8 +28,11 @@ lint: venv
 
 # pytest exit code 5 means "no tests collected": that is a failure here, never a success.
 # --durations=20 lists the slowest tests at the end of every run (where the suite's time goes).
+# Two pytest-xdist workers (one per core; DDS tests spend most of their time waiting), whole files per
+# worker (--dist loadfile: a module's fixtures are built once); PYTEST_WORKERS=0 runs in this process.
+PYTEST_WORKERS ?= 2
 test: lint
-	$(BIN)/python -m pytest -q -rs --durations=20 $(PYTEST_ARGS) test; rc=$$?; \
+	$(BIN)/python -m pytest -q -rs --durations=20 -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS) test; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 clean:

@@ -1,7 +1,7 @@
 # BiView-Touch "tiny" config: for unit tests only (fast on 2 cores), same code path.
 name: tiny
 window: 60            # T, frames per window
-patch_len: 5          # CrossFormer segment length -> P = window / patch_len = 12
+patch_len: 10         # CrossFormer segment length -> P = window / patch_len = 6 (the small config's layout)
 d_e: 16               # encoder width
 d_d: 16               # decoder width
 enc_heads: 2

@@ -17,15 +17,22 @@ os.environ["ROS_LOG_DIR"] = str(_ROS_HOME / "log")
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
-# distinct domain ids per test (and per xdist worker if used); 0 is left to the user's own graph
-_worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0").lstrip("gw") or "0"
-_domain_ids = itertools.count(10 + 40 * int(_worker))
+# distinct domain ids per test; under pytest-xdist (`make test` runs 2 workers) each worker cycles through
+# its own disjoint block of ids in 10..209, so two tests running at once never share a DDS domain.
+# 0-9 are left to the user's own graph (Fast DDS allows ids up to 232).
+_worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").lstrip("gw") or "0")
+_workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+_DOMAIN_BLOCK = 200 // _workers
+if _worker >= _workers or _DOMAIN_BLOCK < 1:
+    raise RuntimeError(f"conftest: xdist worker {_worker} of {_workers}: no ROS_DOMAIN_ID block left "
+                       "(at most 200 workers)")
+_domain_ids = itertools.count()
 
 
 @pytest.fixture
 def ros_domain_id(monkeypatch: pytest.MonkeyPatch) -> int:
     """A ROS_DOMAIN_ID of this test's own, set in the environment (child processes inherit it)."""
-    dom = next(_domain_ids) % 200 + 10
+    dom = 10 + _worker * _DOMAIN_BLOCK + next(_domain_ids) % _DOMAIN_BLOCK
     monkeypatch.setenv("ROS_DOMAIN_ID", str(dom))
     return dom
 

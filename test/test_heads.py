@@ -116,7 +116,7 @@ def test_task_subsets_and_bad_tasks(tiny: ModelConfig) -> None:
 def test_bad_input_shapes(tiny: ModelConfig) -> None:
     heads = ReadoutHeads(tiny, tiny.num_patches, K)
     r_lr, r_rl = _inputs(tiny, B=2)
-    with pytest.raises(ValueError, match=r"r_rl must be \(B, 12, 11, 16\)"):
+    with pytest.raises(ValueError, match=rf"r_rl must be \(B, {tiny.num_patches}, 11, 16\)"):
         heads(r_lr, r_rl[..., :8])
     with pytest.raises(ValueError, match="batch"):
         heads(r_lr, r_rl[:1])
@@ -183,7 +183,7 @@ def test_heads_on_real_tiny_backbone_features_and_learn(tiny: ModelConfig) -> No
     labels = torch.tensor([[0, 2], [3, 1], [4, 5], [1, 0]])
     opt = torch.optim.Adam(heads.parameters(), lr=1e-2)
     losses = []
-    for _ in range(15):
+    for _ in range(60):  # the P = 6 features sit near ln 4 for ~30 steps before the 8 labels are fitted
         loss = torch.nn.functional.cross_entropy(heads(r_lr, r_rl)["phase"].reshape(-1, 6), labels.reshape(-1))
         opt.zero_grad()
         loss.backward()

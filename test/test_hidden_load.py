@@ -324,9 +324,9 @@ def test_export_of_a_hidden_load_probe_writes_only_the_shipped_heads(hidden_run,
                                    max_steps=3)
     path = PR.export_checkpoint(tmp_path / "x.pt", backbones["biview"], root / "probe", open_cache(cache), settings,
                                 HandLayout.default(), record, name="biview", log=lambda *_: None)
-    heads = load_checkpoint(path).heads
+    heads, cfg = load_checkpoint(path).heads, load_checkpoint(path).config
     assert not any("hidden_load" in k for k in heads["state_dict"])
-    assert set(heads["state_dict"]) == set(ReadoutHeads(load_checkpoint(path).config, 12, 11).state_dict())
+    assert set(heads["state_dict"]) == set(ReadoutHeads(cfg, cfg.num_patches, 11).state_dict())
 
 
 def test_shipped_checkpoint_file_is_untouched():

@@ -196,7 +196,7 @@ def test_normalize_and_input_stats(tiny: ModelConfig, layout: HandLayout) -> Non
 
 # ---------------------------------------------------------------------------------------- config
 def test_config_round_trip_and_replace(tiny: ModelConfig, tmp_path) -> None:
-    assert tiny.num_patches == 12
+    assert tiny.num_patches == tiny.window // tiny.patch_len == 6
     assert isinstance(tiny.heads, HeadsConfig) and tiny.heads.horizons_ms == (100, 250, 500, 1000)
     assert ModelConfig.from_dict(tiny.to_dict()) == tiny
     wide = tiny.replace(d_e=32, decoder="dense")
@@ -215,7 +215,7 @@ def test_config_round_trip_and_replace(tiny: ModelConfig, tmp_path) -> None:
     ("change", "pattern"),
     [
         ({"decoder": "transformer"}, r"decoder: expected one of \['cross', 'dense', 'within'\], got 'transformer'"),
-        ({"window": 62}, r"window: 62 is not divisible by patch_len=5"),
+        ({"window": 62}, r"window: 62 is not divisible by patch_len=10"),
         ({"cross_taxel": "sparse"}, r"cross_taxel: expected one of"),
         ({"d_e": 15}, r"d_e: 15 is not divisible by enc_heads=2"),
         ({"tsa_blocks": 0}, r"tsa_blocks: value 0 out of bounds, expected a value in \[1, inf\)"),
@@ -269,7 +269,7 @@ def test_direct_construction_is_validated_too(tiny: ModelConfig) -> None:
 # ---------------------------------------------------------------------------------------- input errors
 def test_bad_inputs_raise_specific_errors(tiny: ModelConfig, layout: HandLayout) -> None:
     model = BiViewTouch(tiny, layout).eval()
-    x = _window(tiny, layout)
+    x, P = _window(tiny, layout), tiny.num_patches
     with pytest.raises(ValueError, match=r"x_n must have shape \(B, T=60, C=290\), got \(2, 59, 290\)"):
         model.encode(x[:, 1:])
     with pytest.raises(ValueError, match=r"right must have shape \(B, T=60, C=290\), got \(2, 60, 289\)"):
@@ -278,10 +278,10 @@ def test_bad_inputs_raise_specific_errors(tiny: ModelConfig, layout: HandLayout)
         model.features(x, x[:1])
     with pytest.raises(ValueError, match="must be a floating-point tensor"):
         model.encode(x.long())
-    with pytest.raises(ValueError, match=r"mask must have shape \(B=2, P=12, K=11\), got \(2, 12, 10\)"):
-        model.encode(x, torch.zeros(2, 12, 10, dtype=torch.bool))
+    with pytest.raises(ValueError, match=rf"mask must have shape \(B=2, P={P}, K=11\), got \(2, {P}, 10\)"):
+        model.encode(x, torch.zeros(2, P, 10, dtype=torch.bool))
     with pytest.raises(ValueError, match="mask must be a bool tensor"):
-        model.encode(x, torch.zeros(2, 12, 11))
+        model.encode(x, torch.zeros(2, P, 11))
     u = model.encode(x)
     with pytest.raises(ValueError, match=r"hand_t values must be 0 \(left\) or 1 \(right\)"):
         model.decode(u, u, torch.tensor([0, 2]))
@@ -289,7 +289,7 @@ def test_bad_inputs_raise_specific_errors(tiny: ModelConfig, layout: HandLayout)
         model.decode(u, u, torch.tensor([0]))
     with pytest.raises(ValueError, match="needs the source encoding u_s"):
         model.decode(u, None, torch.tensor([0, 1]))
-    with pytest.raises(ValueError, match=r"u_s must have shape \(B, P=12, K=11, d_e=16\)"):
+    with pytest.raises(ValueError, match=rf"u_s must have shape \(B, P={P}, K=11, d_e=16\)"):
         model.decode(u, u[..., :8], torch.tensor([0, 1]))
     with pytest.raises(ValueError, match="source_perm rows must each be a permutation"):
         model.decode(u, u, torch.tensor([0, 1]), source_perm=torch.zeros(11, dtype=torch.long))

@@ -76,7 +76,7 @@ def test_completion_increase_matches_a_direct_computation(parts):
     # entry (i=3, j=5) by hand: target right with region 3 hidden, source left region 5 set to E(0)
     x_t = model.normalize(torch.from_numpy(np.array(view.right[idx])))
     x_s = model.normalize(torch.from_numpy(np.array(view.left[idx])))
-    mask = torch.zeros(2, 12, 11, dtype=torch.bool)
+    mask = torch.zeros(2, model.num_patches, 11, dtype=torch.bool)
     mask[:, :, 3] = True
     u_t, u_s = model.encode(x_t, mask), model.encode(x_s)
     u_cut = u_s.clone()

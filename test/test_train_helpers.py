@@ -8,6 +8,7 @@ session (under the session's base temp dir), and returns its path.
 from __future__ import annotations
 
 import fcntl
+import os
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,10 @@ TINY_STRIDE = 30
 
 def tiny_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Path of the session's tiny window cache (built on first use)."""
-    root = tmp_path_factory.getbasetemp() / "biview_tiny"
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # xdist: basetemp is per worker, its parent is the run's
+        base = base.parent
+    root = base / "biview_tiny"
     root.mkdir(exist_ok=True)
     cache = root / "cache"
     with open(root / ".lock", "w") as lock:

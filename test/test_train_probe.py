@@ -23,6 +23,8 @@ from biview_touch_ros.train.fit import predict_module
 from biview_touch_ros.train.pretrain import Pretrainer
 from biview_touch_ros.train.readouts import PerHandReadout
 
+TINY_P = ModelConfig.load("tiny").num_patches  # temporal patches of the tiny backbones
+
 TINY_PROBE = {
     "budgets": [0.25, 0.5], "budget_seed": None, "budget_draws": 2, "head_seeds": [0, 1],
     "tasks": ["phase", "contact", "transition", "wrist", "force"], "eval_splits": ["test", "heldout_task", "nope"],
@@ -140,14 +142,14 @@ def test_saved_heads_reproduce_their_predictions(setup):
     view = open_cache(cache)
     run = next(r for r in record["runs"] if r["method"] == "within/per_hand" and r["seed"] == 1
                and r["visibility"] == "full")
-    head = PR.load_head(root / "probe", run, 12, 11, view.num_taxels)
+    head = PR.load_head(root / "probe", run, TINY_P, 11, view.num_taxels)
     assert isinstance(head, PerHandReadout)
     feats = np.load(root / "probe" / "features" / "within" / "test_full.npy", mmap_mode="r")
     got = predict_module(head, PR.feature_source(feats), feats.shape[0])
     with np.load(root / "probe" / run["predictions"]["test"]) as z:
         np.testing.assert_allclose(got["wrist"], z["wrist"], atol=1e-6)
     base = next(r for r in record["runs"] if r["method"] == "dual_cnn")
-    assert isinstance(PR.load_head(root / "probe", base, 12, 11, view.num_taxels), DualBranchCNN)
+    assert isinstance(PR.load_head(root / "probe", base, TINY_P, 11, view.num_taxels), DualBranchCNN)
 
 
 def test_feature_cache_is_reused_until_the_checkpoint_changes(setup):
