@@ -17,6 +17,9 @@ from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import eithe
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
 DTYPES = ("float32", "bfloat16")
+#: compiled fp32 short-key attention paths (model/attention.py COMPILED_ATTENTION; a torch-free copy that
+#: test_model_equivalence keeps equal)
+COMPILED_ATTENTION = ("elementwise", "sdpa")
 RUNTIMES = RUNTIME_NAMES  #: the runtimes a cell may name (one list: runtime_settings.py, no torch import)
 
 
@@ -46,6 +49,9 @@ class Candidate(Settings):
         "delta_source": Field("choice", choices=DELTA_SOURCES, optional=True, default="independent",
                               doc="Delta-source sampler (train settings' delta_source): independent | batch_partner;"
                                   " losses are compared with an eager fp32 run of the same sampler"),
+        "compiled_attention": Field("choice", choices=COMPILED_ATTENTION, optional=True, default="elementwise",
+                                    doc="path of compiled fp32 attention over short keys: elementwise (inductor-fused,"
+                                        " the default) | sdpa (the ATen kernel, as before); no effect uncompiled"),
     }
 
     name: str
@@ -54,6 +60,7 @@ class Candidate(Settings):
     ranks: int
     compile: bool
     delta_source: str
+    compiled_attention: str
 
     @property
     def is_loss_reference(self) -> bool:

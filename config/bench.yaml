@@ -19,7 +19,9 @@ roofline_seconds: 1.0
 # Each candidate runs in a fresh process on the same cache, seed and batches; rounds are interleaved.
 # The first candidate is the baseline of the ratios. delta_source (default independent) picks the Delta
 # sampler (train settings' delta_source); each loss is compared with the first eager fp32 1-rank candidate of
-# the same delta_source (batch_partner draws other Delta sources, so other losses).
+# the same delta_source (batch_partner draws other Delta sources, so other losses). compiled_attention (default
+# elementwise) picks the path of compiled fp32 attention over short keys (model/attention.py): elementwise =
+# inductor-fused products and sums, sdpa = the ATen flash kernel (the compiled path before it).
 train:
   config: small             # train settings (config/train_<name>.yaml) the candidates run
   batch_size: 16
@@ -47,3 +49,10 @@ train:
     # the same path in fp32: the fastest where the CPU has no native bf16 (AVX2-only CPUs emulate it, ~5x slower)
     - {name: compile fp32 2 ranks batch-partner (gloo DDP), dtype: float32, threads: 1, ranks: 2, compile: true,
        delta_source: batch_partner}
+    # ... with the compiled attention of before (ATen SDPA at every site): what the elementwise path gains
+    - {name: compile fp32 2 ranks batch-partner sdpa (gloo DDP), dtype: float32, threads: 1, ranks: 2, compile: true,
+       delta_source: batch_partner, compiled_attention: sdpa}
+    - {name: compile fp32 batch-partner, dtype: float32, threads: 1, ranks: 1, compile: true,
+       delta_source: batch_partner}
+    - {name: compile fp32 batch-partner sdpa, dtype: float32, threads: 1, ranks: 1, compile: true,
+       delta_source: batch_partner, compiled_attention: sdpa}

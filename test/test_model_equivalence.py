@@ -75,23 +75,27 @@ def _heads(q_src: Tensor, kv_src: Tensor, N: int, H: int, E: int) -> tuple[Tenso
 
 
 @pytest.mark.parametrize("site", sorted(SITES))
-def test_matmul_path_equals_sdpa_forward_and_gradients(site: str) -> None:
+def test_matmul_and_elementwise_paths_equal_sdpa_forward_and_gradients(site: str) -> None:
     N, H, Lq, Lk, E, masked, shared = SITES[site]
     q_src, kv_src, mask = _site_inputs(N, H, Lq, Lk, E, masked, shared, seed=len(site))
     outs, grads = {}, {}
     w = _randn(N, H, Lq, E, seed=7)
-    for path in ("sdpa", "matmul"):
+    # the elementwise path is the rule's only for short keys (compiled fp32); over 290 keys its summation order
+    # differs from SDPA's by ~1e-5 in the gradient, so it is compared where the rule can pick it
+    paths = ("sdpa", "matmul", "elementwise") if Lk <= SHORT_KEYS else ("sdpa", "matmul")
+    for path in paths:
         q_src.grad = kv_src.grad = None
         q, k, v = _heads(q_src, kv_src, N, H, E)
         if path == "sdpa":  # the reference formula, called directly
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         else:
-            out = attend(q, k, v, attn_mask=mask, path="matmul")
+            out = attend(q, k, v, attn_mask=mask, path=path)
         (out * w).sum().backward()
         outs[path], grads[path] = out.detach(), (q_src.grad.clone(), kv_src.grad.clone())
-    torch.testing.assert_close(outs["matmul"], outs["sdpa"], atol=TOL, rtol=0)
-    for g_mm, g_ref in zip(grads["matmul"], grads["sdpa"], strict=True):
-        torch.testing.assert_close(g_mm, g_ref, atol=TOL * max(1.0, float(g_ref.abs().max())), rtol=0)
+    for path in paths[1:]:
+        torch.testing.assert_close(outs[path], outs["sdpa"], atol=TOL, rtol=0)
+        for g_got, g_ref in zip(grads[path], grads["sdpa"], strict=True):
+            torch.testing.assert_close(g_got, g_ref, atol=TOL * max(1.0, float(g_ref.abs().max())), rtol=0)
     # inference (no grad): the in-place softmax gives the same values, the inputs are untouched
     with torch.no_grad():
         q, k, v = _heads(q_src, kv_src, N, H, E)
@@ -127,8 +131,13 @@ def test_softmax_short_equals_softmax_and_is_shift_safe() -> None:
 
 def test_attention_path_rule() -> None:
     f32, bf16 = torch.float32, torch.bfloat16
-    # fp32: SDPA everywhere (measured faster or equal at every site, forward and backward)
+    # fp32 eager: SDPA everywhere (measured faster or equal at every site, forward and backward)
     assert {attention_path(12, 12, f32, g, 55680) for g in (False, True)} == {"sdpa"}
+    # fp32 compiled: inductor-fused elementwise attention over short keys, SDPA over long ones
+    assert {attention_path(lq, lk, f32, g, 1, compiled=True) for lq, lk in ((6, 6), (290, 6), (11, SHORT_KEYS))
+            for g in (False, True)} == {"elementwise"}
+    assert attention_path(6, 290, f32, True, 1, compiled=True) == "sdpa"
+    assert attention_path(6, 6, bf16, True, 1, compiled=True) == "matmul"  # bf16 keeps its rule
     # bf16 training: the matmul path everywhere
     assert attention_path(132, 132, bf16, True, 2 * 8 * 132) == "matmul"
     # bf16 inference: matmul for many rows over few keys (paper time attention, router read-back) ...
@@ -142,6 +151,44 @@ def test_attention_path_rule() -> None:
     with pytest.raises(ValueError, match="path"):
         q = torch.zeros(1, 1, 2, 4)
         attend(q, q, q, path="flash")
+
+
+def _traced_ops(fn, *args) -> set[str]:
+    """The ops of the FX graph(s) dynamo traces from ``fn(*args)`` (no inductor: a recording backend)."""
+    ops: set[str] = set()
+
+    def backend(gm: torch.fx.GraphModule, example_inputs):
+        ops.update(str(n.target) for n in gm.graph.nodes if n.op in ("call_function", "call_method"))
+        return gm.forward
+
+    torch._dynamo.reset()
+    try:
+        torch.compile(fn, backend=backend, fullgraph=True)(*args)
+    finally:
+        torch._dynamo.reset()
+    return ops
+
+
+def test_compiled_fp32_short_key_attention_traces_elementwise_unless_set_to_sdpa(monkeypatch) -> None:
+    """Under torch.compile the time attention (6 keys) traces to products and sums, no SDPA call; the
+    router send (290 keys) keeps SDPA; ``set_compiled_attention("sdpa")`` restores SDPA (bench --train)."""
+    import biview_touch_ros.bench_settings as BS
+    from biview_touch_ros.model import attention as A
+
+    assert BS.COMPILED_ATTENTION == A.COMPILED_ATTENTION  # the torch-free copy the bench settings validate with
+    mha = MultiHeadAttention(16, 2)
+    short, long = torch.randn(5, 6, 16), torch.randn(5, 290, 16)
+
+    def sdpa_calls(ops: set[str]) -> bool:
+        return any("scaled_dot_product_attention" in o for o in ops)
+
+    assert not sdpa_calls(_traced_ops(lambda x: mha(x, x, x), short))
+    assert sdpa_calls(_traced_ops(lambda q, x: mha(q, x, x), short, long))
+    monkeypatch.setattr(A, "_COMPILED_SHORT_PATH", A._COMPILED_SHORT_PATH)  # restored after the test
+    A.set_compiled_attention("sdpa")
+    assert sdpa_calls(_traced_ops(lambda x: mha(x, x, x), short))
+    with pytest.raises(ValueError, match="compiled attention path must be one of"):
+        A.set_compiled_attention("matmul")
 
 
 def test_mha_group_queries_equal_per_sequence_queries() -> None:

@@ -1,19 +1,25 @@
 """Transformer building blocks: multi-head attention, feed-forward MLP, residual add, init.
 
-Every attention in the model goes through :func:`attend`, which takes one of two paths chosen by
-:func:`attention_path` from static shapes, the dtype and the grad mode only -- never tensor values,
-so eager, ``torch.compile``, ``torch.export`` and ``torch.jit.trace`` (``openvino.convert_model``)
-all see one graph per shape (a captured graph is treated as inference):
+Every attention in the model goes through :func:`attend`, which takes one of three paths chosen by
+:func:`attention_path` from static shapes, the dtype, the grad mode and whether ``torch.compile`` is
+tracing -- never tensor values, so eager, ``torch.compile``, ``torch.export`` and ``torch.jit.trace``
+(``openvino.convert_model``) each see one graph per shape (a captured graph is treated as inference):
 
 * ``sdpa``: :func:`torch.nn.functional.scaled_dot_product_attention` on the strided head views of
   the fused projection (no head-split copies; its output layout makes the head merge a view);
 * ``matmul``: the head views copied once to (N*H, L, E), scores by one ``baddbmm`` (the 1/sqrt(E)
   scale is its ``alpha``; a boolean (Lq, Lk) mask becomes an additive bias inside it), the softmax
   written out as detached row max, exp, row sum and divide (:func:`softmax_short`; in place when no
-  gradient is recorded; bf16 scores are soft-maxed in fp32), then one ``bmm`` with the values.
+  gradient is recorded; bf16 scores are soft-maxed in fp32), then one ``bmm`` with the values;
+* ``elementwise``: scores as a broadcast product summed over E, softmax, output as a broadcast product
+  summed over the keys (:func:`_attend_elementwise`). Eagerly it would materialise (..., Lq, Lk, E)
+  products; under ``torch.compile`` inductor fuses each sum with its product into one loop nest (and
+  the backward likewise), so nothing of that size is written and there is no per-(sequence, head)
+  kernel call.
 
 The rule (``SHORT_KEYS`` = 32, ``MIN_ROWS`` = 32768):
 
+    fp32 / fp64 under torch.compile (dynamo tracing, not export), Lk <= 32 -> elementwise
     fp32                       -> sdpa
     bf16 / fp16, training      -> matmul                       (autograd records: the old bf16 rule)
     bf16 / fp16, inference     -> matmul if Lk <= 32 and N*H*Lq >= 32768, else sdpa
@@ -42,7 +48,15 @@ faster):
     router send             12 x 2    6 -> 290    0.58 / 1.51   2.5 / 4.6     0.48 / 1.43   5.1 / 4.6
     region pooling (mask)   12 x 2    11 -> 290   0.85 / 2.02   2.9 / 5.7     0.72 / 2.06   5.5 / 5.3
 
-* fp32: SDPA is faster or equal at every site (the one exception, the paper read-back forward at
+* fp32 under ``torch.compile``, short keys: inductor's fused elementwise attention against the
+  compiled SDPA call (which stays an ATen flash kernel), small-config shapes of one training step at
+  batch 16 (``elementwise`` / ``sdpa``, 1 thread of an AVX2-only AMD EPYC, static shapes, 3 rounds,
+  best of 4, ms): student time attention 9280 x 2 sequences of 6 -> 6, fwd+bwd 17.0 / 78.1 (0.22x);
+  router read-back 192 x 2, 290 -> 6, fwd+bwd 18.7 / 37.9 (0.49x); teacher time attention 4640 x 2,
+  forward only 4.3 / 11.9 (0.36x); router send (6 -> 290 keys) 20.9 / 22.6 (0.92x, and long keys stay
+  SDPA by the rule). Gradients agree to 1.4e-6. Whole training step: ``bench --train``
+  (``compiled_attention`` of a candidate).
+* fp32 eager: SDPA is faster or equal at every site (the one exception, the paper read-back forward at
   0.85x, is slower with backward), so fp32 keeps SDPA -- the tiny-sequence cost in fp32 is in the
   projections, not in the kernel.
 * bf16 with backward (training compute copies): the matmul path wins at every site that matters
@@ -85,21 +99,44 @@ SHORT_KEYS = 32
 #: Fewest score rows (sequences x heads x queries) for which inference in bf16 uses the matmul path.
 MIN_ROWS = 32768
 
-PATHS = ("matmul", "sdpa")
+PATHS = ("matmul", "sdpa", "elementwise")
+#: What compiled fp32 attention over short keys uses: ``"elementwise"`` (the rule) or ``"sdpa"`` (the
+#: path before it; ``bench --train`` candidates with ``compiled_attention: sdpa``). Set per process
+#: with :func:`set_compiled_attention` before anything is compiled.
+_COMPILED_SHORT_PATH = "elementwise"
+COMPILED_ATTENTION = ("elementwise", "sdpa")
+
+
+def set_compiled_attention(path: str) -> None:
+    """Choose the path of compiled fp32 attention over short keys for this process (before compiling):
+    ``"elementwise"`` (default) or ``"sdpa"``. Graphs compiled earlier keep the path they were traced with."""
+    global _COMPILED_SHORT_PATH
+    if path not in COMPILED_ATTENTION:
+        raise ValueError(f"compiled attention path must be one of {COMPILED_ATTENTION}, got {path!r}")
+    _COMPILED_SHORT_PATH = path
+
+
+def compiling_for_inductor() -> bool:
+    """True while dynamo traces for ``torch.compile`` (not ``torch.export``, whose graphs go to ONNX /
+    OpenVINO and keep the SDPA / matmul paths)."""
+    return torch.compiler.is_compiling() and not torch.compiler.is_exporting()
 
 
 def attention_path(lq: int, lk: int, dtype: torch.dtype = torch.float32, grad: bool = False,
-                   rows: int | None = None) -> str:
+                   rows: int | None = None, compiled: bool = False) -> str:
     """The path :func:`attend` takes for ``lq`` queries over ``lk`` keys (the rule; measurements in the
-    module docstring). Shapes, dtype and grad mode only -- never tensor values:
+    module docstring). Shapes, dtype, grad mode and ``compiled`` (dynamo is tracing for inductor) only
+    -- never tensor values:
 
+    * fp32 (fp64) compiled, lk <= :data:`SHORT_KEYS`: ``"elementwise"`` (``"sdpa"`` after
+      :func:`set_compiled_attention` ``("sdpa")``);
     * fp32 (fp64): ``"sdpa"``;
     * bf16 / fp16 while autograd records (``grad``, training): ``"matmul"``;
     * bf16 / fp16 inference: ``"matmul"`` iff lk <= :data:`SHORT_KEYS` and ``rows`` (sequences x
       heads x lq; default lq) >= :data:`MIN_ROWS`, else ``"sdpa"``.
     """
     if dtype == torch.float32 or dtype == torch.float64:
-        return "sdpa"
+        return _COMPILED_SHORT_PATH if compiled and lk <= SHORT_KEYS else "sdpa"
     if grad:
         return "matmul"
     return "matmul" if lk <= SHORT_KEYS and (lq if rows is None else rows) >= MIN_ROWS else "sdpa"
@@ -154,6 +191,18 @@ def _attend_matmul(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None, dr
     return torch.bmm(probs.to(v3.dtype), v3).view(*batch, Lq, v.shape[-1])
 
 
+def _attend_elementwise(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None, dropout_p: float) -> Tensor:
+    """Attention as broadcast products and sums (for inductor to fuse; see the module docstring).
+    q (..., Lq, E), k / v (..., Lk, E) broadcastable batch dims (expanded views are not copied)."""
+    scores = (q.unsqueeze(-2) * k.unsqueeze(-3)).sum(-1) * (q.shape[-1] ** -0.5)  # (..., Lq, Lk)
+    if attn_mask is not None:
+        scores = scores.masked_fill(~attn_mask, float("-inf"))
+    probs = torch.softmax(scores, dim=-1)
+    if dropout_p > 0.0:
+        probs = F.dropout(probs, dropout_p)
+    return (probs.unsqueeze(-1) * v.unsqueeze(-3)).sum(-2)  # (..., Lq, E)
+
+
 def attend(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None = None, dropout_p: float = 0.0,
            path: str | None = None) -> Tensor:
     """Scaled dot-product attention: q (..., Lq, E), k / v (..., Lk, E) -> (..., Lq, E).
@@ -162,14 +211,17 @@ def attend(q: Tensor, k: Tensor, v: Tensor, attn_mask: Tensor | None = None, dro
         q, k, v: any strides (e.g. head views of a fused projection); same dtype.
         attn_mask: bool, True = may attend, broadcastable to (..., Lq, Lk).
         dropout_p: dropout on the attention probabilities (pass 0 in eval).
-        path: ``"matmul"`` | ``"sdpa"`` to force a path; default :func:`attention_path` (shapes only).
+        path: ``"matmul"`` | ``"sdpa"`` | ``"elementwise"`` to force a path; default
+            :func:`attention_path` (shapes, dtype, grad mode, compile tracing).
     """
     if path is None:  # a captured graph (export, trace) is an inference graph: grad does not enter
         grad = recording_grad(q, k, v) and not capturing()
         rows = math.prod(torch.broadcast_shapes(q.shape[:-1], k.shape[:-2] + q.shape[-2:-1]))
-        path = attention_path(q.shape[-2], k.shape[-2], q.dtype, grad, rows)
+        path = attention_path(q.shape[-2], k.shape[-2], q.dtype, grad, rows, compiling_for_inductor())
     if path == "sdpa":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p)
+    if path == "elementwise":
+        return _attend_elementwise(q, k, v, attn_mask, dropout_p)
     if path != "matmul":
         raise ValueError(f"attend: path must be one of {PATHS} or None, got {path!r}")
     return _attend_matmul(q, k, v, attn_mask, dropout_p)

@@ -53,12 +53,14 @@ def _worker(cache: str, spec: dict[str, Any], result: str) -> None:
     """Run in a fresh process (or each torchrun rank): warm up, time, write JSON (rank 0)."""
     import torch
 
+    from biview_touch_ros.model.attention import set_compiled_attention
     from biview_touch_ros.train import distributed as dist_glue
     from biview_touch_ros.train.config import TrainConfig
     from biview_touch_ros.train.pretrain import Pretrainer
 
     cand = Candidate(**spec["candidate"])
     torch.set_num_threads(cand.threads)
+    set_compiled_attention(cand.compiled_attention)
     total = spec["warmup_steps"] + spec["steps"]
     base = TrainConfig.load(spec["config"])
     cfg = base.replace(batch_size=spec["batch_size"], dtype=cand.dtype, probe_every=0, snapshot_every=0,
@@ -174,7 +176,7 @@ def loss_references(candidates: tuple[Candidate, ...]) -> tuple[dict[str, str], 
     for c in candidates:
         if c.delta_source not in refs:
             add = Candidate(name=f"eager fp32 ({c.delta_source}) [loss reference]", dtype="float32", threads=1,
-                            ranks=1, compile=False, delta_source=c.delta_source)
+                            ranks=1, compile=False, delta_source=c.delta_source, compiled_attention="elementwise")
             refs[c.delta_source] = add.name
             extra.append(add)
     return refs, extra
@@ -189,12 +191,13 @@ def format_train_table(result: dict[str, Any]) -> str:
              f" {s['warmup_steps'] + s['steps']} steps vs the eager fp32 run of the same Delta source (loss ref)",
              *_cpu_line(result.get("cpu")),
              "",
-             "| candidate | dtype | threads x ranks | compile | Delta source | windows/s | vs baseline |"
-             " windows/CPU-s (rank 0) | loss | loss diff | loss ref |",
+             "| candidate | dtype | threads x ranks | compile (short-key fp32 attention) | Delta source | windows/s |"
+             " vs baseline | windows/CPU-s (rank 0) | loss | loss diff | loss ref |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         ref = "itself" if r["loss_reference"] == r["name"] else r["loss_reference"]
-        lines.append(f"| {r['name']} | {r['dtype']} | {r['threads']} x {r['ranks']} | {'yes' if r['compile'] else 'no'}"
+        compiled = f"yes ({r.get('compiled_attention', 'sdpa')})" if r["compile"] else "no"
+        lines.append(f"| {r['name']} | {r['dtype']} | {r['threads']} x {r['ranks']} | {compiled}"
                      f" | {r.get('delta_source', 'independent')} | {r['windows_per_s']:.2f} | {r['ratio']:.2f}x |"
                      f" {r.get('windows_per_cpu_s', float('nan')):.2f} | {r['final_loss']:.4f} |"
                      f" {r['loss_diff']:+.2e} | {ref} |")
