@@ -517,3 +517,50 @@ def test_stale_tracker_transitions() -> None:
     assert t.since_last(2.1) == {"left": pytest.approx(1.1), "right": 0.0}
     with pytest.raises(ValueError, match="timeout_s must be > 0"):
         StaleTracker(0.0, 0.0)
+
+
+def test_type_mismatch_is_logged_once_through_graph_flaps(ros_domain_id: int) -> None:
+    """A wrong-type publisher is logged once, even when the graph query first names its node as unknown, then
+    misses it, then fails; diagnostics keep naming it (the DDS test saw a second log line under load)."""
+    from types import SimpleNamespace
+
+    import rclpy
+    from rclpy.context import Context
+
+    from biview_touch_ros.ros.inference_node import InferenceNode
+
+    def info(node: str) -> SimpleNamespace:
+        return SimpleNamespace(topic_type="std_msgs/msg/Float32MultiArray", node_name=node, node_namespace="/")
+
+    graph = [[info("_NODE_NAME_UNKNOWN_")], [info("biview_probe")], [], RuntimeError("graph busy"),
+             [info("biview_probe")]]
+    errors: list[str] = []
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    try:
+        node = InferenceNode(context=ctx)
+        try:
+            def publishers(topic: str):
+                answer = graph.pop(0)
+                if isinstance(answer, Exception):
+                    raise answer
+                return answer
+
+            node.get_publishers_info_by_topic = publishers
+            node._subs = [SimpleNamespace(topic_name="/left/taxels")]
+            logger = node.get_logger()
+            node.get_logger = lambda: SimpleNamespace(error=errors.append, warning=logger.warning,
+                                                      info=logger.info)
+            seen = []
+            for _ in range(5):
+                node._check_input_types()
+                seen.append(dict(node._type_mismatches))
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    assert not graph
+    assert len(errors) == 1 and "type mismatch on /left/taxels" in errors[0] and "Float32MultiArray" in errors[0]
+    named = "std_msgs/msg/Float32MultiArray from /biview_probe (expected sensor_msgs/msg/Image)"
+    assert seen[1] == {"/left/taxels": [named]} and seen[2] == {}  # the diagnostics follow the graph ...
+    assert seen[3] == {} and seen[4] == {"/left/taxels": [named]}  # ... and a failed query keeps what was known

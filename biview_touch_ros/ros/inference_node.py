@@ -195,6 +195,7 @@ class InferenceNode(LifecycleNode):
         self._throttle = KeyedThrottle(float(self.p["log_throttle_s"]))
         self._levels: dict[str, int] = {}  # status name -> level last published (transitions are logged)
         self._type_mismatches: dict[str, list[str]] = {}
+        self._mismatches_logged: set[tuple[str, str]] = set()  # (topic, wrong type) already logged as an error
         self._reset_counters()
         self.add_on_set_parameters_callback(self._validate_params)
         self.add_post_set_parameters_callback(self._apply_params)
@@ -473,6 +474,7 @@ class InferenceNode(LifecycleNode):
         self._drop_io()
         self._faults = self._new_fault_monitor()  # no inputs now: nothing can stall
         self._type_mismatches = {}
+        self._mismatches_logged = set()
         if self._pipeline is not None:
             self._pipeline.reset("deactivated")
         self.get_logger().info("inactive: unsubscribed")
@@ -792,7 +794,9 @@ class InferenceNode(LifecycleNode):
         )
 
     def _check_input_types(self) -> None:
-        """Publishers of another message type on the input topics: named (type and node) and logged once."""
+        """Publishers of another message type on the input topics: named (type and node) in diagnostics, and
+        logged once per (topic, wrong type) while the node is active -- not again when the graph query
+        briefly misses the publisher or first reports its node name as unknown (DDS discovery under load)."""
         expected = INPUT_MSG_TYPES[str(self.p["input_type"])]
         found: dict[str, list[str]] = {}
         for sub in self._subs:
@@ -801,11 +805,15 @@ class InferenceNode(LifecycleNode):
                 lines = type_mismatches(expected, self.get_publishers_info_by_topic(topic))
             except Exception as exc:  # noqa: BLE001 - a graph query failing must not stop diagnostics
                 self._log_throttled(("graph", topic), "warning", f"could not list the publishers of {topic}: {exc}")
+                if topic in self._type_mismatches:
+                    found[topic] = self._type_mismatches[topic]  # unknown now: keep what was known
                 continue
             if lines:
                 found[topic] = lines
             for line in lines:
-                if line not in self._type_mismatches.get(topic, []):
+                key = (topic, line.partition(" from ")[0])  # type_mismatches' lines: "<type> from <node> (...)"
+                if key not in self._mismatches_logged:
+                    self._mismatches_logged.add(key)
                     self.get_logger().error(
                         f"type mismatch on {topic}: a publisher sends {line}; its messages never reach this node "
                         f"(input_type {self.p['input_type']}): publish {expected} there or set input_type")
