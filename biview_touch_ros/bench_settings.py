@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+from biview_touch_ros.attention_paths import COMPILED_ATTENTION
 from biview_touch_ros.runtime_settings import RUNTIME_NAMES
 from biview_touch_ros.schema import Field, Settings, fail
 from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import either
@@ -17,9 +18,6 @@ from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import eithe
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
 DTYPES = ("float32", "bfloat16")
-#: compiled fp32 short-key attention paths (model/attention.py COMPILED_ATTENTION; a torch-free copy that
-#: test_model_equivalence keeps equal)
-COMPILED_ATTENTION = ("elementwise", "sdpa")
 RUNTIMES = RUNTIME_NAMES  #: the runtimes a cell may name (one list: runtime_settings.py, no torch import)
 
 

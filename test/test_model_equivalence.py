@@ -172,10 +172,14 @@ def _traced_ops(fn, *args) -> set[str]:
 def test_compiled_fp32_short_key_attention_traces_elementwise_unless_set_to_sdpa(monkeypatch) -> None:
     """Under torch.compile the time attention (6 keys) traces to products and sums, no SDPA call; the
     router send (290 keys) keeps SDPA; ``set_compiled_attention("sdpa")`` restores SDPA (bench --train)."""
-    import biview_touch_ros.bench_settings as BS
+    from biview_touch_ros.bench_settings import Candidate
     from biview_touch_ros.model import attention as A
+    from biview_touch_ros.schema import ConfigError
 
-    assert BS.COMPILED_ATTENTION == A.COMPILED_ATTENTION  # the torch-free copy the bench settings validate with
+    good = {"name": "c", "dtype": "float32", "threads": 1, "ranks": 1, "compile": True}
+    assert Candidate.from_dict(good, "c").compiled_attention == "elementwise"  # the bench's default is the rule's
+    with pytest.raises(ConfigError, match=r"compiled_attention: expected one of \['elementwise', 'sdpa'\]"):
+        Candidate.from_dict({**good, "compiled_attention": "matmul"}, "c")
     mha = MultiHeadAttention(16, 2)
     short, long = torch.randn(5, 6, 16), torch.randn(5, 290, 16)
 

@@ -44,6 +44,7 @@ from biview_touch_ros.ros.messages import (
     raw_to_int_multiarray,
     stamp_to_ns,
     type_mismatches,
+    type_mismatches_by_type,
 )
 from biview_touch_ros.ros.worker import InferenceWorker, LatestSlot, ModelLoader
 from biview_touch_ros.schema import ConfigError
@@ -160,6 +161,10 @@ def test_negative_image_stamp_is_a_bad_stamp_and_type_mismatches_are_named() -> 
     assert type_mismatches("sensor_msgs/msg/Image", pubs) == [
         "std_msgs/msg/Float32MultiArray from /lab/probe (expected sensor_msgs/msg/Image)"]
     assert type_mismatches("sensor_msgs/msg/Image", pubs[:1]) == []
+    assert type_mismatches_by_type("sensor_msgs/msg/Image", [*pubs, Info("std_msgs/msg/String", "talk")]) == {
+        "std_msgs/msg/Float32MultiArray": [
+            "std_msgs/msg/Float32MultiArray from /lab/probe (expected sensor_msgs/msg/Image)"],
+        "std_msgs/msg/String": ["std_msgs/msg/String from /talk (expected sensor_msgs/msg/Image)"]}
 
 
 def test_prediction_message_names_values_stamp() -> None:

@@ -92,6 +92,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from biview_touch_ros.attention_paths import COMPILED_ATTENTION
 from biview_touch_ros.model.guards import capturing, eager_shortcuts_enabled
 
 #: Largest key count for which :func:`attend` may use the batched-matmul path (see the module docstring).
@@ -104,7 +105,6 @@ PATHS = ("matmul", "sdpa", "elementwise")
 #: path before it; ``bench --train`` candidates with ``compiled_attention: sdpa``). Set per process
 #: with :func:`set_compiled_attention` before anything is compiled.
 _COMPILED_SHORT_PATH = "elementwise"
-COMPILED_ATTENTION = ("elementwise", "sdpa")
 
 
 def set_compiled_attention(path: str) -> None:

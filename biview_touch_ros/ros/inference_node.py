@@ -111,7 +111,7 @@ from biview_touch_ros.ros.messages import (
     joint_state_names,
     multiarray_to_frame,
     prediction_to_joint_state,
-    type_mismatches,
+    type_mismatches_by_type,
 )
 from biview_touch_ros.ros.staleness import StaleTracker
 from biview_touch_ros.ros.worker import InferenceWorker, LoadRequest, ModelLoader
@@ -802,20 +802,19 @@ class InferenceNode(LifecycleNode):
         for sub in self._subs:
             topic = sub.topic_name
             try:
-                lines = type_mismatches(expected, self.get_publishers_info_by_topic(topic))
+                by_type = type_mismatches_by_type(expected, self.get_publishers_info_by_topic(topic))
             except Exception as exc:  # noqa: BLE001 - a graph query failing must not stop diagnostics
                 self._log_throttled(("graph", topic), "warning", f"could not list the publishers of {topic}: {exc}")
                 if topic in self._type_mismatches:
                     found[topic] = self._type_mismatches[topic]  # unknown now: keep what was known
                 continue
-            if lines:
-                found[topic] = lines
-            for line in lines:
-                key = (topic, line.partition(" from ")[0])  # type_mismatches' lines: "<type> from <node> (...)"
-                if key not in self._mismatches_logged:
-                    self._mismatches_logged.add(key)
+            if by_type:
+                found[topic] = [line for lines in by_type.values() for line in lines]
+            for kind, lines in by_type.items():
+                if (topic, kind) not in self._mismatches_logged:
+                    self._mismatches_logged.add((topic, kind))
                     self.get_logger().error(
-                        f"type mismatch on {topic}: a publisher sends {line}; its messages never reach this node "
+                        f"type mismatch on {topic}: a publisher sends {lines[0]}; its messages never reach this node "
                         f"(input_type {self.p['input_type']}): publish {expected} there or set input_type")
         self._type_mismatches = found
 

@@ -89,8 +89,8 @@ def image_stamp_ns(msg: Image, what: str = "frame") -> int:
 # ----------------------------------------------------------------------------- graph
 
 
-def type_mismatches(expected: str, publishers: Sequence[object]) -> list[str]:
-    """The publishers of a topic whose type is not ``expected``, one line each.
+def type_mismatches_by_type(expected: str, publishers: Sequence[object]) -> dict[str, list[str]]:
+    """The publishers of a topic whose type is not ``expected``, grouped by their type, one line each.
 
     Args:
         expected: the subscribed ROS type, e.g. ``sensor_msgs/msg/Image``.
@@ -98,18 +98,26 @@ def type_mismatches(expected: str, publishers: Sequence[object]) -> list[str]:
             as ``Node.get_publishers_info_by_topic`` returns them.
 
     Returns:
-        e.g. ``["std_msgs/msg/Float32MultiArray from /probe (expected sensor_msgs/msg/Image)"]``; [] if none.
+        wrong type -> lines, in the order first seen, e.g. ``{"std_msgs/msg/Float32MultiArray":
+        ["std_msgs/msg/Float32MultiArray from /probe (expected sensor_msgs/msg/Image)"]}``; {} if none.
     """
-    out = []
+    out: dict[str, list[str]] = {}
     for info in publishers:
         kind = str(getattr(info, "topic_type", ""))
         if kind and kind != expected:
             ns = str(getattr(info, "node_namespace", "") or "/").rstrip("/")
             node = f"{ns}/{getattr(info, 'node_name', '?')}"
             line = f"{kind} from {node} (expected {expected})"
-            if line not in out:
-                out.append(line)
+            lines = out.setdefault(kind, [])
+            if line not in lines:
+                lines.append(line)
     return out
+
+
+def type_mismatches(expected: str, publishers: Sequence[object]) -> list[str]:
+    """:func:`type_mismatches_by_type`'s lines, flat: e.g.
+    ``["std_msgs/msg/Float32MultiArray from /probe (expected sensor_msgs/msg/Image)"]``; [] if none."""
+    return [line for lines in type_mismatches_by_type(expected, publishers).values() for line in lines]
 
 
 # ----------------------------------------------------------------------------- frames in
