@@ -13,7 +13,7 @@
 
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- also needs the pip package openvino (inference runtime, biview_touch_ros/runtimes.py), pinned in
+  <!-- also needs the pip package openvino (inference runtime, biview_touch_ros/serving/runtimes.py), pinned in
        requirements.txt: no rosdep key for it was verified, so none is declared here -->
   <depend>rclpy</depend>
   <depend>std_msgs</depend>

@@ -26,11 +26,11 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, open_bag, read_glove_streams
 from biview_touch_ros.data.cache_writer import build_cache
 from biview_touch_ros.data.windows_config import load_windows_config
-from biview_touch_ros.layout import HandLayout
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 IMAGE, POSE = "sensor_msgs/msg/Image", "geometry_msgs/msg/PoseStamped"

@@ -40,13 +40,13 @@ from pathlib import Path
 
 import numpy as np
 
-from biview_touch_ros.bench import build_predictor
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model import ModelConfig
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.ros.diagnostics import LATENCY_STAGES
-from biview_touch_ros.ros.probe import GraphProbe
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
+from biview_touch_ros.serving.bench import build_predictor
+from biview_touch_ros.serving.checkpoint import save_checkpoint
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 #: the synchronizer rules compared: name -> node parameters

@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from biview_touch_ros.stream import StreamPipeline, stream_recording
-from biview_touch_ros.sync import TimeSynchronizer
-from biview_touch_ros.window import RollingWindow
+from biview_touch_ros.stream.pipeline import StreamPipeline, stream_recording
+from biview_touch_ros.stream.sync import TimeSynchronizer
+from biview_touch_ros.stream.window import RollingWindow
 
 MS = 1_000_000
 

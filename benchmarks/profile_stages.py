@@ -65,11 +65,11 @@ from pathlib import Path  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor, nn  # noqa: E402
 
-from biview_touch_ros.layout import HandLayout  # noqa: E402
+from biview_touch_ros.core.layout import HandLayout  # noqa: E402
+from biview_touch_ros.core.resources import config_path  # noqa: E402
 from biview_touch_ros.model.biview import flop_counter  # noqa: E402
 from biview_touch_ros.model.config import ModelConfig  # noqa: E402
 from biview_touch_ros.model.heads import ReadoutHeads, probabilities  # noqa: E402
-from biview_touch_ros.resources import config_path  # noqa: E402
 
 STAGES: tuple[str, ...] = ("embed", "time_attn", "cross_taxel", "enc_mlp", "tsa_glue", "region_pool", "region_layers",
                            "dec_self", "dec_cross", "dec_mlp", "dec_other", "heads", "other")

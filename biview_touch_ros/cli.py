@@ -13,20 +13,20 @@ import sys
 
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("biview_touch_ros.bench", "inference latency / throughput benchmark"),
-    "corpus": ("biview_touch_ros.data.corpus.generate", "write a synthetic bimanual glove corpus as rosbag2 bags"),
-    "windows": ("biview_touch_ros.data.windows_cli", "bags -> memory-mappable window cache with labels"),
-    "pretrain": ("biview_touch_ros.train.pretrain", "self-supervised BiView-Touch pretraining from a window cache"),
-    "probe": ("biview_touch_ros.train.probe", "frozen-feature readouts + raw baselines on label budgets"),
-    "evaluate": ("biview_touch_ros.train.evaluate", "metrics, context interventions, dependence maps, report"),
-    "node": ("biview_touch_ros.ros.inference_node", "run the online inference node (lifecycle, ROS 2)"),
-    "sim-glove": ("biview_touch_ros.ros.glove_sim_node", "simulated glove drivers publishing the synthetic corpus"),
-    "play": ("biview_touch_ros.ros.bag_player", "publish a bag's topics live with /clock (rate, loop, remap)"),
-    "replay": ("biview_touch_ros.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
-    "layout": ("biview_touch_ros.layout_builder", "build + check a hand_layout.yaml (and PNG) from a grid spec or CSV"),
-    "demo": ("biview_touch_ros.ros.demo", "simulated gloves + inference node over DDS with a live terminal view"),
-    "export": ("biview_touch_ros.export", "checkpoint -> OpenVINO IR / ONNX (frozen model, sidecar JSON, checked)"),
-    "reference": ("biview_touch_ros.reference", "embed a reference window (+ eager fp32 outputs) into a checkpoint"),
+    "bench": ("biview_touch_ros.commands.bench", "inference latency / throughput benchmark"),
+    "corpus": ("biview_touch_ros.commands.corpus", "write a synthetic bimanual glove corpus as rosbag2 bags"),
+    "windows": ("biview_touch_ros.commands.windows", "bags -> memory-mappable window cache with labels"),
+    "pretrain": ("biview_touch_ros.commands.pretrain", "self-supervised BiView-Touch pretraining from a window cache"),
+    "probe": ("biview_touch_ros.commands.probe", "frozen-feature readouts + raw baselines on label budgets"),
+    "evaluate": ("biview_touch_ros.commands.evaluate", "metrics, context interventions, dependence maps, report"),
+    "node": ("biview_touch_ros.commands.node", "run the online inference node (lifecycle, ROS 2)"),
+    "sim-glove": ("biview_touch_ros.commands.sim_glove", "simulated glove drivers publishing the synthetic corpus"),
+    "play": ("biview_touch_ros.commands.play", "publish a bag's topics live with /clock (rate, loop, remap)"),
+    "replay": ("biview_touch_ros.commands.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
+    "layout": ("biview_touch_ros.commands.layout", "build + check a hand_layout.yaml (and PNG) from a grid spec or CSV"),
+    "demo": ("biview_touch_ros.commands.demo", "simulated gloves + inference node over DDS with a live terminal view"),
+    "export": ("biview_touch_ros.commands.export", "checkpoint -> OpenVINO IR / ONNX (frozen model, sidecar JSON, checked)"),
+    "reference": ("biview_touch_ros.commands.reference", "embed a reference window (+ eager fp32 outputs) into a checkpoint"),
 }
 
 
@@ -61,7 +61,7 @@ def add_bag_input_arguments(parser: argparse.ArgumentParser, *, topic_default: s
     parser.add_argument("--calibration", default=None, metavar="FILE",
                         help="calibration YAML of a raw glove whose taxel topics carry ADC counts (UInt8 / UInt16 / "
                              "Int16MultiArray in wiring order): counts -> the model's input units, canonical order "
-                             "(biview_touch_ros.glove_input; default: node.yaml's calibration_path; required for raw "
+                             "(biview_touch_ros.stream.glove_input; default: node.yaml's calibration_path; required for raw "
                              "topics)")
 
 

@@ -1,6 +1,6 @@
-# `biview-touch bench` defaults (inference latency / throughput of every runtime, biview_touch_ros/bench.py).
+# `biview-touch bench` defaults (inference latency / throughput of every runtime, biview_touch_ros/serving/bench.py).
 configs: [paper, small]     # model configs (config/model_<name>.yaml) to measure
-cells:                      # runtime x dtype (biview_touch_ros/runtimes.py), each for every config, thread count, batch
+cells:                      # runtime x dtype (biview_touch_ros/serving/runtimes.py), each for every config, thread count, batch
   - {runtime: torch, dtype: float32}          # eager fp32: the baseline of the ratios
   - {runtime: torch, dtype: bfloat16}         # eager bf16 autocast
   - {runtime: torch-compile, dtype: bfloat16} # inductor (compiled at build: minutes for the paper config)

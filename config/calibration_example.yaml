@@ -1,6 +1,6 @@
 # Calibration of a raw glove (input_type uint8_multiarray | uint16_multiarray | int16_multiarray):
 # how its ADC counts, published in wiring order, become the model's input units in the hand
-# layout's canonical order. Read by biview_touch_ros/glove_input.py (GloveCalibration; every key,
+# layout's canonical order. Read by biview_touch_ros/stream/glove_input.py (GloveCalibration; every key,
 # its unit and bounds are declared there). Use it with the node's `calibration_path` parameter or
 # `biview-touch replay|windows --calibration FILE`.
 #

@@ -1,6 +1,6 @@
 # ROS parameters of the package's nodes (`--ros-args --params-file config/node.yaml`).
 # These are also the defaults the nodes declare: every parameter is listed here, none is
-# hard-coded. Meaning, units and constraints: biview_touch_ros/stream_settings.py (also shown by
+# hard-coded. Meaning, units and constraints: biview_touch_ros/stream/settings.py (also shown by
 # `ros2 param describe`). Topics are remapped with `-r`, e.g. `-r left/taxels:=/my_glove/left`.
 # The inference node's window, stride, sync.* (with frame_rate_hz: the minimum frame spacing of
 # rate-aware settling) and stale.timeout_s are its StreamSettings, shared with `biview-touch replay`

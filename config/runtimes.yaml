@@ -1,4 +1,4 @@
-# Inference runtimes behind the Predictor (biview_touch_ros/runtimes.py; keys: runtime_settings.py).
+# Inference runtimes behind the Predictor (biview_touch_ros/serving/runtimes.py; keys: runtime_settings.py).
 # Every runtime is checked at configure time against eager fp32 on the checkpoint's reference
 # window (stored in the checkpoint, or derived from its input statistics for older files); a max
 # abs difference above its tolerance refuses it (an explicitly requested runtime is an error,

@@ -3,7 +3,7 @@
 # config/labels.yaml.
 
 model_config: model_small.yaml   # window length T comes from its `window` key (the model consumes T frames)
-node_config: node.yaml           # TimeSynchronizer (biview_touch_ros.sync) and window restart gap, shared with
+node_config: node.yaml           # TimeSynchronizer (biview_touch_ros.stream.sync) and window restart gap, shared with
                                  # the node: sync.slop_ms (8 ms, half a 60 Hz period), sync.regression_tolerance_ms
                                  # (500 ms: a stamp this much older than its side's newest is a regression, a
                                  # reset) and stale.timeout_s (0.5 s: a gap between consecutive paired frames

@@ -19,10 +19,15 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 # distinct domain ids per test; under pytest-xdist (`make test` runs 2 workers) each worker cycles through
 # its own disjoint block of ids in 10..209, so two tests running at once never share a DDS domain.
-# 0-9 are left to the user's own graph (Fast DDS allows ids up to 232).
+# 0-9 are left to the user's own graph (Fast DDS allows ids up to 232). BIVIEW_TEST_DOMAINS=FIRST:COUNT narrows
+# the range, so two pytest runs on one machine (two checkouts, two sessions) can be given disjoint ids.
 _worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").lstrip("gw") or "0")
 _workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
-_DOMAIN_BLOCK = 200 // _workers
+_first, _, _count = os.environ.get("BIVIEW_TEST_DOMAINS", "10:200").partition(":")
+_DOMAIN_FIRST, _DOMAIN_COUNT = int(_first), int(_count or 200)
+if not (0 <= _DOMAIN_FIRST and _DOMAIN_FIRST + _DOMAIN_COUNT <= 233):
+    raise RuntimeError(f"conftest: BIVIEW_TEST_DOMAINS={_first}:{_count} is outside the ROS_DOMAIN_ID range 0..232")
+_DOMAIN_BLOCK = _DOMAIN_COUNT // _workers
 if _worker >= _workers or _DOMAIN_BLOCK < 1:
     raise RuntimeError(f"conftest: xdist worker {_worker} of {_workers}: no ROS_DOMAIN_ID block left "
                        "(at most 200 workers)")
@@ -32,7 +37,7 @@ _domain_ids = itertools.count()
 @pytest.fixture
 def ros_domain_id(monkeypatch: pytest.MonkeyPatch) -> int:
     """A ROS_DOMAIN_ID of this test's own, set in the environment (child processes inherit it)."""
-    dom = 10 + _worker * _DOMAIN_BLOCK + next(_domain_ids) % _DOMAIN_BLOCK
+    dom = _DOMAIN_FIRST + _worker * _DOMAIN_BLOCK + next(_domain_ids) % _DOMAIN_BLOCK
     monkeypatch.setenv("ROS_DOMAIN_ID", str(dom))
     return dom
 
@@ -46,7 +51,7 @@ def repo_root() -> Path:
 @pytest.fixture(scope="session")
 def layout():
     """The shipped hand layout (HandLayout.default())."""
-    from biview_touch_ros.layout import HandLayout
+    from biview_touch_ros.core.layout import HandLayout
 
     return HandLayout.default()
 

@@ -8,9 +8,9 @@ import json
 
 import pytest
 
-from biview_touch_ros import bench
-from biview_touch_ros.bench_settings import RUNTIMES, BenchSettings
-from biview_touch_ros.runtime_settings import RUNTIME_NAMES
+from biview_touch_ros.serving import bench
+from biview_touch_ros.serving.bench_settings import RUNTIMES, BenchSettings
+from biview_touch_ros.serving.runtime_settings import RUNTIME_NAMES
 
 HAVE_OPENVINO = importlib.util.find_spec("openvino") is not None
 

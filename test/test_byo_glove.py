@@ -69,10 +69,10 @@ from rosbags.typesys import Stores, get_typestore
 from biview_touch_ros.cli import main as biview_touch
 from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import open_bag
-from biview_touch_ros.glove_input import RAW_DTYPES, GloveCalibration
-from biview_touch_ros.ros.probe import GraphProbe
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, ros_env
-from biview_touch_ros.stream import ResampleGrid
+from biview_touch_ros.stream.glove_input import RAW_DTYPES, GloveCalibration
+from biview_touch_ros.stream.pipeline import ResampleGrid
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -10,12 +10,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import model_path
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import CheckpointError, build_heads, load_checkpoint, save_checkpoint
 from biview_touch_ros.model.heads import CALIBRATED_TASKS, ReadoutHeads, probabilities, temperature_key
-from biview_touch_ros.resources import model_path
+from biview_touch_ros.serving.checkpoint import CheckpointError, build_heads, load_checkpoint, save_checkpoint
+from biview_touch_ros.serving.inference import Predictor
 from biview_touch_ros.train.calibration import (
     T_BOUNDS,
     brier,

@@ -17,6 +17,8 @@ import yaml
 from rosbags.rosbag2 import Reader
 
 from biview_touch_ros import cli
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import labels
 from biview_touch_ros.data.corpus import config as corpus_config
 from biview_touch_ros.data.corpus.cdr import ImageCdr, PoseStampedCdr
@@ -24,8 +26,6 @@ from biview_touch_ros.data.corpus.generate import GENERATOR_VERSION, generate_co
 from biview_touch_ros.data.corpus.physics import Contact, PatternSampler, couple, envelope
 from biview_touch_ros.data.corpus.sensor import GloveSensor, crosstalk_weights, sample_clock
 from biview_touch_ros.data.corpus.writer import SESSION_KEY, typestore
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.schema import ConfigError
 
 LAYOUT = HandLayout.default()
 C, K = LAYOUT.num_taxels, LAYOUT.num_regions

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data.corpus import config as corpus_config
 from biview_touch_ros.data.corpus.generate import generate_corpus
 from biview_touch_ros.data.corpus.motion import Move, WristModel, rotate
@@ -20,8 +22,6 @@ from biview_touch_ros.data.corpus.physics import PatternSampler, apply_holding_l
 from biview_touch_ros.data.corpus.plan import plan_corpus
 from biview_touch_ros.data.corpus.stats import STATS_FILE, corpus_stats, load_corpus_signals, written_config
 from biview_touch_ros.data.corpus.tasks import parse_tasks
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.schema import ConfigError
 
 LAYOUT = HandLayout.default()
 C, K = LAYOUT.num_taxels, LAYOUT.num_regions

@@ -16,17 +16,17 @@ import torch
 import yaml
 
 from biview_touch_ros import cli
-from biview_touch_ros.export import MODEL_FILES, REFERENCE_FILE, SIDECAR, ExportError, load_export
-from biview_touch_ros.frozen import OUTPUT_NAMES
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import config_path
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import CheckpointError, save_checkpoint
 from biview_touch_ros.model.heads import PHASE_CLASSES, ReadoutHeads
-from biview_touch_ros.reference import compute_reference
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.runtime_settings import RuntimeSettings
-from biview_touch_ros.runtimes import RuntimeCheckError
+from biview_touch_ros.serving.checkpoint import CheckpointError, save_checkpoint
+from biview_touch_ros.serving.export import MODEL_FILES, REFERENCE_FILE, SIDECAR, ExportError, load_export
+from biview_touch_ros.serving.frozen import OUTPUT_NAMES
+from biview_touch_ros.serving.inference import Predictor
+from biview_touch_ros.serving.reference import compute_reference
+from biview_touch_ros.serving.runtime_settings import RuntimeSettings
+from biview_touch_ros.serving.runtimes import RuntimeCheckError
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("openvino") is None,
                                 reason="openvino is not importable in this venv")
@@ -55,7 +55,7 @@ def ckpt(tmp_path_factory, layout: HandLayout) -> Path:
     heads = ReadoutHeads(cfg, cfg.num_patches, layout.num_regions)
     heads.set_temperatures({"phase": 1.5})
     heads.set_force_normalization(2.0, 3.0)
-    from biview_touch_ros.frozen import FrozenBiView
+    from biview_touch_ros.serving.frozen import FrozenBiView
 
     left, right = _windows(1, seed=8)
     ref = compute_reference(FrozenBiView(model, heads), left[0], right[0], "export test window")
@@ -172,7 +172,7 @@ def test_bad_export_directories_are_clear_errors(exported, tmp_path: Path) -> No
 
 def test_export_beyond_tolerance_exits_2_and_says_why(ckpt: Path, exported, tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    from biview_touch_ros import export
+    from biview_touch_ros.serving import export
 
     def written(frozen, out: Path) -> Path:  # the fixture's conversion of the same checkpoint (saves a conversion)
         for name in ("model.xml", "model.bin"):

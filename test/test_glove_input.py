@@ -16,17 +16,17 @@ import pytest
 import yaml
 from test_bagio import TS, T, make_session, write_bag
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import CalibrationError, read_glove_streams
-from biview_touch_ros.glove_input import (
+from biview_touch_ros.stream.glove_input import (
     INTEGER_INPUT_TYPES,
     GloveCalibration,
     load_calibration,
     offline_calibration,
 )
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError
 
 EXAMPLE = config_path("calibration_example.yaml")
 A, B, CC = 0.7216, 0.5025, 0.0398

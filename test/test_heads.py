@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.biview import BiViewTouch
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.heads import (

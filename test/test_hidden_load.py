@@ -16,12 +16,12 @@ from test_report import TINY_EVAL
 from test_train_helpers import tiny_cache
 from test_train_probe import pretrain_tiny, tiny_probe_settings
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data.hidden_load import HiddenLoadError, hidden_load
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import load_checkpoint
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.heads import ALL_TASKS, ReadoutHeads
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving.checkpoint import load_checkpoint
 from biview_touch_ros.train import evaluate as EV
 from biview_touch_ros.train import probe as PR
 from biview_touch_ros.train.baselines import DualBranchCNN, RawMLP

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import labels as lb
 from biview_touch_ros.data.labels import (
     BILATERAL,
@@ -25,7 +26,6 @@ from biview_touch_ros.data.labels import (
     LabelConfig,
     LabelError,
 )
-from biview_touch_ros.schema import ConfigError
 
 CFG = lb.default_config()
 C = CFG.c

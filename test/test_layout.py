@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import config_path
+from biview_touch_ros.core.layout import HandLayout, LayoutError
+from biview_touch_ros.core.resources import config_path
 
 
 @pytest.fixture(scope="module")

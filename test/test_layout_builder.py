@@ -15,8 +15,8 @@ import pytest
 import yaml
 
 from biview_touch_ros.cli import main as cli_main
-from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.layout_builder import (
+from biview_touch_ros.core.layout import HandLayout, LayoutError
+from biview_touch_ros.core.layout_builder import (
     GridSpec,
     build_from_csv,
     build_from_grid,
@@ -25,8 +25,8 @@ from biview_touch_ros.layout_builder import (
     plot_layout,
     write_layout,
 )
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError
 
 # a toy right glove, palm view, fingertips at row 0: thumb on the right of the picture
 PICTURE = [
@@ -367,7 +367,7 @@ def test_builder_imports_neither_ros_nor_torch() -> None:
     import subprocess
     import sys
 
-    code = ("import sys, biview_touch_ros.layout_builder\n"
+    code = ("import sys, biview_touch_ros.core.layout_builder\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'torch', 'sensor_msgs'))\n"
             "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

@@ -9,10 +9,10 @@ import torch
 import torch.nn.functional as F
 import yaml
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.losses import ObjectiveConfig, biview_objective, branch_error, collapse_stats
 from biview_touch_ros.model.masking import sample_functional_mask
-from biview_touch_ros.schema import ConfigError
 
 
 def _f(t: torch.Tensor) -> float:

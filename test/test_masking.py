@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.masking import FunctionalMask, group_weight_vector, sample_functional_mask
 
 P = 12

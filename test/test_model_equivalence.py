@@ -23,7 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import model_path
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.attention import (
     MIN_ROWS,
@@ -33,7 +34,6 @@ from biview_touch_ros.model.attention import (
     attention_path,
     softmax_short,
 )
-from biview_touch_ros.resources import model_path
 
 TOL = 1e-5
 
@@ -172,9 +172,9 @@ def _traced_ops(fn, *args) -> set[str]:
 def test_compiled_fp32_short_key_attention_traces_elementwise_unless_set_to_sdpa(monkeypatch) -> None:
     """Under torch.compile the time attention (6 keys) traces to products and sums, no SDPA call; the
     router send (290 keys) keeps SDPA; ``set_compiled_attention("sdpa")`` restores SDPA (bench --train)."""
-    from biview_touch_ros.bench_settings import Candidate
+    from biview_touch_ros.core.schema import ConfigError
     from biview_touch_ros.model import attention as A
-    from biview_touch_ros.schema import ConfigError
+    from biview_touch_ros.serving.bench_settings import Candidate
 
     good = {"name": "c", "dtype": "float32", "threads": 1, "ranks": 1, "compile": True}
     assert Candidate.from_dict(good, "c").compiled_attention == "elementwise"  # the bench's default is the rule's
@@ -326,7 +326,7 @@ def test_features_equal_the_reference_formulas(tiny: ModelConfig, layout: HandLa
 
 
 def test_shipped_checkpoint_loads_strictly_and_matches_the_reference(layout: HandLayout) -> None:
-    from biview_touch_ros.model.checkpoint import build_model, load_checkpoint
+    from biview_touch_ros.serving.checkpoint import build_model, load_checkpoint
 
     ckpt = load_checkpoint(model_path("biview_small.pt"))
     model = build_model(ckpt, layout).eval()  # strict load: the state dict keys and shapes are unchanged

@@ -14,7 +14,7 @@ import copy
 import pytest
 import torch
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.decoder import GeometricCrossAttention, permute_source_regions
 

@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model import (
     BiViewTouch,
     ConfigError,

@@ -34,18 +34,18 @@ from test_bagio import (
 )
 
 from biview_touch_ros import cli
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.bagio import CorruptBagError, TaxelWidthError, read_glove_streams
 from biview_touch_ros.data.cache_format import WindowsError
 from biview_touch_ros.data.cache_reader import WindowCache
 from biview_touch_ros.data.cache_writer import _owner_alive, build_cache, remove_stale_staging, staging_dir
 from biview_touch_ros.data.windows_config import load_windows_config
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.replay import ReplayError, replay_bag
-from biview_touch_ros.stream_settings import StreamSettings
+from biview_touch_ros.serving.checkpoint import save_checkpoint
+from biview_touch_ros.serving.inference import Predictor
+from biview_touch_ros.stream.settings import StreamSettings
+from biview_touch_ros.train.replay import ReplayError, replay_bag
 
 C, T = 290, 60
 N = 240

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from biview_touch_ros import resources
 from biview_touch_ros.cli import COMMANDS
+from biview_touch_ros.core import resources
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,18 +50,18 @@ def test_shipped_files_resolve(tmp_path) -> None:
 
 
 CORE_MODULES = [
-    "biview_touch_ros.layout",
+    "biview_touch_ros.core.layout",
     "biview_touch_ros.model",
-    "biview_touch_ros.model.checkpoint",
-    "biview_touch_ros.inference",
-    "biview_touch_ros.sync",
-    "biview_touch_ros.window",
-    "biview_touch_ros.stream",
-    "biview_touch_ros.replay",
-    "biview_touch_ros.frame_faults",
-    "biview_touch_ros.layout_builder",
-    "biview_touch_ros.stream_settings",
-    "biview_touch_ros.schema",
+    "biview_touch_ros.serving.checkpoint",
+    "biview_touch_ros.serving.inference",
+    "biview_touch_ros.stream.sync",
+    "biview_touch_ros.stream.window",
+    "biview_touch_ros.stream.pipeline",
+    "biview_touch_ros.train.replay",
+    "biview_touch_ros.core.frame_faults",
+    "biview_touch_ros.core.layout_builder",
+    "biview_touch_ros.stream.settings",
+    "biview_touch_ros.core.schema",
     "biview_touch_ros.train.pretrain",
     "biview_touch_ros.data.windows_config",
     "biview_touch_ros.data.label_alignment",
@@ -104,8 +104,8 @@ def test_cli_help_and_unknown_command() -> None:
 
 def test_settings_overlays_extend_a_base_through_the_one_loader(tmp_path):
     """``extends`` works for every settings file through resources.load_settings (deep merge, child wins)."""
-    from biview_touch_ros.resources import load_settings
-    from biview_touch_ros.schema import ConfigError
+    from biview_touch_ros.core.resources import load_settings
+    from biview_touch_ros.core.schema import ConfigError
     from biview_touch_ros.train.probe import ProbeSettings
 
     (tmp_path / "base.yaml").write_text("a: 1\nnested: {x: 1, y: 2}\nlist: [1, 2]\n")

@@ -12,18 +12,18 @@ import numpy as np
 import pytest
 import torch
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.cache_reader import WindowCache
 from biview_touch_ros.data.cache_writer import build_cache
 from biview_touch_ros.data.corpus.generate import generate_corpus
 from biview_touch_ros.data.windows_config import load_windows_config
-from biview_touch_ros.inference import Predictor, prediction_names
-from biview_touch_ros.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.replay import ReplayError, replay_bag
-from biview_touch_ros.stream_settings import StreamSettings
+from biview_touch_ros.serving.checkpoint import save_checkpoint
+from biview_touch_ros.serving.inference import Predictor, prediction_names
+from biview_touch_ros.stream.settings import StreamSettings
 from biview_touch_ros.train.cachedata import CacheView
+from biview_touch_ros.train.replay import ReplayError, replay_bag
 from biview_touch_ros.train.scoring import score
 
 C, T, S = 290, 60, 5

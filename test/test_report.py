@@ -10,7 +10,7 @@ import pytest
 from test_train_helpers import tiny_cache
 from test_train_probe import pretrain_tiny, tiny_probe_settings
 
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.train import evaluate as EV
 from biview_touch_ros.train import probe as PR
 from biview_touch_ros.train import report as RP

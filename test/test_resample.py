@@ -1,7 +1,7 @@
-"""Any input rate: each glove resampled to the model's rate on one time grid (biview_touch_ros.stream).
+"""Any input rate: each glove resampled to the model's rate on one time grid (biview_touch_ros.stream.pipeline).
 
-The resampler (:class:`~biview_touch_ros.stream.StreamResampler`) sits in
-:class:`~biview_touch_ros.stream.StreamPipeline` between the stamp gate and the synchronizer, so
+The resampler (:class:`~biview_touch_ros.stream.pipeline.StreamResampler`) sits in
+:class:`~biview_touch_ros.stream.pipeline.StreamPipeline` between the stamp gate and the synchronizer, so
 the node (live ``add``), ``replay`` and the window cache (``stream_recording``) resample alike.
 """
 
@@ -19,11 +19,11 @@ from test_bagio import make_session, session_json, write_session_bag
 
 from biview_touch_ros import cli
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.stream import ResampleGrid, StreamPipeline, StreamResampler, stream_recording
-from biview_touch_ros.stream_settings import INFERENCE_NODE, STREAM_PARAMS, NodeSettings, StreamSettings
-from biview_touch_ros.sync import DropReason
+from biview_touch_ros.serving.checkpoint import save_checkpoint
+from biview_touch_ros.stream.pipeline import ResampleGrid, StreamPipeline, StreamResampler, stream_recording
+from biview_touch_ros.stream.settings import INFERENCE_NODE, STREAM_PARAMS, NodeSettings, StreamSettings
+from biview_touch_ros.stream.sync import DropReason
 
 C, T, S = 24, 60, 5
 MODEL_HZ = 60.0
@@ -298,7 +298,7 @@ def test_resample_off_is_the_unresampled_pipeline() -> None:
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from biview_touch_ros.layout import HandLayout
+    from biview_touch_ros.core.layout import HandLayout
 
     layout = HandLayout.default()
     torch.manual_seed(3)
@@ -351,7 +351,7 @@ def test_the_node_resamples_to_its_models_rate_and_follows_a_model_of_another_ra
 
     from biview_touch_ros.ros.inference_node import InferenceNode
     from biview_touch_ros.ros.messages import frame_to_image
-    from biview_touch_ros.stream import rate_mismatch
+    from biview_touch_ros.stream.pipeline import rate_mismatch
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros_domain_id)

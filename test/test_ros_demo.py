@@ -17,8 +17,8 @@ import yaml
 from rclpy.qos import qos_profile_sensor_data
 from test_ros_node import make_tiny_checkpoint
 
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.ros.probe import GraphProbe
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
 
 pytestmark = pytest.mark.ros

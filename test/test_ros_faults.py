@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 import test_ros_node as base
 
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.messages import frame_to_image, frame_to_multiarray
-from biview_touch_ros.ros.probe import GraphProbe
 
 pytestmark = pytest.mark.ros
 C, DT_NS, T0_NS, RELIABLE, ready = base.C, base.DT_NS, base.T0_NS, base.RELIABLE, base.ready

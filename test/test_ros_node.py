@@ -16,14 +16,14 @@ import pytest
 import torch
 import yaml
 
-from biview_touch_ros.inference import Predictor, prediction_names
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.messages import STATUS_NAMES, joint_state_names
-from biview_touch_ros.ros.probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, ros_env
+from biview_touch_ros.serving.checkpoint import save_checkpoint
+from biview_touch_ros.serving.inference import Predictor, prediction_names
 
 pytestmark = pytest.mark.ros
 C = HandLayout.default().num_taxels
@@ -375,8 +375,8 @@ def test_missing_or_mismatched_checkpoint_fails_at_startup(tiny_ckpt: Path, star
 
 def test_raw_uint16_glove_is_calibrated_and_needs_a_valid_calibration(tiny_ckpt: Path, start_node,
                                                                       probe: GraphProbe, tmp_path: Path) -> None:
-    from biview_touch_ros.glove_input import GloveCalibration
-    from biview_touch_ros.resources import config_path
+    from biview_touch_ros.core.resources import config_path
+    from biview_touch_ros.stream.glove_input import GloveCalibration
 
     example = config_path("calibration_example.yaml")
     node = start_node("-p", f"model_path:={tiny_ckpt}", "-p", "input_type:=uint16_multiarray")

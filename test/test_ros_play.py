@@ -23,12 +23,12 @@ from test_ros_node import make_tiny_checkpoint
 
 from biview_touch_ros.data.bagio import open_bag
 from biview_touch_ros.data.corpus.generate import generate_corpus
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.replay import replay_bag
+from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.messages import stamp_to_ns
-from biview_touch_ros.ros.probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, ros_env
-from biview_touch_ros.stream_settings import StreamSettings
+from biview_touch_ros.serving.inference import Predictor
+from biview_touch_ros.stream.settings import StreamSettings
+from biview_touch_ros.train.replay import replay_bag
 
 pytestmark = pytest.mark.ros
 LEFT, RIGHT = "/glove/left/taxels", "/glove/right/taxels"

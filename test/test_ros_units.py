@@ -11,7 +11,8 @@ import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticStatus
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.diagnostics import (
     DropWindow,
@@ -47,7 +48,6 @@ from biview_touch_ros.ros.messages import (
     type_mismatches_by_type,
 )
 from biview_touch_ros.ros.worker import InferenceWorker, LatestSlot, ModelLoader
-from biview_touch_ros.schema import ConfigError
 
 C = 290
 
@@ -99,8 +99,8 @@ def test_raw_integer_messages_decode_in_wiring_order_then_calibrate(input_type: 
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import Int16MultiArray, UInt8MultiArray, UInt16MultiArray
 
-    from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES, GloveCalibration
     from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, INPUT_MSG_TYPES
+    from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES, GloveCalibration
 
     cls = {"uint8_multiarray": UInt8MultiArray, "uint16_multiarray": UInt16MultiArray,
            "int16_multiarray": Int16MultiArray}[input_type]
@@ -256,7 +256,7 @@ def test_node_replay_and_window_cache_build_one_stream_settings_from_node_yaml(r
     from biview_touch_ros.data.cache_writer import session_pipeline
     from biview_touch_ros.data.windows_config import load_windows_config
     from biview_touch_ros.ros.inference_node import InferenceNode
-    from biview_touch_ros.stream_settings import StreamSettings
+    from biview_touch_ros.stream.settings import StreamSettings
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros_domain_id)

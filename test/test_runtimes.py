@@ -12,22 +12,22 @@ import numpy as np
 import pytest
 import torch
 
-from biview_touch_ros import runtimes
-from biview_touch_ros.frozen import OUTPUT_NAMES, FrozenBiView, output_kind
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.reference import (
+from biview_touch_ros.serving import runtimes
+from biview_touch_ros.serving.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from biview_touch_ros.serving.frozen import OUTPUT_NAMES, FrozenBiView, output_kind
+from biview_touch_ros.serving.inference import Predictor
+from biview_touch_ros.serving.reference import (
     Reference,
     compute_reference,
     default_window_index,
     derived_reference,
     embed_reference,
 )
-from biview_touch_ros.runtime_settings import RUNTIME_CHOICES, RuntimeSettings
-from biview_touch_ros.runtimes import (
+from biview_touch_ros.serving.runtime_settings import RUNTIME_CHOICES, RuntimeSettings
+from biview_touch_ros.serving.runtimes import (
     CONVERSIONS,
     RuntimeCheckError,
     build_runtime,
@@ -112,7 +112,7 @@ def _assert_close(a, b, tolerance) -> None:
 
 # ----------------------------------------------------------------------------- settings / API
 def test_runtime_choices_agree_with_the_node_parameter_table() -> None:
-    from biview_touch_ros.stream_settings import INFERENCE_NODE_TABLE, NodeSettings
+    from biview_touch_ros.stream.settings import INFERENCE_NODE_TABLE, NodeSettings
 
     assert INFERENCE_NODE_TABLE["runtime"].choices == RUNTIME_CHOICES
     params = NodeSettings.load().parameters("inference_node")
@@ -244,7 +244,7 @@ def test_check_runtime_names_every_output_beyond_tolerance(ckpts) -> None:
 
 
 def _model_heads(ck):
-    from biview_touch_ros.model.checkpoint import build_heads, build_model
+    from biview_touch_ros.serving.checkpoint import build_heads, build_model
 
     return build_model(ck, HandLayout.default()), build_heads(ck)
 
@@ -406,7 +406,7 @@ def test_node_parameter_runtime_reaches_the_predictor(ros_domain_id: int, ckpts,
 def test_replay_cli_takes_a_runtime(tmp_path: Path) -> None:
     import argparse
 
-    from biview_touch_ros import replay
+    from biview_touch_ros.train import replay
 
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)
@@ -429,8 +429,8 @@ def test_runtime_modules_import_no_ros() -> None:
     import sys
 
     code = ("import sys\n"
-            "import biview_touch_ros.frozen, biview_touch_ros.reference, biview_touch_ros.runtimes, "
-            "biview_touch_ros.runtime_settings, biview_touch_ros.export\n"
+            "import biview_touch_ros.serving.frozen, biview_touch_ros.serving.reference, biview_touch_ros.serving.runtimes, "
+            "biview_touch_ros.serving.runtime_settings, biview_touch_ros.serving.export\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', 'std_msgs'))\n"
             "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

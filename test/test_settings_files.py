@@ -1,4 +1,4 @@
-"""Every shipped settings file, through the one schema (``biview_touch_ros/schema.py``).
+"""Every shipped settings file, through the one schema (``biview_touch_ros/core/schema.py``).
 
 Table-driven over ``config/*.yaml``: each file loads into a frozen dataclass; a wrong type, an
 out-of-range value and an unknown key (top level and nested) are each refused with one
@@ -19,15 +19,15 @@ from typing import Any
 import pytest
 import yaml
 
-from biview_touch_ros.resources import deep_merge, load_settings, load_yaml
-from biview_touch_ros.schema import ConfigError, Field, Settings
+from biview_touch_ros.core.resources import deep_merge, load_settings, load_yaml
+from biview_touch_ros.core.schema import ConfigError, Field, Settings
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 #: shipped file -> "module:Class" of the Settings class that reads it
 LOADERS: dict[str, str] = {
-    "bench.yaml": "biview_touch_ros.bench_settings:BenchSettings",
-    "calibration_example.yaml": "biview_touch_ros.glove_input:GloveCalibration",
+    "bench.yaml": "biview_touch_ros.serving.bench_settings:BenchSettings",
+    "calibration_example.yaml": "biview_touch_ros.stream.glove_input:GloveCalibration",
     "corpus_small.yaml": "biview_touch_ros.data.corpus.config:CorpusSettings",
     "corpus_train.yaml": "biview_touch_ros.data.corpus.config:CorpusSettings",
     "demo.yaml": "biview_touch_ros.ros.demo:DemoSettings",
@@ -39,13 +39,13 @@ LOADERS: dict[str, str] = {
     "model_paper.yaml": "biview_touch_ros.model.config:ModelConfig",
     "model_small.yaml": "biview_touch_ros.model.config:ModelConfig",
     "model_tiny.yaml": "biview_touch_ros.model.config:ModelConfig",
-    "node.yaml": "biview_touch_ros.stream_settings:NodeSettings",
+    "node.yaml": "biview_touch_ros.stream.settings:NodeSettings",
     "objective.yaml": "biview_touch_ros.model.losses:ObjectiveConfig",
     "objective_mask90.yaml": "biview_touch_ros.model.losses:ObjectiveConfig",
     "probe.yaml": "biview_touch_ros.train.probe:ProbeSettings",
     "probe_small.yaml": "biview_touch_ros.train.probe:ProbeSettings",
     "probe_hidden_load.yaml": "biview_touch_ros.train.probe:ProbeSettings",
-    "runtimes.yaml": "biview_touch_ros.runtime_settings:RuntimeSettings",
+    "runtimes.yaml": "biview_touch_ros.serving.runtime_settings:RuntimeSettings",
     "train_small.yaml": "biview_touch_ros.train.config:TrainConfig",
     "train_small_mask90.yaml": "biview_touch_ros.train.config:TrainConfig",
     "train_small_partner.yaml": "biview_touch_ros.train.config:TrainConfig",

@@ -1,4 +1,4 @@
-"""The one frame -> pair -> window path (biview_touch_ros.stream), shared by node, replay and window cache."""
+"""The one frame -> pair -> window path (biview_touch_ros.stream.pipeline), shared by node, replay and window cache."""
 
 from __future__ import annotations
 
@@ -8,9 +8,15 @@ import numpy as np
 import pytest
 from test_sync import reference_pairs
 
-from biview_touch_ros.stream import StreamPipeline, epoch_frames, merged_frames, rate_mismatch, stream_recording
-from biview_touch_ros.stream_settings import StreamSettings
-from biview_touch_ros.sync import DropReason
+from biview_touch_ros.stream.pipeline import (
+    StreamPipeline,
+    epoch_frames,
+    merged_frames,
+    rate_mismatch,
+    stream_recording,
+)
+from biview_touch_ros.stream.settings import StreamSettings
+from biview_touch_ros.stream.sync import DropReason
 
 C, T, S = 290, 60, 5
 DT = 16_666_667

@@ -10,7 +10,7 @@ from collections.abc import Iterable
 import numpy as np
 import pytest
 
-from biview_touch_ros.sync import DropReason, Pair, StampGate, TimeSynchronizer, screen_stamps, stream_epochs
+from biview_touch_ros.stream.sync import DropReason, Pair, StampGate, TimeSynchronizer, screen_stamps, stream_epochs
 
 MS = 1_000_000
 PERIOD = 16_666_667  # 60 Hz, ns

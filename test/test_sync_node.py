@@ -17,7 +17,7 @@ import pytest
 import test_ros_node as base
 
 from biview_touch_ros.ros.diagnostics import LATENCY_STAGES
-from biview_touch_ros.ros.probe import GraphProbe
+from biview_touch_ros.ros.graph_probe import GraphProbe
 
 pytestmark = pytest.mark.ros
 C, T, DT_NS, T0_NS, RELIABLE, ready = base.C, base.T, base.DT_NS, base.T0_NS, base.RELIABLE, base.ready

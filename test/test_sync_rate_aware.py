@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 import yaml
 
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError
-from biview_touch_ros.stream import ResampleGrid, StreamPipeline
-from biview_touch_ros.stream_settings import (
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError
+from biview_touch_ros.stream.pipeline import ResampleGrid, StreamPipeline
+from biview_touch_ros.stream.settings import (
     INFERENCE_NODE,
     NodeSettings,
     StreamSettings,
     frame_spacing_ns,
 )
-from biview_touch_ros.sync import SIDES, TimeSynchronizer
+from biview_touch_ros.stream.sync import SIDES, TimeSynchronizer
 
 MS = 1_000_000
 PERIOD = 16_666_667  # 60 Hz, ns

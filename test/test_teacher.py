@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.encoder import TactileEncoder
 from biview_touch_ros.model.masking import sample_functional_mask

@@ -7,7 +7,7 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.biview import BiViewTouch
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.teacher import EMATeacher

@@ -11,9 +11,9 @@ import torch
 import yaml
 from test_train_helpers import tiny_cache, tiny_train_config
 
-from biview_touch_ros.model.checkpoint import build_model, load_checkpoint
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.losses import ObjectiveConfig
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving.checkpoint import build_model, load_checkpoint
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.batches import WindowPairSampler
 from biview_touch_ros.train.cachedata import open_cache
@@ -111,7 +111,7 @@ def test_resume_refuses_other_settings_and_missing_state(cache, tmp_path):
 
 def test_auto_dtype_is_resolved_per_cpu_recorded_and_named_on_a_mismatched_resume(cache, tmp_path, monkeypatch):
     """``dtype: auto`` trains bf16 only with native bf16 (AMX / AVX512-BF16 flags); the run records what it used."""
-    from biview_touch_ros import runtimes
+    from biview_touch_ros.serving import runtimes
     from biview_touch_ros.train.precision import choose_dtype
 
     assert choose_dtype("auto", native=True) == "bfloat16" and choose_dtype("auto", native=False) == "float32"

@@ -10,11 +10,11 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache
 
-from biview_touch_ros.inference import Predictor
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import load_checkpoint
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.config import ModelConfig
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving.checkpoint import load_checkpoint
+from biview_touch_ros.serving.inference import Predictor
 from biview_touch_ros.train import probe as PR
 from biview_touch_ros.train.baselines import DualBranchCNN, RawMLP
 from biview_touch_ros.train.cachedata import open_cache

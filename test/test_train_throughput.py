@@ -14,9 +14,9 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache, tiny_train_config
 
-from biview_touch_ros import bench
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.teacher import EMATeacher
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving import bench
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.cachedata import open_cache
 from biview_touch_ros.train.config import TrainConfig
@@ -158,7 +158,9 @@ def test_bench_train_runs_every_path_side_by_side_on_the_tiny_config(cache, tmp_
     assert all(r["windows_per_s"] > 0 for r in rows.values())
     assert rows["fp32 2 ranks (gloo DDP)"]["loss_rel_diff"] < 1e-4  # same global batches, reduction order only
     assert rows["bf16 copies"]["loss_rel_diff"] < 5e-2
-    from biview_touch_ros.runtimes import native_bf16  # the CPU facts that decide the winner are recorded, printed
+    from biview_touch_ros.serving.runtimes import (
+        native_bf16,  # the CPU facts that decide the winner are recorded, printed
+    )
     assert result["cpu"]["native_bf16"] == native_bf16("torch") and "native bf16: " in text
     args.candidates = ["nope"]
     assert bench.main(args) == 2

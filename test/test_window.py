@@ -7,7 +7,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from biview_touch_ros.window import RollingWindow
+from biview_touch_ros.stream.window import RollingWindow
 
 
 def frame(value: float, channels: int = 3) -> np.ndarray:

@@ -20,6 +20,7 @@ from test_bagio import (
 )
 
 from biview_touch_ros import cli
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.budgets import BudgetError, budget_size, session_budget
 from biview_touch_ros.data.cache_format import WindowsError
@@ -27,7 +28,6 @@ from biview_touch_ros.data.cache_reader import WindowCache
 from biview_touch_ros.data.cache_writer import NpyStreamWriter, build_cache, measured_rate_hz
 from biview_touch_ros.data.label_alignment import match_stamps, resample_poses
 from biview_touch_ros.data.windows_config import load_windows_config
-from biview_touch_ros.schema import ConfigError
 
 T = 60
 
@@ -298,7 +298,7 @@ def test_cli_windows_ok_and_clean_error(tmp_path: Path, capsys: pytest.CaptureFi
 def test_windows_match_the_live_stream_pipeline(tmp_path: Path, cfg) -> None:
     """The cache holds exactly the windows the node / replay pipeline forms from the same frames."""
     from biview_touch_ros.data.bagio import read_glove_streams
-    from biview_touch_ros.stream import StreamPipeline
+    from biview_touch_ros.stream.pipeline import StreamPipeline
 
     s = make_session(260, seed=9)
     s.stamps[150:] += 3 * 10**9  # a stale gap: both must restart their windows

@@ -17,14 +17,14 @@ wrist pose topics) out of a bag in one pass and decodes the CDR payloads in batc
 Raw gloves: a taxel topic of ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray`` or
 ``Int16MultiArray`` holds W ADC counts per message in wiring order (stamped with the log time, as
 Float32MultiArray); it is read as counts and converted to (N, C) frames by the
-:class:`~biview_touch_ros.glove_input.GloveCalibration` given (``calibration=``; the same
+:class:`~biview_touch_ros.stream.glove_input.GloveCalibration` given (``calibration=``; the same
 conversion as the node's), saturated readings counted (:attr:`TopicStream.saturated`). Such a topic
 without a calibration is a :class:`CalibrationError` naming the topic and the option.
 
 Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
 
 Malformed frames (skip-and-count): a message that cannot be used as a frame is dropped and counted
-per topic under its reason of :data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS` (the node's
+per topic under its reason of :data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS` (the node's
 names: ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``non_finite``,
 ``bad_stamp``, ``undecodable``), every other frame is kept (:attr:`TopicStream.drops`,
 :attr:`GloveStreams.drops`); ``strict=True`` raises a :class:`MalformedFrameError` on the first one
@@ -48,13 +48,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from biview_touch_ros.core.frame_faults import DropCounts
+from biview_touch_ros.core.resources import load_yaml, parse_yaml
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import cdr
-from biview_touch_ros.frame_faults import DropCounts
-from biview_touch_ros.resources import load_yaml, parse_yaml
-from biview_touch_ros.schema import ConfigError
 
 if TYPE_CHECKING:
-    from biview_touch_ros.glove_input import GloveCalibration
+    from biview_touch_ros.stream.glove_input import GloveCalibration
 
 SESSION_KEY = "biview_touch/session"
 SUPPORTED_METADATA_VERSIONS = (4, 5, 6, 7, 8, 9)
@@ -138,7 +138,7 @@ class MalformedFrameError(BagError):
     """A message that cannot be used as a frame (raised only with ``strict=True``; otherwise dropped and counted).
 
     Attributes:
-        reason: its drop reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+        reason: its drop reason (:data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`).
         topic: the topic it was read from.
         message_index: its index among the topic's messages (read order).
     """
@@ -891,7 +891,7 @@ class TopicStream:
         stamp_source: ``"header"`` or ``"log_time"``.
         read: messages read from the bag (before dropping malformed ones).
         nonfinite_dropped: messages skipped because they held NaN or inf (= ``drops["non_finite"]``).
-        drops: messages skipped, per reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+        drops: messages skipped, per reason (:data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`).
         drop_examples: per reason, what was wrong with its first dropped message and where.
         dropped_index: (D,) int64 index (among the topic's messages) of every dropped message, ascending.
         calibration: the calibration file that converted a raw glove's counts (None: not raw).
@@ -1108,7 +1108,7 @@ def read_glove_streams(
         strict: raise on the first malformed message (:class:`MalformedFrameError`) instead of
             dropping and counting it.
         salvage: read a truncated / corrupt MCAP file up to its break (``info.salvaged`` says what was lost).
-        calibration: converts raw integer taxel topics (:class:`~biview_touch_ros.glove_input.GloveCalibration`,
+        calibration: converts raw integer taxel topics (:class:`~biview_touch_ros.stream.glove_input.GloveCalibration`,
             its ``num_taxels`` = ``num_taxels``); unused for float topics. Required when a taxel topic is raw.
         calibration_option: how the user gives a calibration (named when one is missing).
 
@@ -1125,7 +1125,7 @@ def read_glove_streams(
             CorruptFrameError): ``strict`` only.
     """
     if num_taxels is None:
-        from biview_touch_ros.layout import HandLayout
+        from biview_touch_ros.core.layout import HandLayout
 
         num_taxels = HandLayout.default().num_taxels
     roles = {
@@ -1210,7 +1210,7 @@ def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> d
 def _check_calibration(bag: Bag, path: str | Path, topic_roles: dict[str, list[str]],
                        calibration: GloveCalibration | None, num_taxels: int, option: str) -> None:
     """A raw (integer) taxel topic needs a calibration that fits its type and the taxel count C."""
-    from biview_touch_ros.glove_input import INTEGER_MSG_TYPES
+    from biview_touch_ros.stream.glove_input import INTEGER_MSG_TYPES
 
     for t in topic_roles:
         msgtype = bag.info.topics[t].msgtype

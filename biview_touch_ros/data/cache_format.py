@@ -43,7 +43,7 @@ ID_ARRAYS = ("session", "task", "participant", "split")
 class WindowsError(ValueError):
     """Bad bag set, session or window cache (the message says what, where and what was expected).
 
-    A malformed ``config/windows.yaml`` is a :class:`~biview_touch_ros.schema.ConfigError`.
+    A malformed ``config/windows.yaml`` is a :class:`~biview_touch_ros.core.schema.ConfigError`.
     """
 
 

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.budgets import BudgetError, ordered_budget, session_budget
 from biview_touch_ros.data.cache_format import CACHE_FORMAT, CACHE_VERSION, META_FILE, SESSION_FIELDS, WindowsError
-from biview_touch_ros.layout import HandLayout
 
 __all__ = ["WindowCache", "WindowsError"]
 

@@ -3,11 +3,11 @@
 Per bag (= one session):
 
 1. :func:`~biview_touch_ros.data.bagio.read_glove_streams` decodes the taxel, force and wrist topics.
-2. The frames run through :class:`~biview_touch_ros.stream.StreamPipeline`, the same frame ->
+2. The frames run through :class:`~biview_touch_ros.stream.pipeline.StreamPipeline`, the same frame ->
    pair -> window code as the live node and the replay, configured by the same
-   :class:`~biview_touch_ros.stream_settings.StreamSettings` (``config/node.yaml``'s synchronizer
+   :class:`~biview_touch_ros.stream.settings.StreamSettings` (``config/node.yaml``'s synchronizer
    slop / regression tolerance and restart gap; the cache's T and stride S), fed in its offline
-   ``"epochs"`` order (:func:`~biview_touch_ros.stream.stream_recording`: each stream's clock
+   ``"epochs"`` order (:func:`~biview_touch_ros.stream.pipeline.stream_recording`: each stream's clock
    restarts are epoch boundaries at which everything that can still pair is paired, with an
    unbounded synchronizer queue). Each window carries the indices of its pairs, exact across
    resets and gaps.
@@ -32,11 +32,11 @@ Faults (skip-and-count; ``strict=True`` restores abort-on-first-error):
   id, a rate mismatch) is rolled back out of the writers, listed in ``failed_bags`` with its
   reason, and the other bags are kept (:class:`WindowsError` only when no bag is left);
 * the paired frame rate is checked with the one rate rule
-  (:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``) against
+  (:func:`~biview_touch_ros.stream.pipeline.rate_mismatch`, node.yaml's ``frame_rate_tolerance``) against
   ``rate_hz``: a mismatch fails the bag unless ``accept_rate`` (then it is recorded in ``rate_warnings``);
 * ``salvage=True`` reads a truncated MCAP up to its intact part (``salvaged`` says what was lost).
 * ``calibration`` converts a raw glove's integer taxel topics (the node's conversion,
-  :mod:`biview_touch_ros.glove_input`); a raw topic without one fails its bag (``CalibrationError``).
+  :mod:`biview_touch_ros.stream.glove_input`); a raw topic without one fails its bag (``CalibrationError``).
 
 Staging: the cache is built in the hidden sibling ``.<out name>.partial-<pid>`` (with an ``OWNER``
 file naming the process) and renamed into place at the end. A run killed before that leaves the
@@ -64,7 +64,9 @@ from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, read_glove_streams
 
 if TYPE_CHECKING:
-    from biview_touch_ros.glove_input import GloveCalibration
+    from biview_touch_ros.stream.glove_input import GloveCalibration
+from biview_touch_ros.core.frame_faults import DropCounts
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.cache_format import (
     CACHE_FORMAT,
     CACHE_VERSION,
@@ -80,9 +82,7 @@ from biview_touch_ros.data.cache_format import (
 )
 from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
 from biview_touch_ros.data.windows_config import WindowsConfig
-from biview_touch_ros.frame_faults import DropCounts
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
+from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 
 __all__ = ["NpyStreamWriter", "build_cache", "find_bags", "format_label_stats", "measured_rate_hz",
            "remove_stale_staging", "session_fields", "session_pipeline", "staging_dir"]
@@ -150,7 +150,7 @@ class NpyStreamWriter:
 # ============================================================================= per-session helpers
 
 def measured_rate_hz(stamps: np.ndarray) -> float | None:
-    """Frame rate of a stamp sequence (Hz): :func:`biview_touch_ros.stream.span_rate_hz`, the node's estimator.
+    """Frame rate of a stamp sequence (Hz): :func:`biview_touch_ros.stream.pipeline.span_rate_hz`, the node's estimator.
 
     Median over ``(t[i + k] - t[i]) / k``, k = 8 intervals: spans over gaps, drops or resets are a
     minority and fall out of the median; spans of k intervals average out per-frame stamp jitter.
@@ -207,7 +207,7 @@ def _open_writers(tmp: Path, T: int, C: int, H: int) -> _Writers:
 
 
 def session_pipeline(cfg: WindowsConfig, num_taxels: int, frames: int, resample: bool | None = None) -> StreamPipeline:
-    """The :class:`~biview_touch_ros.stream.StreamPipeline` that windows one session.
+    """The :class:`~biview_touch_ros.stream.pipeline.StreamPipeline` that windows one session.
 
     Args:
         cfg: windows config; its :attr:`~WindowsConfig.stream` (T, stride S, the node's synchronizer
@@ -532,7 +532,7 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
             malformed frames, list a failing bag in ``failed_bags`` and keep the others).
         salvage: read truncated / corrupt MCAP files up to their intact part (``salvaged`` reports the loss).
         accept_rate: build even when a bag's paired frame rate is not ``rate_hz`` (the one rate rule,
-            :func:`~biview_touch_ros.stream.rate_mismatch`); the warning goes to ``rate_warnings``.
+            :func:`~biview_touch_ros.stream.pipeline.rate_mismatch`); the warning goes to ``rate_warnings``.
         resample: resample each glove to ``rate_hz`` before pairing (the node's ``resample``; the rate
             check then sees the resampled rate); None: node_config's ``resample``.
         calibration: converts raw (integer) taxel topics into frames (C must be the layout's);

@@ -7,7 +7,7 @@ building a Python object per message or per field:
 * ``std_msgs/msg/Float32MultiArray`` (headerless) -> frames (N, C) float32
 * ``std_msgs/msg/UInt8MultiArray`` / ``UInt16MultiArray`` / ``Int16MultiArray`` (raw gloves,
   headerless) -> counts (N, W) uint8 / uint16 / int16 in wiring order
-  (:func:`decode_int_multiarray_batch`; :class:`~biview_touch_ros.glove_input.GloveCalibration` turns
+  (:func:`decode_int_multiarray_batch`; :class:`~biview_touch_ros.stream.glove_input.GloveCalibration` turns
   them into frames)
 * ``geometry_msgs/msg/PoseStamped`` -> stamps (N,) int64 ns, poses (N, 7) float64
   ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion)
@@ -20,7 +20,7 @@ viewed as one (n, length) uint8 matrix and the stamps and payload are sliced out
 length, say) fall back to a per-message :mod:`struct` parse. Either way each message is validated.
 
 Errors are :class:`CdrError` (a ``ValueError``) carrying the index of the offending message within
-the batch and its frame-drop reason (:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`:
+the batch and its frame-drop reason (:data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`:
 ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``bad_stamp``, ``undecodable``);
 :mod:`biview_touch_ros.data.bagio` adds topic and file. The ``*_batch`` decoders
 (:func:`decode_image_batch`, :func:`decode_multiarray_batch`, :func:`decode_int_multiarray_batch`,
@@ -64,7 +64,7 @@ class CdrError(ValueError):
         index: position of the offending message in the decoded batch (``None`` if unknown).
         reason: what was wrong, without the position.
         drop_reason: the frame-drop counter it belongs to (``truncated``, ``bad_stamp``,
-            ``undecodable``, ...; :data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+            ``undecodable``, ...; :data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`).
     """
 
     def __init__(self, reason: str, index: int | None = None, drop_reason: str = "undecodable") -> None:

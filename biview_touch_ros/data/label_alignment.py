@@ -2,7 +2,7 @@
 
 The one implementation of the label rules on recorded sessions, used by the window cache
 (:func:`biview_touch_ros.data.cache_writer.build_cache`) and the replay
-(:func:`biview_touch_ros.replay.replay_bag`), so cache labels and replay metrics agree:
+(:func:`biview_touch_ros.train.replay.replay_bag`), so cache labels and replay metrics agree:
 
 1. :func:`session_label_inputs` matches each hand's calibrated force samples to its frames by
    stamp (within ``force_match_ms``; frames resampled to the model's rate get the force
@@ -26,7 +26,7 @@ from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import GloveStreams, TopicStream
 from biview_touch_ros.data.cache_format import MISSING, WindowsError
 from biview_touch_ros.data.windows_config import WindowsConfig
-from biview_touch_ros.stream_settings import ms_to_ns
+from biview_touch_ros.stream.settings import ms_to_ns
 
 
 def match_stamps(ref_stamps: np.ndarray, query: np.ndarray, tol_ns: int) -> tuple[np.ndarray, np.ndarray]:
@@ -208,7 +208,7 @@ def session_label_inputs(streams: GloveStreams, pairs: np.ndarray, cfg: WindowsC
     Args:
         streams: the session's decoded topics (force / pose streams may be None).
         pairs: (P, 3) int64 ``[left_stamp, right_stamp, pair_stamp]`` of every pair, in pair-index
-            order (:meth:`~biview_touch_ros.stream.StreamPipeline.pair_stamps`).
+            order (:meth:`~biview_touch_ros.stream.pipeline.StreamPipeline.pair_stamps`).
         cfg: windows config.
         bag: the bag (for messages).
         resampled: the frames were resampled onto the model's grid (force is interpolated, not matched).

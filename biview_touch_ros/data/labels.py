@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from biview_touch_ros.schema import Field, Settings
+from biview_touch_ros.core.schema import Field, Settings
 
 PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
 WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
@@ -50,7 +50,7 @@ UNKNOWN = -1
 
 class LabelError(ValueError):
     """Invalid input to a label function (a malformed ``config/labels.yaml`` is a
-    :class:`~biview_touch_ros.schema.ConfigError`)."""
+    :class:`~biview_touch_ros.core.schema.ConfigError`)."""
 
 
 # ---------------------------------------------------------------------------------------- config

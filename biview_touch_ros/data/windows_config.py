@@ -1,9 +1,9 @@
 """``config/windows.yaml`` -> :class:`WindowsConfig`: how ``biview-touch windows`` turns bags into a window cache.
 
-The frame -> pair -> window settings are the inference node's (:class:`~biview_touch_ros.stream_settings.StreamSettings`
+The frame -> pair -> window settings are the inference node's (:class:`~biview_touch_ros.stream.settings.StreamSettings`
 of ``node_config``, i.e. ``config/node.yaml``) with the cache's own T (``window``, or the model
 config's) and stride S, and so is the rate tolerance (node.yaml ``frame_rate_tolerance``, the one
-rate rule :func:`~biview_touch_ros.stream.rate_mismatch` of node, replay and cache); the rest
+rate rule :func:`~biview_touch_ros.stream.pipeline.rate_mismatch` of node, replay and cache); the rest
 (frame rate, topics, label matching tolerances, budgets, write chunk) is the cache's. Every value
 is declared once in :attr:`WindowsConfig.TABLE`.
 """
@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import Field, Settings, fail, thaw
 from biview_touch_ros.data.bagio import DEFAULT_TOPICS
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import Field, Settings, fail, thaw
-from biview_touch_ros.stream_settings import STRIDE, WINDOW, StreamSettings
+from biview_touch_ros.stream.settings import STRIDE, WINDOW, StreamSettings
 
 __all__ = ["WindowsConfig", "load_windows_config"]
 

@@ -92,7 +92,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from biview_touch_ros.attention_paths import COMPILED_ATTENTION
+from biview_touch_ros.model.attention_paths import COMPILED_ATTENTION
 from biview_touch_ros.model.guards import capturing, eager_shortcuts_enabled
 
 #: Largest key count for which :func:`attend` may use the batched-matmul path (see the module docstring).

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.decoder import build_decoder
 from biview_touch_ros.model.encoder import TactileEncoder, check_window

@@ -1,6 +1,6 @@
 """Model configuration: ``ModelConfig`` / ``HeadsConfig`` loaded from ``config/model_*.yaml``.
 
-Both are :class:`~biview_touch_ros.schema.Settings` declared by a table: every field is validated
+Both are :class:`~biview_touch_ros.core.schema.Settings` declared by a table: every field is validated
 by :meth:`ModelConfig.from_dict` (and on direct construction); a bad value raises
 :class:`ConfigError` naming the file, the key path, the value given and what was expected. Unknown
 keys are an error too, so a typo in a YAML file never silently falls back to a default.
@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
-from biview_touch_ros.schema import ConfigError, Field, Settings, fail
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail
 
 __all__ = ["CROSS_TAXEL_KINDS", "DECODER_KINDS", "ConfigError", "HeadsConfig", "ModelConfig"]
 

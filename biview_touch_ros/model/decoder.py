@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.attention import FeedForward, MultiHeadAttention, init_transformer_weights, residual
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.embedding import GeometryEmbedding

@@ -314,7 +314,7 @@ class ReadoutHeads(nn.Module):
         """State-dict keys that an older file may lack (filled with their defaults on load).
 
         Only the temperatures (default 1.0): checkpoints and head files written before calibration
-        existed load as uncalibrated heads. :func:`biview_touch_ros.model.checkpoint._load_strict`
+        existed load as uncalibrated heads. :func:`biview_touch_ros.serving.checkpoint._load_strict`
         and :meth:`load_state_dict` (``strict=True``) still reject any other missing, unexpected or
         mis-shaped key.
         """

@@ -24,8 +24,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from biview_touch_ros.core.schema import Field, Settings, fail
 from biview_touch_ros.model.guards import value_checks_enabled
-from biview_touch_ros.schema import Field, Settings, fail
 
 __all__ = ["ObjectiveConfig", "biview_objective", "branch_error", "collapse_stats"]
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 
 __all__ = ["FunctionalMask", "group_weight_vector", "sample_functional_mask"]
 

@@ -30,7 +30,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from biview_touch_ros.data.bagio import BagError, open_bag
-from biview_touch_ros.ros.cli import add_ros_args, run_node
+from biview_touch_ros.ros.executable import add_ros_args, run_node
 from biview_touch_ros.ros.messages import ns_to_stamp
 from biview_touch_ros.ros.params import QOS_PROFILES, make_qos
 

@@ -20,13 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from biview_touch_ros.core.resources import model_path
+from biview_touch_ros.core.schema import ConfigError, Field, Settings
 from biview_touch_ros.data.labels import PHASE_CLASSES
-from biview_touch_ros.resources import model_path
-from biview_touch_ros.ros.probe import GraphProbe, Received
+from biview_touch_ros.ros.graph_probe import GraphProbe, Received
 from biview_touch_ros.ros.processes import MAX_DOMAIN_ID, ManagedProcess, executable, pick_free_domain, ros_env
-from biview_touch_ros.schema import ConfigError, Field, Settings
-from biview_touch_ros.stream_settings import ms_to_ns
-from biview_touch_ros.sync import SIDES as HANDS
+from biview_touch_ros.stream.settings import ms_to_ns
+from biview_touch_ros.stream.sync import SIDES as HANDS
 
 PHASES = PHASE_CLASSES  # the order of <hand>/phase/<class> in ~/prediction and of the simulator's phase index
 DEFAULT_MODEL = "biview_small.pt"

@@ -12,7 +12,7 @@ Publishes (relative names, remappable):
   CDR, published as bytes), or ``std_msgs/Float32MultiArray`` with ``input_type: float32_multiarray``,
   or a raw glove's ADC counts in wiring order (``input_type: uint8_multiarray`` / ``uint16_multiarray``
   / ``int16_multiarray``): the readings through the inverse of the calibration ``calibration_path``
-  names (:meth:`~biview_touch_ros.glove_input.GloveCalibration.to_raw`), so an inference node with
+  names (:meth:`~biview_touch_ros.stream.glove_input.GloveCalibration.to_raw`), so an inference node with
   the same calibration sees the readings again (up to quantization, saturation and dead taxels);
 * ``left/force``, ``right/force`` (``publish_force``): calibrated newtons per taxel, Image;
 * ``left/wrist_pose``, ``right/wrist_pose`` (``publish_wrist``): ``geometry_msgs/PoseStamped``;
@@ -35,11 +35,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
-from biview_touch_ros.glove_input import RAW_DTYPES, is_integer_input, load_calibration
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.cli import add_ros_args, run_node
+from biview_touch_ros.ros.executable import add_ros_args, run_node
 from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, frame_to_multiarray, ns_to_stamp, raw_to_int_multiarray
 from biview_touch_ros.ros.sim_source import SIDES, SimSession, SimulatedGloves
+from biview_touch_ros.stream.glove_input import RAW_DTYPES, is_integer_input, load_calibration
 
 _TOPIC = {"taxels": "taxels", "force": "force", "pose": "wrist_pose"}
 

@@ -2,7 +2,7 @@
 
 Run: ``inference_node --ros-args --params-file config/node.yaml -r left/taxels:=/my/left/topic``
 (or ``biview-touch node --ros-args ...``). Parameters: ``config/node.yaml`` (each one's meaning and
-constraints: :mod:`biview_touch_ros.stream_settings`, as ROS descriptors: :mod:`biview_touch_ros.ros.params`).
+constraints: :mod:`biview_touch_ros.stream.settings`, as ROS descriptors: :mod:`biview_touch_ros.ros.params`).
 
 Interface (all names relative, remappable):
 
@@ -12,18 +12,18 @@ Interface (all names relative, remappable):
   uint8_multiarray`` / ``uint16_multiarray`` / ``int16_multiarray``: ``std_msgs/UInt8MultiArray``,
   ``UInt16MultiArray``, ``Int16MultiArray``), stamped on arrival and converted to the model's units
   in canonical order by the calibration ``calibration_path`` names
-  (:class:`~biview_touch_ros.glove_input.GloveCalibration`, loaded and checked against the layout at
+  (:class:`~biview_touch_ros.stream.glove_input.GloveCalibration`, loaded and checked against the layout at
   configure; saturated readings are counted in ``/diagnostics``); sensor-data QoS by default
   (``qos.profile``);
 * publishes ``~/prediction`` (``sensor_msgs/JointState`` as named values, ``header.stamp`` = stamp of
-  the window's last frame, names = :func:`~biview_touch_ros.inference.prediction_names` then
+  the window's last frame, names = :func:`~biview_touch_ros.serving.inference.prediction_names` then
   ``status/left_stale``, ``status/right_stale``), ``~/markers`` (``visualization_msgs/MarkerArray``)
   and ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``);
 * service ``~/reload`` (``std_srvs/Trigger``): reload ``model_path`` (e.g. after the file changed).
 
 Data path: subscription callback (executor thread) -> decode + validate -> shared
-:class:`~biview_touch_ros.stream.StreamPipeline` (TimeSynchronizer + two RollingWindows, configured by
-the :class:`~biview_touch_ros.stream_settings.StreamSettings` of the current parameters) -> every
+:class:`~biview_touch_ros.stream.pipeline.StreamPipeline` (TimeSynchronizer + two RollingWindows, configured by
+the :class:`~biview_touch_ros.stream.settings.StreamSettings` of the current parameters) -> every
 ``stride`` pairs a window job goes into a latest-only slot -> one worker thread runs the Predictor
 and publishes. A burst replaces pending work instead of queueing it. The synchronizer is rate-aware
 (``sync.rate_aware``, ``sync.jitter_ms``): gloves within a fraction of a period of each other pair on
@@ -41,7 +41,7 @@ or no prediction goes out beyond the time a window takes to fill (WARN after
 the last ``diagnostics.drop_window_s`` above ``diagnostics.drop_fraction_warn``, per reason (ERROR
 once sustained for ``diagnostics.drop_error_after_s``); the paired input rate (from the pair stamps)
 off the model's frame rate beyond ``frame_rate_tolerance`` (WARN naming both rates,
-:func:`~biview_touch_ros.stream.rate_mismatch`); a publisher of another message type on an input
+:func:`~biview_touch_ros.stream.pipeline.rate_mismatch`); a publisher of another message type on an input
 topic (named with its type and node). Each status level change is logged once; pair dt
 (left - right) statistics are in the ``sync`` status.
 
@@ -84,11 +84,10 @@ from std_msgs.msg import Float32MultiArray, Int16MultiArray, UInt8MultiArray, UI
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from biview_touch_ros.frame_faults import FRAME_DROP_REASONS, DropCounts, FrameError
-from biview_touch_ros.glove_input import GloveCalibration, is_integer_input, load_calibration
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.frame_faults import FRAME_DROP_REASONS, DropCounts, FrameError
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.cli import add_ros_args, run_node, spin
 from biview_touch_ros.ros.diagnostics import (
     LATENCY_STAGES,
     LEVEL_NAMES,
@@ -101,6 +100,7 @@ from biview_touch_ros.ros.diagnostics import (
     build_diagnostics,
     level_int,
 )
+from biview_touch_ros.ros.executable import add_ros_args, run_node, spin
 from biview_touch_ros.ros.markers import HandMarkers, HandSummary, MarkerStyle
 from biview_touch_ros.ros.messages import (
     INPUT_MSG_CLASSES,
@@ -115,10 +115,10 @@ from biview_touch_ros.ros.messages import (
 )
 from biview_touch_ros.ros.staleness import StaleTracker
 from biview_touch_ros.ros.worker import InferenceWorker, LoadRequest, ModelLoader
-from biview_touch_ros.schema import ConfigError
-from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch
-from biview_touch_ros.stream_settings import STREAM_PARAMS, StreamSettings
-from biview_touch_ros.sync import SIDES
+from biview_touch_ros.stream.glove_input import GloveCalibration, is_integer_input, load_calibration
+from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch
+from biview_touch_ros.stream.settings import STREAM_PARAMS, StreamSettings
+from biview_touch_ros.stream.sync import SIDES
 
 _RELOAD_KEYS = ("model_path", "device", "dtype", "runtime")
 _torch_threads_set = False
@@ -257,7 +257,7 @@ class InferenceNode(LifecycleNode):
     # ================================================================== model loading
     def _build_predictor(self, req: LoadRequest) -> Any:
         """Load + check + warm a Predictor (runs on the loader thread, or in configure)."""
-        from biview_touch_ros.inference import Predictor
+        from biview_touch_ros.serving.inference import Predictor
 
         layout = self._layout or HandLayout.default()
         pred = Predictor.from_checkpoint(req.path or None, device=req.device, dtype=req.dtype, layout=layout,
@@ -274,7 +274,7 @@ class InferenceNode(LifecycleNode):
         return pred
 
     def _install_predictor(self, pred: Any, req: LoadRequest) -> None:
-        from biview_touch_ros.inference import prediction_names
+        from biview_touch_ros.serving.inference import prediction_names
 
         names = joint_state_names(prediction_names(pred.horizons_ms))
         with self._lock:

@@ -24,7 +24,7 @@ from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.ros.messages import ns_to_stamp
 
 LOW_COLOUR = np.array([0.15, 0.35, 0.95], dtype=np.float64)  # rgb at intensity 0 (blue)

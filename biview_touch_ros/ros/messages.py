@@ -9,11 +9,11 @@ Glove frames (one hand, one sample, C taxels in the layout's canonical order):
 * ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray``, ``Int16MultiArray`` (raw gloves): W raw
   ADC counts in wiring order after ``layout.data_offset``, headerless too;
   :func:`int_multiarray_to_raw` returns the counts, which a
-  :class:`~biview_touch_ros.glove_input.GloveCalibration` turns into a (C,) frame.
+  :class:`~biview_touch_ros.stream.glove_input.GloveCalibration` turns into a (C,) frame.
 
 Decoding never trusts the sender: a frame with the wrong encoding, shape or width, a truncated
 payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one of
-:data:`~biview_touch_ros.frame_faults.FRAME_DROP_REASONS` (the vocabulary the node, ``replay`` and
+:data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS` (the vocabulary the node, ``replay`` and
 ``windows`` share) so drops are counted per reason.
 
 The node's input type (``input_type`` parameter) and the ROS type names it expects on the glove
@@ -35,8 +35,8 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, Int16MultiArray, MultiArrayDimension, UInt8MultiArray, UInt16MultiArray
 
-from biview_touch_ros.frame_faults import FrameError
-from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES, RAW_DTYPES
+from biview_touch_ros.core.frame_faults import FrameError
+from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES, RAW_DTYPES
 
 NS_PER_S = 1_000_000_000
 IMAGE_ENCODING = "32FC1"

@@ -1,21 +1,21 @@
 """ROS parameters of the package's nodes: the settings tables of ``config/node.yaml`` as ROS parameter descriptors.
 
 Every parameter, its meaning, unit and bounds is declared once, in the ML core
-(:mod:`biview_touch_ros.stream_settings`: :data:`~biview_touch_ros.stream_settings.NODE_TABLES`,
-read from ``config/node.yaml`` by :class:`~biview_touch_ros.stream_settings.NodeSettings`, which
+(:mod:`biview_touch_ros.stream.settings`: :data:`~biview_touch_ros.stream.settings.NODE_TABLES`,
+read from ``config/node.yaml`` by :class:`~biview_touch_ros.stream.settings.NodeSettings`, which
 also gives the defaults). This module only maps those fields to ROS: a :class:`ParamSpec` per
 dotted name (``sync.slop_ms``) with its ``ParameterDescriptor`` (description, constraints,
 inclusive ranges, read-only flag), plus the checks that need the file system (a model / layout /
 corpus config file must exist). Values given with ``--params-file`` or ``-p`` override the
 defaults as usual in ROS.
 
-Validation: :func:`check_value` applies a spec's field (:func:`biview_touch_ros.schema.check`: type,
+Validation: :func:`check_value` applies a spec's field (:func:`biview_touch_ros.core.schema.check`: type,
 choices, bounds, pattern) and its file check, and returns a reason string or ``None``. The node
 uses it twice: once on the values it starts with (an invalid value ->
-:class:`~biview_touch_ros.schema.ConfigError`, the process exits non-zero with the reason) and in
+:class:`~biview_touch_ros.core.schema.ConfigError`, the process exits non-zero with the reason) and in
 its on-set-parameters callback, so a bad runtime change is refused with the reason while the node
 keeps its old value. Rules across parameters (``sync.jitter_ms`` below the period of
-``frame_rate_hz`` when ``sync.rate_aware``) are :meth:`~biview_touch_ros.stream_settings.StreamSettings.from_params`'s;
+``frame_rate_hz`` when ``sync.rate_aware``) are :meth:`~biview_touch_ros.stream.settings.StreamSettings.from_params`'s;
 the node applies them at start-up and to every change of a stream parameter, on the values as they
 would be. ``read_only`` parameters (those needing a restart: topics, QoS, input type,
 layout, window, thread count) are enforced by rclpy through the descriptor.
@@ -35,9 +35,9 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError, Field, check, interval
-from biview_touch_ros.stream_settings import (
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError, Field, check, interval
+from biview_touch_ros.stream.settings import (
     GLOVE_SIM_NODE,
     INFERENCE_NODE,
     INPUT_TYPES,

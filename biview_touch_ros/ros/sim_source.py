@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import config_path
 from biview_touch_ros.data import labels
 from biview_touch_ros.data.corpus.cdr import ImageCdr, PoseStampedCdr
 from biview_touch_ros.data.corpus.config import load_corpus_config
 from biview_touch_ros.data.corpus.plan import SessionPlan, plan_corpus
 from biview_touch_ros.data.corpus.session import SessionSimulator
 from biview_touch_ros.data.corpus.tasks import parse_tasks
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.resources import config_path
 
 SIDES = ("left", "right")
 KINDS = ("taxels", "force", "pose")

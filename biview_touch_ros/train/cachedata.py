@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.cache_format import WindowsError
 from biview_touch_ros.data.cache_reader import WindowCache
-from biview_touch_ros.layout import HandLayout
 
 __all__ = ["CacheView", "open_cache"]
 

@@ -1,6 +1,6 @@
 """Pretraining settings: ``config/train_*.yaml`` -> :class:`TrainConfig`, declared by a table.
 
-Every key is validated through :mod:`biview_touch_ros.schema`: unknown and missing keys are errors and
+Every key is validated through :mod:`biview_touch_ros.core.schema`: unknown and missing keys are errors and
 each message names the file, the key, the value and what was expected.
 """
 
@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from biview_touch_ros.schema import ConfigError, Field, Settings, fail
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail
 
 __all__ = ["DELTA_SOURCES", "DTYPES", "VARIANTS", "ConfigError", "TrainConfig"]
 

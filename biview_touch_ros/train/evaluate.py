@@ -42,11 +42,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import CheckpointError, build_model, load_checkpoint
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError, Field, Record, Settings
 from biview_touch_ros.model.losses import ObjectiveConfig
 from biview_touch_ros.model.teacher import EMATeacher
-from biview_touch_ros.schema import ConfigError, Field, Record, Settings
+from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint
 from biview_touch_ros.train.cachedata import CacheView, open_cache
 from biview_touch_ros.train.dependence import dependence_map
 from biview_touch_ros.train.interventions import (

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.masking import sample_functional_mask
 from biview_touch_ros.train.batches import gather_windows
 from biview_touch_ros.train.cachedata import CacheView

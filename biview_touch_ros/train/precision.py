@@ -22,7 +22,7 @@ import copy
 import torch
 from torch import Tensor, nn
 
-from biview_touch_ros.runtimes import native_bf16
+from biview_touch_ros.serving.runtimes import native_bf16
 
 __all__ = ["AUTO", "ComputeCopy", "choose_dtype", "resolve_dtype"]
 
@@ -35,7 +35,7 @@ def choose_dtype(name: str, native: bool | None = None) -> str:
     """The compute dtype a run uses for the settings value ``name``.
 
     ``"auto"`` -> ``"bfloat16"`` where the CPU computes bf16 natively (AMX-BF16 / AVX512-BF16 in
-    ``/proc/cpuinfo``, :func:`biview_touch_ros.runtimes.native_bf16`), else ``"float32"``: without
+    ``/proc/cpuinfo``, :func:`biview_touch_ros.serving.runtimes.native_bf16`), else ``"float32"``: without
     them bf16 is emulated and pretraining the small config ran ~5x *slower* than fp32 (Zen 3, AVX2
     only: 2.3 vs 11.0 windows/s within-hand, one core). ``native`` overrides the CPU check (tests).
     ``"float32"`` / ``"bfloat16"`` pass through; anything else is a ValueError.

@@ -56,14 +56,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.biview import BiViewTouch
-from biview_touch_ros.model.checkpoint import save_checkpoint
 from biview_touch_ros.model.config import ModelConfig
 from biview_touch_ros.model.losses import ObjectiveConfig, collapse_stats
 from biview_touch_ros.model.masking import FunctionalMask, sample_functional_mask
 from biview_touch_ros.model.teacher import EMATeacher
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving.checkpoint import save_checkpoint
 from biview_touch_ros.train import distributed as dist_glue
 from biview_touch_ros.train.batches import (
     STREAM_MASK,

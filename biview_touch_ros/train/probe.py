@@ -53,10 +53,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import CheckpointError, build_model, load_checkpoint, save_checkpoint
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail, thaw
 from biview_touch_ros.model.heads import ALL_TASKS
-from biview_touch_ros.schema import ConfigError, Field, Settings, fail, thaw
+from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from biview_touch_ros.train.baselines import BASELINES, build_baseline
 from biview_touch_ros.train.batches import gather_windows
 from biview_touch_ros.train.cachedata import CacheView, open_cache
@@ -977,9 +977,9 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
                 heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
                 heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
                 probe=provenance(cache=view.identity()))
-    # the reference window every inference runtime / export is checked against (biview_touch_ros/reference.py)
-    from biview_touch_ros.frozen import FrozenBiView
-    from biview_touch_ros.reference import compute_reference, default_window_index
+    # the reference window every inference runtime / export is checked against (biview_touch_ros/serving/reference.py)
+    from biview_touch_ros.serving.frozen import FrozenBiView
+    from biview_touch_ros.serving.reference import compute_reference, default_window_index
 
     frozen = FrozenBiView(model, heads)
     ref_index = default_window_index(view.cache, frozen)

@@ -38,8 +38,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from biview_touch_ros.bench_settings import Candidate, TrainBenchSettings
-from biview_touch_ros.runtimes import ISA_FLAGS, cpu_flags, cpu_model, native_bf16
+from biview_touch_ros.serving.bench_settings import Candidate, TrainBenchSettings
+from biview_touch_ros.serving.runtimes import ISA_FLAGS, cpu_flags, cpu_model, native_bf16
 
 __all__ = ["Candidate", "TrainBenchError", "TrainBenchSettings", "format_train_table", "run_train_bench"]
 

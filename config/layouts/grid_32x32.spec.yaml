@@ -1,6 +1,6 @@
 # Grid glove spec: a 32 x 32 sensor matrix with 548 active cells (a STAG-style knitted glove: one
 # palm block and five finger strips), read by `biview-touch layout --grid` (format:
-# biview_touch_ros/layout_builder.py, GridSpec). Built into grid_32x32_548.yaml (+ .png) with
+# biview_touch_ros/core/layout_builder.py, GridSpec). Built into grid_32x32_548.yaml (+ .png) with
 #   biview-touch layout --grid config/layouts/grid_32x32.spec.yaml --out config/layouts/grid_32x32_548.yaml
 #
 # The picture is the RIGHT glove seen looking at the palm, fingertips at row 0 (top), so the thumb

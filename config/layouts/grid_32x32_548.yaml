@@ -3,7 +3,7 @@
 # from the right hand, palm view, fingers toward top, pitch 5 mm; taxel i is the i-th active cell in row_major order.
 # Coordinates: canonical mirrored metres (palm up, fingers +y, thumb toward -x for both hands).
 # centroid: mean of the region's taxel coordinates. functional_groups: the default rule of
-# biview_touch_ros/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal
+# biview_touch_ros/core/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal
 # palm pairs, finger-palm pairs).
 name: grid_32x32_548
 num_taxels: 548

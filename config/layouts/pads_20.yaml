@@ -2,7 +2,7 @@
 # Built by `biview-touch layout --csv config/layouts/pads_20.csv --hand right` (taxel i = the CSV row with index i).
 # Coordinates: canonical mirrored metres (palm up, fingers +y, thumb toward -x for both hands).
 # centroid: mean of the region's taxel coordinates. functional_groups: the default rule of
-# biview_touch_ros/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal
+# biview_touch_ros/core/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal
 # palm pairs, finger-palm pairs).
 name: pads_20
 num_taxels: 20

@@ -1,6 +1,6 @@
 """Synthetic bimanual glove corpus, written as rosbag2 bags like a real glove rig records them.
 
-Modules: ``config`` (corpus YAML -> frozen ``CorpusSettings``, on :mod:`biview_touch_ros.schema`),
+Modules: ``config`` (corpus YAML -> frozen ``CorpusSettings``, on :mod:`biview_touch_ros.core.schema`),
 ``program`` + ``tasks`` (BVT-20-like task programs and their cross-hand coupling ground truth),
 ``physics`` (contact/load model),
 ``motion`` (wrist poses), ``sensor`` (piezoresistive readings, device clocks), ``session``

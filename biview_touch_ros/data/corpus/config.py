@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from biview_touch_ros.resources import config_path, load_settings
-from biview_touch_ros.schema import ConfigError, Field, Settings, check, fail, thaw
+from biview_touch_ros.core.resources import config_path, load_settings
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, check, fail, thaw
 
 F = Field
 
@@ -286,7 +286,7 @@ NON_CONTENT_SECTIONS = ("stats",)
 
 def config_digest(cfg: CorpusSettings | Mapping[str, Any]) -> str:
     """Stable short hash of a validated config, or of ``{"config": cfg, ...}`` (key order independent,
-    without :data:`NON_CONTENT_SECTIONS`); computed on the plain (:func:`~biview_touch_ros.schema.thaw`) form."""
+    without :data:`NON_CONTENT_SECTIONS`); computed on the plain (:func:`~biview_touch_ros.core.schema.thaw`) form."""
     doc = {k: v for k, v in thaw(cfg).items() if k not in NON_CONTENT_SECTIONS}
     if "config" in doc and isinstance(doc["config"], dict):
         doc["config"] = {k: v for k, v in doc["config"].items() if k not in NON_CONTENT_SECTIONS}

@@ -25,6 +25,9 @@ from typing import Any
 
 from tqdm import tqdm
 
+from biview_touch_ros.core.layout import HandLayout, LayoutError
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError, thaw
 from biview_touch_ros.data.corpus.config import (
     DEFAULT_CONFIG,
     CorpusSettings,
@@ -46,9 +49,6 @@ from biview_touch_ros.data.corpus.stats import (
 )
 from biview_touch_ros.data.corpus.tasks import DIRECTIONS, TaskSpec, parse_tasks
 from biview_touch_ros.data.corpus.writer import STORAGE, read_session_meta, topic_map, write_session_bag
-from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError, thaw
 
 GENERATOR_VERSION = "2.0.0"
 MANIFEST = "corpus.json"

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 
 
 @dataclass

@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.program import Participant
 from biview_touch_ros.data.corpus.tasks import TaskSpec
-from biview_touch_ros.schema import ConfigError
 
 SIDES = ("left", "right")
 SPLITS = ("train", "val", "test", "heldout_task")

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 
 
 def crosstalk_weights(layout: HandLayout, radius_m: float, sigma_m: float) -> np.ndarray:

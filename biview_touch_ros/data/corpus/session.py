@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.motion import WristModel, quat_from_rpy, rotate
 from biview_touch_ros.data.corpus.physics import (
@@ -27,7 +28,6 @@ from biview_touch_ros.data.corpus.plan import SESSION, SIDES, SessionPlan, strea
 from biview_touch_ros.data.corpus.program import ProgramBuilder
 from biview_touch_ros.data.corpus.sensor import GloveSensor, crosstalk_weights, sample_clock, transport_delay
 from biview_touch_ros.data.corpus.tasks import build_session_program
-from biview_touch_ros.layout import HandLayout
 
 
 @dataclass

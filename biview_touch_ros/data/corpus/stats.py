@@ -47,10 +47,10 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import thaw
 from biview_touch_ros.data.corpus.config import CorpusSettings
 from biview_touch_ros.data.corpus.motion import quat_from_rpy, quat_mul, to_tracker
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.schema import thaw
 
 SIDES = ("left", "right")
 ROLES = ("active", "support")

@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError, Field, check, check_map, record_type, thaw
 from biview_touch_ros.data.corpus.physics import Contact
 from biview_touch_ros.data.corpus.program import ROLES, ProgramBuilder
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.schema import ConfigError, Field, check, check_map, record_type, thaw
 
 F = Field
 DIRECTIONS = ("support<-active", "active<-support")

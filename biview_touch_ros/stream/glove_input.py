@@ -62,10 +62,10 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from biview_touch_ros.schema import ConfigError, Field, Settings, check, fail
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, check, fail
 
 if TYPE_CHECKING:
-    from biview_touch_ros.layout import HandLayout
+    from biview_touch_ros.core.layout import HandLayout
 
 __all__ = ["INTEGER_INPUT_TYPES", "INTEGER_MSG_TYPES", "RAW_DTYPES", "GloveCalibration", "is_integer_input",
            "layout_index_map", "load_calibration", "offline_calibration"]
@@ -347,7 +347,7 @@ class GloveCalibration(Settings):
         """Check the calibration against the hand layout; returns the calibration to use.
 
         ``num_taxels`` must equal the layout's C. A layout file may declare ``index_map`` (a key
-        :class:`~biview_touch_ros.layout.HandLayout` ignores): used when the calibration's is null
+        :class:`~biview_touch_ros.core.layout.HandLayout` ignores): used when the calibration's is null
         (the returned calibration carries it), refused when both are given and differ.
 
         Raises:
@@ -435,7 +435,7 @@ def _check_index_map(index_map: tuple[int, ...] | list[int], W: int, C: int, sou
 
 def layout_index_map(layout: HandLayout) -> tuple[int, ...] | None:
     """The hand layout's ``index_map`` (wiring index of each canonical taxel, read and checked by
-    :class:`~biview_touch_ros.layout.HandLayout`); None when its file has none."""
+    :class:`~biview_touch_ros.core.layout.HandLayout`); None when its file has none."""
     return layout.index_map
 
 
@@ -494,7 +494,7 @@ def offline_calibration(path: str | os.PathLike | None, node_config: str | os.Pa
     """
     if path not in (None, ""):
         return load_calibration(path, layout=layout, option="--calibration")
-    from biview_touch_ros.stream_settings import INFERENCE_NODE, NodeSettings
+    from biview_touch_ros.stream.settings import INFERENCE_NODE, NodeSettings
 
     node = NodeSettings.load(node_config)
     if getattr(node, INFERENCE_NODE) is None:

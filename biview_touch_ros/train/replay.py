@@ -1,9 +1,9 @@
 """Offline replay (``biview-touch replay BAG --out DIR``): the node's pipeline and Predictor over a bag.
 
-The bag's frames are fed to :class:`~biview_touch_ros.stream.StreamPipeline` (the one frame ->
+The bag's frames are fed to :class:`~biview_touch_ros.stream.pipeline.StreamPipeline` (the one frame ->
 pair -> window path, shared with the live node and the window cache), configured by the node's
-:class:`~biview_touch_ros.stream_settings.StreamSettings` (``config/node.yaml``), in live arrival
-order (:func:`~biview_touch_ros.stream.merged_frames`: by stamp, each stream keeping its recording
+:class:`~biview_touch_ros.stream.settings.StreamSettings` (``config/node.yaml``), in live arrival
+order (:func:`~biview_touch_ros.stream.pipeline.merged_frames`: by stamp, each stream keeping its recording
 order), which (the synchronizer's documented property) produces the same pairs as any in-order live
 arrival, so online and offline predictions on one bag agree. Labels, when the bag has force / pose
 topics, come from the window cache's label functions
@@ -17,12 +17,12 @@ a malformed frame is dropped and counted per topic and reason (``summary.json`` 
 one ``frame drops:`` line) and the other frames are used; ``--strict`` aborts on the first one.
 ``--salvage`` reads a truncated MCAP up to its intact part (``salvaged``). A raw glove's integer
 taxel topics are converted by ``--calibration FILE`` (default: node.yaml's ``calibration_path``),
-the node's conversion (:mod:`biview_touch_ros.glove_input`). The paired frame rate is
+the node's conversion (:mod:`biview_touch_ros.stream.glove_input`). The paired frame rate is
 checked against the checkpoint's training frame rate with the one rate rule
-(:func:`~biview_touch_ros.stream.rate_mismatch`, node.yaml's ``frame_rate_tolerance``): a mismatch
+(:func:`~biview_touch_ros.stream.pipeline.rate_mismatch`, node.yaml's ``frame_rate_tolerance``): a mismatch
 is an error naming both rates unless ``--accept-rate`` (then it is recorded in ``rate``).
 ``--resample`` (or node.yaml ``resample: true``) resamples each glove to that rate before pairing,
-as the node does (:class:`~biview_touch_ros.stream.StreamResampler`), so the check passes.
+as the node does (:class:`~biview_touch_ros.stream.pipeline.StreamResampler`), so the check passes.
 
 No ROS import here: this module is part of the ML core.
 """
@@ -43,11 +43,11 @@ from typing import Any
 import numpy as np
 
 from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
-from biview_touch_ros.glove_input import GloveCalibration, offline_calibration
-from biview_touch_ros.runtime_settings import RUNTIME_CHOICES
-from biview_touch_ros.stream import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
-from biview_touch_ros.stream_settings import StreamSettings, ms_to_ns
-from biview_touch_ros.sync import SIDES
+from biview_touch_ros.serving.runtime_settings import RUNTIME_CHOICES
+from biview_touch_ros.stream.glove_input import GloveCalibration, offline_calibration
+from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
+from biview_touch_ros.stream.settings import StreamSettings, ms_to_ns
+from biview_touch_ros.stream.sync import SIDES
 
 
 class ReplayError(ValueError):
@@ -144,13 +144,13 @@ def replay_bag(
         salvage: read a truncated / corrupt MCAP up to its intact part.
         accept_rate: replay even when the bag's paired frame rate is not the model's (recorded in ``rate``).
         calibration: converts raw (integer) taxel topics, as the node's ``calibration_path`` does
-            (:func:`~biview_touch_ros.glove_input.offline_calibration`); recorded in ``calibration``.
+            (:func:`~biview_touch_ros.stream.glove_input.offline_calibration`); recorded in ``calibration``.
 
     Raises:
         ReplayError: window or frame-rate mismatch; BagError: the bag cannot be used.
     """
     from biview_touch_ros.data.bagio import DEFAULT_TOPICS, read_glove_streams
-    from biview_touch_ros.inference import prediction_names
+    from biview_touch_ros.serving.inference import prediction_names
 
     bag_path = Path(bag)
     out = Path(out_dir)
@@ -318,12 +318,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """``biview-touch replay``; returns the exit code."""
+    from biview_touch_ros.core.layout import HandLayout, LayoutError
+    from biview_touch_ros.core.schema import ConfigError
     from biview_touch_ros.data.bagio import BagError
-    from biview_touch_ros.inference import Predictor
-    from biview_touch_ros.layout import HandLayout, LayoutError
-    from biview_touch_ros.model.checkpoint import CheckpointError
-    from biview_touch_ros.runtimes import RuntimeBuildError, RuntimeCheckError
-    from biview_touch_ros.schema import ConfigError
+    from biview_touch_ros.serving.checkpoint import CheckpointError
+    from biview_touch_ros.serving.inference import Predictor
+    from biview_touch_ros.serving.runtimes import RuntimeBuildError, RuntimeCheckError
 
     try:
         cfg = StreamSettings.from_node_config(
@@ -360,7 +360,7 @@ def main(args: argparse.Namespace) -> int:
 
 def replay_fault_lines(summary: dict[str, Any]) -> list[str]:
     """The one-line fault reports of a replay: frame drops (always), pipeline drops, salvage, an accepted rate."""
-    from biview_touch_ros.frame_faults import DropCounts
+    from biview_touch_ros.core.frame_faults import DropCounts
 
     lines = [f"frame drops: {summary['frame_drops_line']}"]
     pipe = DropCounts()

@@ -1,12 +1,12 @@
 """Inference runtimes of the frozen module: eager torch, ``torch.compile`` and OpenVINO, checked and cached.
 
-Every runtime runs one :class:`~biview_touch_ros.frozen.FrozenBiView` (raw windows in, calibrated
+Every runtime runs one :class:`~biview_touch_ros.serving.frozen.FrozenBiView` (raw windows in, calibrated
 probabilities out) and is called as ``runtime(left, right) -> outputs``: ``left``, ``right`` (B, T, C)
 float32 tensors (raw readings), ``outputs`` the tuple in
-:data:`~biview_touch_ros.frozen.OUTPUT_NAMES` order (phase (B,2,6), contact (B,2), transition
+:data:`~biview_touch_ros.serving.frozen.OUTPUT_NAMES` order (phase (B,2,6), contact (B,2), transition
 (B,2,H), force (B,2) newtons, wrist (B,4)), float32 tensors. One call at a time per instance.
 
-Runtimes (:data:`~biview_touch_ros.runtime_settings.RUNTIME_NAMES`):
+Runtimes (:data:`~biview_touch_ros.serving.runtime_settings.RUNTIME_NAMES`):
 
 - ``torch``: eager; ``bfloat16`` = autocast (matmuls in bf16).
 - ``torch-compile``: ``torch.compile`` (inductor, ``config/runtimes.yaml`` ``torch_compile``) of the
@@ -22,7 +22,7 @@ natively (AMX-BF16 or AVX512-BF16 in ``/proc/cpuinfo``, and OpenVINO's ``BF16`` 
 float32; eager ``torch`` stays float32 (its autocast re-casts the weights on every call).
 
 Checks (:func:`check_runtime`): a runtime's outputs on the checkpoint's reference window
-(:mod:`biview_touch_ros.reference`) are compared with eager fp32's; the max abs difference per
+(:mod:`biview_touch_ros.serving.reference`) are compared with eager fp32's; the max abs difference per
 output must stay within the runtime's tolerance (``config/runtimes.yaml`` ``tolerances``).
 :func:`prepare_runtime` builds a requested runtime and refuses it (:class:`RuntimeCheckError`,
 naming runtime, output, difference and tolerance) when it fails; ``auto`` builds every candidate
@@ -74,9 +74,15 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from biview_touch_ros.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView, output_kind
-from biview_touch_ros.reference import Reference, max_abs_diff
-from biview_touch_ros.runtime_settings import AUTO, DTYPE_CHOICES, RUNTIME_CHOICES, RUNTIME_NAMES, RuntimeSettings
+from biview_touch_ros.serving.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView, output_kind
+from biview_touch_ros.serving.reference import Reference, max_abs_diff
+from biview_touch_ros.serving.runtime_settings import (
+    AUTO,
+    DTYPE_CHOICES,
+    RUNTIME_CHOICES,
+    RUNTIME_NAMES,
+    RuntimeSettings,
+)
 
 __all__ = [
     "CACHE_ENV", "CONVERSIONS", "RUNTIME_CHOICES", "RUNTIME_NAMES", "BUILDERS", "CandidateResult",
@@ -196,10 +202,10 @@ def resolve_runtime_dtype(runtime: str, dtype: str | torch.dtype | None) -> str:
 # ============================================================================== fingerprints
 @functools.lru_cache(maxsize=1)
 def code_fingerprint() -> str:
-    """sha256 of the model code the runtimes convert (``model/*.py``, ``frozen.py``, ``runtimes.py``)."""
+    """sha256 of the model code the runtimes convert (``model/*.py``, ``serving/frozen.py``, ``serving/runtimes.py``)."""
     here = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for f in sorted([*here.joinpath("model").glob("*.py"), here / "frozen.py", here / "runtimes.py"]):
+    for f in sorted([*here.parent.joinpath("model").glob("*.py"), here / "frozen.py", here / "runtimes.py"]):
         h.update(f.name.encode())
         h.update(f.read_bytes())
     return h.hexdigest()
@@ -442,7 +448,7 @@ def _ov_core() -> Any:
 
 def convert_to_openvino(frozen: FrozenBiView) -> Any:
     """Trace ``frozen`` (eager fp32, CPU) and convert it to an ``ov.Model``: inputs ``left``, ``right``
-    (dynamic batch, T, C), outputs named :data:`~biview_touch_ros.frozen.OUTPUT_NAMES`. Counted in
+    (dynamic batch, T, C), outputs named :data:`~biview_touch_ros.serving.frozen.OUTPUT_NAMES`. Counted in
     :data:`CONVERSIONS`."""
     ov = _ov()
     frozen = frozen.cpu().eval()

@@ -4,10 +4,10 @@ Input windows are raw glove readings in the layout's canonical taxel order: ``le
 ``right`` of shape (T, C) float32 (or (N, T, C) for :meth:`Predictor.predict_batch`). The model
 normalizes them with the input statistics stored in the checkpoint.
 
-The forward pass is one :class:`~biview_touch_ros.frozen.FrozenBiView` run by an inference runtime
-(:mod:`biview_touch_ros.runtimes`: ``torch``, ``torch-compile``, ``openvino`` or ``auto``), chosen in
+The forward pass is one :class:`~biview_touch_ros.serving.frozen.FrozenBiView` run by an inference runtime
+(:mod:`biview_touch_ros.serving.runtimes`: ``torch``, ``torch-compile``, ``openvino`` or ``auto``), chosen in
 :meth:`Predictor.from_checkpoint` and checked there against eager fp32 on the checkpoint's
-reference window (:mod:`biview_touch_ros.reference`); :meth:`Predictor.from_export` loads a
+reference window (:mod:`biview_touch_ros.serving.reference`); :meth:`Predictor.from_export` loads a
 directory written by ``biview-touch export`` (OpenVINO, no checkpoint needed). Input validation
 (:meth:`Predictor.check_windows`) runs before the runtime.
 """
@@ -24,16 +24,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from biview_touch_ros.frozen import OUTPUT_NAMES, FrozenBiView
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.resources import model_path
 from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
-from biview_touch_ros.resources import model_path
+from biview_touch_ros.serving.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
+from biview_touch_ros.serving.frozen import OUTPUT_NAMES, FrozenBiView
 
 if TYPE_CHECKING:
-    from biview_touch_ros.reference import Reference
-    from biview_touch_ros.runtime_settings import RuntimeSettings
-    from biview_touch_ros.runtimes import Runtime, RuntimeCheck, Selection
+    from biview_touch_ros.serving.reference import Reference
+    from biview_touch_ros.serving.runtime_settings import RuntimeSettings
+    from biview_touch_ros.serving.runtimes import Runtime, RuntimeCheck, Selection
 
 log = logging.getLogger("biview_touch.inference")
 
@@ -58,7 +58,7 @@ def frozen_from_checkpoint(ckpt: Checkpoint, layout: HandLayout | None = None) -
 
 def checkpoint_reference(ckpt: Checkpoint, frozen: FrozenBiView) -> Reference:
     """The checkpoint's stored reference window, else one derived from its input statistics (logged)."""
-    from biview_touch_ros.reference import derived_reference
+    from biview_touch_ros.serving.reference import derived_reference
 
     if ckpt.reference is not None:
         return ckpt.reference
@@ -172,9 +172,9 @@ class Predictor:
     Attributes:
         frame_rate_hz: the frame rate (Hz) the model was trained at (the checkpoint's recorded
             rate; the model config's ``heads.rate_hz`` for older checkpoints or when built directly):
-            the paired input rate the windows should have (:func:`biview_touch_ros.stream.rate_mismatch`).
-        runtime: the :class:`~biview_touch_ros.runtimes.Runtime` running the forward pass.
-        runtime_check: its :class:`~biview_touch_ros.runtimes.RuntimeCheck` against eager fp32 on the
+            the paired input rate the windows should have (:func:`biview_touch_ros.stream.pipeline.rate_mismatch`).
+        runtime: the :class:`~biview_touch_ros.serving.runtimes.Runtime` running the forward pass.
+        runtime_check: its :class:`~biview_touch_ros.serving.runtimes.RuntimeCheck` against eager fp32 on the
             reference window (max abs difference per output); None when built directly.
         selection: how the runtime was chosen (``auto``: every candidate); None when built directly.
         reference: the reference window it was checked on; None when built directly.
@@ -197,7 +197,7 @@ class Predictor:
     ) -> None:
         """Eager torch (``dtype`` float32 or bfloat16 autocast) unless ``runtime`` is given (then
         ``dtype`` is the runtime's); see :meth:`from_checkpoint` for the other runtimes."""
-        from biview_touch_ros.runtimes import TorchRuntime
+        from biview_touch_ros.serving.runtimes import TorchRuntime
 
         device = torch.device(device)
         self.model = model.to(device).eval()
@@ -277,11 +277,11 @@ class Predictor:
             RuntimeCheckError: the runtime's outputs differ from eager fp32 on the reference window
                 beyond its tolerance (never a silent fallback). RuntimeBuildError: it cannot run here.
         """
-        from biview_touch_ros.runtimes import prepare_runtime
+        from biview_touch_ros.serving.runtimes import prepare_runtime
 
         p = model_path(DEFAULT_CHECKPOINT) if path is None or str(path) == "" else Path(path)
         if p.is_dir():
-            from biview_touch_ros.export import SIDECAR
+            from biview_touch_ros.serving.export import SIDECAR
 
             if (p / SIDECAR).is_file():
                 return cls.from_export(p, dtype=dtype, layout=layout, runtime=runtime, threads=threads,
@@ -315,7 +315,7 @@ class Predictor:
             CheckpointError: (``ExportError``) a bad directory, sidecar or layout; RuntimeCheckError:
                 the model disagrees with its reference outputs beyond the tolerance.
         """
-        from biview_touch_ros.export import load_export
+        from biview_touch_ros.serving.export import load_export
 
         lay = layout or HandLayout.default()
         exported = load_export(path, lay)

@@ -1,11 +1,11 @@
 """``biview-touch layout``: build and check a ``hand_layout.yaml`` for another glove, from a grid spec or a CSV.
 
 Two inputs describe a glove; both give the same output, a layout file that
-:class:`~biview_touch_ros.layout.HandLayout` loads (it is loaded back and validated before the
+:class:`~biview_touch_ros.core.layout.HandLayout` loads (it is loaded back and validated before the
 command reports success) and a PNG picture of it (taxels coloured by region, centroids marked).
 No ROS and no torch import.
 
-**Grid spec** (``--grid SPEC.yaml``, a settings file read through :mod:`biview_touch_ros.schema`,
+**Grid spec** (``--grid SPEC.yaml``, a settings file read through :mod:`biview_touch_ros.core.schema`,
 table :class:`GridSpec`): a ``rows`` x ``cols`` sensor matrix of which some cells are active.
 
 - ``rows``, ``cols``, ``pitch_m`` (cell pitch in metres; ``row_pitch_m`` when rows are spaced
@@ -78,9 +78,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import load_settings, parse_yaml
-from biview_touch_ros.schema import ConfigError, Field, Settings, fail
+from biview_touch_ros.core.layout import HandLayout, LayoutError
+from biview_touch_ros.core.resources import load_settings, parse_yaml
+from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail
 
 __all__ = [
     "CSV_COLUMNS",
@@ -567,7 +567,7 @@ def build_from_grid(spec: GridSpec | str | os.PathLike, name: str | None = None)
 _COMMON_HEADER = [
     "Coordinates: canonical mirrored metres (palm up, fingers +y, thumb toward -x for both hands).",
     "centroid: mean of the region's taxel coordinates. functional_groups: the default rule of",
-    "biview_touch_ros/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal",
+    "biview_touch_ros/core/layout_builder.py (fingers, adjacent finger pairs, palm regions, proximal-distal",
     "palm pairs, finger-palm pairs).",
 ]
 

@@ -42,7 +42,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
-from biview_touch_ros.resources import config_path, load_settings, resolve_named_config
+from biview_touch_ros.core.resources import config_path, load_settings, resolve_named_config
 
 
 class ConfigError(ValueError):
@@ -359,7 +359,7 @@ class Settings(Record):
 
     - ``FILE``: the one shipped file of this kind (``"objective.yaml"``): :meth:`load` takes an
       explicit path or ``None`` for the shipped file (no short names); a missing explicit path is
-      ``FileNotFoundError``, as :func:`~biview_touch_ros.resources.find_share_file` raises.
+      ``FileNotFoundError``, as :func:`~biview_touch_ros.core.resources.find_share_file` raises.
     - ``SECTIONS``: the file groups values into sections (``TABLE`` is a table of ``map`` fields)
       but the dataclass keeps them as flat attributes: ``{section: {file key: attribute}}``.
       :meth:`from_dict` reads and :meth:`to_dict` writes the file's layout (errors name the file's

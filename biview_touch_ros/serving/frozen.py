@@ -3,7 +3,7 @@
 :class:`FrozenBiView` is backbone (input normalisation with the checkpoint's statistics, encoder,
 decoder; :meth:`~biview_touch_ros.model.biview.BiViewTouch.features`) + readout heads (with their
 calibrated temperatures and force de-normalisation) + :func:`~biview_touch_ros.model.heads.probabilities`:
-exactly what the :class:`~biview_touch_ros.inference.Predictor` computes, and the one module every
+exactly what the :class:`~biview_touch_ros.serving.inference.Predictor` computes, and the one module every
 runtime runs (eager, ``torch.compile``, OpenVINO) and ``biview-touch export`` writes.
 
 Inputs (names :data:`INPUT_NAMES`): ``left``, ``right`` raw readings (B, T, C) float32 in the

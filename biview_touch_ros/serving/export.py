@@ -2,13 +2,13 @@
 
 Writes into ``DIR``:
 
-- the frozen module (:class:`~biview_touch_ros.frozen.FrozenBiView`: input normalisation, backbone,
+- the frozen module (:class:`~biview_touch_ros.serving.frozen.FrozenBiView`: input normalisation, backbone,
   readout heads, calibrated temperatures, probabilities) as OpenVINO IR (``model.xml`` +
   ``model.bin``, fp32 weights) or ONNX (``model.onnx``, ``torch.onnx.export`` through
   ``torch.export``). Inputs ``left``, ``right`` (batch, T, C) float32 raw readings; outputs
-  :data:`~biview_touch_ros.frozen.OUTPUT_NAMES`; the batch axis is dynamic.
+  :data:`~biview_touch_ros.serving.frozen.OUTPUT_NAMES`; the batch axis is dynamic.
 - ``reference.npz``: the checkpoint's reference window and its eager fp32 outputs
-  (:mod:`biview_touch_ros.reference`; derived from the input statistics when the checkpoint has none).
+  (:mod:`biview_touch_ros.serving.reference`; derived from the input statistics when the checkpoint has none).
 - ``biview_export.json`` (:data:`SIDECAR`): format version, layout (name, fingerprint, taxels,
   regions), window T, taxels C, frame rate, input / output names and shapes, model id, checkpoint
   sha256, weights fingerprint, horizons, phase / wrist class names, dtype, the model config, and the
@@ -20,7 +20,7 @@ outputs is printed and must stay within the ``openvino`` float32 tolerance of
 ``config/runtimes.yaml`` (exit 2 otherwise).
 
 :func:`load_export` reads such a directory (layout fingerprint refused like a checkpoint's);
-:meth:`biview_touch_ros.inference.Predictor.from_export` serves it on the openvino runtime.
+:meth:`biview_touch_ros.serving.inference.Predictor.from_export` serves it on the openvino runtime.
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from biview_touch_ros.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView
-from biview_touch_ros.layout import HandLayout
-from biview_touch_ros.model.checkpoint import CheckpointError, check_layout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.heads import PHASE_CLASSES, TASK_KINDS, WRIST_CLASSES
-from biview_touch_ros.reference import REFERENCE_VERSION, Reference, reference_from_blob
+from biview_touch_ros.serving.checkpoint import CheckpointError, check_layout
+from biview_touch_ros.serving.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView
+from biview_touch_ros.serving.reference import REFERENCE_VERSION, Reference, reference_from_blob
 
 __all__ = ["CHECK_BATCHES", "EXPORT_FORMAT", "EXPORT_VERSION", "FORMATS", "REFERENCE_FILE", "SIDECAR", "ExportError",
            "ExportResult", "ExportedModel", "export_model", "load_export"]
@@ -89,7 +89,7 @@ def file_sha256(path: str | os.PathLike) -> str:
 def _write_openvino(frozen: FrozenBiView, out: Path) -> Path:
     import openvino as ov
 
-    from biview_touch_ros.runtimes import convert_to_openvino
+    from biview_touch_ros.serving.runtimes import convert_to_openvino
 
     path = out / MODEL_FILES["openvino"]
     ov.save_model(convert_to_openvino(frozen), str(path), compress_to_fp16=False)
@@ -97,7 +97,7 @@ def _write_openvino(frozen: FrozenBiView, out: Path) -> Path:
 
 
 def _write_onnx(frozen: FrozenBiView, out: Path) -> Path:
-    from biview_touch_ros.runtimes import TRACE_BATCH
+    from biview_touch_ros.serving.runtimes import TRACE_BATCH
 
     path = out / MODEL_FILES["onnx"]
     example = tuple(torch.zeros(TRACE_BATCH, frozen.window, frozen.num_taxels) for _ in INPUT_NAMES)
@@ -180,9 +180,14 @@ def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, fmt:
     Raises:
         CheckpointError: an unusable checkpoint; ValueError: an unknown format.
     """
-    from biview_touch_ros.inference import checkpoint_reference, frozen_from_checkpoint
-    from biview_touch_ros.model.checkpoint import load_checkpoint
-    from biview_touch_ros.runtimes import OpenVINORuntime, check_runtime, load_runtime_settings, weights_fingerprint
+    from biview_touch_ros.serving.checkpoint import load_checkpoint
+    from biview_touch_ros.serving.inference import checkpoint_reference, frozen_from_checkpoint
+    from biview_touch_ros.serving.runtimes import (
+        OpenVINORuntime,
+        check_runtime,
+        load_runtime_settings,
+        weights_fingerprint,
+    )
 
     if fmt not in FORMATS:
         raise ValueError(f"unknown export format {fmt!r}: expected one of {list(FORMATS)}")
@@ -235,12 +240,12 @@ class ExportedModel:
         """Compile the exported model on the openvino runtime and check it against the reference outputs.
 
         Returns:
-            a :class:`~biview_touch_ros.runtimes.Selection`.
+            a :class:`~biview_touch_ros.serving.runtimes.Selection`.
 
         Raises:
             ExportError: a runtime other than ``openvino`` / ``auto``; RuntimeCheckError: the check fails.
         """
-        from biview_touch_ros.runtimes import (
+        from biview_touch_ros.serving.runtimes import (
             CandidateResult,
             OpenVINORuntime,
             RuntimeCheckError,
@@ -349,9 +354,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """``biview-touch export``; returns the exit code (2: an error, or the check beyond tolerance)."""
-    from biview_touch_ros.layout import LayoutError
-    from biview_touch_ros.runtimes import RuntimeBuildError
-    from biview_touch_ros.schema import ConfigError
+    from biview_touch_ros.core.layout import LayoutError
+    from biview_touch_ros.core.schema import ConfigError
+    from biview_touch_ros.serving.runtimes import RuntimeBuildError
 
     try:
         layout = HandLayout.from_file(args.layout) if args.layout else None

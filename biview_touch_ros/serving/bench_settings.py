@@ -1,6 +1,6 @@
 """``config/bench.yaml`` -> :class:`BenchSettings`: the inference benchmark and its ``train:`` section.
 
-One declared table for the whole file (:mod:`biview_touch_ros.schema`): ``biview-touch bench``
+One declared table for the whole file (:mod:`biview_touch_ros.core.schema`): ``biview-touch bench``
 (``bench.py``) reads the inference keys, ``bench --train`` (``train/trainbench.py``) the
 :class:`TrainBenchSettings` record of the ``train:`` section. No torch import.
 """
@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from biview_touch_ros.attention_paths import COMPILED_ATTENTION
-from biview_touch_ros.runtime_settings import RUNTIME_NAMES
-from biview_touch_ros.schema import Field, Settings, fail
+from biview_touch_ros.core.schema import Field, Settings, fail
+from biview_touch_ros.model.attention_paths import COMPILED_ATTENTION
+from biview_touch_ros.serving.runtime_settings import RUNTIME_NAMES
 from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import either
 
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]

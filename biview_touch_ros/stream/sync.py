@@ -20,7 +20,7 @@ frame at ``lo``: ``lo - x > d``, or ``lo - x == d`` with the candidate earlier t
 the earlier frame). Hence for in-order streams that respect the bound the output is identical for
 every arrival interleaving (as long as no queue overflows), and equal to the offline
 mutual-nearest matching (recorded streams are fed in stamp order by
-:func:`biview_touch_ros.stream.stream_recording`).
+:func:`biview_touch_ros.stream.pipeline.stream_recording`).
 
 Latency: with ``min_spacing_ns`` = 1 (the default, no rate knowledge) a pair is released when each
 side has a frame at or after the other's stamp, i.e. usually on the *next* frame of the side that is
@@ -52,7 +52,7 @@ decided past them; with ``reorder_ns`` > 0, decisions wait until each side has m
 them, so frames arriving up to ``reorder_ns`` out of stamp order pair exactly as if in order.
 
 :class:`StampGate` screens each side's stamps before they reach the synchronizer (the
-:class:`~biview_touch_ros.stream.StreamPipeline` puts one in front of it): a stamp equal to its
+:class:`~biview_touch_ros.stream.pipeline.StreamPipeline` puts one in front of it): a stamp equal to its
 side's previous one is a duplicate, and a single frame far from its side's stamps (stamped 0, or
 +1 h) is dropped as an outlier instead of resetting everything; a regression only reaches the
 synchronizer (and resets it) once a few consecutive frames confirm the new timeline.
@@ -80,7 +80,7 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.stream_settings import ms_to_ns
+from biview_touch_ros.stream.settings import ms_to_ns
 
 SIDES: tuple[str, str] = ("left", "right")
 _OTHER = {"left": "right", "right": "left"}
@@ -522,7 +522,7 @@ class TimeSynchronizer:
 DEFAULT_OUTLIER_NS = 1_000_000_000
 #: Default number of consecutive frames that confirm a new timeline (:class:`StampGate`).
 DEFAULT_OUTLIER_CONFIRM_FRAMES = 3
-#: The drop reasons a :class:`StampGate` gives (from :data:`biview_touch_ros.frame_faults.FRAME_DROP_REASONS`).
+#: The drop reasons a :class:`StampGate` gives (from :data:`biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`).
 GATE_DUPLICATE = "duplicate"
 GATE_BAD_STAMP = "bad_stamp"
 
@@ -623,7 +623,7 @@ def screen_stamps(stamps: Sequence[int] | np.ndarray, outlier_ns: int = DEFAULT_
     """(N,) the :class:`StampGate` verdict on one recorded stream: ``""`` kept, ``"duplicate"`` or ``"bad_stamp"``.
 
     The frames of one side reach the gate in recording order, so this is exactly what a live
-    :class:`StampGate` (and :class:`~biview_touch_ros.stream.StreamPipeline`) decides for them.
+    :class:`StampGate` (and :class:`~biview_touch_ros.stream.pipeline.StreamPipeline`) decides for them.
     """
     gate = StampGate(outlier_ns, regression_tolerance_ns, confirm_frames)
     verdict = np.full(len(stamps), "", dtype=object)

@@ -6,7 +6,7 @@ the ML core, so the replay and the window cache read the file without ROS;
 ``ros/params.py`` only maps these tables to ROS parameter descriptors).
 
 :class:`StreamSettings` is what the frame -> pair -> window path
-(:class:`~biview_touch_ros.stream.StreamPipeline`) needs: T frames per window, stride S, the
+(:class:`~biview_touch_ros.stream.pipeline.StreamPipeline`) needs: T frames per window, stride S, the
 synchronizer's slop, queue bound, regression tolerance and minimum frame spacing (rate-aware
 settling), the gap that restarts the windows and
 the stamp-outlier rule (``outlier_ns``, ``outlier_confirm_frames``), all in ns, plus the tolerance of
@@ -29,8 +29,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from biview_touch_ros.glove_input import INTEGER_INPUT_TYPES
-from biview_touch_ros.schema import ConfigError, Field, Settings
+from biview_touch_ros.core.schema import ConfigError, Field, Settings
+from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES
 
 __all__ = [
     "DTYPES", "GLOVE_SIM_NODE", "INFERENCE_NODE", "INPUT_TYPES", "NODE_TABLES", "QOS_PROFILES", "STALE_POLICIES",
@@ -100,13 +100,13 @@ OUTLIER_CONFIRM = Field("int", lo=1, hi=1000, doc="consecutive frames that confi
                         "jump (a bag loop, a clock reset); fewer are dropped as bad_stamp outliers")
 RESAMPLE = Field("bool", doc="resample each glove to the model's frame rate (the checkpoint's) by linear "
                  "interpolation on stamps before pairing, onto one time grid for both gloves, so a 100 or 200 Hz "
-                 "glove feeds a 60 Hz model (biview_touch_ros.stream.StreamResampler); false: frames pair as they "
+                 "glove feeds a 60 Hz model (biview_touch_ros.stream.pipeline.StreamResampler); false: frames pair as they "
                  "come and a rate mismatch is a WARN (node) or an error (replay, windows) unless --accept-rate")
 
 
 @dataclass(frozen=True)
 class StreamSettings(Settings):
-    """How glove frames become pairs and windows (:class:`~biview_touch_ros.stream.StreamPipeline`); times in ns.
+    """How glove frames become pairs and windows (:class:`~biview_touch_ros.stream.pipeline.StreamPipeline`); times in ns.
 
     Attributes:
         window: T, frames per window.
@@ -121,14 +121,14 @@ class StreamSettings(Settings):
         outlier_confirm_frames: a jump is a new timeline (a regression resets, as a bag loop should)
             once this many consecutive frames of its side confirm it; fewer are dropped as ``bad_stamp``.
         min_spacing_ns: least spacing of two consecutive stamps of one glove, ns >= 1: the synchronizer's
-            rate-aware settling (:mod:`biview_touch_ros.sync`; ``sync.rate_aware``: period - ``sync.jitter_ms``,
+            rate-aware settling (:mod:`biview_touch_ros.stream.sync`; ``sync.rate_aware``: period - ``sync.jitter_ms``,
             :func:`frame_spacing_ns`, for sample-stamped input only: :data:`SAMPLE_STAMPED`); 1 = no rate
             knowledge (a pair waits for the next frame). With
             ``resample`` the pipeline uses the resampled grid's own spacing instead (exactly periodic).
         rate_tolerance: relative tolerance of the paired input rate against the model's frame rate
-            (:func:`~biview_touch_ros.stream.rate_mismatch`; node, replay and window cache alike).
+            (:func:`~biview_touch_ros.stream.pipeline.rate_mismatch`; node, replay and window cache alike).
         resample: resample each glove onto the model's frame-rate grid before pairing
-            (:class:`~biview_touch_ros.stream.StreamResampler`; the pipeline is given the model's rate).
+            (:class:`~biview_touch_ros.stream.pipeline.StreamResampler`; the pipeline is given the model's rate).
     """
 
     TABLE: ClassVar = {
@@ -226,7 +226,7 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
     "device": Field("str", pattern=r"cpu|cuda(:\d+)?|mps",
                     doc="torch device: cpu, cuda, cuda:N or mps (changing it reloads the model)"),
     "dtype": Field("choice", choices=DTYPES, doc="inference precision (changing it reloads the model)"),
-    # choices: biview_touch_ros.runtime_settings.RUNTIME_CHOICES (a test checks they agree)
+    # choices: biview_touch_ros.serving.runtime_settings.RUNTIME_CHOICES (a test checks they agree)
     "runtime": Field("choice", choices=("torch", "torch-compile", "openvino", "auto"),
                      doc="inference runtime: torch (eager), torch-compile, openvino, or auto = the fastest that "
                          "passes the check against eager fp32 on the checkpoint's reference window "
@@ -247,12 +247,12 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
                             "uint8_multiarray / uint16_multiarray / int16_multiarray (std_msgs/UInt8MultiArray, "
                             "UInt16MultiArray, Int16MultiArray)"),
     "calibration_path": Field("str", empty_ok=True, doc="calibration YAML of a raw glove (counts -> the model's "
-                              "input units per taxel, wiring -> canonical order; biview_touch_ros.glove_input); "
+                              "input units per taxel, wiring -> canonical order; biview_touch_ros.stream.glove_input); "
                               "required for the integer input types, empty = none. Checked at configure (an "
                               "invalid file fails it naming the key); a runtime change is loaded and checked "
                               "before it replaces the old one"),
     "qos": _QOS,
-    "sync": Field("map", doc="the TimeSynchronizer (biview_touch_ros.sync)", spec={
+    "sync": Field("map", doc="the TimeSynchronizer (biview_touch_ros.stream.sync)", spec={
         "slop_ms": Field("float", lo=0.0, doc="largest |left - right| stamp difference that pairs (ms, inclusive); "
                          "changing it resets the synchronizer"),
         "queue_size": QUEUE_SIZE,

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 PACKAGE_NAME = "biview_touch_ros"
-_PACKAGE_DIR = Path(__file__).resolve().parent
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]  # biview_touch_ros/ (this file is core/resources.py)
 
 
 def share_dirs() -> list[Path]:

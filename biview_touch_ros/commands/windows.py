@@ -25,15 +25,15 @@ from contextlib import contextmanager
 from typing import Any
 
 from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
+from biview_touch_ros.core.layout import HandLayout, LayoutError
+from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import labels as L
 from biview_touch_ros.data.bagio import BagError
 from biview_touch_ros.data.cache_format import WindowsError
 from biview_touch_ros.data.cache_writer import build_cache, format_label_stats
 from biview_touch_ros.data.windows_config import load_windows_config, shipped_or_path
-from biview_touch_ros.glove_input import offline_calibration
-from biview_touch_ros.layout import HandLayout, LayoutError
-from biview_touch_ros.resources import config_path
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.stream.glove_input import offline_calibration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,7 +68,7 @@ def _sigterm_as_exit() -> Iterator[None]:
 
 def fault_lines(meta: dict[str, Any]) -> list[str]:
     """The one-line fault reports of a build: frame drops (always), pipeline drops, failed bags, salvage, rate."""
-    from biview_touch_ros.frame_faults import DropCounts
+    from biview_touch_ros.core.frame_faults import DropCounts
 
     drops = DropCounts()
     drops.merge(meta.get("frame_drops", {}))

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.resources import config_path, load_yaml
+from biview_touch_ros.core.resources import config_path, load_yaml
 
 
 class LayoutError(ValueError):
@@ -66,7 +66,7 @@ class HandLayout:
         region_centroids: (K, 2) float32 region centroids in the same frame.
         functional_groups: ordered mapping group name -> tuple of region ids.
         index_map: optional (C,) wiring index of each canonical taxel (the file's ``index_map`` key: a
-            raw glove's array order; see :mod:`biview_touch_ros.glove_input`), or None. Not part of
+            raw glove's array order; see :mod:`biview_touch_ros.stream.glove_input`), or None. Not part of
             the fingerprint (the model does not depend on the wiring).
     """
 

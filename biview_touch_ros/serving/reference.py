@@ -1,6 +1,6 @@
 """A checkpoint's reference window: fixed raw inputs and the eager fp32 outputs on them.
 
-Every inference runtime (:mod:`biview_touch_ros.runtimes`) and every exported model
+Every inference runtime (:mod:`biview_touch_ros.serving.runtimes`) and every exported model
 (``biview-touch export``) is checked against it: run the window, compare each output's max abs
 difference with the tolerance in ``config/runtimes.yaml``.
 
@@ -42,10 +42,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from biview_touch_ros.frozen import OUTPUT_NAMES, output_shapes
+from biview_touch_ros.serving.frozen import OUTPUT_NAMES, output_shapes
 
 if TYPE_CHECKING:
-    from biview_touch_ros.frozen import FrozenBiView
+    from biview_touch_ros.serving.frozen import FrozenBiView
 
 __all__ = ["REFERENCE_SEED", "REFERENCE_VERSION", "Reference", "compute_reference", "derived_reference",
            "embed_reference", "reference_from_blob"]
@@ -65,7 +65,7 @@ class Reference:
 
     Attributes:
         left, right: (1, T, C) float32 raw readings.
-        outputs: :data:`~biview_touch_ros.frozen.OUTPUT_NAMES` -> (1, *shape) float32 eager fp32 outputs.
+        outputs: :data:`~biview_touch_ros.serving.frozen.OUTPUT_NAMES` -> (1, *shape) float32 eager fp32 outputs.
         source: where the window came from (a cache window, or "derived from input statistics ...").
         stored: True when read from the checkpoint (or export), False when derived at load time.
         torch_version: torch version that computed ``outputs``.
@@ -247,8 +247,8 @@ def embed_reference(path: str | os.PathLike, out: str | os.PathLike | None = Non
     Raises:
         CheckpointError: the checkpoint cannot be used; ValueError: a bad cache window.
     """
-    from biview_touch_ros.inference import frozen_from_checkpoint
-    from biview_touch_ros.model.checkpoint import CheckpointError, load_checkpoint
+    from biview_touch_ros.serving.checkpoint import CheckpointError, load_checkpoint
+    from biview_touch_ros.serving.inference import frozen_from_checkpoint
 
     p = Path(path)
     ckpt = load_checkpoint(p)
@@ -292,7 +292,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     """``biview-touch reference``; returns the exit code."""
     from biview_touch_ros.data.cache_format import WindowsError
-    from biview_touch_ros.model.checkpoint import CheckpointError
+    from biview_touch_ros.serving.checkpoint import CheckpointError
 
     try:
         ref = embed_reference(args.checkpoint, args.out, cache=args.cache, index=args.index)

@@ -19,7 +19,7 @@ File layout (a plain dict of tensors and primitives)::
                            # rate_hz); files written before it existed: the model config's heads.rate_hz
     reference: {version, left, right, outputs, source, torch_version}   # optional, needs heads: a raw
                            # (1, T, C) window and the eager fp32 outputs on it, that every inference
-                           # runtime and export is checked against (biview_touch_ros/reference.py);
+                           # runtime and export is checked against (biview_touch_ros/serving/reference.py);
                            # files without one get a window derived from their input statistics
 """
 
@@ -36,9 +36,9 @@ from typing import Any
 
 import torch
 
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.model.config import ConfigError, ModelConfig
-from biview_touch_ros.reference import Reference, reference_from_blob
+from biview_touch_ros.serving.reference import Reference, reference_from_blob
 
 FORMAT_NAME = "biview_touch_checkpoint"
 FORMAT_VERSION = 1
@@ -86,7 +86,7 @@ def save_checkpoint(
         frame_rate_hz: frame rate (Hz) of the windows the model was trained on (the window cache's
             ``rate_hz``); None leaves it out (readers then use the model config's ``heads.rate_hz``).
         reference: the reference window and the eager fp32 outputs of ``model`` + ``heads`` on it
-            (:func:`biview_touch_ros.reference.compute_reference`); shippable checkpoints carry one.
+            (:func:`biview_touch_ros.serving.reference.compute_reference`); shippable checkpoints carry one.
 
     Raises:
         ValueError: a bad frame rate, a reference without heads or one that does not fit the model.

@@ -1,22 +1,22 @@
 """Glove frames -> synchronized pairs -> rolling windows: the one implementation of that path.
 
 Used by the live inference node (frames arrive over DDS), the offline replay
-(:func:`biview_touch_ros.replay.replay_bag`) and the window-cache builder
+(:func:`biview_touch_ros.train.replay.replay_bag`) and the window-cache builder
 (:func:`biview_touch_ros.data.cache_writer.build_cache`), so all three form exactly the same windows;
-all three configure it with one :class:`~biview_touch_ros.stream_settings.StreamSettings`
+all three configure it with one :class:`~biview_touch_ros.stream.settings.StreamSettings`
 (:meth:`StreamPipeline.from_settings`), built from ``config/node.yaml``.
 
 Shapes: C taxels per frame, T frames per window, S stride (pairs between two emitted windows),
 P pairs pushed so far, N_L / N_R frames of a recorded left / right stream. Stamps are int64 ns.
 
-:class:`StreamPipeline`: each glove frame first passes a :class:`~biview_touch_ros.sync.StampGate`
+:class:`StreamPipeline`: each glove frame first passes a :class:`~biview_touch_ros.stream.sync.StampGate`
 (a stamp equal to its side's previous one is dropped as ``duplicate``; a single frame stamped far
 from its side's stamps -- 0, +1 h -- is dropped as ``bad_stamp`` and resets nothing; a stamp jump
 that the next ``outlier_confirm_frames`` frames confirm is a new timeline and passes on; counts in
 :attr:`StreamPipeline.drops`), then is offered to the shared
-:class:`~biview_touch_ros.sync.TimeSynchronizer` (rate-aware when ``StreamSettings.min_spacing_ns``
+:class:`~biview_touch_ros.stream.sync.TimeSynchronizer` (rate-aware when ``StreamSettings.min_spacing_ns``
 > 1: a pair is released as soon as no frame that can still arrive could change it); each pair it
-releases is pushed into two :class:`~biview_touch_ros.window.RollingWindow` rings (one per hand,
+releases is pushed into two :class:`~biview_touch_ros.stream.window.RollingWindow` rings (one per hand,
 (T, C) float32) plus one
 (T, 3) int64 ring (each pair's left frame stamp, right frame stamp and pair index), and every S pairs a
 :class:`WindowJob` with copies of both (T, C) windows is emitted. A stamp regression seen by the
@@ -51,7 +51,7 @@ Recorded streams (:func:`stream_recording`) are fed in one of two orders:
   recording order, as a live node would receive them. The replay uses it, so its predictions equal
   the node's on the same bag.
 * ``"epochs"`` (:func:`epoch_frames`): offline only. Each stream is first split into epochs at its
-  own stamp regressions (:func:`~biview_touch_ros.sync.stream_epochs`, the synchronizer's rule);
+  own stamp regressions (:func:`~biview_touch_ros.stream.sync.stream_epochs`, the synchronizer's rule);
   the k-th epochs of both streams are merged by stamp and, at the end of each epoch,
   :meth:`StreamPipeline.end_epoch` pairs what can still pair before the windows restart. A live
   synchronizer instead discards its queues at a regression, and loses the pairs interleaved
@@ -60,7 +60,7 @@ Recorded streams (:func:`stream_recording`) are fed in one of two orders:
   regression both orders give the same pairs and windows.
 
 Both orders apply the live stamp gate's rule to each recorded stream first
-(:func:`~biview_touch_ros.sync.screen_stamps`: a side's verdicts depend only on its own frames, in
+(:func:`~biview_touch_ros.stream.sync.screen_stamps`: a side's verdicts depend only on its own frames, in
 recording order, so they are the live ones): a dropped frame is merged where it was recorded, not
 where its bad stamp would sort it, and in ``"epochs"`` order only confirmed regressions start an epoch.
 
@@ -77,9 +77,9 @@ from typing import Literal
 
 import numpy as np
 
-from biview_touch_ros.frame_faults import DropCounts
-from biview_touch_ros.stream_settings import StreamSettings
-from biview_touch_ros.sync import (
+from biview_touch_ros.core.frame_faults import DropCounts
+from biview_touch_ros.stream.settings import StreamSettings
+from biview_touch_ros.stream.sync import (
     DEFAULT_MIN_SPACING_NS,
     DEFAULT_OUTLIER_CONFIRM_FRAMES,
     DEFAULT_OUTLIER_NS,
@@ -92,7 +92,7 @@ from biview_touch_ros.sync import (
     screen_stamps,
     stream_epochs,
 )
-from biview_touch_ros.window import RollingWindow
+from biview_touch_ros.stream.window import RollingWindow
 
 FeedOrder = Literal["arrival", "epochs"]
 FEED_ORDERS: tuple[str, ...] = ("arrival", "epochs")
@@ -369,7 +369,7 @@ class StreamPipeline:
         stale_gap_ns: a gap between consecutive pair stamps larger than this restarts the windows
             (a stalled glove's old frames are never glued to new ones); None disables it.
         keep_pairs: remember every pushed pair's stamps (:meth:`pair_stamps`; for offline labels).
-        outlier_ns: forward stamp jump that makes a frame suspect (:class:`~biview_touch_ros.sync.StampGate`), ns.
+        outlier_ns: forward stamp jump that makes a frame suspect (:class:`~biview_touch_ros.stream.sync.StampGate`), ns.
         outlier_confirm_frames: consecutive frames that confirm a stamp jump as a new timeline; a
             shorter jump is dropped as ``bad_stamp`` (1: every jump is passed on, the old behaviour).
         resample_hz: None (default): frames pair as they come. A rate (Hz, the model's): every frame
@@ -377,7 +377,7 @@ class StreamPipeline:
             rate by its side's :class:`StreamResampler` (a gap above ``stale_gap_ns``, or above
             ``outlier_ns`` when that is None, is not interpolated across).
         min_spacing_ns: least spacing of two consecutive stamps of one glove (ns >= 1), the
-            synchronizer's rate-aware settling (:mod:`biview_touch_ros.sync`); 1 (default): none.
+            synchronizer's rate-aware settling (:mod:`biview_touch_ros.stream.sync`); 1 (default): none.
             When resampling, a rate-aware pipeline (``min_spacing_ns`` > 1) gives the synchronizer the
             grid's own spacing (:attr:`ResampleGrid.min_spacing_ns`) instead: the grid is exactly
             periodic whatever the glove's rate and jitter.
@@ -568,7 +568,7 @@ class StreamPipeline:
     def add(self, side: str, stamp_ns: int, frame: np.ndarray) -> list[WindowJob]:
         """Offer one validated (C,) float32 frame; returns the windows that became due (usually 0 or 1).
 
-        The frame first passes the stamp gate (:class:`~biview_touch_ros.sync.StampGate`): a
+        The frame first passes the stamp gate (:class:`~biview_touch_ros.stream.sync.StampGate`): a
         duplicate stamp or an outlier is dropped (:attr:`drops`), a stamp jump is held back until
         the next frames confirm it; what passes is resampled (when :attr:`resample_hz` is set) and
         reaches the synchronizer.
@@ -715,7 +715,7 @@ def epoch_frames(left_stamps: np.ndarray, right_stamps: np.ndarray,
                  regression_tolerance_ns: int) -> Iterator[tuple[str, int, int]]:
     """Offline order: by epoch, then stamp, then side (left first), then recording order.
 
-    Each stream's epochs come from :func:`~biview_touch_ros.sync.stream_epochs` (a new epoch at every
+    Each stream's epochs come from :func:`~biview_touch_ros.stream.sync.stream_epochs` (a new epoch at every
     stamp regression of that stream); the k-th epochs of both streams are merged. Among equal stamps
     of one side the recording order is kept, so the later copy of a duplicate is the one dropped.
 

@@ -1,11 +1,11 @@
 """``config/runtimes.yaml`` -> :class:`RuntimeSettings`: tolerances, the ``auto`` candidates, caches.
 
-The inference runtimes themselves live in :mod:`biview_touch_ros.runtimes`; this module only
-declares the file's keys (:mod:`biview_touch_ros.schema`), so it imports neither torch nor
+The inference runtimes themselves live in :mod:`biview_touch_ros.serving.runtimes`; this module only
+declares the file's keys (:mod:`biview_touch_ros.core.schema`), so it imports neither torch nor
 OpenVINO.
 
 Tolerances are the largest max-abs difference a runtime's outputs may have from eager fp32 on a
-checkpoint's reference window (:mod:`biview_touch_ros.reference`), per runtime and compute dtype,
+checkpoint's reference window (:mod:`biview_touch_ros.serving.reference`), per runtime and compute dtype,
 one for the probability outputs (phase, contact, transition, wrist; unitless, in [0, 1]) and one
 for the force regression (newtons).
 """
@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from biview_touch_ros.schema import Field, Settings, fail
+from biview_touch_ros.core.schema import Field, Settings, fail
 
 __all__ = ["AUTO", "COMPILE_MODES", "DTYPE_CHOICES", "RUNTIME_CHOICES", "RUNTIME_NAMES", "AutoSettings", "Candidate",
            "CompileSettings", "DtypeTolerances", "RuntimeSettings", "Tolerance"]

@@ -1,9 +1,9 @@
 """``biview-touch bench``: inference latency and throughput of every runtime, in one run.
 
 For each model config x runtime cell (``torch`` eager / ``torch-compile`` / ``openvino``, each in
-float32 or bfloat16; :mod:`biview_touch_ros.runtimes`) x thread count x batch size it measures p50 /
+float32 or bfloat16; :mod:`biview_touch_ros.serving.runtimes`) x thread count x batch size it measures p50 /
 p99 latency (ms) and windows/s of the frozen module (backbone + readout heads + probabilities,
-:class:`~biview_touch_ros.frozen.FrozenBiView`), the model FLOPs per window
+:class:`~biview_touch_ros.serving.frozen.FrozenBiView`), the model FLOPs per window
 (``torch.utils.flop_counter``), achieved GFLOP/s against the matmul roofline measured in the same
 run for that dtype and thread count, the speed-up over eager fp32 at the baseline thread count
 (``threads[0]``) for the same config and batch, the max abs output difference against eager fp32
@@ -12,7 +12,7 @@ on a reference window (probabilities and force separately, with the runtime's to
 ``--cache-dir``). Timing rounds are interleaved over all cells (the machine is shared and noisy):
 each round gives every cell ``max_seconds / rounds`` of calls; p50 / p99 pool the rounds.
 Models are freshly initialized (timing does not depend on the weights) unless ``--checkpoint``.
-Settings: ``config/bench.yaml`` (:class:`~biview_touch_ros.bench_settings.BenchSettings`).
+Settings: ``config/bench.yaml`` (:class:`~biview_touch_ros.serving.bench_settings.BenchSettings`).
 """
 
 from __future__ import annotations
@@ -30,18 +30,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from biview_touch_ros.bench_settings import DTYPES, BenchSettings, RuntimeCell
-from biview_touch_ros.frozen import FrozenBiView, output_kind
-from biview_touch_ros.inference import Predictor, resolve_dtype
-from biview_touch_ros.layout import HandLayout
+from biview_touch_ros.core.layout import HandLayout
+from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.biview import flop_counter
-from biview_touch_ros.model.checkpoint import build_heads, build_model, load_checkpoint
 from biview_touch_ros.model.heads import ReadoutHeads
-from biview_touch_ros.reference import derived_reference
-from biview_touch_ros.runtime_settings import RUNTIME_NAMES
-from biview_touch_ros.runtimes import Runtime, RuntimeBuildError, build_runtime, check_runtime
-from biview_touch_ros.schema import ConfigError
+from biview_touch_ros.serving.bench_settings import DTYPES, BenchSettings, RuntimeCell
+from biview_touch_ros.serving.checkpoint import build_heads, build_model, load_checkpoint
+from biview_touch_ros.serving.frozen import FrozenBiView, output_kind
+from biview_touch_ros.serving.inference import Predictor, resolve_dtype
+from biview_touch_ros.serving.reference import derived_reference
+from biview_touch_ros.serving.runtime_settings import RUNTIME_NAMES
+from biview_touch_ros.serving.runtimes import Runtime, RuntimeBuildError, build_runtime, check_runtime
 
 
 @dataclass
