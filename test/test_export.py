@@ -18,8 +18,9 @@ import yaml
 from biview_touch_ros import cli
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.vocab import PHASE_CLASSES
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.heads import PHASE_CLASSES, ReadoutHeads
+from biview_touch_ros.model.heads import ReadoutHeads
 from biview_touch_ros.serving.checkpoint import CheckpointError, save_checkpoint
 from biview_touch_ros.serving.export import MODEL_FILES, REFERENCE_FILE, SIDECAR, ExportError, load_export
 from biview_touch_ros.serving.frozen import OUTPUT_NAMES

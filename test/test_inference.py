@@ -11,8 +11,9 @@ import yaml
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.resources import config_path
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES, ReadoutHeads
+from biview_touch_ros.model.heads import ReadoutHeads
 from biview_touch_ros.serving.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from biview_touch_ros.serving.inference import InputError, Predictor, prediction_names
 

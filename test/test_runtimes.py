@@ -429,7 +429,8 @@ def test_runtime_modules_import_no_ros() -> None:
     import sys
 
     code = ("import sys\n"
-            "import biview_touch_ros.serving.frozen, biview_touch_ros.serving.reference, biview_touch_ros.serving.runtimes, "
+            "import biview_touch_ros.serving.frozen, biview_touch_ros.serving.reference, "
+            "biview_touch_ros.serving.runtimes, "
             "biview_touch_ros.serving.runtime_settings, biview_touch_ros.serving.export\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', 'std_msgs'))\n"
             "assert not bad, bad\n")

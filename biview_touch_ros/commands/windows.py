@@ -12,7 +12,7 @@ when none did (every bag failed, or the kept ones were too short) or on a bad ar
 MCAP up to its intact part; ``--accept-rate`` builds from a bag whose frame rate is not ``rate_hz``;
 ``--resample`` resamples each glove to ``rate_hz`` before pairing; ``--calibration FILE`` converts
 a raw glove's integer taxel topics (default: the ``calibration_path`` of ``node_config``; the shared
-options: :func:`biview_touch_ros.cli.add_bag_input_arguments`).
+options: :func:`biview_touch_ros.commands.bag_args.add_bag_input_arguments`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
+from biview_touch_ros.commands.bag_args import add_bag_input_arguments, bag_topics
 from biview_touch_ros.core.layout import HandLayout, LayoutError
 from biview_touch_ros.core.resources import config_path
 from biview_touch_ros.core.schema import ConfigError

@@ -38,9 +38,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from biview_touch_ros.core.schema import Field, Settings
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 
-PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
-WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
 NO_CONTACT, STABLE_CONTACT, ONSET, LOADING, UNLOADING, RELEASE = range(len(PHASE_CLASSES))
 STATIONARY, LEFT_ONLY, RIGHT_ONLY, BILATERAL = range(len(WRIST_CLASSES))
 

@@ -53,6 +53,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
+
 if TYPE_CHECKING:
     from biview_touch_ros.model.config import ModelConfig
 
@@ -73,8 +75,6 @@ __all__ = [
     "token_dim_for",
 ]
 
-PHASE_CLASSES: tuple[str, ...] = ("no_contact", "stable_contact", "onset", "loading", "unloading", "release")
-WRIST_CLASSES: tuple[str, ...] = ("stationary", "left_only", "right_only", "bilateral")
 HANDS: tuple[str, ...] = ("left", "right")
 ALL_TASKS: tuple[str, ...] = ("phase", "contact", "transition", "wrist", "force")
 # how each task's outputs turn into probabilities in :func:`probabilities`

@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 
 from biview_touch_ros.core.resources import model_path
 from biview_touch_ros.core.schema import ConfigError, Field, Settings
-from biview_touch_ros.data.labels import PHASE_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES
 from biview_touch_ros.ros.graph_probe import GraphProbe, Received
 from biview_touch_ros.ros.processes import MAX_DOMAIN_ID, ManagedProcess, executable, pick_free_domain, ros_env
 from biview_touch_ros.stream.settings import ms_to_ns

@@ -11,13 +11,14 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from biview_touch_ros.core.schema import Field, Settings, fail
+from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.model.attention_paths import COMPILED_ATTENTION
 from biview_touch_ros.serving.runtime_settings import RUNTIME_NAMES
 from biview_touch_ros.train.config import DELTA_SOURCES  # no torch import either
 
 __all__ = ["DTYPES", "RUNTIMES", "BenchSettings", "Candidate", "RuntimeCell", "TrainBenchSettings"]
 
-DTYPES = ("float32", "bfloat16")
+DTYPES = COMPUTE_DTYPES
 RUNTIMES = RUNTIME_NAMES  #: the runtimes a cell may name (one list: runtime_settings.py, no torch import)
 
 

@@ -42,7 +42,8 @@ import numpy as np
 import torch
 
 from biview_touch_ros.core.layout import HandLayout
-from biview_touch_ros.model.heads import PHASE_CLASSES, TASK_KINDS, WRIST_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.model.heads import TASK_KINDS
 from biview_touch_ros.serving.checkpoint import CheckpointError, check_layout
 from biview_touch_ros.serving.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView
 from biview_touch_ros.serving.reference import REFERENCE_VERSION, Reference, reference_from_blob

@@ -25,7 +25,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from biview_touch_ros.model.heads import HANDS, PHASE_CLASSES, TASK_KINDS, WRIST_CLASSES, probabilities
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.model.heads import HANDS, TASK_KINDS, probabilities
 
 __all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "FrozenBiView", "output_kind", "output_shapes"]
 

@@ -26,7 +26,7 @@ import torch
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.resources import model_path
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.serving.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
 from biview_touch_ros.serving.frozen import OUTPUT_NAMES, FrozenBiView
 

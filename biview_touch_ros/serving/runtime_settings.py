@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from biview_touch_ros.core.schema import Field, Settings, fail
+from biview_touch_ros.core.vocab import DTYPE_CHOICES
 
 __all__ = ["AUTO", "COMPILE_MODES", "DTYPE_CHOICES", "RUNTIME_CHOICES", "RUNTIME_NAMES", "AutoSettings", "Candidate",
            "CompileSettings", "DtypeTolerances", "RuntimeSettings", "Tolerance"]
@@ -28,7 +29,6 @@ AUTO = "auto"
 RUNTIME_CHOICES: tuple[str, ...] = (*RUNTIME_NAMES, AUTO)
 #: compute dtypes; ``auto`` = bfloat16 where the CPU computes it natively (AMX / AVX512-BF16) for the
 #: compiled runtimes, float32 for eager torch and elsewhere
-DTYPE_CHOICES: tuple[str, ...] = ("auto", "float32", "bfloat16")
 #: torch.compile modes (``torch._inductor.list_mode_options``)
 COMPILE_MODES: tuple[str, ...] = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 

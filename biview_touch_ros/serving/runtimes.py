@@ -202,7 +202,7 @@ def resolve_runtime_dtype(runtime: str, dtype: str | torch.dtype | None) -> str:
 # ============================================================================== fingerprints
 @functools.lru_cache(maxsize=1)
 def code_fingerprint() -> str:
-    """sha256 of the model code the runtimes convert (``model/*.py``, ``serving/frozen.py``, ``serving/runtimes.py``)."""
+    """sha256 of the model code the runtimes convert (``model/*.py``, ``frozen.py``, ``runtimes.py``)."""
     here = Path(__file__).resolve().parent
     h = hashlib.sha256()
     for f in sorted([*here.parent.joinpath("model").glob("*.py"), here / "frozen.py", here / "runtimes.py"]):

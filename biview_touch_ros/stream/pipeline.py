@@ -369,7 +369,7 @@ class StreamPipeline:
         stale_gap_ns: a gap between consecutive pair stamps larger than this restarts the windows
             (a stalled glove's old frames are never glued to new ones); None disables it.
         keep_pairs: remember every pushed pair's stamps (:meth:`pair_stamps`; for offline labels).
-        outlier_ns: forward stamp jump that makes a frame suspect (:class:`~biview_touch_ros.stream.sync.StampGate`), ns.
+        outlier_ns: forward stamp jump that makes a frame suspect (:class:`~.sync.StampGate`), ns.
         outlier_confirm_frames: consecutive frames that confirm a stamp jump as a new timeline; a
             shorter jump is dropped as ``bad_stamp`` (1: every jump is passed on, the old behaviour).
         resample_hz: None (default): frames pair as they come. A rate (Hz, the model's): every frame

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from biview_touch_ros.core.schema import ConfigError, Field, Settings
+from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES
 
 __all__ = [
@@ -43,7 +44,7 @@ GLOVE_SIM_NODE = "glove_sim_node"
 QOS_PROFILES = ("sensor_data", "reliable")
 INPUT_TYPES = ("image", "float32_multiarray", *INTEGER_INPUT_TYPES)  # the integer ones: raw counts + a calibration
 STALE_POLICIES = ("stop", "flag")
-DTYPES = ("float32", "bfloat16")
+DTYPES = COMPUTE_DTYPES
 #: input types whose frames carry their sample time (``header.stamp``); the others are stamped on arrival, so their
 #: spacing has no bound (transport and executor jitter, bursts after a stall) and rate-aware settling is off for them
 SAMPLE_STAMPED = ("image",)
@@ -100,13 +101,13 @@ OUTLIER_CONFIRM = Field("int", lo=1, hi=1000, doc="consecutive frames that confi
                         "jump (a bag loop, a clock reset); fewer are dropped as bad_stamp outliers")
 RESAMPLE = Field("bool", doc="resample each glove to the model's frame rate (the checkpoint's) by linear "
                  "interpolation on stamps before pairing, onto one time grid for both gloves, so a 100 or 200 Hz "
-                 "glove feeds a 60 Hz model (biview_touch_ros.stream.pipeline.StreamResampler); false: frames pair as they "
+                 "glove feeds a 60 Hz model (stream.pipeline.StreamResampler); false: frames pair as they "
                  "come and a rate mismatch is a WARN (node) or an error (replay, windows) unless --accept-rate")
 
 
 @dataclass(frozen=True)
 class StreamSettings(Settings):
-    """How glove frames become pairs and windows (:class:`~biview_touch_ros.stream.pipeline.StreamPipeline`); times in ns.
+    """How glove frames become pairs and windows (:class:`~.pipeline.StreamPipeline`); times in ns.
 
     Attributes:
         window: T, frames per window.

@@ -26,8 +26,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.model.config import ModelConfig
-from biview_touch_ros.model.heads import ALL_TASKS, PHASE_CLASSES, WRIST_CLASSES, fill_force_normalization
+from biview_touch_ros.model.heads import ALL_TASKS, fill_force_normalization
 from biview_touch_ros.train.readouts import REGRESSION_TASKS, _check_tasks, _rescale, register_regression_buffers
 
 __all__ = ["BASELINES", "DualBranchCNN", "RawMLP", "build_baseline", "task_output_shapes"]

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail
+from biview_touch_ros.core.vocab import DTYPE_CHOICES
 
 __all__ = ["DELTA_SOURCES", "DTYPES", "VARIANTS", "ConfigError", "TrainConfig"]
 
 VARIANTS = ("cross", "dense", "within", "no_sync", "no_layout")
-DTYPES = ("auto", "float32", "bfloat16")
+DTYPES = DTYPE_CHOICES
 DELTA_SOURCES = ("independent", "batch_partner")  #: the Delta-source samplers of train/batches.py
 
 

@@ -44,6 +44,7 @@ from torch import nn
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.schema import ConfigError, Field, Record, Settings
+from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.model.losses import ObjectiveConfig
 from biview_touch_ros.model.teacher import EMATeacher
 from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint
@@ -186,7 +187,7 @@ class EvaluateSettings(Settings):
         "reference_methods": _names("frozen SSL baselines for the relative-gain claim"),
         "sync_ablation": Field("map", record=AblationPair, doc="backbone names of the L_sync ablation pair"),
         "layout_ablation": Field("map", record=AblationPair, doc="backbone names of the L_layout ablation pair"),
-        "compute_dtype": Field("choice", choices=("float32", "bfloat16"), doc="dtype of the intervention forwards"),
+        "compute_dtype": Field("choice", choices=COMPUTE_DTYPES, doc="dtype of the intervention forwards"),
         "batch_size": Field("int", lo=1, doc="windows per forward"),
         "interventions": Field("map", spec=INTERVENTIONS_TABLE, doc="source-context interventions x visibility"),
         "transitions": Field("map", spec=TRANSITIONS_TABLE, doc="future contact transitions on the held-out task"),

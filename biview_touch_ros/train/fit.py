@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.train.readouts import (
     REGRESSION_TASKS,
     probe_probabilities,

@@ -55,6 +55,7 @@ from torch import nn
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail, thaw
+from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.model.heads import ALL_TASKS
 from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint, save_checkpoint
 from biview_touch_ros.train.baselines import BASELINES, build_baseline
@@ -140,7 +141,7 @@ class ProbeSettings(Settings):
                               doc="per-task loss weights (tasks left out weigh 1)"),
         "feature_dtype": Field("choice", choices=("float16", "float32"), doc="storage of the cached frozen features"),
         "feature_batch": Field("int", lo=1, doc="samples per backbone forward when caching features"),
-        "compute_dtype": Field("choice", choices=("float32", "bfloat16"), doc="dtype of the backbone forwards"),
+        "compute_dtype": Field("choice", choices=COMPUTE_DTYPES, doc="dtype of the backbone forwards"),
         "readouts": Field("map", spec={k: Field("list", item=Field("choice", choices=READOUTS), min_len=1,
                                                 doc=f"readout protocols of {k}-decoder backbones")
                                        for k in _DECODERS},

@@ -12,7 +12,7 @@ topics, come from the window cache's label functions
 agree; the metrics are the evaluation's (:func:`biview_touch_ros.train.scoring.score`, its key
 vocabulary).
 
-Faults, as ``windows`` handles them (the same options, :func:`biview_touch_ros.cli.add_bag_input_arguments`):
+Faults, as ``windows`` handles them (the same options, ``commands.bag_args``):
 a malformed frame is dropped and counted per topic and reason (``summary.json`` ``frame_drops``,
 one ``frame drops:`` line) and the other frames are used; ``--strict`` aborts on the first one.
 ``--salvage`` reads a truncated MCAP up to its intact part (``salvaged``). A raw glove's integer
@@ -42,7 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.cli import add_bag_input_arguments, bag_topics
+from biview_touch_ros.commands.bag_args import add_bag_input_arguments, bag_topics
+from biview_touch_ros.core.vocab import DTYPE_CHOICES
 from biview_touch_ros.serving.runtime_settings import RUNTIME_CHOICES
 from biview_touch_ros.stream.glove_input import GloveCalibration, offline_calibration
 from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
@@ -299,7 +300,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="checkpoint (default: the shipped models/biview_small.pt)")
     parser.add_argument("--layout", default=None, help="hand layout file (default: the shipped one)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "auto"),
+    parser.add_argument("--dtype", default="float32", choices=DTYPE_CHOICES,
                         help="compute dtype (auto: bf16 where the runtime and CPU compute it natively; with "
                              "--runtime auto, each candidate's own dtype)")
     parser.add_argument("--runtime", default="torch", choices=RUNTIME_CHOICES,

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.train import plots
 from biview_touch_ros.train.runlog import read_jsonl
 

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.model.heads import PHASE_CLASSES, WRIST_CLASSES
+from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
 from biview_touch_ros.train.metrics import (
     accuracy,
     average_precision,
