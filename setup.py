@@ -31,9 +31,9 @@ setup(
     entry_points={
         "console_scripts": [
             "biview-touch = biview_touch_ros.cli:main",
-            "inference_node = biview_touch_ros.ros.inference_node:main",
-            "glove_sim_node = biview_touch_ros.ros.glove_sim_node:main",
-            "bag_player = biview_touch_ros.ros.bag_player:main",
+            "inference_node = biview_touch_ros.commands.node:main",
+            "glove_sim_node = biview_touch_ros.commands.sim_glove:main",
+            "bag_player = biview_touch_ros.commands.play:main",
         ],
     },
 )

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from biview_touch_ros.serving import bench
+from biview_touch_ros.commands import bench
 from biview_touch_ros.serving.bench_settings import RUNTIMES, BenchSettings
 from biview_touch_ros.serving.runtime_settings import RUNTIME_NAMES
 

@@ -71,8 +71,9 @@ from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import open_bag
 from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, ros_env
-from biview_touch_ros.stream.glove_input import RAW_DTYPES, GloveCalibration
+from biview_touch_ros.stream.glove_input import GloveCalibration
 from biview_touch_ros.stream.pipeline import ResampleGrid
+from biview_touch_ros.stream.wire_types import RAW_DTYPES
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

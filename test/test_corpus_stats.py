@@ -236,10 +236,10 @@ PRE_REFACTOR_DIGESTS = {
 
 @pytest.mark.parametrize("name", sorted(PRE_REFACTOR_DIGESTS))
 def test_shipped_config_digests_match_the_pre_refactor_loader(name: str) -> None:
-    from biview_touch_ros.data.corpus.generate import GENERATOR_VERSION, _layout
+    from biview_touch_ros.data.corpus.generate import GENERATOR_VERSION
 
     cfg = corpus_config.load_corpus_config(name)
-    layout = _layout(cfg.corpus.layout)
+    layout = corpus_config.corpus_layout(cfg.corpus.layout)
     recorded = corpus_config.config_digest({"config": cfg, "layout": layout.fingerprint(),
                                             "generator": GENERATOR_VERSION})
     assert (corpus_config.config_digest(cfg), recorded) == PRE_REFACTOR_DIGESTS[name]

@@ -22,7 +22,7 @@ from biview_touch_ros.core.vocab import PHASE_CLASSES
 from biview_touch_ros.model import BiViewTouch, ModelConfig
 from biview_touch_ros.model.heads import ReadoutHeads
 from biview_touch_ros.serving.checkpoint import CheckpointError, save_checkpoint
-from biview_touch_ros.serving.export import MODEL_FILES, REFERENCE_FILE, SIDECAR, ExportError, load_export
+from biview_touch_ros.serving.export_format import MODEL_FILES, REFERENCE_FILE, SIDECAR, ExportError, load_export
 from biview_touch_ros.serving.frozen import OUTPUT_NAMES
 from biview_touch_ros.serving.inference import Predictor
 from biview_touch_ros.serving.reference import compute_reference

@@ -21,12 +21,9 @@ from biview_touch_ros.core.resources import config_path
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import cdr
 from biview_touch_ros.data.bagio import CalibrationError, read_glove_streams
-from biview_touch_ros.stream.glove_input import (
-    INTEGER_INPUT_TYPES,
-    GloveCalibration,
-    load_calibration,
-    offline_calibration,
-)
+from biview_touch_ros.stream.calibration_lookup import offline_calibration
+from biview_touch_ros.stream.glove_input import GloveCalibration, load_calibration
+from biview_touch_ros.stream.wire_types import INTEGER_INPUT_TYPES
 
 EXAMPLE = config_path("calibration_example.yaml")
 A, B, CC = 0.7216, 0.5025, 0.0398

@@ -174,7 +174,7 @@ def test_compiled_fp32_short_key_attention_traces_elementwise_unless_set_to_sdpa
     router send (290 keys) keeps SDPA; ``set_compiled_attention("sdpa")`` restores SDPA (bench --train)."""
     from biview_touch_ros.core.schema import ConfigError
     from biview_touch_ros.model import attention as A
-    from biview_touch_ros.serving.bench_settings import Candidate
+    from biview_touch_ros.train.bench_settings import Candidate
 
     good = {"name": "c", "dtype": "float32", "threads": 1, "ranks": 1, "compile": True}
     assert Candidate.from_dict(good, "c").compiled_attention == "elementwise"  # the bench's default is the rule's

@@ -10,6 +10,7 @@ import pytest
 from test_train_helpers import tiny_cache
 from test_train_probe import pretrain_tiny, tiny_probe_settings
 
+from biview_touch_ros.commands import evaluate as EVC
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.train import evaluate as EV
 from biview_touch_ros.train import probe as PR
@@ -121,8 +122,8 @@ def test_evaluate_errors_are_clear(tmp_path, capsys):
         bad["interventions"]["names"] = ["paired", "swap_everything"]
         EV.EvaluateSettings.from_dict(bad, "x")
     parser = argparse.ArgumentParser()
-    EV.add_arguments(parser)
-    rc = EV.main(parser.parse_args([str(tmp_path)]))
+    EVC.add_arguments(parser)
+    rc = EVC.main(parser.parse_args([str(tmp_path)]))
     err = capsys.readouterr().err
     assert rc == 2 and "not a probe run" in err and "Traceback" not in err
     assert EV.EvaluateSettings.load().main_method == "biview"

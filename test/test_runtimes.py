@@ -24,8 +24,8 @@ from biview_touch_ros.serving.reference import (
     compute_reference,
     default_window_index,
     derived_reference,
-    embed_reference,
 )
+from biview_touch_ros.serving.reference_embedding import embed_reference
 from biview_touch_ros.serving.runtime_settings import RUNTIME_CHOICES, RuntimeSettings
 from biview_touch_ros.serving.runtimes import (
     CONVERSIONS,
@@ -406,7 +406,7 @@ def test_node_parameter_runtime_reaches_the_predictor(ros_domain_id: int, ckpts,
 def test_replay_cli_takes_a_runtime(tmp_path: Path) -> None:
     import argparse
 
-    from biview_touch_ros.train import replay
+    from biview_touch_ros.commands import replay
 
     parser = argparse.ArgumentParser()
     replay.add_arguments(parser)

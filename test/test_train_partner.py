@@ -17,8 +17,8 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache, tiny_train_config
 
+from biview_touch_ros.commands import bench
 from biview_touch_ros.core.schema import ConfigError
-from biview_touch_ros.serving import bench
 from biview_touch_ros.train import pretrain as P
 from biview_touch_ros.train.batches import WindowPairSampler, gather_windows, session_pairs
 from biview_touch_ros.train.cachedata import open_cache

@@ -11,6 +11,7 @@ import torch
 import yaml
 from test_train_helpers import tiny_cache, tiny_train_config
 
+from biview_touch_ros.commands import pretrain as PC
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.losses import ObjectiveConfig
 from biview_touch_ros.serving.checkpoint import build_model, load_checkpoint
@@ -251,11 +252,11 @@ def test_train_settings_errors_name_the_field(tmp_path):
 
 def test_cli_reports_bad_input_without_a_traceback(tmp_path, capsys):
     parser = argparse.ArgumentParser()
-    P.add_arguments(parser)
-    rc = P.main(parser.parse_args([str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--config", "tiny"]))
+    PC.add_arguments(parser)
+    rc = PC.main(parser.parse_args([str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--config", "tiny"]))
     err = capsys.readouterr().err
     assert rc == 2 and "not a window cache" in err and "Traceback" not in err
-    rc = P.main(parser.parse_args([str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "x.yaml")]))
+    rc = PC.main(parser.parse_args([str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "x.yaml")]))
     assert rc == 2 and "settings file not found" in capsys.readouterr().err
 
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache
 
+from biview_touch_ros.commands import probe as PRC
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.config import ModelConfig
@@ -214,8 +215,8 @@ def test_settings_and_cli_errors_are_specific(tmp_path, capsys):
     with pytest.raises(PR.ProbeError, match="NAME=CHECKPOINT"):
         PR.parse_backbones(["biview"])
     parser = argparse.ArgumentParser()
-    PR.add_arguments(parser)
-    rc = PR.main(parser.parse_args([str(tmp_path), "--out", str(tmp_path / "p"), "--backbone",
+    PRC.add_arguments(parser)
+    rc = PRC.main(parser.parse_args([str(tmp_path), "--out", str(tmp_path / "p"), "--backbone",
                                     f"x={tmp_path / 'missing.pt'}", "--baselines"]))
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err

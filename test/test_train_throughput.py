@@ -14,15 +14,15 @@ import pytest
 import torch
 from test_train_helpers import tiny_cache, tiny_train_config
 
+from biview_touch_ros.commands import bench
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.model.teacher import EMATeacher
-from biview_touch_ros.serving import bench
 from biview_touch_ros.train import pretrain as P
+from biview_touch_ros.train.bench_settings import TrainBenchSettings
 from biview_touch_ros.train.cachedata import open_cache
 from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
 from biview_touch_ros.train.runlog import read_jsonl
-from biview_touch_ros.train.trainbench import TrainBenchSettings
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ from biview_touch_ros.data.bagio import BagError
 from biview_touch_ros.data.cache_format import WindowsError
 from biview_touch_ros.data.cache_writer import build_cache, format_label_stats
 from biview_touch_ros.data.windows_config import load_windows_config, shipped_or_path
-from biview_touch_ros.stream.glove_input import offline_calibration
+from biview_touch_ros.stream.calibration_lookup import offline_calibration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

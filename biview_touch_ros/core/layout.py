@@ -105,87 +105,10 @@ class HandLayout:
         n = doc["num_taxels"]
         if not isinstance(n, int) or n <= 0:
             raise LayoutError(f"{source}: num_taxels must be a positive int, got {n!r}")
-        regions = doc["regions"]
-        if not isinstance(regions, list) or not regions:
-            raise LayoutError(f"{source}: 'regions' must be a non-empty list")
-        region_of = np.full(n, -1, dtype=np.int64)
-        names: list[str] = []
-        kinds: list[str] = []
-        explicit_centroids: dict[int, Any] = {}
-        for k, reg in enumerate(regions):
-            where = f"{source}: regions[{k}]"
-            if not isinstance(reg, dict) or "name" not in reg or "taxels" not in reg:
-                raise LayoutError(f"{where}: each region needs 'name' and 'taxels'")
-            rname = str(reg["name"])
-            if rname in names:
-                raise LayoutError(f"{where}: duplicate region name '{rname}'")
-            kind = str(reg.get("kind", "palm"))
-            if kind not in ("finger", "palm"):
-                raise LayoutError(f"{where} ('{rname}'): kind must be 'finger' or 'palm', got '{kind}'")
-            idx = _parse_indices(reg["taxels"], f"{where} ('{rname}')")
-            if not idx:
-                raise LayoutError(f"{where}: region '{rname}' is empty (no taxels)")
-            for i in idx:
-                if not 0 <= i < n:
-                    raise LayoutError(f"{where} ('{rname}'): taxel {i} out of range 0..{n - 1}")
-                if region_of[i] != -1:
-                    raise LayoutError(
-                        f"{where}: taxel {i} is in both '{names[region_of[i]]}' and '{rname}'"
-                        " (every taxel must be in exactly one region)"
-                    )
-                region_of[i] = k
-            if "centroid" in reg:
-                explicit_centroids[k] = reg["centroid"]
-            names.append(rname)
-            kinds.append(kind)
-        missing = np.flatnonzero(region_of < 0)
-        if missing.size:
-            raise LayoutError(
-                f"{source}: {missing.size} taxel(s) belong to no region, e.g. {missing[:10].tolist()}"
-                " (every taxel must be in exactly one region)"
-            )
-        coords = np.asarray(doc["coordinates"], dtype=np.float64)
-        if coords.shape != (n, 2):
-            raise LayoutError(f"{source}: coordinates must be {n}x2 (one [x, y] per taxel), got {coords.shape}")
-        if not np.isfinite(coords).all():
-            raise LayoutError(f"{source}: coordinates contain NaN or inf")
-        K = len(names)
-        cents = np.zeros((K, 2))
-        for k in range(K):
-            if k in explicit_centroids:
-                c = np.asarray(explicit_centroids[k], dtype=np.float64)
-                if c.shape != (2,):
-                    raise LayoutError(f"{source}: centroid of region '{names[k]}' must be [x, y]")
-                cents[k] = c
-            else:
-                cents[k] = coords[region_of == k].mean(axis=0)
-        groups_doc = doc["functional_groups"]
-        if not isinstance(groups_doc, dict) or not groups_doc:
-            raise LayoutError(f"{source}: functional_groups must be a non-empty mapping name -> [regions]")
-        groups: dict[str, tuple[int, ...]] = {}
-        for gname, members in groups_doc.items():
-            if not isinstance(members, list) or not members:
-                raise LayoutError(f"{source}: functional group '{gname}' must be a non-empty list of region names")
-            ids = []
-            for m in members:
-                if m not in names:
-                    raise LayoutError(
-                        f"{source}: functional group '{gname}' references unknown region '{m}'"
-                        f" (known: {', '.join(names)})"
-                    )
-                ids.append(names.index(m))
-            if len(set(ids)) != len(ids):
-                raise LayoutError(f"{source}: functional group '{gname}' lists a region twice")
-            groups[str(gname)] = tuple(ids)
-        index_map = doc.get("index_map")
-        if index_map is not None:
-            if (not isinstance(index_map, list) or len(index_map) != n
-                    or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in index_map)):
-                raise LayoutError(f"{source}: index_map must be a list of {n} wiring indices >= 0 (one per taxel),"
-                                  f" got {index_map!r}")
-            if len(set(index_map)) != n:
-                raise LayoutError(f"{source}: index_map lists a wiring index twice (expected distinct indices)")
-            index_map = tuple(index_map)
+        region_of, names, kinds, explicit_centroids = _parse_regions(doc["regions"], n, source)
+        coords = _parse_coordinates(doc["coordinates"], n, source)
+        cents = _region_centroids(coords, region_of, names, explicit_centroids, source)
+        groups = _parse_groups(doc["functional_groups"], names, source)
         return cls(
             name=str(doc.get("name", "unnamed")),
             region_names=tuple(names),
@@ -195,7 +118,7 @@ class HandLayout:
             region_centroids=cents.astype(np.float32),
             functional_groups=groups,
             source=source,
-            index_map=index_map,
+            index_map=_parse_index_map(doc.get("index_map"), n, source),
         )
 
     # ------------------------------------------------------------------ derived views
@@ -238,3 +161,112 @@ class HandLayout:
         for g, ids in self.functional_groups.items():
             h.update(f"{g}:{ids}".encode())
         return h.hexdigest()[:16]
+
+
+def _parse_regions(regions: Any, n: int, source: str) -> tuple[np.ndarray, list[str], list[str], dict[int, Any]]:
+    """The ``regions`` list -> (C,) region id per taxel, K names, K kinds, region id -> centroid as written."""
+    if not isinstance(regions, list) or not regions:
+        raise LayoutError(f"{source}: 'regions' must be a non-empty list")
+    region_of = np.full(n, -1, dtype=np.int64)
+    names: list[str] = []
+    kinds: list[str] = []
+    explicit_centroids: dict[int, Any] = {}
+    for k, reg in enumerate(regions):
+        where = f"{source}: regions[{k}]"
+        if not isinstance(reg, dict) or "name" not in reg or "taxels" not in reg:
+            raise LayoutError(f"{where}: each region needs 'name' and 'taxels'")
+        rname = str(reg["name"])
+        if rname in names:
+            raise LayoutError(f"{where}: duplicate region name '{rname}'")
+        kind = str(reg.get("kind", "palm"))
+        if kind not in ("finger", "palm"):
+            raise LayoutError(f"{where} ('{rname}'): kind must be 'finger' or 'palm', got '{kind}'")
+        _assign_taxels(region_of, k, _parse_indices(reg["taxels"], f"{where} ('{rname}')"), names, rname, where)
+        if "centroid" in reg:
+            explicit_centroids[k] = reg["centroid"]
+        names.append(rname)
+        kinds.append(kind)
+    missing = np.flatnonzero(region_of < 0)
+    if missing.size:
+        raise LayoutError(
+            f"{source}: {missing.size} taxel(s) belong to no region, e.g. {missing[:10].tolist()}"
+            " (every taxel must be in exactly one region)"
+        )
+    return region_of, names, kinds, explicit_centroids
+
+
+def _assign_taxels(region_of: np.ndarray, k: int, idx: list[int], names: list[str], rname: str, where: str) -> None:
+    """Mark taxels ``idx`` as region ``k`` (in place); each in range and in no other region."""
+    n = len(region_of)
+    if not idx:
+        raise LayoutError(f"{where}: region '{rname}' is empty (no taxels)")
+    for i in idx:
+        if not 0 <= i < n:
+            raise LayoutError(f"{where} ('{rname}'): taxel {i} out of range 0..{n - 1}")
+        if region_of[i] != -1:
+            raise LayoutError(
+                f"{where}: taxel {i} is in both '{names[region_of[i]]}' and '{rname}'"
+                " (every taxel must be in exactly one region)"
+            )
+        region_of[i] = k
+
+
+def _parse_coordinates(doc: Any, n: int, source: str) -> np.ndarray:
+    """(C, 2) float64 finite coordinates."""
+    coords = np.asarray(doc, dtype=np.float64)
+    if coords.shape != (n, 2):
+        raise LayoutError(f"{source}: coordinates must be {n}x2 (one [x, y] per taxel), got {coords.shape}")
+    if not np.isfinite(coords).all():
+        raise LayoutError(f"{source}: coordinates contain NaN or inf")
+    return coords
+
+
+def _region_centroids(coords: np.ndarray, region_of: np.ndarray, names: list[str], explicit: dict[int, Any],
+                      source: str) -> np.ndarray:
+    """(K, 2) float64: the centroid written in the file, else the mean of the region's coordinates."""
+    K = len(names)
+    cents = np.zeros((K, 2))
+    for k in range(K):
+        if k in explicit:
+            c = np.asarray(explicit[k], dtype=np.float64)
+            if c.shape != (2,):
+                raise LayoutError(f"{source}: centroid of region '{names[k]}' must be [x, y]")
+            cents[k] = c
+        else:
+            cents[k] = coords[region_of == k].mean(axis=0)
+    return cents
+
+
+def _parse_groups(groups_doc: Any, names: list[str], source: str) -> dict[str, tuple[int, ...]]:
+    """``functional_groups`` -> group name -> region ids (known regions, none twice)."""
+    if not isinstance(groups_doc, dict) or not groups_doc:
+        raise LayoutError(f"{source}: functional_groups must be a non-empty mapping name -> [regions]")
+    groups: dict[str, tuple[int, ...]] = {}
+    for gname, members in groups_doc.items():
+        if not isinstance(members, list) or not members:
+            raise LayoutError(f"{source}: functional group '{gname}' must be a non-empty list of region names")
+        ids = []
+        for m in members:
+            if m not in names:
+                raise LayoutError(
+                    f"{source}: functional group '{gname}' references unknown region '{m}'"
+                    f" (known: {', '.join(names)})"
+                )
+            ids.append(names.index(m))
+        if len(set(ids)) != len(ids):
+            raise LayoutError(f"{source}: functional group '{gname}' lists a region twice")
+        groups[str(gname)] = tuple(ids)
+    return groups
+
+
+def _parse_index_map(index_map: Any, n: int, source: str) -> tuple[int, ...] | None:
+    """The optional ``index_map``: C distinct wiring indices >= 0, or None."""
+    if index_map is None:
+        return None
+    if (not isinstance(index_map, list) or len(index_map) != n
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in index_map)):
+        raise LayoutError(f"{source}: index_map must be a list of {n} wiring indices >= 0 (one per taxel),"
+                          f" got {index_map!r}")
+    if len(set(index_map)) != n:
+        raise LayoutError(f"{source}: index_map lists a wiring index twice (expected distinct indices)")
+    return tuple(index_map)

@@ -1,4 +1,4 @@
-"""``biview-touch layout``: build and check a ``hand_layout.yaml`` for another glove, from a grid spec or a CSV.
+"""Build and check a ``hand_layout.yaml`` for another glove, from a grid spec or a CSV (``biview-touch layout``).
 
 Two inputs describe a glove; both give the same output, a layout file that
 :class:`~biview_touch_ros.core.layout.HandLayout` loads (it is loaded back and validated before the
@@ -65,12 +65,10 @@ to their targets and are renamed into place at the end.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import os
 import re
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -240,6 +238,29 @@ class GridSpec(Settings):
                 region, a cell in two regions or in none, a bad index map, unknown group region).
         """
         names = list(self.regions)
+        self._check_region_names(names, source)
+        if self.picture is not None and self.active is not None:
+            raise fail(source, "active", "give the active cells as 'picture' or as 'active' blocks, not both")
+        pic = self._picture(self.picture, "picture", source) if self.picture is not None else None
+        symbols = self._symbols(pic, source)
+        active = self._given_active(pic, symbols, source)
+        masks = [self._region_mask(name, reg, pic, source) for name, reg in self.regions.items()]
+        if active is None:
+            active = np.logical_or.reduce(masks)
+        owner = self._owners(names, masks, active, source)
+        cells = np.argwhere(active)  # row-major
+        if self.index_map is not None:
+            if self.order is not None:
+                raise fail(source, "order", "give 'order' or 'index_map', not both")
+            cells = self._wired(cells, active, source)
+        elif self.order == "col_major":
+            cells = cells[np.lexsort((cells[:, 0], cells[:, 1]))]
+        region = owner[cells[:, 0], cells[:, 1]]
+        self._check_groups(names, source)
+        return cells.astype(np.int64), region.astype(np.int64)
+
+    @staticmethod
+    def _check_region_names(names: list[str], source: str) -> None:
         for name in names:
             if re.fullmatch(REGION_NAME, name) is None:
                 raise fail(source, f"regions.{name}",
@@ -247,9 +268,9 @@ class GridSpec(Settings):
         if len(names) < 2:
             raise fail(source, "regions", f"expected at least 2 regions (the functional masking hides one group"
                                           f" and needs another visible), got {len(names)}")
-        if self.picture is not None and self.active is not None:
-            raise fail(source, "active", "give the active cells as 'picture' or as 'active' blocks, not both")
-        pic = self._picture(self.picture, "picture", source) if self.picture is not None else None
+
+    def _symbols(self, pic: np.ndarray | None, source: str) -> dict[str, str]:
+        """Symbol -> region name; each region gives exactly one of symbol, cells, picture."""
         symbols: dict[str, str] = {}
         for name, reg in self.regions.items():
             given = [k for k in ("symbol", "cells", "picture") if getattr(reg, k) is not None]
@@ -263,6 +284,10 @@ class GridSpec(Settings):
                     raise fail(source, f"regions.{name}.symbol",
                                f"symbol {reg.symbol!r} already marks region '{symbols[reg.symbol]}'")
                 symbols[reg.symbol] = name
+        return symbols
+
+    def _given_active(self, pic: np.ndarray | None, symbols: Mapping[str, str], source: str) -> np.ndarray | None:
+        """(rows, cols) bool active cells of the picture or the ``active`` blocks; None when neither is given."""
         if pic is not None:
             active = pic != "."
             bad = sorted(set(np.unique(pic[active]).tolist()) - set(symbols) - {"#"})
@@ -272,27 +297,27 @@ class GridSpec(Settings):
                            f"unknown region symbol {bad[0]!r} at column {c} (declared: "
                            f"{', '.join(f'{s!r} = {n}' for s, n in symbols.items()) or 'none'}; '.' = no cell,"
                            " '#' = active cell of a region given by cells/picture)")
-        elif self.active is not None:
-            active = self._blocks(self.active, "active", source)
-        else:
-            active = None
-        masks: list[np.ndarray] = []
-        for name, reg in self.regions.items():
-            if reg.symbol is not None:
-                m = pic == reg.symbol
-            elif reg.cells is not None:
-                m = self._blocks(reg.cells, f"regions.{name}.cells", source)
-            else:
-                rp = self._picture(reg.picture, f"regions.{name}.picture", source)
-                odd = sorted(set(np.unique(rp).tolist()) - {".", "#"})
-                if odd:
-                    r, c = np.argwhere(rp == odd[0])[0]
-                    raise fail(source, f"regions.{name}.picture[{r}]",
-                               f"unexpected character {odd[0]!r} at column {c} (expected '#' = in the region or '.')")
-                m = rp == "#"
-            masks.append(m)
-        if active is None:
-            active = np.logical_or.reduce(masks)
+            return active
+        if self.active is not None:
+            return self._blocks(self.active, "active", source)
+        return None
+
+    def _region_mask(self, name: str, reg: RegionSpec, pic: np.ndarray | None, source: str) -> np.ndarray:
+        """(rows, cols) bool cells of one region, from its symbol, cells blocks or own picture."""
+        if reg.symbol is not None:
+            return pic == reg.symbol
+        if reg.cells is not None:
+            return self._blocks(reg.cells, f"regions.{name}.cells", source)
+        rp = self._picture(reg.picture, f"regions.{name}.picture", source)
+        odd = sorted(set(np.unique(rp).tolist()) - {".", "#"})
+        if odd:
+            r, c = np.argwhere(rp == odd[0])[0]
+            raise fail(source, f"regions.{name}.picture[{r}]",
+                       f"unexpected character {odd[0]!r} at column {c} (expected '#' = in the region or '.')")
+        return rp == "#"
+
+    def _owners(self, names: list[str], masks: list[np.ndarray], active: np.ndarray, source: str) -> np.ndarray:
+        """(rows, cols) region id of each active cell (-1 off the hand); every active cell in exactly one region."""
         owner = np.full((self.rows, self.cols), -1, dtype=np.int64)
         for k, (name, m) in enumerate(zip(names, masks, strict=True)):
             m = m & active
@@ -310,24 +335,20 @@ class GridSpec(Settings):
             eg = ", ".join(f"[{r}, {c}]" for r, c in loose[:5])
             raise fail(source, "regions", f"{len(loose)} active cell(s) belong to no region, e.g. {eg}"
                                           " (every active cell must be in exactly one region)")
-        cells = np.argwhere(active)  # row-major
-        if self.index_map is not None:
-            if self.order is not None:
-                raise fail(source, "order", "give 'order' or 'index_map', not both")
-            cells = self._wired(cells, active, source)
-        elif self.order == "col_major":
-            cells = cells[np.lexsort((cells[:, 0], cells[:, 1]))]
-        region = owner[cells[:, 0], cells[:, 1]]
-        if self.functional_groups is not None:
-            for g, members in self.functional_groups.items():
-                for i, m in enumerate(members):
-                    if m not in names:
-                        raise fail(source, f"functional_groups.{g}[{i}]",
-                                   f"unknown region '{m}' (known: {', '.join(names)})")
-                if len(members) == len(names):
-                    raise fail(source, f"functional_groups.{g}",
-                               "covers every region (masking it would leave no visible region)")
-        return cells.astype(np.int64), region.astype(np.int64)
+        return owner
+
+    def _check_groups(self, names: list[str], source: str) -> None:
+        """Explicit functional groups name known regions and none covers every region."""
+        if self.functional_groups is None:
+            return
+        for g, members in self.functional_groups.items():
+            for i, m in enumerate(members):
+                if m not in names:
+                    raise fail(source, f"functional_groups.{g}[{i}]",
+                               f"unknown region '{m}' (known: {', '.join(names)})")
+            if len(members) == len(names):
+                raise fail(source, f"functional_groups.{g}",
+                           "covers every region (masking it would leave no visible region)")
 
     def _wired(self, cells: np.ndarray, active: np.ndarray, source: str) -> np.ndarray:
         """Active cells ordered by ``index_map`` (checked: shape, -1 off the hand, a permutation on it)."""
@@ -572,6 +593,137 @@ _COMMON_HEADER = [
 ]
 
 
+def _csv_rows(p: Path) -> tuple[list[int], list[list[str]]]:
+    """Line numbers and parsed fields of the file's non-blank, non-comment lines (the header first)."""
+    if not p.is_file():
+        raise LayoutError(f"taxel CSV not found: {p}")
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LayoutError(f"{p}: cannot read: {exc}") from exc
+    rows = [(n, line) for n, line in enumerate(text.splitlines(), start=1)
+            if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        raise LayoutError(f"{p}: empty file (expected a header row {','.join(CSV_COLUMNS)} and one row per taxel)")
+    parsed = [next(csv.reader([line])) for _, line in rows]  # line by line: errors name the line
+    return [n for n, _ in rows], parsed
+
+
+def _csv_header(fields: list[str], where: str) -> list[str]:
+    """The header's column names; unknown, repeated or missing columns raise."""
+    header = [h.strip() for h in fields]
+    for col in header:
+        if col not in CSV_COLUMNS + _CSV_OPTIONAL:
+            raise LayoutError(f"{where}: unknown column {col!r} in the header (a header row is required;"
+                              f" expected the columns {', '.join(CSV_COLUMNS)}, optional: {', '.join(_CSV_OPTIONAL)})")
+        if header.count(col) > 1:
+            raise LayoutError(f"{where}: column {col!r} appears twice in the header")
+    missing = [c for c in CSV_COLUMNS if c not in header]
+    if missing:
+        raise LayoutError(f"{where}: header lacks column(s) {', '.join(missing)} (expected the columns "
+                          f"{', '.join(CSV_COLUMNS)}, optional: {', '.join(_CSV_OPTIONAL)})")
+    return header
+
+
+def _csv_index(raw: str, where: str, first_line: Mapping[int, int]) -> int:
+    """A row's taxel index: a non-negative integer not used before."""
+    try:
+        idx = int(raw)
+    except ValueError:
+        idx = -1
+    if idx < 0:
+        raise LayoutError(f"{where}, column 'index': expected a non-negative integer taxel index, got {raw!r}")
+    if idx in first_line:
+        raise LayoutError(f"{where}, column 'index': taxel index {idx} is repeated (already on line"
+                          f" {first_line[idx]}; each taxel needs exactly one row)")
+    return idx
+
+
+def _csv_position(fields: list[str], col: Mapping[str, int], where: str) -> tuple[float, float]:
+    """A row's (x_m, y_m): finite, within 1 m."""
+    vals = []
+    for c in ("x_m", "y_m"):
+        s = fields[col[c]]
+        try:
+            v = float(s)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v):
+            raise LayoutError(f"{where}, column '{c}': expected a finite number (metres), got {s!r}")
+        if abs(v) > 1.0:
+            raise LayoutError(f"{where}, column '{c}': {v:g} m is not a position on a hand "
+                              "(expected metres, |value| <= 1; millimetres?)")
+        vals.append(v)
+    return vals[0], vals[1]
+
+
+@dataclass
+class _CsvTaxels:
+    """The taxel rows read so far: index -> line, position, region; regions in order of first row."""
+
+    first_line: dict[int, int]
+    pos_line: dict[tuple[float, float], int]
+    xy: dict[int, tuple[float, float]]
+    reg_of: dict[int, str]
+    names: list[str]
+    kinds: dict[str, tuple[str, int]]
+
+    def add(self, lineno: int, fields: list[str], col: Mapping[str, int], where: str) -> None:
+        """Check one row against the file so far and record it."""
+        idx = _csv_index(fields[col["index"]], where, self.first_line)
+        x, y = _csv_position(fields, col, where)
+        key = (round(x, _ROUND), round(y, _ROUND))
+        if key in self.pos_line:
+            raise LayoutError(f"{where}, columns 'x_m', 'y_m': position {list(key)} is already taxel on line"
+                              f" {self.pos_line[key]} (two taxels at one place)")
+        rname = fields[col["region"]]
+        if re.fullmatch(REGION_NAME, rname) is None:
+            raise LayoutError(f"{where}, column 'region': region name {rname!r} must match {REGION_NAME!r}"
+                              " (letters, digits, '_', '-')")
+        if "kind" in col:
+            self._add_kind(rname, fields[col["kind"]] or infer_kind(rname), lineno, where)
+        self.first_line[idx], self.pos_line[key], self.xy[idx], self.reg_of[idx] = lineno, key, (x, y), rname
+        if rname not in self.names:
+            self.names.append(rname)
+
+    def _add_kind(self, rname: str, kind: str, lineno: int, where: str) -> None:
+        if kind not in ("finger", "palm"):
+            raise LayoutError(f"{where}, column 'kind': expected finger or palm, got {kind!r}")
+        if rname in self.kinds and self.kinds[rname][0] != kind:
+            raise LayoutError(f"{where}, column 'kind': region '{rname}' is {self.kinds[rname][0]!r} on line"
+                              f" {self.kinds[rname][1]} but {kind!r} here")
+        self.kinds.setdefault(rname, (kind, lineno))
+
+    def check_indices(self, p: Path) -> int:
+        """N; the indices must be exactly 0..N-1."""
+        n = len(self.xy)
+        if n == 0:
+            raise LayoutError(f"{p}: no taxel rows after the header")
+        gaps = sorted(set(range(n)) - set(self.xy))
+        if gaps:
+            extra = sorted(i for i in self.xy if i >= n)
+            raise LayoutError(f"{p}: column 'index': the {n} taxel indices must be 0..{n - 1}, each once; missing"
+                              f" {gaps[:10]}, beyond the range {extra[:10]} (lines"
+                              f" {[self.first_line[i] for i in extra[:10]]})")
+        return n
+
+
+def _read_csv_taxels(p: Path) -> _CsvTaxels:
+    """Every taxel row of the CSV, checked (errors name the file, the line and the column)."""
+    linenos, parsed = _csv_rows(p)
+    header = _csv_header(parsed[0], f"{p}: line {linenos[0]}")
+    col = {c: header.index(c) for c in header}
+    table = _CsvTaxels({}, {}, {}, {}, [], {})
+    for lineno, fields in zip(linenos[1:], parsed[1:], strict=True):
+        where = f"{p}: line {lineno}"
+        fields = [f.strip() for f in fields]
+        if len(fields) != len(header):
+            raise LayoutError(f"{where}: expected {len(header)} comma-separated values ({', '.join(header)}),"
+                              f" got {len(fields)}")
+        table.add(lineno, fields, col, where)
+    return table
+
+
 def build_from_csv(path: str | os.PathLike, hand: str = "left", name: str | None = None,
                    keep_origin: bool = False) -> BuiltLayout:
     """CSV of taxel positions and regions (module docstring) -> validated layout.
@@ -586,96 +738,13 @@ def build_from_csv(path: str | os.PathLike, hand: str = "left", name: str | None
         LayoutError: ``"<file>: line N, column 'x': <problem>, expected <...>"``.
     """
     p = Path(path)
-    if not p.is_file():
-        raise LayoutError(f"taxel CSV not found: {p}")
-    try:
-        text = p.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LayoutError(f"{p}: cannot read: {exc}") from exc
-    rows = [(n, line) for n, line in enumerate(text.splitlines(), start=1)
-            if line.strip() and not line.lstrip().startswith("#")]
-    if not rows:
-        raise LayoutError(f"{p}: empty file (expected a header row {','.join(CSV_COLUMNS)} and one row per taxel)")
-    parsed = [next(csv.reader([line])) for _, line in rows]  # line by line: errors name the line
-    hline, header = rows[0][0], [h.strip() for h in parsed[0]]
-    where0 = f"{p}: line {hline}"
-    for col in header:
-        if col not in CSV_COLUMNS + _CSV_OPTIONAL:
-            raise LayoutError(f"{where0}: unknown column {col!r} in the header (a header row is required;"
-                              f" expected the columns {', '.join(CSV_COLUMNS)}, optional: {', '.join(_CSV_OPTIONAL)})")
-        if header.count(col) > 1:
-            raise LayoutError(f"{where0}: column {col!r} appears twice in the header")
-    missing = [c for c in CSV_COLUMNS if c not in header]
-    if missing:
-        raise LayoutError(f"{where0}: header lacks column(s) {', '.join(missing)} (expected the columns "
-                          f"{', '.join(CSV_COLUMNS)}, optional: {', '.join(_CSV_OPTIONAL)})")
-    col = {c: header.index(c) for c in header}
-    first_line: dict[int, int] = {}
-    pos_line: dict[tuple[float, float], int] = {}
-    xy: dict[int, tuple[float, float]] = {}
-    reg_of: dict[int, str] = {}
-    names: list[str] = []
-    kinds: dict[str, tuple[str, int]] = {}
-    for (lineno, _), fields in zip(rows[1:], parsed[1:], strict=True):
-        where = f"{p}: line {lineno}"
-        fields = [f.strip() for f in fields]
-        if len(fields) != len(header):
-            raise LayoutError(f"{where}: expected {len(header)} comma-separated values ({', '.join(header)}),"
-                              f" got {len(fields)}")
-        raw = fields[col["index"]]
-        try:
-            idx = int(raw)
-        except ValueError:
-            idx = -1
-        if idx < 0:
-            raise LayoutError(f"{where}, column 'index': expected a non-negative integer taxel index, got {raw!r}")
-        if idx in first_line:
-            raise LayoutError(f"{where}, column 'index': taxel index {idx} is repeated (already on line"
-                              f" {first_line[idx]}; each taxel needs exactly one row)")
-        vals = []
-        for c in ("x_m", "y_m"):
-            s = fields[col[c]]
-            try:
-                v = float(s)
-            except ValueError:
-                v = math.nan
-            if not math.isfinite(v):
-                raise LayoutError(f"{where}, column '{c}': expected a finite number (metres), got {s!r}")
-            if abs(v) > 1.0:
-                raise LayoutError(f"{where}, column '{c}': {v:g} m is not a position on a hand "
-                                  "(expected metres, |value| <= 1; millimetres?)")
-            vals.append(v)
-        key = (round(vals[0], _ROUND), round(vals[1], _ROUND))
-        if key in pos_line:
-            raise LayoutError(f"{where}, columns 'x_m', 'y_m': position {list(key)} is already taxel on line"
-                              f" {pos_line[key]} (two taxels at one place)")
-        rname = fields[col["region"]]
-        if re.fullmatch(REGION_NAME, rname) is None:
-            raise LayoutError(f"{where}, column 'region': region name {rname!r} must match {REGION_NAME!r}"
-                              " (letters, digits, '_', '-')")
-        if "kind" in col:
-            kind = fields[col["kind"]] or infer_kind(rname)
-            if kind not in ("finger", "palm"):
-                raise LayoutError(f"{where}, column 'kind': expected finger or palm, got {kind!r}")
-            if rname in kinds and kinds[rname][0] != kind:
-                raise LayoutError(f"{where}, column 'kind': region '{rname}' is {kinds[rname][0]!r} on line"
-                                  f" {kinds[rname][1]} but {kind!r} here")
-            kinds.setdefault(rname, (kind, lineno))
-        first_line[idx], pos_line[key], xy[idx], reg_of[idx] = lineno, key, (vals[0], vals[1]), rname
-        if rname not in names:
-            names.append(rname)
-    n = len(xy)
-    if n == 0:
-        raise LayoutError(f"{p}: no taxel rows after the header")
-    gaps = sorted(set(range(n)) - set(xy))
-    if gaps:
-        extra = sorted(i for i in xy if i >= n)
-        raise LayoutError(f"{p}: column 'index': the {n} taxel indices must be 0..{n - 1}, each once; missing"
-                          f" {gaps[:10]}, beyond the range {extra[:10]} (lines {[first_line[i] for i in extra[:10]]})")
+    t = _read_csv_taxels(p)
+    n = t.check_indices(p)
+    names = t.names
     order = list(range(n))
-    region = np.array([names.index(reg_of[i]) for i in order], dtype=np.int64)
-    kind_list = [kinds[nm][0] if nm in kinds else infer_kind(nm) for nm in names]
-    coords = canonical_coordinates(np.array([xy[i] for i in order]), hand, recentre=not keep_origin)
+    region = np.array([names.index(t.reg_of[i]) for i in order], dtype=np.int64)
+    kind_list = [t.kinds[nm][0] if nm in t.kinds else infer_kind(nm) for nm in names]
+    coords = canonical_coordinates(np.array([t.xy[i] for i in order]), hand, recentre=not keep_origin)
     lay_name = name or p.name.split(".")[0]
     header = [
         f"Hand layout '{lay_name}': {n} taxels, {len(names)} regions.",
@@ -798,47 +867,3 @@ def write_layout(built: BuiltLayout, out: str | os.PathLike, png: str | os.PathL
             if t is not None and t.exists():
                 t.unlink()
     return out_p, png_p
-
-
-# ------------------------------------------------------------------------------------ CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``biview-touch layout``."""
-    src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--grid", metavar="SPEC.yaml", help="grid glove spec (rows x cols, active cells, region masks)")
-    src.add_argument("--csv", metavar="FILE.csv", help="taxel CSV: header index,x_m,y_m,region[,kind]")
-    parser.add_argument("--out", required=True, metavar="hand_layout.yaml", help="layout file to write")
-    parser.add_argument("--png", default=None, metavar="FILE.png",
-                        help="picture of the layout (default: the --out path with .png)")
-    parser.add_argument("--no-png", action="store_true", help="do not draw the picture")
-    parser.add_argument("--name", default=None, help="layout name (default: the spec's name or the input's stem)")
-    parser.add_argument("--hand", choices=("left", "right"), default=None,
-                        help="--csv only: the hand whose palm-view positions the CSV gives (default left; right is"
-                             " mirrored into the canonical frame); a grid spec says it in 'hand'")
-    parser.add_argument("--keep-origin", action="store_true",
-                        help="--csv only: keep the CSV's origin (default: centre x, most proximal taxel at y = 0)")
-
-
-def main(args: argparse.Namespace) -> int:
-    """``biview-touch layout``; returns the exit code (2 on a validation error, nothing written)."""
-    try:
-        if args.grid is not None:
-            if args.hand is not None or args.keep_origin:
-                raise LayoutError("--hand and --keep-origin apply to --csv only (a grid spec states 'hand')")
-            built = build_from_grid(args.grid, name=args.name)
-        else:
-            built = build_from_csv(args.csv, hand=args.hand or "left", name=args.name, keep_origin=args.keep_origin)
-        png = None if args.no_png else (args.png or Path(args.out).with_suffix(".png"))
-        out, png_p = write_layout(built, args.out, png)
-    except (ConfigError, LayoutError) as exc:
-        print(f"biview-touch layout: {exc}", file=sys.stderr)
-        return 2
-    lay = built.layout
-    print(f"layout '{lay.name}': {lay.num_taxels} taxels, {lay.num_regions} regions,"
-          f" {len(lay.functional_groups)} functional groups (fingerprint {lay.fingerprint()})")
-    sizes = lay.region_sizes()
-    for k, nm in enumerate(lay.region_names):
-        cx, cy = lay.region_centroids[k]
-        print(f"  {nm:<24} {lay.region_kinds[k]:<6} {int(sizes[k]):>5} taxels  centroid [{cx:+.4f}, {cy:+.4f}] m")
-    print("  groups: " + ", ".join(lay.group_names))
-    print(f"wrote {out}" + (f" and {png_p}" if png_p is not None else ""))
-    return 0

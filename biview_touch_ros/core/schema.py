@@ -132,91 +132,121 @@ def _bounded(v: float, f: Field, path: str, what: str) -> None:
         raise ConfigError(f"{path}: {what} {v!r} out of bounds, expected a value in {interval(f)}")
 
 
+def _check_float(value: Any, f: Field, path: str) -> float:
+    if not _is_number(value) or not math.isfinite(value):
+        raise ConfigError(f"{path}: expected a finite number{_in(f)}, got {value!r}")
+    _bounded(float(value), f, path, "value")
+    return float(value)
+
+
+def _check_int(value: Any, f: Field, path: str) -> int:
+    if not _is_int(value):
+        raise ConfigError(f"{path}: expected an integer{_in(f)}, got {value!r}")
+    _bounded(value, f, path, "value")
+    return int(value)
+
+
+def _check_bool(value: Any, f: Field, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    return value
+
+
+def _check_str(value: Any, f: Field, path: str) -> str:
+    if not isinstance(value, str) or (not value.strip() and not (f.empty_ok and value == "")):
+        raise ConfigError(f"{path}: expected a {'' if f.empty_ok else 'non-empty '}string, got {value!r}")
+    if f.pattern is not None and not (f.empty_ok and value == "") and re.fullmatch(f.pattern, value) is None:
+        raise ConfigError(f"{path}: expected a string matching {f.pattern!r}, got {value!r}")
+    return value
+
+
+def _check_choice(value: Any, f: Field, path: str) -> Any:
+    if isinstance(value, bool) or value not in f.choices:
+        raise ConfigError(f"{path}: expected one of {list(f.choices)}, got {value!r}")
+    return value
+
+
+def _check_range(value: Any, f: Field, path: str) -> list[Any]:
+    integer = f.kind == "int_range"
+    ok_item = _is_int if integer else (lambda x: _is_number(x) and math.isfinite(x))
+    pair = [value, value] if ok_item(value) else value
+    if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(ok_item(x) for x in pair):
+        kind = "integers" if integer else "numbers"
+        raise ConfigError(f"{path}: expected [lo, hi] ({kind}{_in(f)}), got {value!r}")
+    lo, hi = (int(x) for x in pair) if integer else (float(x) for x in pair)
+    if lo > hi:
+        raise ConfigError(f"{path}: range [{lo}, {hi}] runs backwards (expected lo <= hi)")
+    _bounded(lo, f, path, "lower end")
+    _bounded(hi, f, path, "upper end")
+    return [lo, hi]
+
+
+def _check_vec(value: Any, f: Field, path: str) -> list[float]:
+    if (not isinstance(value, (list, tuple)) or len(value) != f.n
+            or not all(_is_number(x) and math.isfinite(x) for x in value)):
+        raise ConfigError(f"{path}: expected a list of {f.n} finite numbers{_in(f)}, got {value!r}")
+    for x in value:
+        _bounded(float(x), f, path, "entry")
+    return [float(x) for x in value]
+
+
+def _check_str_map(value: Any, f: Field, path: str) -> dict[str, Any]:
+    assert f.item is not None
+    if not isinstance(value, dict) or not value:
+        raise ConfigError(f"{path}: expected a non-empty mapping, got {value!r}")
+    out = {}
+    for key, v in value.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"{path}: keys must be strings, got {key!r}")
+        out[key] = check(v, f.item, f"{path}.{key}")
+    return out
+
+
+def _check_list(value: Any, f: Field, path: str) -> list[Any]:
+    assert f.item is not None
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{path}: expected a list, got {value!r}")
+    if f.n is not None and len(value) != f.n:
+        raise ConfigError(f"{path}: expected exactly {f.n} entries, got {len(value)}: {list(value)!r}")
+    if len(value) < f.min_len:
+        raise ConfigError(f"{path}: expected at least {f.min_len} entr{'y' if f.min_len == 1 else 'ies'},"
+                          f" got {len(value)}")
+    out_list = [check(v, f.item, f"{path}[{i}]") for i, v in enumerate(value)]
+    if f.unique:
+        seen: list[Any] = []
+        for i, v in enumerate(out_list):
+            if v in seen:
+                raise ConfigError(f"{path}[{i}]: {v!r} is repeated (expected distinct entries)")
+            seen.append(v)
+    return out_list
+
+
+def _check_any_map(value: Any, f: Field, path: str) -> dict[Any, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+    return value
+
+
 def check(value: Any, f: Field, path: str) -> Any:
     """Validate ``value`` against ``f``; returns the normalized plain value (maps as dicts, lists as lists).
 
     Raises:
         ConfigError: ``"<path>: <what was wrong>, expected <...>"`` (no source prefix; see :func:`parse`).
     """
-    k = f.kind
-    if k == "float":
-        if not _is_number(value) or not math.isfinite(value):
-            raise ConfigError(f"{path}: expected a finite number{_in(f)}, got {value!r}")
-        _bounded(float(value), f, path, "value")
-        return float(value)
-    if k == "int":
-        if not _is_int(value):
-            raise ConfigError(f"{path}: expected an integer{_in(f)}, got {value!r}")
-        _bounded(value, f, path, "value")
-        return int(value)
-    if k == "bool":
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path}: expected true or false, got {value!r}")
-        return value
-    if k == "str":
-        if not isinstance(value, str) or (not value.strip() and not (f.empty_ok and value == "")):
-            raise ConfigError(f"{path}: expected a {'' if f.empty_ok else 'non-empty '}string, got {value!r}")
-        if f.pattern is not None and not (f.empty_ok and value == "") and re.fullmatch(f.pattern, value) is None:
-            raise ConfigError(f"{path}: expected a string matching {f.pattern!r}, got {value!r}")
-        return value
-    if k == "choice":
-        if isinstance(value, bool) or value not in f.choices:
-            raise ConfigError(f"{path}: expected one of {list(f.choices)}, got {value!r}")
-        return value
-    if k in ("range", "int_range"):
-        integer = k == "int_range"
-        ok_item = _is_int if integer else (lambda x: _is_number(x) and math.isfinite(x))
-        pair = [value, value] if ok_item(value) else value
-        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(ok_item(x) for x in pair):
-            kind = "integers" if integer else "numbers"
-            raise ConfigError(f"{path}: expected [lo, hi] ({kind}{_in(f)}), got {value!r}")
-        lo, hi = (int(x) for x in pair) if integer else (float(x) for x in pair)
-        if lo > hi:
-            raise ConfigError(f"{path}: range [{lo}, {hi}] runs backwards (expected lo <= hi)")
-        _bounded(lo, f, path, "lower end")
-        _bounded(hi, f, path, "upper end")
-        return [lo, hi]
-    if k == "vec":
-        if (not isinstance(value, (list, tuple)) or len(value) != f.n
-                or not all(_is_number(x) and math.isfinite(x) for x in value)):
-            raise ConfigError(f"{path}: expected a list of {f.n} finite numbers{_in(f)}, got {value!r}")
-        for x in value:
-            _bounded(float(x), f, path, "entry")
-        return [float(x) for x in value]
-    if k == "map":
+    if f.kind == "map":
         return check_map(value, f.table, path)
-    if k == "str_map":
-        assert f.item is not None
-        if not isinstance(value, dict) or not value:
-            raise ConfigError(f"{path}: expected a non-empty mapping, got {value!r}")
-        out = {}
-        for key, v in value.items():
-            if not isinstance(key, str):
-                raise ConfigError(f"{path}: keys must be strings, got {key!r}")
-            out[key] = check(v, f.item, f"{path}.{key}")
-        return out
-    if k == "list":
-        assert f.item is not None
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{path}: expected a list, got {value!r}")
-        if f.n is not None and len(value) != f.n:
-            raise ConfigError(f"{path}: expected exactly {f.n} entries, got {len(value)}: {list(value)!r}")
-        if len(value) < f.min_len:
-            raise ConfigError(f"{path}: expected at least {f.min_len} entr{'y' if f.min_len == 1 else 'ies'},"
-                              f" got {len(value)}")
-        out_list = [check(v, f.item, f"{path}[{i}]") for i, v in enumerate(value)]
-        if f.unique:
-            seen: list[Any] = []
-            for i, v in enumerate(out_list):
-                if v in seen:
-                    raise ConfigError(f"{path}[{i}]: {v!r} is repeated (expected distinct entries)")
-                seen.append(v)
-        return out_list
-    if k == "any_map":
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
-        return value
-    raise AssertionError(f"unknown field kind {k!r} at {path}")
+    checker = _CHECKERS.get(f.kind)
+    if checker is None:
+        raise AssertionError(f"unknown field kind {f.kind!r} at {path}")
+    return checker(value, f, path)
+
+
+#: field kind -> its checker (``map`` recurses through :func:`check_map`)
+_CHECKERS = {
+    "float": _check_float, "int": _check_int, "bool": _check_bool, "str": _check_str, "choice": _check_choice,
+    "range": _check_range, "int_range": _check_range, "vec": _check_vec, "str_map": _check_str_map,
+    "list": _check_list, "any_map": _check_any_map,
+}
 
 
 def check_map(doc: Any, spec: Mapping[str, Field], path: str = "") -> dict[str, Any]:

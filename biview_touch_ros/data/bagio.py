@@ -14,12 +14,13 @@ Accepted inputs (:func:`open_bag`):
 wrist pose topics) out of a bag in one pass and decodes the CDR payloads in batches with
 :mod:`biview_touch_ros.data.cdr` (no per-message deserialization into Python objects).
 
-Raw gloves: a taxel topic of ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray`` or
-``Int16MultiArray`` holds W ADC counts per message in wiring order (stamped with the log time, as
-Float32MultiArray); it is read as counts and converted to (N, C) frames by the
-:class:`~biview_touch_ros.stream.glove_input.GloveCalibration` given (``calibration=``; the same
-conversion as the node's), saturated readings counted (:attr:`TopicStream.saturated`). Such a topic
-without a calibration is a :class:`CalibrationError` naming the topic and the option.
+Glove topics carry one of the wire types of :data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES`
+(decoded per kind by :func:`biview_touch_ros.data.cdr.decode_glove_batch`). Raw gloves: a taxel topic
+of a wire type with ``needs_calibration`` (an integer MultiArray) holds W ADC counts per message in
+wiring order (headerless: stamped with the log time); it is read as counts and converted to (N, C)
+frames by the :class:`~biview_touch_ros.stream.glove_input.GloveCalibration` given (``calibration=``;
+the same conversion as the node's), saturated readings counted (:attr:`TopicStream.saturated`). Such
+a topic without a calibration is a :class:`CalibrationError` naming the topic and the option.
 
 Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
 
@@ -52,6 +53,7 @@ from biview_touch_ros.core.frame_faults import DropCounts
 from biview_touch_ros.core.resources import load_yaml, parse_yaml
 from biview_touch_ros.core.schema import ConfigError
 from biview_touch_ros.data import cdr
+from biview_touch_ros.stream.wire_types import INTEGER_MSG_TYPES, WIRE_TYPES, wire_of_ros_type
 
 if TYPE_CHECKING:
     from biview_touch_ros.stream.glove_input import GloveCalibration
@@ -59,12 +61,11 @@ if TYPE_CHECKING:
 SESSION_KEY = "biview_touch/session"
 SUPPORTED_METADATA_VERSIONS = (4, 5, 6, 7, 8, 9)
 SUPPORTED_STORAGE = ("mcap", "sqlite3")
-IMAGE_TYPE = "sensor_msgs/msg/Image"
-MULTIARRAY_TYPE = "std_msgs/msg/Float32MultiArray"
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
-FRAME_TYPES = (IMAGE_TYPE, MULTIARRAY_TYPE)
+#: glove readings (taxel and force topics): the wire types without calibration
+FRAME_TYPES = tuple(w.ros_type for w in WIRE_TYPES.values() if not w.needs_calibration)
 #: raw glove counts (taxel topics only; need a calibration)
-INT_FRAME_TYPES = cdr.INT_MULTIARRAY_TYPES
+INT_FRAME_TYPES = tuple(INTEGER_MSG_TYPES)
 POSE_TYPES = (POSE_TYPE,)
 
 DEFAULT_TOPICS: dict[str, str] = {
@@ -725,51 +726,12 @@ class Bag:
         self.salvage = bool(salvage)
         self._expected: int | None = None
         self._msg_zstd = False
-        version: int | None
-        custom: dict[str, str]
-        compression = ""
+        self._compression = ""
+        self._backend: _RosbagsBackend | _SqliteBackend | _SalvageMcapBackend
         if path.is_dir():
-            meta = _load_metadata_yaml(path)
-            version = int(meta["version"])
-            storage = str(meta["storage_identifier"])
-            files = tuple(path / Path(str(p)).name for p in meta["relative_file_paths"])
-            missing = [str(f) for f in files if not f.exists()]
-            if missing:
-                raise CorruptBagError(
-                    f"bag {path}: metadata.yaml lists storage file(s) that do not exist: {missing}",
-                    file=Path(missing[0]),
-                )
-            mode = str(meta.get("compression_mode") or "").lower()
-            if mode and mode != "none":
-                compression = f"{mode}:{meta.get('compression_format') or '?'}"
-            custom = {str(k): str(v) for k, v in (meta.get("custom_data") or {}).items()}
-            self._msg_zstd = mode == "message"
-            with suppress(TypeError, ValueError):
-                self._expected = int(meta.get("message_count"))
-            self._backend: _RosbagsBackend | _SqliteBackend | _SalvageMcapBackend
-            try:
-                self._backend = _RosbagsBackend(path, files)
-            except CorruptBagError:
-                if not self._can_salvage(storage, files):
-                    raise
-                self._backend = self._salvage_backend(files)
+            storage, files, version, custom = self._open_dir()
         elif path.suffix == ".mcap":
-            storage, files = "mcap", (path,)
-            try:
-                self._backend = _RosbagsBackend(path, files)
-                try:
-                    version, custom = _mcap_embedded_metadata(path)
-                except MetadataError:
-                    self._backend.close()
-                    raise
-                except Exception as exc:  # noqa: BLE001 - mcap library errors on a damaged summary
-                    self._backend.close()
-                    raise _diagnose(files, exc, f"bag {path}", None) from exc
-            except CorruptBagError:
-                if not self._can_salvage(storage, files):
-                    raise
-                self._backend = self._salvage_backend(files)
-                version, custom = self._backend.custom
+            storage, files, version, custom = self._open_mcap()
         elif path.suffix == ".db3":
             storage, files = "sqlite3", (path,)
             self._backend = _SqliteBackend(path)
@@ -779,15 +741,60 @@ class Bag:
                 f"{path}: not a bag (expected a rosbag2 directory with metadata.yaml, a .mcap or a .db3 file; "
                 f"got a file with suffix {path.suffix!r})"
             )
-        where = f"bag {path}"
         try:
-            session = _parse_session(custom, where)
+            session = _parse_session(custom, f"bag {path}")
         except MetadataError:
             self._backend.close()
             raise
-        self._storage, self._version, self._compression, self._custom, self._session = (
-            storage, version, compression, custom, session)
+        self._storage, self._version, self._custom, self._session = storage, version, custom, session
         self._set_info(files)
+
+    def _open_dir(self) -> tuple[str, tuple[Path, ...], int | None, dict[str, str]]:
+        """A bag directory: its metadata.yaml, storage files and backend (salvage reader if allowed and needed)."""
+        path = self.path
+        meta = _load_metadata_yaml(path)
+        storage = str(meta["storage_identifier"])
+        files = tuple(path / Path(str(p)).name for p in meta["relative_file_paths"])
+        missing = [str(f) for f in files if not f.exists()]
+        if missing:
+            raise CorruptBagError(f"bag {path}: metadata.yaml lists storage file(s) that do not exist: {missing}",
+                                  file=Path(missing[0]))
+        mode = str(meta.get("compression_mode") or "").lower()
+        if mode and mode != "none":
+            self._compression = f"{mode}:{meta.get('compression_format') or '?'}"
+        custom = {str(k): str(v) for k, v in (meta.get("custom_data") or {}).items()}
+        self._msg_zstd = mode == "message"
+        with suppress(TypeError, ValueError):
+            self._expected = int(meta.get("message_count"))
+        try:
+            self._backend = _RosbagsBackend(path, files)
+        except CorruptBagError:
+            if not self._can_salvage(storage, files):
+                raise
+            self._backend = self._salvage_backend(files)
+        return storage, files, int(meta["version"]), custom
+
+    def _open_mcap(self) -> tuple[str, tuple[Path, ...], int | None, dict[str, str]]:
+        """A single .mcap file: its backend and embedded metadata (salvage reader if allowed and needed)."""
+        path = self.path
+        storage, files = "mcap", (path,)
+        try:
+            self._backend = _RosbagsBackend(path, files)
+            try:
+                version, custom = _mcap_embedded_metadata(path)
+            except MetadataError:
+                self._backend.close()
+                raise
+            except Exception as exc:  # noqa: BLE001 - mcap library errors on a damaged summary
+                self._backend.close()
+                raise _diagnose(files, exc, f"bag {path}", None) from exc
+        except CorruptBagError:
+            if not self._can_salvage(storage, files):
+                raise
+            backend = self._salvage_backend(files)
+            self._backend = backend
+            version, custom = backend.custom
+        return storage, files, version, custom
 
     def _set_info(self, files: tuple[Path, ...]) -> None:
         start, end, count = self._backend.span()
@@ -1000,6 +1007,71 @@ def _fault_text(where: str, exc: cdr.CdrError, i: int, bag_idx: int | None, log_
             f"{log_ns} ns): {exc.reason}; files: {files}")
 
 
+@dataclass
+class _Batch:
+    """One topic's decoded payloads, before malformed frames are dropped."""
+
+    decoded: cdr.Decoded
+    source: str  # stamp source: "header" or "log_time"
+    width_of: str  # what the value count must match (error messages)
+    saturated: np.ndarray | None = None  # (N,) saturated readings per frame (raw glove topics)
+
+
+def _decode_batch(msgtype: str, payloads: list[bytes], width: int,
+                  calibration: GloveCalibration | None) -> _Batch:
+    """Decode one topic's payloads by its type: a pose, or a glove wire type (a raw glove's counts calibrated)."""
+    if msgtype in POSE_TYPES:
+        return _Batch(cdr.decode_pose_batch(payloads), "header", _LAYOUT_WIDTH)
+    wire = wire_of_ros_type(msgtype)
+    if not wire.needs_calibration:
+        return _Batch(cdr.decode_glove_batch(payloads, wire, width=width), wire.stamp_source, _LAYOUT_WIDTH)
+    assert calibration is not None  # read_glove_streams refuses a raw topic without one
+    d = cdr.decode_glove_batch(payloads, wire, width=calibration.wiring_width)
+    values, saturated = calibration.apply_counted(d.values)
+    return _Batch(cdr.Decoded(d.stamps, values, d.bad), wire.stamp_source,
+                  f"the wiring_width W of the calibration {calibration.source}", np.asarray(saturated))
+
+
+_LAYOUT_WIDTH = "the hand layout's taxel count C"
+
+
+def _faults(where: str, batch: _Batch, logs: np.ndarray, pos: list[int], files: str) -> dict[int, tuple[str, str]]:
+    """Message index -> (drop reason, what was wrong and where) for every unusable message of a topic."""
+    d = batch.decoded
+    faults: dict[int, tuple[str, str]] = {}
+    for i, exc in d.bad.items():
+        bag_idx = pos[i] if i < len(pos) else None
+        faults[i] = (exc.drop_reason, _fault_text(where, exc, i, bag_idx, int(logs[i]), files, batch.width_of))
+    nonfinite = np.flatnonzero(d.ok & ~np.isfinite(d.values).all(axis=1))
+    for i in nonfinite.tolist():
+        cols = np.flatnonzero(~np.isfinite(d.values[i]))
+        faults[i] = ("non_finite", f"{where}: message #{i} (log time {int(logs[i])} ns) holds {cols.size} NaN/inf "
+                                   f"value(s), first at index {int(cols[0])}; expected finite readings")
+    return faults
+
+
+def _raise_fault(faults: dict[int, tuple[str, str]], n: int, topic: str, bag: Bag, pos: list[int],
+                 strict: bool) -> None:
+    """Raise the first fault: ``strict``, or every one of the ``n`` messages of a taxel topic is unusable."""
+    i = min(faults)
+    reason, text = faults[i]
+    bag_idx = pos[i] if i < len(pos) else None
+    if strict:
+        hint = " (--strict: the first malformed frame aborts the run; without it, it is dropped and counted)"
+    else:
+        per: dict[str, int] = {}
+        for r, _ in faults.values():
+            per[r] = per.get(r, 0) + 1
+        counts = ", ".join(f"{r} {k}" for r, k in per.items())
+        hint = (f" -- and so are all {n} messages of the topic ({counts}): no usable frame, the bag "
+                "cannot be used")
+    if reason in _STRICT_ERRORS:
+        raise _STRICT_ERRORS[reason](text + hint, reason=reason, topic=topic, message_index=i)
+    files = bag.info.files
+    raise CorruptFrameError(text + hint, reason=reason, topic=topic, topic_index=i,
+                            file=files[0] if len(files) == 1 else None, message_index=bag_idx)
+
+
 def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], width: int, bag: Bag,
             pos: list[int], strict: bool, required: bool = False,
             calibration: GloveCalibration | None = None) -> TopicStream:
@@ -1010,72 +1082,26 @@ def _decode(topic: str, msgtype: str, payloads: list[bytes], log_ns: list[int], 
     """
     where = f"bag {bag.path}, topic {topic} [{msgtype}]"
     logs = np.asarray(log_ns, dtype=np.int64)
-    width_of = "the hand layout's taxel count C"
-    saturated_per_frame = None
-    if msgtype == IMAGE_TYPE:
-        d = cdr.decode_image_batch(payloads, width=width)
-        source = "header"
-    elif msgtype == MULTIARRAY_TYPE:
-        d = cdr.decode_multiarray_batch(payloads, width=width)
-        source = "log_time"
-    elif msgtype in INT_FRAME_TYPES:
-        assert calibration is not None  # read_glove_streams refuses a raw topic without one
-        d = cdr.decode_int_multiarray_batch(payloads, msgtype, width=calibration.wiring_width)
-        values, saturated_per_frame = calibration.apply_counted(d.values)
-        d = cdr.Decoded(None, values, d.bad)
-        source = "log_time"
-        width_of = f"the wiring_width W of the calibration {calibration.source}"
-    else:
-        d = cdr.decode_pose_batch(payloads)
-        source = "header"
-    values = d.values
-    stamps = logs.copy() if d.stamps is None else d.stamps
-    ok = d.ok
-    finite = np.isfinite(values).all(axis=1)
-    nonfinite = np.flatnonzero(ok & ~finite)
-    files = bag.info.files
-    file = files[0] if len(files) == 1 else None
-    names = ", ".join(map(str, files))
-    faults: dict[int, tuple[str, str]] = {}
-    for i, exc in d.bad.items():
-        bag_idx = pos[i] if i < len(pos) else None
-        faults[i] = (exc.drop_reason, _fault_text(where, exc, i, bag_idx, int(logs[i]), names, width_of))
-    for i in nonfinite.tolist():
-        cols = np.flatnonzero(~np.isfinite(values[i]))
-        faults[i] = ("non_finite", f"{where}: message #{i} (log time {int(logs[i])} ns) holds {cols.size} NaN/inf "
-                                   f"value(s), first at index {int(cols[0])}; expected finite readings")
-    everything = bool(faults) and len(faults) == len(payloads) and required
-    if faults and (strict or everything):
-        i = min(faults)
-        reason, text = faults[i]
-        bag_idx = pos[i] if i < len(pos) else None
-        if strict:
-            hint = " (--strict: the first malformed frame aborts the run; without it, it is dropped and counted)"
-        else:
-            per: dict[str, int] = {}
-            for r, _ in faults.values():
-                per[r] = per.get(r, 0) + 1
-            counts = ", ".join(f"{r} {n}" for r, n in per.items())
-            hint = (f" -- and so are all {len(payloads)} messages of the topic ({counts}): no usable frame, the bag "
-                    "cannot be used")
-        if reason in _STRICT_ERRORS:
-            raise _STRICT_ERRORS[reason](text + hint, reason=reason, topic=topic, message_index=i)
-        raise CorruptFrameError(text + hint, reason=reason, topic=topic, topic_index=i, file=file,
-                                message_index=bag_idx)
+    batch = _decode_batch(msgtype, payloads, width, calibration)
+    d = batch.decoded
+    faults = _faults(where, batch, logs, pos, ", ".join(map(str, bag.info.files)))
+    if faults and (strict or (required and len(faults) == len(payloads))):
+        _raise_fault(faults, len(payloads), topic, bag, pos, strict)
     drops: dict[str, int] = {}
     examples: dict[str, str] = {}
     for i in sorted(faults):
         reason, text = faults[i]
         drops[reason] = drops.get(reason, 0) + 1
         examples.setdefault(reason, text)
-    keep = ok & finite
+    keep = d.ok & np.isfinite(d.values).all(axis=1)
+    values, stamps = d.values, logs.copy() if d.stamps is None else d.stamps
     dropped = np.flatnonzero(~keep).astype(np.int64)
     if dropped.size:
         values, stamps, logs = values[keep], stamps[keep], logs[keep]
-    saturated = 0 if saturated_per_frame is None else int(np.asarray(saturated_per_frame)[keep].sum())
-    return TopicStream(topic, msgtype, stamps, logs, values, source, len(payloads), drops.get("non_finite", 0),
-                       drops, examples, dropped, None if calibration is None or saturated_per_frame is None
-                       else calibration.source, saturated)
+    raw = calibration is not None and batch.saturated is not None
+    return TopicStream(topic, msgtype, stamps, logs, values, batch.source, len(payloads), drops.get("non_finite", 0),
+                       drops, examples, dropped, calibration.source if raw else None,
+                       int(batch.saturated[keep].sum()) if raw else 0)
 
 
 def read_glove_streams(
@@ -1097,16 +1123,13 @@ def read_glove_streams(
 
     Args:
         path: bag directory, ``.mcap`` or ``.db3`` file.
-        left_topic, right_topic: taxel topics (``sensor_msgs/msg/Image`` 32FC1 1 x C,
-            ``std_msgs/msg/Float32MultiArray`` of C values, or a raw glove's counts:
-            ``std_msgs/msg/UInt8MultiArray`` / ``UInt16MultiArray`` / ``Int16MultiArray`` of W values
-            in wiring order, converted by ``calibration``).
-        left_force_topic, right_force_topic: calibrated force topics (same types); ``None`` to skip.
-            Absent from the bag -> the stream is ``None`` and the role is listed in ``missing``.
+        left_topic, right_topic: taxel topics of a glove wire type (``stream.wire_types.WIRE_TYPES``): C readings
+            per message, or a raw glove's W counts in wiring order, converted by ``calibration``.
+        left_force_topic, right_force_topic: calibrated force topics (the wire types without calibration);
+            ``None`` to skip. Absent from the bag -> the stream is ``None`` and the role is listed in ``missing``.
         left_pose_topic, right_pose_topic: wrist ``geometry_msgs/msg/PoseStamped`` topics; ``None`` to skip.
         num_taxels: C; defaults to the shipped hand layout's taxel count.
-        strict: raise on the first malformed message (:class:`MalformedFrameError`) instead of
-            dropping and counting it.
+        strict: raise on the first malformed message (:class:`MalformedFrameError`) instead of dropping and counting it.
         salvage: read a truncated / corrupt MCAP file up to its break (``info.salvaged`` says what was lost).
         calibration: converts raw integer taxel topics (:class:`~biview_touch_ros.stream.glove_input.GloveCalibration`,
             its ``num_taxels`` = ``num_taxels``); unused for float topics. Required when a taxel topic is raw.
@@ -1117,61 +1140,65 @@ def read_glove_streams(
         bad stamp, undecodable) are dropped and counted per topic and reason (:attr:`GloveStreams.drops`).
 
     Raises:
-        NoGloveTopicsError: neither taxel topic is in the bag (the message lists what is).
-        MissingTopicError: one taxel topic is absent or has no messages.
+        NoGloveTopicsError / MissingTopicError: neither / one taxel topic is in the bag (or it has no messages).
         CalibrationError: a raw taxel topic without ``calibration``, or one that does not fit its type / C.
         UnsupportedMessageTypeError, CorruptBagError, ...: the bag as a whole cannot be read.
-        MalformedFrameError (WrongEncodingError, TaxelWidthError, NonFiniteFrameError,
-            CorruptFrameError): ``strict`` only.
+        MalformedFrameError (WrongEncodingError, TaxelWidthError, NonFiniteFrameError, CorruptFrameError): ``strict``.
     """
     if num_taxels is None:
         from biview_touch_ros.core.layout import HandLayout
 
         num_taxels = HandLayout.default().num_taxels
-    roles = {
-        "left": left_topic,
-        "right": right_topic,
-        "left_force": left_force_topic,
-        "right_force": right_force_topic,
-        "left_pose": left_pose_topic,
-        "right_pose": right_pose_topic,
-    }
+    roles = {"left": left_topic, "right": right_topic, "left_force": left_force_topic,
+             "right_force": right_force_topic, "left_pose": left_pose_topic, "right_pose": right_pose_topic}
     with open_bag(path, salvage=salvage) as bag:
         topic_roles = _check_topics(bag, path, roles)
         _check_calibration(bag, path, topic_roles, calibration, num_taxels, calibration_option)
-        payloads: dict[str, list[bytes]] = {t: [] for t in topic_roles}
-        logs: dict[str, list[int]] = {t: [] for t in topic_roles}
-        positions: dict[str, list[int]] = {t: [] for t in topic_roles}
-        items = bag.read_all(topic_roles)
+        per_topic = _read_topics(bag, topic_roles)
         if bag.salvaging:  # the salvage reader may hold fewer messages / topics than the first look
             topic_roles = _check_topics(bag, path, roles)
-        for i, (topic, log_ns, data) in enumerate(items):
-            if topic in payloads:
-                payloads[topic].append(data)
-                logs[topic].append(log_ns)
-                positions[topic].append(i)
-        del items
+        streams = _decode_topics(bag, topic_roles, per_topic, num_taxels, strict, calibration)
         info = bag.info
-        streams: dict[str, TopicStream] = {}
-        for t, rs in topic_roles.items():
-            msgtype = info.topics[t].msgtype
-            s = _decode(t, msgtype, payloads[t], logs[t], num_taxels, bag, positions[t], strict,
-                        required=bool({"left", "right"} & set(rs)), calibration=calibration)
-            for r in rs:
-                streams[r] = s
-            payloads[t] = []
     present_roles = {r for rs in topic_roles.values() for r in rs}
     missing = [r for r in roles if r not in ("left", "right") and roles[r] is not None and r not in present_roles]
-    return GloveStreams(
-        info=info,
-        left=streams["left"],
-        right=streams["right"],
-        left_force=streams.get("left_force"),
-        right_force=streams.get("right_force"),
-        left_pose=streams.get("left_pose"),
-        right_pose=streams.get("right_pose"),
-        missing=missing,
-    )
+    return GloveStreams(info=info, left=streams["left"], right=streams["right"],
+                        left_force=streams.get("left_force"), right_force=streams.get("right_force"),
+                        left_pose=streams.get("left_pose"), right_pose=streams.get("right_pose"), missing=missing)
+
+
+@dataclass
+class _TopicMessages:
+    """One topic's messages as read: payloads, log times (ns) and positions among all messages read."""
+
+    payloads: list[bytes] = field(default_factory=list)
+    logs: list[int] = field(default_factory=list)
+    positions: list[int] = field(default_factory=list)
+
+
+def _read_topics(bag: Bag, topic_roles: dict[str, list[str]]) -> dict[str, _TopicMessages]:
+    """Every message of the wanted topics, in one pass over the bag."""
+    per_topic = {t: _TopicMessages() for t in topic_roles}
+    for i, (topic, log_ns, data) in enumerate(bag.read_all(topic_roles)):
+        m = per_topic.get(topic)
+        if m is not None:
+            m.payloads.append(data)
+            m.logs.append(log_ns)
+            m.positions.append(i)
+    return per_topic
+
+
+def _decode_topics(bag: Bag, topic_roles: dict[str, list[str]], per_topic: dict[str, _TopicMessages],
+                   num_taxels: int, strict: bool, calibration: GloveCalibration | None) -> dict[str, TopicStream]:
+    """Role -> its decoded stream (a topic serving two roles is decoded once); payloads are released as decoded."""
+    streams: dict[str, TopicStream] = {}
+    for t, rs in topic_roles.items():
+        m = per_topic[t]
+        s = _decode(t, bag.info.topics[t].msgtype, m.payloads, m.logs, num_taxels, bag, m.positions, strict,
+                    required=bool({"left", "right"} & set(rs)), calibration=calibration)
+        for r in rs:
+            streams[r] = s
+        m.payloads = []
+    return streams
 
 
 def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> dict[str, list[str]]:
@@ -1210,8 +1237,6 @@ def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> d
 def _check_calibration(bag: Bag, path: str | Path, topic_roles: dict[str, list[str]],
                        calibration: GloveCalibration | None, num_taxels: int, option: str) -> None:
     """A raw (integer) taxel topic needs a calibration that fits its type and the taxel count C."""
-    from biview_touch_ros.stream.glove_input import INTEGER_MSG_TYPES
-
     for t in topic_roles:
         msgtype = bag.info.topics[t].msgtype
         if msgtype not in INT_FRAME_TYPES:

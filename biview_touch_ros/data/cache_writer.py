@@ -61,7 +61,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from biview_touch_ros.data import labels as L
-from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, read_glove_streams
+from biview_touch_ros.data.bagio import DEFAULT_TOPICS, BagError, GloveStreams, read_glove_streams
 
 if TYPE_CHECKING:
     from biview_touch_ros.stream.glove_input import GloveCalibration
@@ -245,24 +245,35 @@ def _write_windows(jobs: Iterator[WindowJob], T: int, C: int, chunk: int, writer
     return np.stack(rows) if rows else np.zeros((0, T), np.int64)
 
 
-def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.LabelConfig,
-                 horizons: tuple[int, ...], writers: _Writers, session_row: int,
-                 tables: dict[str, list[str]], seen: dict[str, str], *, strict: bool = False,
-                 salvage: bool = False, accept_rate: bool = False, resample: bool | None = None,
-                 calibration: GloveCalibration | None = None) -> dict[str, Any]:
-    """Append one bag's windows and labels to the writers; returns its sessions-table record.
+@dataclass(frozen=True)
+class _BuildInputs:
+    """What every bag of one build is read and labelled with (the options of :func:`build_cache`)."""
 
-    ``tables`` (task / participant / split name lists) and ``seen`` (session id -> bag) are updated.
-    On an error the caller rolls the writers, ``tables`` and ``seen`` back.
-    """
-    t = cfg.topics
-    g = read_glove_streams(
+    cfg: WindowsConfig
+    layout: HandLayout
+    lcfg: L.LabelConfig
+    horizons: tuple[int, ...]
+    strict: bool = False
+    salvage: bool = False
+    accept_rate: bool = False
+    resample: bool | None = None
+    calibration: GloveCalibration | None = None
+
+
+def _read_bag(bag: Path, job: _BuildInputs) -> GloveStreams:
+    """The bag's taxel, force and wrist streams (the config's topics)."""
+    t = job.cfg.topics
+    return read_glove_streams(
         bag, t.left or DEFAULT_TOPICS["left"], t.right or DEFAULT_TOPICS["right"],
         left_force_topic=t.left_force, right_force_topic=t.right_force,
-        left_pose_topic=t.left_pose, right_pose_topic=t.right_pose, num_taxels=layout.num_taxels,
-        strict=strict, salvage=salvage, calibration=calibration,
+        left_pose_topic=t.left_pose, right_pose_topic=t.right_pose, num_taxels=job.layout.num_taxels,
+        strict=job.strict, salvage=job.salvage, calibration=job.calibration,
     )
-    rec = session_fields(g.info.session, bag)
+
+
+def _register_session(rec: dict[str, Any], bag: Path, tables: dict[str, list[str]],
+                      seen: dict[str, str]) -> dict[str, int]:
+    """Claim the session id (unique across bags) and its rows in the name tables; returns the rows."""
     sid = rec["session_id"]
     if sid in seen:
         raise WindowsError(
@@ -275,22 +286,26 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         if rec[key] not in tables[key]:
             tables[key].append(rec[key])
         ids[key] = tables[key].index(rec[key])
-    pipe = session_pipeline(cfg, layout.num_taxels, len(g.left) + len(g.right), resample)
-    jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs")
-    win_idx = _write_windows(jobs, cfg.window, layout.num_taxels, cfg.write_chunk_windows, writers)
-    pairs = pipe.pair_stamps()
-    pst = pairs[:, 2]
-    P = int(pst.size)
+    return ids
+
+
+def _checked_rate(bag: Path, pst: np.ndarray, job: _BuildInputs) -> tuple[float | None, str | None]:
+    """The paired frame rate and its mismatch warning; a mismatch fails the bag unless ``accept_rate``."""
+    cfg = job.cfg
     measured = measured_rate_hz(pst)  # resampled (resample on): rate_hz
-    tolerance = cfg.stream.rate_tolerance
-    warning = rate_mismatch(measured, cfg.rate_hz, tolerance)
-    if warning is not None and not accept_rate:
+    warning = rate_mismatch(measured, cfg.rate_hz, cfg.stream.rate_tolerance)
+    if warning is not None and not job.accept_rate:
         raise WindowsError(
             f"bag {bag}: {warning} (rate_hz of {cfg.source}); horizons and wrist windows would be wrong -- set "
             "rate_hz to the glove's frame rate, or pass --accept-rate to build the cache anyway (the warning is "
             "recorded in meta.json)"
         )
-    hands = session_label_inputs(g, pairs, cfg, bag, resampled=pipe.resample_hz is not None)
+    return measured, warning
+
+
+def _append_index_arrays(writers: _Writers, win_idx: np.ndarray, pst: np.ndarray, session_row: int,
+                         ids: dict[str, int]) -> None:
+    """Each window's end stamp, end frame, session row and task / participant / split rows."""
     M = win_idx.shape[0]
     ends = win_idx[:, -1] if M else np.zeros(0, np.int64)
     writers.arrays["end_stamp_ns"].append(pst[ends])
@@ -298,16 +313,19 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
     writers.arrays["session"].append(np.full(M, session_row, np.int32))
     for key in SESSION_FIELDS:
         writers.arrays[key].append(np.full(M, ids[key], np.int32))
-    labels = window_labels(win_idx, hands, cfg, horizons, lcfg)
-    for name in LABEL_ARRAYS:
-        writers.arrays[name].append(labels[name])
-    rec.update({
+
+
+def _session_record(bag: Path, g: GloveStreams, pipe: StreamPipeline, hands: dict[str, Any], windows: int,
+                    paired: int, measured: float | None, warning: str | None, cfg: WindowsConfig) -> dict[str, Any]:
+    """The sessions-table fields of a processed bag beyond its session fields (rates, resets, drops, files)."""
+    rate = None if measured is None else round(measured, 4)
+    return {
         "bag": str(bag.resolve()),
-        "paired_frames": P,
-        "windows": M,
-        "measured_rate_hz": None if measured is None else round(measured, 4),
-        "rate": {"measured_hz": None if measured is None else round(measured, 4), "expected_hz": cfg.rate_hz,
-                 "tolerance": tolerance, "warning": warning, "accepted": warning is not None,
+        "paired_frames": paired,
+        "windows": windows,
+        "measured_rate_hz": rate,
+        "rate": {"measured_hz": rate, "expected_hz": cfg.rate_hz,
+                 "tolerance": cfg.stream.rate_tolerance, "warning": warning, "accepted": warning is not None,
                  "resampled": pipe.resample_stats()},
         "window_resets": pipe.window_restarts,
         "pipeline_resets": pipe.resets,
@@ -322,7 +340,32 @@ def _process_bag(bag: Path, cfg: WindowsConfig, layout: HandLayout, lcfg: L.Labe
         "label_notes": hands["left"].notes + hands["right"].notes,
         "files": [{"path": str(f.resolve()), "size": f.stat().st_size, "mtime_ns": f.stat().st_mtime_ns}
                   for f in g.info.files],
-    })
+    }
+
+
+def _process_bag(bag: Path, job: _BuildInputs, writers: _Writers, session_row: int,
+                 tables: dict[str, list[str]], seen: dict[str, str]) -> dict[str, Any]:
+    """Append one bag's windows and labels to the writers; returns its sessions-table record.
+
+    ``tables`` (task / participant / split name lists) and ``seen`` (session id -> bag) are updated.
+    On an error the caller rolls the writers, ``tables`` and ``seen`` back.
+    """
+    cfg, C = job.cfg, job.layout.num_taxels
+    g = _read_bag(bag, job)
+    rec = session_fields(g.info.session, bag)
+    ids = _register_session(rec, bag, tables, seen)
+    pipe = session_pipeline(cfg, C, len(g.left) + len(g.right), job.resample)
+    jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs")
+    win_idx = _write_windows(jobs, cfg.window, C, cfg.write_chunk_windows, writers)
+    pairs = pipe.pair_stamps()
+    pst = pairs[:, 2]
+    measured, warning = _checked_rate(bag, pst, job)
+    hands = session_label_inputs(g, pairs, cfg, bag, resampled=pipe.resample_hz is not None)
+    _append_index_arrays(writers, win_idx, pst, session_row, ids)
+    labels = window_labels(win_idx, hands, cfg, job.horizons, job.lcfg)
+    for name in LABEL_ARRAYS:
+        writers.arrays[name].append(labels[name])
+    rec.update(_session_record(bag, g, pipe, hands, win_idx.shape[0], int(pst.size), measured, warning, cfg))
     return rec
 
 
@@ -549,128 +592,170 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
     lcfg = label_config or L.default_config()
     say = log or (lambda _msg: None)
     out = Path(out)
+    stale = _clear_stale(out, say)
+    _check_out(out, overwrite)
+    failed: list[dict[str, str]] = []
+    bag_paths = find_bags(bags, failed=None if strict else failed)
+    if not bag_paths:
+        raise WindowsError(_none_usable(failed))
+    job = _BuildInputs(cfg, layout, lcfg, L.horizon_frames(lcfg.horizons_ms, cfg.rate_hz), strict=strict,
+                       salvage=salvage, accept_rate=accept_rate, resample=resample, calibration=calibration)
+    tmp = _start_staging(out)
+    writers = _open_writers(tmp, cfg.window, layout.num_taxels, len(job.horizons))
+    try:
+        t0 = time.perf_counter()
+        n_bags = len(bag_paths) + len(failed)
+        tables, sessions = _add_bags(bag_paths, job, writers, failed, say)
+        if not sessions:
+            raise WindowsError(_none_usable(failed))
+        writers.close()
+        meta = _cache_meta(tmp, writers, job, tables, sessions, failed, n_bags, stale)
+        _publish(tmp, out, meta)
+        used = f"{len(sessions)} of {n_bags} bag(s)" if failed else f"{len(sessions)} bag(s)"
+        say(f"wrote {meta['num_windows']} windows from {used} to {out} in {time.perf_counter() - t0:.1f} s")
+        return meta
+    except BaseException:
+        writers.abort()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _clear_stale(out: Path, say: Callable[[str], None]) -> list[dict[str, Any]]:
+    """Remove (and report) the staging folders of dead earlier runs for ``out``."""
     stale = remove_stale_staging(out)
     for r in stale:
         say(f"removed stale staging folder {r['path']} ({r['bytes'] / 2**20:.1f} MB) left by process {r['pid']}, "
             "which no longer runs (a killed or crashed earlier run)")
+    return stale
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    """``out`` is free, or a window cache that ``overwrite`` allows to replace."""
     if out.exists():
         if not overwrite:
             raise WindowsError(f"output {out} exists (pass --overwrite to replace a window cache)")
         if not (out / META_FILE).is_file():
             raise WindowsError(f"output {out} exists and is not a window cache (no {META_FILE}); refusing to replace")
-    failed: list[dict[str, str]] = []
-    bag_paths = find_bags(bags, failed=None if strict else failed)
-    if not bag_paths:
-        raise WindowsError(_none_usable(failed))
-    horizons = L.horizon_frames(lcfg.horizons_ms, cfg.rate_hz)
-    T, C, H = cfg.window, layout.num_taxels, len(horizons)
+
+
+def _start_staging(out: Path) -> Path:
+    """A fresh staging folder for ``out`` holding this process's ``OWNER`` record."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = staging_dir(out)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     (tmp / OWNER_FILE).write_text(json.dumps(_owner_record()) + "\n", encoding="utf-8")
+    return tmp
+
+
+def _add_bags(bag_paths: list[Path], job: _BuildInputs, writers: _Writers, failed: list[dict[str, str]],
+              say: Callable[[str], None]) -> tuple[dict[str, list[str]], list[dict[str, Any]]]:
+    """Process the bags in order; a failing bag is rolled back and listed in ``failed`` (raised with ``strict``).
+
+    Returns the name tables and the sessions' records (with their window ranges).
+    """
     tables: dict[str, list[str]] = {k: [] for k in SESSION_FIELDS}
     sessions: list[dict[str, Any]] = []
-    writers = _open_writers(tmp, T, C, H)
-    try:
-        seen: dict[str, str] = {}
-        start = 0
-        t0 = time.perf_counter()
-        n_bags = len(bag_paths) + len(failed)
-        for k, bag in enumerate(bag_paths):
-            marks = writers.mark()
-            saved = ({key: list(v) for key, v in tables.items()}, dict(seen))
-            try:
-                rec = _process_bag(bag, cfg, layout, lcfg, horizons, writers, len(sessions), tables, seen,
-                                   strict=strict, salvage=salvage, accept_rate=accept_rate, resample=resample,
-                                   calibration=calibration)
-            except (BagError, WindowsError, L.LabelError) as exc:
-                if strict:
-                    raise
-                writers.rollback(marks)
-                tables.clear()
-                tables.update(saved[0])
-                seen.clear()
-                seen.update(saved[1])
-                failed.append({"bag": str(bag), "reason": str(exc)})
-                say(f"[{k + 1}/{len(bag_paths)}] {bag}: FAILED, skipped ({type(exc).__name__}): {exc}")
-                continue
-            rec["window_start"], rec["window_stop"] = start, start + rec["windows"]
-            start += rec["windows"]
-            sessions.append(rec)
-            notes = rec["label_notes"]
-            drops, pdrops = DropCounts(), DropCounts()
-            drops.merge(rec["frame_drops"])
-            pdrops.merge(rec["pipeline_drops"])
-            say(f"[{k + 1}/{len(bag_paths)}] {bag}: session {rec['session_id']} ({rec['task']}, {rec['split']}): "
-                f"{rec['paired_frames']} paired frames -> {rec['windows']} windows"
-                + (f"; frame drops: {drops.line()}" if drops.total() else "")
-                + (f"; pipeline drops: {pdrops.line()}" if pdrops.total() else "")
-                + (f"; rate accepted: {rec['rate']['warning']}" if rec["rate"]["warning"] else "")
-                + "".join(f"; {_salvage_line(r)}" for r in rec["salvaged"])
-                + (f"; label notes: {'; '.join(notes)}" if notes else ""))
-        if not sessions:
-            raise WindowsError(_none_usable(failed))
-        writers.close()
-        arrays = {k: np.load(tmp / f"{k}.npy", mmap_mode="r") for k in writers.arrays}
-        frame_drops, pipeline_drops = DropCounts(), DropCounts()
-        for r in sessions:
-            frame_drops.merge(r["frame_drops"])
-            pipeline_drops.merge(r["pipeline_drops"])
-        meta = {
-            "format": CACHE_FORMAT,
-            "version": CACHE_VERSION,
-            "num_windows": start,
-            "window": T,
-            "stride": cfg.stride,
-            "rate_hz": cfg.rate_hz,
-            "num_taxels": C,
-            "horizons_ms": list(lcfg.horizons_ms),
-            "horizons_frames": list(horizons),
-            "layout": {"name": layout.name, "fingerprint": layout.fingerprint(), "num_regions": layout.num_regions},
-            "phase_classes": list(L.PHASE_CLASSES),
-            "wrist_classes": list(L.WRIST_CLASSES),
-            "missing_value": MISSING,
-            "arrays": {k: {"file": f"{k}.npy", "dtype": str(a.dtype), "shape": list(a.shape)}
-                       for k, a in arrays.items()},
-            "label_arrays": list(LABEL_ARRAYS),
-            "tables": tables,
-            "sessions": sessions,
-            "label_stats": _label_stats(arrays, lcfg.horizons_ms),
-            "config": cfg.meta_record(),
-            "label_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(lcfg).items()},
-            "sources": [{"bag": r["bag"], "files": r["files"]} for r in sessions],
-            "bags_given": n_bags,
-            "frame_drops": frame_drops.as_dict(),
-            "frame_drops_line": frame_drops.line(),
-            "pipeline_drops": pipeline_drops.as_dict(),
-            "failed_bags": failed,
-            "salvaged": [dict(s, bag=r["bag"]) for r in sessions for s in r["salvaged"]],
-            "rate_warnings": [{"bag": r["bag"], "warning": r["rate"]["warning"]} for r in sessions
-                              if r["rate"]["warning"]],
-            "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate,
-                        "resample": cfg.stream.resample if resample is None else bool(resample)},
-            "stale_staging_removed": stale,
-            "calibration": None if calibration is None else calibration.describe(),
-        }
-        del arrays
-        (tmp / OWNER_FILE).unlink()
-        (tmp / META_FILE).write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
-        if out.exists():  # move the old cache aside first, so a kill leaves one of the two complete
-            old = staging_dir(out, tag=REPLACED_TAG)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
-        used = f"{len(sessions)} of {n_bags} bag(s)" if failed else f"{len(sessions)} bag(s)"
-        say(f"wrote {start} windows from {used} to {out} in {time.perf_counter() - t0:.1f} s")
-        return meta
-    except BaseException:
-        writers.abort()
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    seen: dict[str, str] = {}
+    start = 0
+    for k, bag in enumerate(bag_paths):
+        marks = writers.mark()
+        saved = ({key: list(v) for key, v in tables.items()}, dict(seen))
+        try:
+            rec = _process_bag(bag, job, writers, len(sessions), tables, seen)
+        except (BagError, WindowsError, L.LabelError) as exc:
+            if job.strict:
+                raise
+            writers.rollback(marks)
+            tables.clear()
+            tables.update(saved[0])
+            seen.clear()
+            seen.update(saved[1])
+            failed.append({"bag": str(bag), "reason": str(exc)})
+            say(f"[{k + 1}/{len(bag_paths)}] {bag}: FAILED, skipped ({type(exc).__name__}): {exc}")
+            continue
+        rec["window_start"], rec["window_stop"] = start, start + rec["windows"]
+        start += rec["windows"]
+        sessions.append(rec)
+        say(f"[{k + 1}/{len(bag_paths)}] {bag}: {_bag_line(rec)}")
+    return tables, sessions
+
+
+def _bag_line(rec: dict[str, Any]) -> str:
+    """The progress line of a processed bag: session, windows, drops, rate, salvage, label notes."""
+    notes = rec["label_notes"]
+    drops, pdrops = DropCounts(), DropCounts()
+    drops.merge(rec["frame_drops"])
+    pdrops.merge(rec["pipeline_drops"])
+    return (f"session {rec['session_id']} ({rec['task']}, {rec['split']}): "
+            f"{rec['paired_frames']} paired frames -> {rec['windows']} windows"
+            + (f"; frame drops: {drops.line()}" if drops.total() else "")
+            + (f"; pipeline drops: {pdrops.line()}" if pdrops.total() else "")
+            + (f"; rate accepted: {rec['rate']['warning']}" if rec["rate"]["warning"] else "")
+            + "".join(f"; {_salvage_line(r)}" for r in rec["salvaged"])
+            + (f"; label notes: {'; '.join(notes)}" if notes else ""))
+
+
+def _cache_meta(tmp: Path, writers: _Writers, job: _BuildInputs, tables: dict[str, list[str]],
+                sessions: list[dict[str, Any]], failed: list[dict[str, str]], n_bags: int,
+                stale: list[dict[str, Any]]) -> dict[str, Any]:
+    """``meta.json`` of the finished (closed) arrays in ``tmp``."""
+    cfg, layout, lcfg = job.cfg, job.layout, job.lcfg
+    arrays = {k: np.load(tmp / f"{k}.npy", mmap_mode="r") for k in writers.arrays}
+    frame_drops, pipeline_drops = DropCounts(), DropCounts()
+    for r in sessions:
+        frame_drops.merge(r["frame_drops"])
+        pipeline_drops.merge(r["pipeline_drops"])
+    return {
+        "format": CACHE_FORMAT,
+        "version": CACHE_VERSION,
+        "num_windows": sum(r["windows"] for r in sessions),
+        "window": cfg.window,
+        "stride": cfg.stride,
+        "rate_hz": cfg.rate_hz,
+        "num_taxels": layout.num_taxels,
+        "horizons_ms": list(lcfg.horizons_ms),
+        "horizons_frames": list(job.horizons),
+        "layout": {"name": layout.name, "fingerprint": layout.fingerprint(), "num_regions": layout.num_regions},
+        "phase_classes": list(L.PHASE_CLASSES),
+        "wrist_classes": list(L.WRIST_CLASSES),
+        "missing_value": MISSING,
+        "arrays": {k: {"file": f"{k}.npy", "dtype": str(a.dtype), "shape": list(a.shape)}
+                   for k, a in arrays.items()},
+        "label_arrays": list(LABEL_ARRAYS),
+        "tables": tables,
+        "sessions": sessions,
+        "label_stats": _label_stats(arrays, lcfg.horizons_ms),
+        "config": cfg.meta_record(),
+        "label_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(lcfg).items()},
+        "sources": [{"bag": r["bag"], "files": r["files"]} for r in sessions],
+        "bags_given": n_bags,
+        "frame_drops": frame_drops.as_dict(),
+        "frame_drops_line": frame_drops.line(),
+        "pipeline_drops": pipeline_drops.as_dict(),
+        "failed_bags": failed,
+        "salvaged": [dict(s, bag=r["bag"]) for r in sessions for s in r["salvaged"]],
+        "rate_warnings": [{"bag": r["bag"], "warning": r["rate"]["warning"]} for r in sessions
+                          if r["rate"]["warning"]],
+        "options": {"strict": job.strict, "salvage": job.salvage, "accept_rate": job.accept_rate,
+                    "resample": cfg.stream.resample if job.resample is None else bool(job.resample)},
+        "stale_staging_removed": stale,
+        "calibration": None if job.calibration is None else job.calibration.describe(),
+    }
+
+
+def _publish(tmp: Path, out: Path, meta: dict[str, Any]) -> None:
+    """Write ``meta.json`` into the staging folder and rename it to ``out`` (an old cache is moved aside first)."""
+    (tmp / OWNER_FILE).unlink()
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    if out.exists():  # move the old cache aside first, so a kill leaves one of the two complete
+        old = staging_dir(out, tag=REPLACED_TAG)
+        out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(out)
 
 
 def _salvage_line(r: dict[str, Any]) -> str:

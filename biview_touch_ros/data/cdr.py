@@ -3,12 +3,12 @@
 Decodes batches of serialized ROS 2 messages (XCDR1 plain CDR, as rosbag2 stores them) without
 building a Python object per message or per field:
 
-* ``sensor_msgs/msg/Image`` (32FC1, 1 x C) -> stamps (N,) int64 ns, frames (N, C) float32
-* ``std_msgs/msg/Float32MultiArray`` (headerless) -> frames (N, C) float32
-* ``std_msgs/msg/UInt8MultiArray`` / ``UInt16MultiArray`` / ``Int16MultiArray`` (raw gloves,
-  headerless) -> counts (N, W) uint8 / uint16 / int16 in wiring order
-  (:func:`decode_int_multiarray_batch`; :class:`~biview_touch_ros.stream.glove_input.GloveCalibration` turns
-  them into frames)
+* the glove wire types of :data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES`
+  (:func:`decode_glove_batch`, per kind): the 32FC1 1 x C Image -> stamps (N,) int64 ns, frames
+  (N, C) float32 (:func:`decode_image_batch`); a MultiArray (headerless) -> (N, C) float32 readings
+  (:func:`decode_multiarray_batch`) or a raw glove's (N, W) integer counts in wiring order
+  (:func:`decode_int_multiarray_batch`; :class:`~biview_touch_ros.stream.glove_input.GloveCalibration`
+  turns them into frames)
 * ``geometry_msgs/msg/PoseStamped`` -> stamps (N,) int64 ns, poses (N, 7) float64
   ``[x, y, z, qx, qy, qz, qw]`` (metres, unit quaternion)
 
@@ -23,8 +23,8 @@ Errors are :class:`CdrError` (a ``ValueError``) carrying the index of the offend
 the batch and its frame-drop reason (:data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS`:
 ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``bad_stamp``, ``undecodable``);
 :mod:`biview_touch_ros.data.bagio` adds topic and file. The ``*_batch`` decoders
-(:func:`decode_image_batch`, :func:`decode_multiarray_batch`, :func:`decode_int_multiarray_batch`,
-:func:`decode_pose_batch`) never raise
+(:func:`decode_glove_batch`, :func:`decode_image_batch`, :func:`decode_multiarray_batch`,
+:func:`decode_int_multiarray_batch`, :func:`decode_pose_batch`) never raise
 on a bad message: they decode every good one and return the bad ones with their error
 (:class:`Decoded`), so one malformed frame costs that frame only; :func:`decode_images` /
 :func:`decode_float32_multiarrays` / :func:`decode_poses` raise the first one instead.
@@ -38,23 +38,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from biview_touch_ros.stream.wire_types import (
+    BY_ROS_TYPE,
+    IMAGE_ROW,
+    IMAGE_WIRE,
+    MULTIARRAY,
+    WireType,
+    WireTypeError,
+    implementation,
+)
+
 Buffer = bytes | bytearray | memoryview
 
 _ENCAPSULATION_LE = b"\x00\x01"
 _ENCAPSULATION_BE = b"\x00\x00"
 _CDR_ORIGIN = 4  # CDR alignment is relative to the end of the 4-byte encapsulation header
 _NS_PER_S = 1_000_000_000
-IMAGE_ENCODING_32FC1 = "32FC1"
+IMAGE_ENCODING_32FC1 = IMAGE_WIRE.encoding
 POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
-#: ROS type name of a MultiArray -> its element (numpy dtype kind + size, byte order added per message)
-MULTIARRAY_ELEMENTS: dict[str, str] = {
-    "std_msgs/msg/Float32MultiArray": "f4",
-    "std_msgs/msg/UInt8MultiArray": "u1",
-    "std_msgs/msg/UInt16MultiArray": "u2",
-    "std_msgs/msg/Int16MultiArray": "i2",
-}
-INT_MULTIARRAY_TYPES: tuple[str, ...] = ("std_msgs/msg/UInt8MultiArray", "std_msgs/msg/UInt16MultiArray",
-                                         "std_msgs/msg/Int16MultiArray")
+
+
+def _element(wire: WireType) -> str:
+    """A MultiArray wire type's element: numpy dtype kind + size (``"f4"``, ``"u2"``; byte order per message)."""
+    return f"{wire.dtype.kind}{wire.dtype.itemsize}"
 
 
 class CdrError(ValueError):
@@ -536,22 +542,64 @@ def decode_int_multiarray_batch(payloads: Sequence[Buffer], msgtype: str, *, wid
 
     Args:
         payloads: N serialized messages of ``msgtype``.
-        msgtype: ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray`` or ``Int16MultiArray``.
+        msgtype: the ROS type of a raw-count wire type (``needs_calibration`` in
+            :data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES`), e.g. ``std_msgs/msg/UInt16MultiArray``.
         width: required counts per message W (a calibration's ``wiring_width``; ``None``: the first good
             message's count).
 
     Returns:
         :class:`Decoded` with ``stamps`` None (headerless: use the log time) and counts (N, W) of the
-        type's dtype (uint8 / uint16 / int16, native byte order) in wiring order; the drop reasons are
-        those of the Float32MultiArray (``wrong_width``, ``truncated``, ``undecodable``).
+        type's dtype (native byte order) in wiring order; the drop reasons are those of the
+        Float32MultiArray (``wrong_width``, ``truncated``, ``undecodable``).
 
     Raises:
-        ValueError: ``msgtype`` is not an integer MultiArray.
+        ValueError: ``msgtype`` is not a raw-count MultiArray.
     """
-    if msgtype not in INT_MULTIARRAY_TYPES:
-        raise ValueError(f"decode_int_multiarray_batch decodes {list(INT_MULTIARRAY_TYPES)}, got {msgtype!r}")
-    return _decode_multiarrays(payloads, MULTIARRAY_ELEMENTS[msgtype], width,
-                               "raw counts per message: the calibration's wiring_width")
+    wire = BY_ROS_TYPE.get(msgtype)
+    if wire is None or wire.kind != MULTIARRAY or not wire.needs_calibration:
+        raw = [w.ros_type for w in BY_ROS_TYPE.values() if w.kind == MULTIARRAY and w.needs_calibration]
+        raise ValueError(f"decode_int_multiarray_batch decodes {raw}, got {msgtype!r}")
+    return _decode_multiarrays(payloads, _element(wire), width, _PER[True])
+
+
+#: what a MultiArray's value count must match, by ``needs_calibration`` (error messages)
+_PER = {False: "one per taxel", True: "raw counts per message: the calibration's wiring_width"}
+
+
+def _image_wire(payloads: Sequence[Buffer], wire: WireType, width: int | None) -> Decoded:
+    if wire.dtype != np.float32 or wire.encoding != IMAGE_ENCODING_32FC1:
+        raise WireTypeError(f"data.cdr decodes {IMAGE_ENCODING_32FC1} float32 Images only, not the {wire.encoding} "
+                            f"{wire.dtype} Images of input_type {wire.input_type} ({wire.ros_type})")
+    return decode_image_batch(payloads, encoding=wire.encoding, width=width)
+
+
+def _multiarray_wire(payloads: Sequence[Buffer], wire: WireType, width: int | None) -> Decoded:
+    return _decode_multiarrays(payloads, _element(wire), width, _PER[wire.needs_calibration])
+
+
+#: the batch decoder of each wire kind (:data:`~biview_touch_ros.stream.wire_types.KINDS`)
+GLOVE_DECODERS: dict[str, Callable[[Sequence[Buffer], WireType, int | None], Decoded]] = {
+    IMAGE_ROW: _image_wire,
+    MULTIARRAY: _multiarray_wire,
+}
+
+
+def decode_glove_batch(payloads: Sequence[Buffer], wire: WireType, *, width: int | None = None) -> Decoded:
+    """Decode serialized glove messages of ``wire`` (one of the registry's wire types); bad ones are reported.
+
+    Args:
+        payloads: N serialized messages of ``wire.ros_type``.
+        wire: their wire type (:func:`~biview_touch_ros.stream.wire_types.wire_of_ros_type`).
+        width: values per message: C readings, or W counts for a raw glove (``None``: the first good message's).
+
+    Returns:
+        :class:`Decoded`: stamps (N,) int64 when ``wire.stamped`` else None; values (N, width) of
+        ``wire.dtype`` (native byte order).
+
+    Raises:
+        WireTypeError: a wire type this module has no decoder for.
+    """
+    return implementation(GLOVE_DECODERS, wire, "data.cdr")(payloads, wire, width)
 
 
 def _decode_multiarrays(payloads: Sequence[Buffer], elem: str, width: int | None, per: str) -> Decoded:

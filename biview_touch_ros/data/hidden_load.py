@@ -57,6 +57,33 @@ def hidden_load(windows: np.ndarray, masks: np.ndarray, region_of_taxel: np.ndar
         HiddenLoadError: wrong dimensions, T != P * L, C != len(region_of_taxel), a region id outside
             [0, K), a non-boolean mask, a non-finite reading or a batch-size mismatch.
     """
+    single = np.ndim(windows) == 2
+    x, m, region = _checked(windows, masks, region_of_taxel, patch_len)
+    M, T, C = x.shape
+    P, K = m.shape[1:]
+    L = int(patch_len)
+    onehot = np.zeros((C, K), dtype=np.float64)
+    onehot[np.arange(C), region] = 1.0
+    cells_per_token = L * onehot.sum(0)  # (K,) taxel-frames of one (patch, region) token
+    out = np.empty(M, dtype=np.float64)
+    for i in range(0, M, max(1, int(chunk))):
+        xs = x[i:i + chunk].astype(np.float64)
+        if not np.isfinite(xs).all():
+            bad = np.argwhere(~np.isfinite(xs))[0]
+            raise HiddenLoadError(f"hidden_load: window {i + int(bad[0])} has a non-finite reading at frame"
+                                  f" {int(bad[1])}, taxel {int(bad[2])}")
+        ms = m[i:i + chunk].astype(np.float64)  # (b, P, K)
+        token_sum = xs.reshape(-1, P, L, C).sum(2) @ onehot  # (b, P, K) sum of each token's cells
+        num = (ms * token_sum).sum((1, 2))
+        den = (ms * cells_per_token).sum((1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[i:i + chunk] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+    return float(out[0]) if single else out
+
+
+def _checked(windows: np.ndarray, masks: np.ndarray, region_of_taxel: np.ndarray,
+             patch_len: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M, T, C) windows, (M, P, K) masks and (C,) region ids, checked against each other."""
     x = np.asarray(windows)
     m = np.asarray(masks)
     single = x.ndim == 2
@@ -87,20 +114,4 @@ def hidden_load(windows: np.ndarray, masks: np.ndarray, region_of_taxel: np.ndar
     if C and (region.min() < 0 or region.max() >= K):
         raise HiddenLoadError(f"hidden_load: region_of_taxel has ids in [{region.min()}, {region.max()}], the masks"
                               f" have K={K} regions (expected ids in [0, {K}))")
-    onehot = np.zeros((C, K), dtype=np.float64)
-    onehot[np.arange(C), region] = 1.0
-    cells_per_token = L * onehot.sum(0)  # (K,) taxel-frames of one (patch, region) token
-    out = np.empty(M, dtype=np.float64)
-    for i in range(0, M, max(1, int(chunk))):
-        xs = x[i:i + chunk].astype(np.float64)
-        if not np.isfinite(xs).all():
-            bad = np.argwhere(~np.isfinite(xs))[0]
-            raise HiddenLoadError(f"hidden_load: window {i + int(bad[0])} has a non-finite reading at frame"
-                                  f" {int(bad[1])}, taxel {int(bad[2])}")
-        ms = m[i:i + chunk].astype(np.float64)  # (b, P, K)
-        token_sum = xs.reshape(-1, P, L, C).sum(2) @ onehot  # (b, P, K) sum of each token's cells
-        num = (ms * token_sum).sum((1, 2))
-        den = (ms * cells_per_token).sum((1, 2))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[i:i + chunk] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
-    return float(out[0]) if single else out
+    return x, m, region

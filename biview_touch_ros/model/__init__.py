@@ -1,4 +1,8 @@
-"""Pure-torch BiView-Touch model: config, encoder, decoders, predictor, top module (no ROS imports)."""
+"""Model: the pure-torch BiView-Touch network (config, encoders, cross-hand decoders, latent predictor, EMA teacher,
+functional masking, losses, readout heads, attention paths).
+
+May import: ``core``. No ROS, no data or serving code.
+"""
 
 from biview_touch_ros.model.biview import BiViewTouch, count_inference_flops
 from biview_touch_ros.model.config import ConfigError, HeadsConfig, ModelConfig

@@ -24,62 +24,13 @@ The rule (``SHORT_KEYS`` = 32, ``MIN_ROWS`` = 32768):
     bf16 / fp16, training      -> matmul                       (autograd records: the old bf16 rule)
     bf16 / fp16, inference     -> matmul if Lk <= 32 and N*H*Lq >= 32768, else sdpa
 
-Why. The model runs thousands of tiny sequences (paper, one bimanual window: 2B*C = 580 per-taxel
-time sequences x 8 heads of P = 12; the router read-back is 24 x 8 sequences of 290 queries over
-R = 10 keys), so attention cost is per-row overhead, not arithmetic. ATen's CPU softmax over a last
-dim of 10-12 took 24 ms for 668 k scores, against 0.6 ms for the same count over rows of 132 and
-~2 ms written out (amax 0.6, sub 0.4, exp 0.2, sum 0.4, div 0.5 ms); the bf16 flash kernel pays a
-similar per-(sequence, head) price. Measured per call site (``benchmarks/profile_stages.py
---attention --clock cpu``: 1 thread of this 2-core Xeon, the other core running a training job, 9
-interleaved rounds, median ms, inputs as the model passes them), SDPA / matmul (ratio < 1: matmul
-faster):
-
-    paper, batch 1          N x H     Lq -> Lk    fp32 fwd      fp32 fwd+bwd  bf16 fwd      bf16 fwd+bwd
-    time attention          580 x 8   12 -> 12    15.4 / 17.6   46.6 / 94.7   21.2 / 14.0   97.0 / 48.0
-    router send             24 x 8    10 -> 290   4.0 / 9.3     20.3 / 33.9   4.0 / 7.7     41.9 / 28.8
-    router read-back        24 x 8    290 -> 10   11.0 / 9.3    25.8 / 27.0   14.1 / 8.2    150.5 / 26.2
-    region pooling (mask)   24 x 8    11 -> 290   4.5 / 13.4    19.3 / 38.0   3.8 / 11.8    41.1 / 33.1
-    region-layer time       22 x 8    12 -> 12    0.85 / 1.38   2.5 / 4.6     1.08 / 1.35   4.9 / 3.6
-    region-layer regions    24 x 8    11 -> 11    0.77 / 1.13   2.3 / 4.3     1.06 / 1.42   4.5 / 3.6
-    decoder self / cross    2 x 8     132 -> 132  0.91 / 1.83   2.9 / 7.3     1.02 / 2.35   13.8 / 8.2
-    small, batch 1
-    time attention          580 x 2   6 -> 6      1.77 / 2.10   5.5 / 12.3    2.58 / 2.43   10.2 / 7.4
-    router read-back        12 x 2    290 -> 6    1.34 / 1.43   3.1 / 4.2     1.13 / 1.38   16.3 / 4.7
-    router send             12 x 2    6 -> 290    0.58 / 1.51   2.5 / 4.6     0.48 / 1.43   5.1 / 4.6
-    region pooling (mask)   12 x 2    11 -> 290   0.85 / 2.02   2.9 / 5.7     0.72 / 2.06   5.5 / 5.3
-
-* fp32 under ``torch.compile``, short keys: inductor's fused elementwise attention against the
-  compiled SDPA call (which stays an ATen flash kernel), small-config shapes of one training step at
-  batch 16 (``elementwise`` / ``sdpa``, 1 thread of an AVX2-only AMD EPYC, static shapes, 3 rounds,
-  best of 4, ms): student time attention 9280 x 2 sequences of 6 -> 6, fwd+bwd 17.0 / 78.1 (0.22x);
-  router read-back 192 x 2, 290 -> 6, fwd+bwd 18.7 / 37.9 (0.49x); teacher time attention 4640 x 2,
-  forward only 4.3 / 11.9 (0.36x); router send (6 -> 290 keys) 20.9 / 22.6 (0.92x, and long keys stay
-  SDPA by the rule). Gradients agree to 1.4e-6. Whole training step: ``bench --train``
-  (``compiled_attention`` of a candidate).
-* fp32 eager: SDPA is faster or equal at every site (the one exception, the paper read-back forward at
-  0.85x, is slower with backward), so fp32 keeps SDPA -- the tiny-sequence cost in fp32 is in the
-  projections, not in the kernel.
-* bf16 with backward (training compute copies): the matmul path wins at every site that matters
-  (0.17x-0.98x; 1.04x-1.73x only on sub-ms small-config region / decoder sites), as before.
-* bf16 inference: matmul wins only with many short rows (paper time attention 0.66x, read-back
-  0.58x: 55,680 score rows each); with few rows (small config at batch 1: 6,960 rows, 0.94x /
-  1.22x; region layers: 2,112 rows, 1.25x-1.33x) or many keys (send, pooling, decoder: 1.9x-3.1x)
-  SDPA's fused kernel is faster.
-
-Effect on the whole model (paper, 1 thread, CPU time, interleaved against the implementation
-before this change with the same state dict; batch 1 / batch 8): bf16 weights cast once 234 -> 173
-/ 2332 -> 1811 ms (batch 1: time attention 59 -> 38 ms, cross-taxel 59 -> 34 ms, region pooling
-12.7 -> 8.0 ms), bf16 autocast 280 -> 219 / 3059 -> 2424 ms, fp32 415 -> 390 / 3998 -> 3633 ms
-(fp32 from the in-place shortcuts below, not from the attention path); max abs feature difference
-in fp32 2.6e-6. Re-measure with ``benchmarks/profile_stages.py --baseline DIR``.
+Why: the model runs thousands of tiny sequences, so attention cost is per-row overhead, not arithmetic; the
+per-site timings behind the rule are in ``models/MODEL_CARD.md`` ("Attention paths: measurements") and are
+re-measured with ``benchmarks/profile_stages.py --attention``.
 
 In fp32 without autograd recording, in plain eager execution only (:func:`inplace_ok`), the GELU of
 :class:`FeedForward`, :func:`residual` adds and the softmax run in place on the module's own fresh
-intermediates: fewer large allocations (the paper encoder MLP hidden: 5.3 M values per bimanual call)
-and page faults. Measured on (24, 290, 192) / (24, 290, 768) tensors and 8x those, 1 thread:
-fp32 add 1.0 -> 0.75 ms and 23.6 -> 7.0 ms, GELU 5.1 -> 4.9 ms and 96 -> 33 ms (fresh large
-outputs fault in every page); in bf16 ATen's in-place kernels were slower (add 1.0 -> 1.7 ms, GELU
-3.8 -> 5.7 ms at batch 1), so bf16 stays out of place.
+intermediates (fewer large allocations and page faults); bf16 stays out of place.
 
 Shapes: N independent sequences, Lq query tokens, Lk key/value tokens, width d, H heads, E = d / H.
 """

@@ -6,16 +6,8 @@ one batched call. Hand ids: 0 = left, 1 = right.
 
 Shapes: B batch, T frames, C taxels, P patches, K regions, d_e / d_d widths.
 
-Cost (paper config: 27.3 GFLOP per bimanual window, 60 % of it in the four encoder MLPs; measured
-with ``benchmarks/profile_stages.py --clock cpu`` on one core of this 2-core Xeon while the other
-ran a training job): eager fp32 ~390 ms at batch 1 (~70 GFLOP/s: 48 % of the fp32 GEMM roofline
-of ~145 GFLOP/s, and about what the model's own GEMM shapes, M = 6960, K = 192, reach alone), so
-fp32 is GEMM-bound and its floor on two cores is ~95 ms. Eager bf16 with weights cast once ~173
-ms (~160 GFLOP/s, 12 % of the ~1.1-1.3 TFLOP/s AMX roofline, whose floor would be ~22 ms): the
-rest is element-wise work eager PyTorch cannot fuse into the GEMMs -- exact GELU over 4 x 5.3 M
-values, 27 LayerNorms, the bias copy ATen's bf16 ``addmm`` writes before each GEMM, residual adds,
-head split / merge copies, attention kernels at ~10 % of roofline. A fusing runtime (OpenVINO
-bf16, torch.compile) is what can reach the issue's 50 ms on two cores; eager cannot.
+Cost: :func:`count_inference_flops` (paper config: 27.3 GFLOP per bimanual window); where the time goes on a
+CPU is in ``models/MODEL_CARD.md`` ("Where the forward time goes").
 """
 
 from __future__ import annotations

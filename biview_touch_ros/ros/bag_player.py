@@ -17,22 +17,20 @@ reads works (directory, ``.mcap``, ``.db3``).
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import rclpy
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from biview_touch_ros.data.bagio import BagError, open_bag
-from biview_touch_ros.ros.executable import add_ros_args, run_node
+from biview_touch_ros.data.bagio import open_bag
 from biview_touch_ros.ros.messages import ns_to_stamp
-from biview_touch_ros.ros.params import QOS_PROFILES, make_qos
+from biview_touch_ros.ros.params import make_qos
 
 
 class PlayError(ValueError):
@@ -182,64 +180,57 @@ class BagPlayer:
         return self.stats
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``biview-touch play`` / ``bag_player``."""
-    parser.add_argument("bag", help="bag directory, .mcap or .db3 file")
-    parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0 = real time)")
-    parser.add_argument("--loop", action="store_true", help="start over at the end (time jumps back)")
-    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="play only S seconds of the bag (after the offset)")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="T", help="topics to play (default: all)")
-    parser.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO",
-                        help="publish bag topic FROM as TO, e.g. /glove/left/taxels:=/left/taxels")
-    parser.add_argument("--no-clock", dest="clock", action="store_false", help="do not publish /clock")
-    parser.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate between messages (Hz)")
-    parser.add_argument("--qos", choices=QOS_PROFILES, default="reliable",
-                        help="publisher QoS (reliable also reaches best-effort subscribers)")
-    parser.add_argument("--qos-depth", type=int, default=100, help="publisher history depth")
-    parser.add_argument("--wait-for-subscribers", type=int, default=0, metavar="N",
-                        help="before playing, wait until every topic has N subscribers")
-    parser.add_argument("--wait-timeout", type=float, default=30.0, metavar="S",
-                        help="give up waiting for subscribers after S seconds (exit code 3)")
-    add_ros_args(parser)
+@dataclass(frozen=True)
+class PlayOptions:
+    """What ``bag_player`` / ``biview-touch play`` plays and how (the command line's options).
+
+    Attributes:
+        bag: the bag (directory, ``.mcap`` or ``.db3``).
+        topics: topics to play (None = all); remaps: ``FROM:=TO`` entries.
+        rate: playback speed factor; loop: start over at the end; start_offset_s, duration_s: the part played (s).
+        clock: publish ``/clock``; clock_hz: its rate between messages.
+        qos, qos_depth: publisher QoS profile and history depth.
+        wait_for_subscribers: before playing, wait until every topic has this many subscribers (0: no wait);
+        wait_timeout_s: give up after this long (exit code 3).
+    """
+
+    bag: str
+    topics: list[str] | None = None
+    remaps: list[str] = field(default_factory=list)
+    rate: float = 1.0
+    loop: bool = False
+    start_offset_s: float = 0.0
+    duration_s: float | None = None
+    clock: bool = True
+    clock_hz: float = 100.0
+    qos: str = "reliable"
+    qos_depth: int = 100
+    wait_for_subscribers: int = 0
+    wait_timeout_s: float = 30.0
 
 
 class BagPlayerNode(Node):
-    """The ``bag_player`` node: a :class:`BagPlayer` of the command line's bag (``args``: :func:`add_arguments`)."""
+    """The ``bag_player`` node: a :class:`BagPlayer` of ``options``."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, options: PlayOptions) -> None:
         super().__init__("bag_player")
-        self.args = args
+        self.options = options
+        o = options
         try:
-            self.player = BagPlayer(self, args.bag, args.topics, parse_remaps(args.remap), args.rate,
-                                    args.start_offset, args.loop, args.clock, args.clock_hz, args.qos, args.qos_depth,
-                                    args.duration)
+            self.player = BagPlayer(self, o.bag, o.topics, parse_remaps(o.remaps), o.rate, o.start_offset_s, o.loop,
+                                    o.clock, o.clock_hz, o.qos, o.qos_depth, o.duration_s)
         except BaseException:
             self.destroy_node()
             raise
 
     def run(self) -> int:
         """Wait for subscribers if asked (none in time: exit code 3), then play; exit code 0."""
-        args = self.args
-        if args.wait_for_subscribers > 0 and not self.player.wait_for_subscribers(args.wait_for_subscribers,
-                                                                                  args.wait_timeout):
-            print(f"bag_player: not every topic reached {args.wait_for_subscribers} subscriber(s) within "
-                  f"{args.wait_timeout:g} s", file=sys.stderr)
+        o = self.options
+        if o.wait_for_subscribers > 0 and not self.player.wait_for_subscribers(o.wait_for_subscribers,
+                                                                               o.wait_timeout_s):
+            print(f"bag_player: not every topic reached {o.wait_for_subscribers} subscriber(s) within "
+                  f"{o.wait_timeout_s:g} s", file=sys.stderr)
             return 3
         stats = self.player.play()
         self.get_logger().info(f"played {stats.published} messages in {stats.wall_s:.2f} s ({stats.loops} loops)")
         return 0
-
-
-def main(args: argparse.Namespace | None = None) -> int:
-    """``bag_player`` console script and ``biview-touch play``; returns the exit code."""
-    if args is None:
-        parser = argparse.ArgumentParser(prog="bag_player", description=__doc__.splitlines()[0])
-        add_arguments(parser)
-        args = parser.parse_args(sys.argv[1:])
-    return run_node("bag_player", args, lambda: BagPlayerNode(args), BagPlayerNode.run, refuse=(PlayError, BagError))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,21 +11,16 @@ and exits 0. Ctrl-C stops both children and prints the summary so far (exit 130)
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
-import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
 from biview_touch_ros.core.resources import model_path
-from biview_touch_ros.core.schema import ConfigError, Field, Settings
+from biview_touch_ros.core.schema import Field, Settings
 from biview_touch_ros.core.vocab import PHASE_CLASSES
 from biview_touch_ros.ros.graph_probe import GraphProbe, Received
-from biview_touch_ros.ros.processes import MAX_DOMAIN_ID, ManagedProcess, executable, pick_free_domain, ros_env
-from biview_touch_ros.stream.settings import ms_to_ns
+from biview_touch_ros.ros.processes import MAX_DOMAIN_ID, ManagedProcess
 from biview_touch_ros.stream.sync import SIDES as HANDS
 
 PHASES = PHASE_CLASSES  # the order of <hand>/phase/<class> in ~/prediction and of the simulator's phase index
@@ -213,104 +208,10 @@ def summary(probe: GraphProbe, agree: Agreement, elapsed: float, domain: int, lo
     ]
 
 
-def _check_children(children: list[ManagedProcess]) -> None:
+def check_children(children: list[ManagedProcess]) -> None:
+    """Raise :class:`DemoError` (with its log's end) if a child exited."""
     for c in children:
         rc = c.poll()
         if rc is not None:
             tail = "\n".join(c.output().strip().splitlines()[-15:])
             raise DemoError(f"{c.name} exited with code {rc} during the demo; its log ({c.log_path}) ends:\n{tail}")
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo; returns the exit code (0, or 130 after Ctrl-C)."""
-    cfg = load_demo_config(args.config)
-    model = resolve_model(args.model, cfg.model)
-    duration = float(args.duration if args.duration is not None else cfg.duration_s)
-    if not duration > 0:
-        raise DemoError(f"--duration must be > 0 s, got {duration}")
-    lo, hi = cfg.domain_range
-    domain = args.domain_id if args.domain_id is not None else pick_free_domain(
-        lo, hi, cfg.domain_probe_s, cfg.domain_attempts)
-    logs = Path(tempfile.mkdtemp(prefix="biview-demo-"))
-    ros_home = os.environ.get("ROS_HOME") or str(logs / "ros_home")
-    env = ros_env(domain, ros_home=ros_home)
-    live = sys.stdout.isatty() and not args.no_live
-    print(f"biview-touch demo: ROS_DOMAIN_ID={domain}, model {model}, logs in {logs}", flush=True)
-    children: list[ManagedProcess] = []
-    probe: GraphProbe | None = None
-    agree = Agreement()
-    started = elapsed = 0.0
-    received = 0
-    interrupted = False
-    try:
-        children.append(ManagedProcess([*executable("glove_sim_node"), "--ros-args",
-                                        *ros_param_args(dict(cfg.sim_parameters))],
-                                       env, logs / "glove_sim_node.log", "glove_sim_node"))
-        children.append(ManagedProcess([*executable("inference_node"), "--ros-args", "-p", f"model_path:={model}",
-                                        *ros_param_args(dict(cfg.node_parameters))],
-                                       env, logs / "inference_node.log", "inference_node"))
-        probe = GraphProbe(domain, sim_fqn="/glove_sim_node", max_records=20000, name="biview_demo_view")
-        print("starting the simulated gloves and the inference node (model load + warm-up) ...", flush=True)
-        deadline = time.monotonic() + cfg.startup_timeout_s
-        while not (probe.diagnostics_count > 0 and probe.status("inference").get("lifecycle_active") == "True"):
-            _check_children(children)
-            if time.monotonic() > deadline:
-                raise DemoError(f"the inference node did not become active within {cfg.startup_timeout_s} s; "
-                                f"see {logs / 'inference_node.log'}")
-            time.sleep(0.1)
-        started = time.monotonic()
-        tol_ns = ms_to_ns(cfg.ground_truth_match_ms)
-        period = cfg.refresh_s if live else cfg.plain_period_s
-        next_draw = started
-        seen = 0
-        while (elapsed := time.monotonic() - started) < duration:
-            _check_children(children)
-            recs = probe.snapshot()
-            for rec in recs[seen:]:
-                agree.add(rec, probe, tol_ns)
-            seen = len(recs)
-            received = seen
-            if time.monotonic() >= next_draw:
-                lines = render(probe, recs[-1] if recs else None, agree, elapsed, duration, domain)
-                if live:
-                    sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
-                else:
-                    sys.stdout.write(lines[-1] + "\n")
-                sys.stdout.flush()
-                next_draw += period
-            time.sleep(0.05)
-        probe.wait_for_diagnostics(1, timeout=3.0)
-        for rec in probe.snapshot()[seen:]:
-            agree.add(rec, probe, tol_ns)
-        received = len(probe.snapshot())
-    except KeyboardInterrupt:
-        interrupted = True
-        elapsed = time.monotonic() - started if started else 0.0
-    finally:
-        for c in reversed(children):
-            c.stop(cfg.stop_grace_s)
-    if probe is not None:
-        print("\n".join(summary(probe, agree, elapsed, domain, logs, received)), flush=True)
-        probe.close()
-    if interrupted:
-        print("interrupted: both children stopped", file=sys.stderr)
-        return 130
-    return 0
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``biview-touch demo``."""
-    parser.add_argument("--duration", type=float, default=None, help="seconds of live view (default: demo.yaml)")
-    parser.add_argument("--model", default=None, help="checkpoint to serve (default: models/biview_small.pt)")
-    parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID to use (default: a free one)")
-    parser.add_argument("--config", default=None, help="demo settings (default: config/demo.yaml)")
-    parser.add_argument("--no-live", action="store_true", help="plain status lines instead of the live view")
-
-
-def main(args: argparse.Namespace) -> int:
-    """``biview-touch demo``; returns the exit code."""
-    try:
-        return run_demo(args)
-    except (DemoError, ConfigError) as exc:
-        print(f"biview-touch demo: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, NoModelError) else 1

@@ -567,15 +567,16 @@ def _window_values(prefix: str, w: DropWindow) -> dict[str, Any]:
     return v
 
 
-def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
-    """The node's ``DiagnosticArray`` for one snapshot (see the module docstring for the contents)."""
-    hw = "biview_touch_gloves"
-    lim = h.limits
-    out = DiagnosticArray()
-    out.header.stamp = ns_to_stamp(max(0, h.stamp_ns))
-    recent = f"last_{lim.drop_window_s:g}s"
+_HW = "biview_touch_gloves"
+Problems = list[tuple[bytes, str]]
 
-    # inputs
+
+def _recent(h: NodeHealth) -> str:
+    return f"last_{h.limits.drop_window_s:g}s"
+
+
+def _inputs_status(h: NodeHealth) -> DiagnosticStatus:
+    """``inputs``: per glove rate, received, drops (total and recent); paired vs model rate; wrong-type publishers."""
     values: dict[str, Any] = {"nominal_rate_hz": h.nominal_rate_hz, "pair_rate_hz": h.pair_rate_hz,
                               "model_rate_hz": h.model_rate_hz, "rate_tolerance": h.rate_tolerance}
     for s in HANDS:
@@ -583,14 +584,14 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         values[f"{s}.received"] = h.received[s]
         for reason, n in h.frame_drops[s].items():
             values[f"{s}.dropped.{reason}"] = n
-        values.update(_window_values(f"{s}.{recent}", h.frame_window[s]))
-    problems: list[tuple[bytes, str]] = []
+        values.update(_window_values(f"{s}.{_recent(h)}", h.frame_window[s]))
+    problems: Problems = []
     for topic, found in h.type_mismatches.items():
         side = next((s for s in HANDS if topic.rstrip("/").endswith(f"{s}/taxels")), "")
         level = ERROR if side and h.frame_window.get(side, DropWindow()).offered == 0 else WARN
         problems.append((level, f"type mismatch on {topic}: {'; '.join(found)}"))
         values[f"type_mismatch.{topic}"] = "; ".join(found)
-    problems += _drop_problems(h.frame_window, lim, "dropped")
+    problems += _drop_problems(h.frame_window, h.limits, "dropped")
     if h.rate_problem:
         problems.append((WARN, h.rate_problem))
     low = [s for s in HANDS if h.rates_hz[s] < h.min_rate_fraction * h.nominal_rate_hz]
@@ -600,21 +601,30 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
     ok = "inputs at nominal rate"
     if h.pair_rate_hz is not None and h.model_rate_hz is not None:
         ok += f" (paired {h.pair_rate_hz:.1f} Hz, model {h.model_rate_hz:g} Hz)"
-    out.status.append(_status(f"{h.node_name}: inputs", problems, ok, values, hw))
+    return _status(f"{h.node_name}: inputs", problems, ok, values, _HW)
 
-    # sync
+
+def _sync_values(h: NodeHealth) -> dict[str, Any]:
     sv: dict[str, Any] = {"pairs": h.sync.get("pairs", 0), "resets": h.sync.get("resets", 0)}
     for s in HANDS:
         for reason, n in h.sync.get("dropped", {}).get(s, {}).items():
             sv[f"{s}.dropped.{reason}"] = n
         sv[f"{s}.queued"] = h.sync.get("queued", {}).get(s, 0)
-        sv.update(_window_values(f"{s}.{recent}", h.sync_window[s]))
+        sv.update(_window_values(f"{s}.{_recent(h)}", h.sync_window[s]))
     for k, v in h.pair_dt.items():
         sv[f"pair_dt.{k}"] = v
     spacing = h.sync.get("min_spacing_ns", {})
     for s in HANDS:
         sv[f"{s}.spacing_violations"] = h.sync.get("spacing_violations", {}).get(s, 0)
         sv[f"{s}.min_spacing_ms"] = spacing[s] / 1e6 if s in spacing else None
+    return sv
+
+
+def _sync_status(h: NodeHealth) -> DiagnosticStatus:
+    """``sync``: pairs, synchronizer drops, queues, pair dt, spacing; pair stalls and recent spacing violations."""
+    lim = h.limits
+    sv = _sync_values(h)
+    spacing = h.sync.get("min_spacing_ns", {})
     problems = _stall_problem(h.pair_stall, lim, "pair", "both gloves send")
     problems += _drop_problems(h.sync_window, lim, "synchronizer dropped")
     recent_violations = {s: n for s in HANDS if (n := h.spacing_window.get(s, 0)) > 0}
@@ -627,9 +637,10 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
     ok = f"{sv['pairs']} pairs"
     if h.pair_dt.get("n"):
         ok += f", dt (left - right) median {h.pair_dt.get('median_ms', float('nan')):.2f} ms"
-    out.status.append(_status(f"{h.node_name}: sync", problems, ok, sv, hw))
+    return _status(f"{h.node_name}: sync", problems, ok, sv, _HW)
 
-    # inference
+
+def _inference_values(h: NodeHealth) -> dict[str, Any]:
     iv: dict[str, Any] = {
         "model_id": h.model_id or "(none)",
         "inferences": h.inferences,
@@ -653,20 +664,27 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         "stall_s": h.inference_stall.age_s if h.inference_stall is not None else 0.0,
     }
     iv.update(h.extra)
-    problems = []
+    return iv
+
+
+def _inference_status(h: NodeHealth) -> DiagnosticStatus:
+    """``inference``: model, counts, latency and its stages; no model, prediction stalls, refused reloads."""
+    problems: Problems = []
     if h.model_id is None:
         problems.append((ERROR, "no model loaded"))
     else:
-        stall = _stall_problem(h.inference_stall, lim, "prediction", "frames arrive")
+        stall = _stall_problem(h.inference_stall, h.limits, "prediction", "frames arrive")
         if stall and h.inference_failures:
             stall[0] = (stall[0][0], f"{stall[0][1]}; {h.inference_failures} inference failure(s), last: "
                         f"{h.last_failure}")
         problems += stall
         if h.reload_failed:
             problems.append((WARN, f"model reload refused, still serving {h.model_id}"))
-    out.status.append(_status(f"{h.node_name}: inference", problems, f"serving {h.model_id}", iv, hw))
+    return _status(f"{h.node_name}: inference", problems, f"serving {h.model_id}", _inference_values(h), _HW)
 
-    # staleness
+
+def _staleness_status(h: NodeHealth) -> DiagnosticStatus:
+    """``staleness``: per glove stale / waiting / seconds since its last frame; the policy."""
     stv: dict[str, Any] = {"policy": h.stale_policy}
     for s in HANDS:
         stv[f"{s}.stale"] = h.stale[s]
@@ -675,13 +693,20 @@ def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
         stv[f"{s}.since_last_frame_s"] = float("nan") if since is None else since
     stale = [s for s in HANDS if h.stale[s]]
     waiting = [s for s in HANDS if h.waiting[s]]
-    problems = []
+    problems: Problems = []
     if stale:
         action = "outputs stopped" if h.stale_policy == "stop" else "outputs flagged"
         problems.append((WARN, f"stale glove(s): {', '.join(stale)} ({action})"))
     elif waiting:
         problems.append((WARN, f"no frame yet from: {', '.join(waiting)}"))
-    out.status.append(_status(f"{h.node_name}: staleness", problems, "both gloves live", stv, hw))
+    return _status(f"{h.node_name}: staleness", problems, "both gloves live", stv, _HW)
+
+
+def build_diagnostics(h: NodeHealth) -> DiagnosticArray:
+    """The node's ``DiagnosticArray`` for one snapshot (see the module docstring for the contents)."""
+    out = DiagnosticArray()
+    out.header.stamp = ns_to_stamp(max(0, h.stamp_ns))
+    out.status.extend([_inputs_status(h), _sync_status(h), _inference_status(h), _staleness_status(h)])
     return out
 
 

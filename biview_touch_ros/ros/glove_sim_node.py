@@ -8,11 +8,12 @@ subscriber just as from a real rig.
 
 Publishes (relative names, remappable):
 
-* ``left/taxels``, ``right/taxels``: ``sensor_msgs/Image`` 32FC1 1 x C raw readings (pre-serialized
-  CDR, published as bytes), or ``std_msgs/Float32MultiArray`` with ``input_type: float32_multiarray``,
-  or a raw glove's ADC counts in wiring order (``input_type: uint8_multiarray`` / ``uint16_multiarray``
-  / ``int16_multiarray``): the readings through the inverse of the calibration ``calibration_path``
-  names (:meth:`~biview_touch_ros.stream.glove_input.GloveCalibration.to_raw`), so an inference node with
+* ``left/taxels``, ``right/taxels``: the glove wire type ``input_type`` names
+  (:data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES`; :class:`SimTaxels` per kind): the 32FC1
+  1 x C Image of the raw readings (pre-serialized CDR, published as bytes), a MultiArray of the
+  readings, or a raw glove's ADC counts in wiring order (a ``needs_calibration`` type): the readings
+  through the inverse of the calibration ``calibration_path`` names
+  (:meth:`~biview_touch_ros.stream.glove_input.GloveCalibration.to_raw`), so an inference node with
   the same calibration sees the readings again (up to quantization, saturation and dead taxels);
 * ``left/force``, ``right/force`` (``publish_force``): calibrated newtons per taxel, Image;
 * ``left/wrist_pose``, ``right/wrist_pose`` (``publish_wrist``): ``geometry_msgs/PoseStamped``;
@@ -24,24 +25,81 @@ Publishes (relative names, remappable):
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from biview_touch_ros.ros import params as P
-from biview_touch_ros.ros.executable import add_ros_args, run_node
-from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, frame_to_multiarray, ns_to_stamp, raw_to_int_multiarray
+from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES, glove_message, ns_to_stamp
 from biview_touch_ros.ros.sim_source import SIDES, SimSession, SimulatedGloves
-from biview_touch_ros.stream.glove_input import RAW_DTYPES, is_integer_input, load_calibration
+from biview_touch_ros.stream.glove_input import GloveCalibration, load_calibration
+from biview_touch_ros.stream.wire_types import (
+    IMAGE_ROW,
+    IMAGE_WIRE,
+    MULTIARRAY,
+    WireType,
+    WireTypeError,
+    implementation,
+    wire_type,
+)
 
 _TOPIC = {"taxels": "taxels", "force": "force", "pose": "wrist_pose"}
+
+
+class SimTaxels:
+    """What the simulator publishes on its taxel topics for one wire type (implemented per kind).
+
+    Args:
+        wire: the wire type (``input_type`` parameter).
+        calibration: a raw glove's calibration (``needs_calibration`` types; ignored otherwise).
+
+    Raises:
+        WireTypeError: a wire type the simulator cannot publish, or a raw one without a calibration.
+    """
+
+    def __init__(self, wire: WireType, calibration: GloveCalibration | None) -> None:
+        self._make = implementation(_SIM_KINDS, wire, "glove_sim_node")
+        if wire.kind == IMAGE_ROW and wire != IMAGE_WIRE:
+            raise WireTypeError(f"glove_sim_node publishes the corpus's {IMAGE_WIRE.input_type} Images, not "
+                                f"input_type {wire.input_type} ({wire.ros_type})")
+        if wire.needs_calibration and calibration is None:
+            raise WireTypeError(f"glove_sim_node: input_type {wire.input_type} ({wire.ros_type}) publishes raw "
+                                "counts and needs a calibration (calibration_path)")
+        self.wire = wire
+        self.calibration = calibration if wire.needs_calibration else None
+        self.msg_class: type = INPUT_MSG_CLASSES[wire.input_type]
+        self._raw: dict[str, np.ndarray] = {}  # the session's counts per side (raw wire types)
+
+    def begin(self, session: SimSession) -> None:
+        """Prepare ``session`` (a raw glove's counts: the readings through the calibration's inverse)."""
+        cal = self.calibration
+        self._raw = {} if cal is None else {
+            side: cal.to_raw(session.taxels[side]).astype(self.wire.dtype) for side in SIDES}
+
+    def message(self, session: SimSession, stream: int, row: int) -> Any:
+        """The message (or pre-serialized CDR bytes) of taxel frame ``row`` of ``session.streams[stream]``."""
+        return self._make(self, session, stream, row)
+
+
+def _image_row(t: SimTaxels, s: SimSession, stream: int, row: int) -> Any:
+    return s.payloads[stream][row].tobytes()  # the corpus's pre-serialized Image
+
+
+def _multiarray(t: SimTaxels, s: SimSession, stream: int, row: int) -> Any:
+    side = s.streams[stream][0]
+    return glove_message(t._raw[side][row] if t.calibration is not None else s.taxels[side][row], t.wire)
+
+
+#: the simulator's taxel message of each wire kind (:data:`~biview_touch_ros.stream.wire_types.KINDS`)
+_SIM_KINDS: dict[str, Callable[[SimTaxels, SimSession, int, int], Any]] = {IMAGE_ROW: _image_row,
+                                                                           MULTIARRAY: _multiarray}
 
 
 class GloveSimNode(Node):
@@ -61,18 +119,15 @@ class GloveSimNode(Node):
         self.kinds = ("taxels",) + (("force",) if self.p["publish_force"] else ()) + (
             ("pose",) if self.p["publish_wrist"] else ())
         qos = P.make_qos(str(self.p["qos.profile"]), int(self.p["qos.depth"]))
-        self.input_type = str(self.p["input_type"])
-        self.multiarray = self.input_type == "float32_multiarray"
-        self.calibration = load_calibration(str(self.p["calibration_path"]), input_type=self.input_type,
-                                            layout=self.gloves.layout)
-        if not is_integer_input(self.input_type):
-            self.calibration = None
-        self._raw: dict[str, np.ndarray] = {}  # the session's counts per side (integer input types)
+        wire = wire_type(str(self.p["input_type"]))
+        calibration = load_calibration(str(self.p["calibration_path"]), input_type=wire.input_type,
+                                       layout=self.gloves.layout)
+        self.taxel_messages = SimTaxels(wire, calibration)
         self._pubs = {}
         for side in SIDES:
             for kind in self.kinds:
-                msg_type = PoseStamped if kind == "pose" else (
-                    INPUT_MSG_CLASSES[self.input_type] if kind == "taxels" else Image)
+                msg_type = {"pose": PoseStamped, "taxels": self.taxel_messages.msg_class}.get(
+                    kind, INPUT_MSG_CLASSES[IMAGE_WIRE.input_type])  # force: the corpus's Images
                 self._pubs[(side, kind)] = self.create_publisher(msg_type, f"{side}/{_TOPIC[kind]}", qos)
         self._gt_pub = self.create_publisher(JointState, "~/ground_truth", qos)
         latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -87,15 +142,13 @@ class GloveSimNode(Node):
         self.create_timer(1.0 / float(self.p["tick_hz"]), self._tick)
         self.get_logger().info(
             f"simulating {len(self.gloves.plans)} corpus session(s) of {self.p['corpus_config']} at "
-            f"{self.gloves.rate_hz:g} Hz ({INPUT_MSG_CLASSES[self.input_type].__name__}; "
+            f"{self.gloves.rate_hz:g} Hz ({self.taxel_messages.msg_class.__name__}; "
             f"streams: {', '.join(self.kinds)})"
         )
 
     def _begin(self, start_ns: int) -> None:
         self._session = self.gloves.session(self._k, start_ns, self.kinds)
-        if self.calibration is not None:
-            dtype = RAW_DTYPES[self.input_type]
-            self._raw = {side: self.calibration.to_raw(self._session.taxels[side]).astype(dtype) for side in SIDES}
+        self.taxel_messages.begin(self._session)
         self._cursor = 0
         self._k += 1
         self.sessions_played += 1
@@ -127,12 +180,8 @@ class GloveSimNode(Node):
     def _publish(self, s: SimSession, stream: int, row: int) -> None:
         side, kind = s.streams[stream]
         pub = self._pubs[(side, kind)]
-        if kind == "taxels" and self.multiarray:
-            pub.publish(frame_to_multiarray(s.taxels[side][row]))
-        elif kind == "taxels" and self.calibration is not None:
-            pub.publish(raw_to_int_multiarray(self._raw[side][row], self.input_type))
-        else:
-            pub.publish(s.payloads[stream][row].tobytes())
+        msg = self.taxel_messages.message(s, stream, row) if kind == "taxels" else s.payloads[stream][row].tobytes()
+        pub.publish(msg)
         self.published += 1
         if kind == "taxels":
             gt = JointState()
@@ -141,16 +190,3 @@ class GloveSimNode(Node):
             gt.position = [float(s.gt_phase[side][row]), float(s.gt_contact[side][row]), float(s.gt_force[side][row])]
             self._gt_pub.publish(gt)
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """``biview-touch sim-glove``: only ROS arguments (``--ros-args ...``)."""
-    add_ros_args(parser)
-
-
-def main(argv: argparse.Namespace | list[str] | None = None) -> int:
-    """Console script ``glove_sim_node``; returns the exit code (2: a bad parameter, task name or calibration)."""
-    return run_node("glove_sim_node", argv, GloveSimNode, refuse=(ValueError,))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,14 +1,14 @@
 """ROS message <-> numpy adapters for glove frames and predictions.
 
-Glove frames (one hand, one sample, C taxels in the layout's canonical order):
+Glove frames (one hand, one sample, C taxels in the layout's canonical order), one codec per kind of
+the wire types of :data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES` (:func:`decode_glove_message`,
+:func:`glove_message`):
 
-* ``sensor_msgs/msg/Image``: encoding ``32FC1``, height 1, width C, step 4*C, ``header.stamp`` =
-  sample time. Big-endian pixel data (``is_bigendian = 1``) is accepted and byte-swapped.
-* ``std_msgs/msg/Float32MultiArray``: C values after ``layout.data_offset``; headerless, so the
-  caller stamps it (the node uses the arrival time on its clock).
-* ``std_msgs/msg/UInt8MultiArray``, ``UInt16MultiArray``, ``Int16MultiArray`` (raw gloves): W raw
-  ADC counts in wiring order after ``layout.data_offset``, headerless too;
-  :func:`int_multiarray_to_raw` returns the counts, which a
+* the image row (``IMAGE_ROW``): an Image with encoding ``32FC1``, height 1, width C, step 4*C,
+  ``header.stamp`` = sample time. Big-endian pixel data (``is_bigendian = 1``) is accepted and byte-swapped.
+* a MultiArray (``MULTIARRAY``): C readings after ``layout.data_offset``; headerless, so the caller
+  stamps it (the node uses the arrival time on its clock). A raw glove's (``needs_calibration``): W
+  raw ADC counts in wiring order instead; :func:`int_multiarray_to_raw` returns the counts, which a
   :class:`~biview_touch_ros.stream.glove_input.GloveCalibration` turns into a (C,) frame.
 
 Decoding never trusts the sender: a frame with the wrong encoding, shape or width, a truncated
@@ -17,7 +17,8 @@ payload or a NaN/inf value raises :class:`FrameError`, whose ``reason`` is one o
 ``windows`` share) so drops are counted per reason.
 
 The node's input type (``input_type`` parameter) and the ROS type names it expects on the glove
-topics: :data:`INPUT_MSG_TYPES`; :func:`type_mismatches` names the publishers of any other type
+topics: :data:`INPUT_MSG_TYPES` (their rclpy classes: :data:`INPUT_MSG_CLASSES`);
+:func:`type_mismatches` names the publishers of any other type
 (their messages never reach the node: DDS does not match them).
 
 Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped values:
@@ -27,33 +28,49 @@ Predictions go out as ``sensor_msgs/msg/JointState`` used as named, stamped valu
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import importlib
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float32MultiArray, Int16MultiArray, MultiArrayDimension, UInt8MultiArray, UInt16MultiArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import MultiArrayDimension
 
 from biview_touch_ros.core.frame_faults import FrameError
-from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES, RAW_DTYPES
+from biview_touch_ros.stream.wire_types import (
+    IMAGE_ROW,
+    IMAGE_WIRE,
+    INTEGER_INPUT_TYPES,
+    MULTIARRAY,
+    RAW_DTYPES,
+    WIRE_TYPES,
+    WireType,
+    WireTypeError,
+    implementation,
+    wire_type,
+)
 
 NS_PER_S = 1_000_000_000
-IMAGE_ENCODING = "32FC1"
+IMAGE_ENCODING = IMAGE_WIRE.encoding
 # appended after the model's values in every ~/prediction message: 1.0 while that glove is stale
 STATUS_NAMES = ("status/left_stale", "status/right_stale")
 
 
+def message_class(wire: WireType) -> type:
+    """The rclpy message class of ``wire`` (from its package's ``msg`` module)."""
+    return getattr(importlib.import_module(f"{wire.package}.msg"), wire.message_name)
+
+
 #: ``input_type`` parameter -> the ROS type name of the glove messages it subscribes
-INPUT_MSG_TYPES = {"image": "sensor_msgs/msg/Image", "float32_multiarray": "std_msgs/msg/Float32MultiArray",
-                   **INTEGER_INPUT_TYPES}
+INPUT_MSG_TYPES: dict[str, str] = {k: w.ros_type for k, w in WIRE_TYPES.items()}
 #: ``input_type`` -> the rclpy message class of the glove messages
-INPUT_MSG_CLASSES: dict[str, type] = {"image": Image, "float32_multiarray": Float32MultiArray,
-                                      "uint8_multiarray": UInt8MultiArray, "uint16_multiarray": UInt16MultiArray,
-                                      "int16_multiarray": Int16MultiArray}
-#: integer message class -> its ``input_type``
-_INT_INPUT_OF: dict[type, str] = {UInt8MultiArray: "uint8_multiarray", UInt16MultiArray: "uint16_multiarray",
-                                  Int16MultiArray: "int16_multiarray"}
+INPUT_MSG_CLASSES: dict[str, type] = {k: message_class(w) for k, w in WIRE_TYPES.items()}
+#: rclpy message class -> its wire type
+_WIRE_OF_CLASS: dict[type, WireType] = {INPUT_MSG_CLASSES[k]: w for k, w in WIRE_TYPES.items()}
+_IMAGE = INPUT_MSG_CLASSES[IMAGE_WIRE.input_type]
+#: the MultiArray of readings :func:`frame_to_multiarray` builds by default
+_READINGS_MULTIARRAY = next(w for w in WIRE_TYPES.values() if w.kind == MULTIARRAY and not w.needs_calibration)
 
 
 # ----------------------------------------------------------------------------- time
@@ -72,7 +89,7 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
 
 
-def image_stamp_ns(msg: Image, what: str = "frame") -> int:
+def image_stamp_ns(msg: Any, what: str = "frame") -> int:
     """An Image's ``header.stamp`` in ns.
 
     Raises:
@@ -133,7 +150,7 @@ def _check_finite(frame: np.ndarray, what: str) -> np.ndarray:
     return frame
 
 
-def image_to_frame(msg: Image, num_taxels: int, what: str = "frame") -> np.ndarray:
+def image_to_frame(msg: Any, num_taxels: int, what: str = "frame") -> np.ndarray:
     """Decode one 32FC1 1 x C Image into a (C,) float32 frame (a copy, native byte order).
 
     Args:
@@ -167,7 +184,7 @@ def image_to_frame(msg: Image, num_taxels: int, what: str = "frame") -> np.ndarr
     return _check_finite(frame, what)
 
 
-def multiarray_to_frame(msg: Float32MultiArray, num_taxels: int, what: str = "frame") -> np.ndarray:
+def multiarray_to_frame(msg: Any, num_taxels: int, what: str = "frame") -> np.ndarray:
     """Decode one Float32MultiArray (C values after ``layout.data_offset``) into a (C,) float32 frame.
 
     Raises:
@@ -184,24 +201,23 @@ def multiarray_to_frame(msg: Float32MultiArray, num_taxels: int, what: str = "fr
     return _check_finite(frame, what)
 
 
-def int_multiarray_to_raw(msg: UInt8MultiArray | UInt16MultiArray | Int16MultiArray, expected_width: int,
-                          what: str = "frame") -> np.ndarray:
+def int_multiarray_to_raw(msg: Any, expected_width: int, what: str = "frame") -> np.ndarray:
     """Decode one raw integer glove message (W counts after ``layout.data_offset``) into (W,) counts.
 
     Args:
-        msg: a UInt8MultiArray, UInt16MultiArray or Int16MultiArray.
+        msg: a message of a raw-count wire type (``needs_calibration``).
         expected_width: W, the calibration's ``wiring_width``.
         what: a name for the source (topic) used in error messages.
 
     Returns:
-        (W,) counts in wiring order, the message's integer dtype (uint8 / uint16 / int16), a copy.
+        (W,) counts in wiring order, the wire type's integer dtype, a copy.
 
     Raises:
         FrameError: ``wrong_width`` (another count, or ``data_offset`` beyond the data), ``undecodable``
             (not an integer glove message, data that are not integers of its type).
     """
-    input_type = _INT_INPUT_OF.get(type(msg))
-    if input_type is None:
+    wire = _WIRE_OF_CLASS.get(type(msg))
+    if wire is None or not wire.needs_calibration:
         raise FrameError("undecodable", f"{what}: a {type(msg).__name__} is not a raw integer glove message "
                                         f"(expected one of {', '.join(INTEGER_INPUT_TYPES.values())})")
     offset = int(msg.layout.data_offset)
@@ -213,7 +229,7 @@ def int_multiarray_to_raw(msg: UInt8MultiArray | UInt16MultiArray | Int16MultiAr
     if n != expected_width:
         raise FrameError("wrong_width", f"{what}: array holds {n} counts after data_offset {offset}, expected "
                                         f"{expected_width} (the calibration's wiring_width)")
-    dtype = RAW_DTYPES[input_type]
+    dtype = wire.dtype
     try:
         raw = np.asarray(msg.data, dtype=dtype)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -221,15 +237,59 @@ def int_multiarray_to_raw(msg: UInt8MultiArray | UInt16MultiArray | Int16MultiAr
     return raw[offset:].copy()
 
 
+def _decode_image_row(msg: Any, wire: WireType, width: int, what: str) -> tuple[np.ndarray, int | None]:
+    if wire.dtype != np.float32 or wire.encoding != IMAGE_ENCODING:
+        raise WireTypeError(f"ros.messages decodes {IMAGE_ENCODING} float32 Images only, not the {wire.encoding} "
+                            f"{wire.dtype} Images of input_type {wire.input_type} ({wire.ros_type})")
+    return image_to_frame(msg, width, what), image_stamp_ns(msg, what)
+
+
+def _decode_multiarray(msg: Any, wire: WireType, width: int, what: str) -> tuple[np.ndarray, int | None]:
+    if wire.needs_calibration:
+        return int_multiarray_to_raw(msg, width, what), None
+    return multiarray_to_frame(msg, width, what), None
+
+
+#: the decoder of each wire kind (:data:`~biview_touch_ros.stream.wire_types.KINDS`)
+GLOVE_DECODERS: dict[str, Callable[[Any, WireType, int, str], tuple[np.ndarray, int | None]]] = {
+    IMAGE_ROW: _decode_image_row,
+    MULTIARRAY: _decode_multiarray,
+}
+
+
+def decode_glove_message(msg: Any, wire: WireType, width: int, what: str = "frame") -> tuple[np.ndarray, int | None]:
+    """Decode one glove message of ``wire`` (a registry wire type).
+
+    Args:
+        msg: the received message (``wire``'s rclpy class).
+        wire: the subscribed wire type (:func:`~biview_touch_ros.stream.wire_types.wire_type`).
+        width: values expected: C readings, or W counts (the calibration's ``wiring_width``) for a raw glove.
+        what: a name for the source (topic) used in error messages.
+
+    Returns:
+        ``(values, stamp_ns)``: (C,) float32 readings or, ``wire.needs_calibration``, (W,) raw counts of
+        ``wire.dtype``; the header stamp (``wire.stamped``) or None (the caller stamps it on arrival).
+
+    Raises:
+        FrameError: a message of another type, or one that does not decode (its drop reason).
+        WireTypeError: a wire type this module has no decoder for.
+    """
+    decoder = implementation(GLOVE_DECODERS, wire, "ros.messages")
+    if type(msg) is not (INPUT_MSG_CLASSES.get(wire.input_type) or message_class(wire)):
+        raise FrameError("undecodable", f"{what}: a {type(msg).__name__} is not a {wire.ros_type} "
+                                        f"(input_type {wire.input_type})")
+    return decoder(msg, wire, width, what)
+
+
 # ----------------------------------------------------------------------------- frames out
 
 
-def frame_to_image(frame: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
+def frame_to_image(frame: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
     """(C,) frame -> 32FC1 1 x C Image stamped ``stamp_ns`` (little-endian data)."""
     f = np.ascontiguousarray(frame, dtype="<f4")
     if f.ndim != 1:
         raise ValueError(f"frame_to_image: expected a (C,) frame, got shape {f.shape}")
-    msg = Image()
+    msg = _IMAGE()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
     msg.height = 1
@@ -241,14 +301,18 @@ def frame_to_image(frame: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
     return msg
 
 
-def frame_to_multiarray(frame: np.ndarray, label: str = "taxels") -> Float32MultiArray:
-    """(C,) frame -> Float32MultiArray with one dimension named ``label``."""
+def frame_to_multiarray(frame: np.ndarray, label: str = "taxels", input_type: str = "") -> Any:
+    """(C,) frame -> the readings MultiArray of ``input_type`` (default: the first such wire type, float32) with
+    one dimension named ``label``."""
     f = np.ascontiguousarray(frame, dtype=np.float32)
     if f.ndim != 1:
         raise ValueError(f"frame_to_multiarray: expected a (C,) frame, got shape {f.shape}")
-    msg = Float32MultiArray()
+    wire = wire_type(input_type) if input_type else _READINGS_MULTIARRAY
+    if wire.kind != MULTIARRAY or wire.needs_calibration:
+        raise ValueError(f"frame_to_multiarray: {wire.input_type} ({wire.ros_type}) is not a MultiArray of readings")
+    msg = INPUT_MSG_CLASSES[wire.input_type]()
     msg.layout.dim = [MultiArrayDimension(label=label, size=int(f.shape[0]), stride=int(f.shape[0]))]
-    msg.data = f
+    msg.data = f.astype(wire.dtype, copy=False)
     return msg
 
 
@@ -269,9 +333,40 @@ def raw_to_int_multiarray(counts: np.ndarray, input_type: str, label: str = "tax
         raise ValueError(f"raw_to_int_multiarray: counts in [{int(c.min())}, {int(c.max())}] do not fit {dtype}")
     msg = INPUT_MSG_CLASSES[input_type]()
     msg.layout.dim = [MultiArrayDimension(label=label, size=int(c.size), stride=int(c.size))]
-    data = np.ascontiguousarray(c, dtype=dtype)
-    msg.data = data.tobytes() if input_type == "uint8_multiarray" else data
+    msg.data = np.ascontiguousarray(c, dtype=dtype)
     return msg
+
+
+def _encode_image_row(values: np.ndarray, wire: WireType, stamp_ns: int, frame_id: str) -> Any:
+    if wire.dtype != np.float32 or wire.encoding != IMAGE_ENCODING:
+        raise WireTypeError(f"ros.messages encodes {IMAGE_ENCODING} float32 Images only, not the {wire.encoding} "
+                            f"{wire.dtype} Images of input_type {wire.input_type} ({wire.ros_type})")
+    return frame_to_image(values, stamp_ns, frame_id)
+
+
+def _encode_multiarray(values: np.ndarray, wire: WireType, stamp_ns: int, frame_id: str) -> Any:
+    if wire.needs_calibration:
+        return raw_to_int_multiarray(values, wire.input_type)
+    return frame_to_multiarray(values, input_type=wire.input_type)
+
+
+#: the encoder of each wire kind (:data:`~biview_touch_ros.stream.wire_types.KINDS`)
+GLOVE_ENCODERS: dict[str, Callable[[np.ndarray, WireType, int, str], Any]] = {
+    IMAGE_ROW: _encode_image_row,
+    MULTIARRAY: _encode_multiarray,
+}
+
+
+def glove_message(values: np.ndarray, wire: WireType, stamp_ns: int = 0, frame_id: str = "") -> Any:
+    """The glove message of ``wire`` carrying ``values``: (C,) readings, or (W,) counts for a raw glove.
+
+    ``stamp_ns`` and ``frame_id`` go into the header of a stamped type (ignored for a headerless one).
+
+    Raises:
+        ValueError: values of the wrong shape or range (:func:`frame_to_image`, :func:`raw_to_int_multiarray`).
+        WireTypeError: a wire type this module has no encoder for.
+    """
+    return implementation(GLOVE_ENCODERS, wire, "ros.messages")(values, wire, stamp_ns, frame_id)
 
 
 # ----------------------------------------------------------------------------- predictions

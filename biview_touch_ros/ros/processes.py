@@ -21,9 +21,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 MODULES = {
-    "inference_node": "biview_touch_ros.ros.inference_node",
-    "glove_sim_node": "biview_touch_ros.ros.glove_sim_node",
-    "bag_player": "biview_touch_ros.ros.bag_player",
+    "inference_node": "biview_touch_ros.commands.node",
+    "glove_sim_node": "biview_touch_ros.commands.sim_glove",
+    "bag_player": "biview_touch_ros.commands.play",
 }
 # Fast DDS maps domain d to UDP ports 7400 + 250 d + ...; ids above 232 overflow the port range
 MAX_DOMAIN_ID = 232

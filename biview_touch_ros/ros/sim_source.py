@@ -47,7 +47,7 @@ class SimSession:
         streams: ``[(side, kind), ...]`` with kind in :data:`KINDS`.
         payloads: per stream (N, L) uint8 raw CDR messages (Image / PoseStamped).
         stamps_ns: per stream (N,) live header stamps.
-        taxels: per side (N, C) float32 raw readings (for Float32MultiArray output).
+        taxels: per side (N, C) float32 raw readings (for the MultiArray wire types).
         gt_phase, gt_contact: per side (N,) int phase index / 0-1 contact, -1 before frame T - 1.
         gt_force: per side (N,) total hand force (N) per frame.
     """

@@ -93,21 +93,40 @@ def save_checkpoint(
     """
     if frame_rate_hz is not None:
         frame_rate_hz = _check_rate(frame_rate_hz, f"save_checkpoint({path})")
-    ref_blob = None
-    if reference is not None:
-        if heads is None:
-            raise ValueError(f"save_checkpoint({path}): a reference window needs readout heads (its outputs are "
-                             "the heads' probabilities)")
-        ref_blob = reference.to_blob()
-        try:
-            reference_from_blob(ref_blob, model.cfg.window, layout.num_taxels, len(model.cfg.heads.horizons_ms))
-        except ValueError as exc:
-            raise ValueError(f"save_checkpoint({path}): {exc}") from None
+    ref_blob = None if reference is None else _reference_blob(path, model, layout, heads, reference)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
+    blob = _checkpoint_blob(model, layout, heads, provenance)
+    if frame_rate_hz is not None:
+        blob["frame_rate_hz"] = frame_rate_hz
+    if ref_blob is not None:
+        blob["reference"] = ref_blob
+    tmp = p.with_name(p.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, p)
+    return p
+
+
+def _reference_blob(path: str | os.PathLike, model: torch.nn.Module, layout: HandLayout,
+                    heads: torch.nn.Module | None, reference: Reference) -> dict[str, Any]:
+    """The ``reference`` entry of a checkpoint being saved, validated against the model it belongs to."""
+    if heads is None:
+        raise ValueError(f"save_checkpoint({path}): a reference window needs readout heads (its outputs are "
+                         "the heads' probabilities)")
+    ref_blob = reference.to_blob()
+    try:
+        reference_from_blob(ref_blob, model.cfg.window, layout.num_taxels, len(model.cfg.heads.horizons_ms))
+    except ValueError as exc:
+        raise ValueError(f"save_checkpoint({path}): {exc}") from None
+    return ref_blob
+
+
+def _checkpoint_blob(model: torch.nn.Module, layout: HandLayout, heads: torch.nn.Module | None,
+                     provenance: dict[str, Any] | None) -> dict[str, Any]:
+    """Format, model config, layout, weights, heads and provenance (the file layout of the module docstring)."""
     prov = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     prov.update(provenance or {})
-    blob = {
+    return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "model_config": model.cfg.to_dict(),
@@ -126,14 +145,6 @@ def save_checkpoint(
         },
         "provenance": prov,
     }
-    if frame_rate_hz is not None:
-        blob["frame_rate_hz"] = frame_rate_hz
-    if ref_blob is not None:
-        blob["reference"] = ref_blob
-    tmp = p.with_name(p.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, p)
-    return p
 
 
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:

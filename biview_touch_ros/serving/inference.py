@@ -19,7 +19,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,13 +27,13 @@ import torch
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.resources import model_path
 from biview_touch_ros.core.vocab import PHASE_CLASSES, WRIST_CLASSES
-from biview_touch_ros.serving.checkpoint import Checkpoint, build_heads, build_model, load_checkpoint
+from biview_touch_ros.serving.checkpoint import Checkpoint, load_checkpoint
+from biview_touch_ros.serving.export_format import SIDECAR, load_export
 from biview_touch_ros.serving.frozen import OUTPUT_NAMES, FrozenBiView
-
-if TYPE_CHECKING:
-    from biview_touch_ros.serving.reference import Reference
-    from biview_touch_ros.serving.runtime_settings import RuntimeSettings
-    from biview_touch_ros.serving.runtimes import Runtime, RuntimeCheck, Selection
+from biview_touch_ros.serving.frozen_checkpoint import checkpoint_reference, frozen_from_checkpoint
+from biview_touch_ros.serving.reference import Reference
+from biview_touch_ros.serving.runtime_settings import RuntimeSettings
+from biview_touch_ros.serving.runtimes import Runtime, RuntimeCheck, Selection, TorchRuntime, prepare_runtime
 
 log = logging.getLogger("biview_touch.inference")
 
@@ -44,27 +44,6 @@ _DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bf
 
 class InputError(ValueError):
     """A window handed to the Predictor has the wrong shape, dtype or non-finite values."""
-
-
-def frozen_from_checkpoint(ckpt: Checkpoint, layout: HandLayout | None = None) -> FrozenBiView:
-    """The checkpoint's backbone + readout heads as one :class:`FrozenBiView` (CPU, fp32, eval).
-
-    Raises:
-        CheckpointError: a layout mismatch, weights that do not fit, no readout heads.
-    """
-    lay = layout or HandLayout.default()
-    return FrozenBiView(build_model(ckpt, lay), build_heads(ckpt))
-
-
-def checkpoint_reference(ckpt: Checkpoint, frozen: FrozenBiView) -> Reference:
-    """The checkpoint's stored reference window, else one derived from its input statistics (logged)."""
-    from biview_touch_ros.serving.reference import derived_reference
-
-    if ckpt.reference is not None:
-        return ckpt.reference
-    ref = derived_reference(frozen)
-    log.info("%s has no reference window; using one %s", ckpt.path, ref.source)
-    return ref
 
 
 def resolve_dtype(dtype: str | torch.dtype) -> torch.dtype:
@@ -197,8 +176,6 @@ class Predictor:
     ) -> None:
         """Eager torch (``dtype`` float32 or bfloat16 autocast) unless ``runtime`` is given (then
         ``dtype`` is the runtime's); see :meth:`from_checkpoint` for the other runtimes."""
-        from biview_touch_ros.serving.runtimes import TorchRuntime
-
         device = torch.device(device)
         self.model = model.to(device).eval()
         self.heads = heads.to(device).eval()
@@ -277,12 +254,8 @@ class Predictor:
             RuntimeCheckError: the runtime's outputs differ from eager fp32 on the reference window
                 beyond its tolerance (never a silent fallback). RuntimeBuildError: it cannot run here.
         """
-        from biview_touch_ros.serving.runtimes import prepare_runtime
-
         p = model_path(DEFAULT_CHECKPOINT) if path is None or str(path) == "" else Path(path)
         if p.is_dir():
-            from biview_touch_ros.serving.export import SIDECAR
-
             if (p / SIDECAR).is_file():
                 return cls.from_export(p, dtype=dtype, layout=layout, runtime=runtime, threads=threads,
                                        settings=settings)
@@ -315,8 +288,6 @@ class Predictor:
             CheckpointError: (``ExportError``) a bad directory, sidecar or layout; RuntimeCheckError:
                 the model disagrees with its reference outputs beyond the tolerance.
         """
-        from biview_touch_ros.serving.export import load_export
-
         lay = layout or HandLayout.default()
         exported = load_export(path, lay)
         sel = exported.prepare(dtype=dtype, runtime=runtime, threads=threads, settings=settings)

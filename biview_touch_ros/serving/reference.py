@@ -17,25 +17,16 @@ In a checkpoint file (key ``reference``, written by ``probe --export`` and by
 
 A checkpoint without one (older files) gets a deterministic window derived from its input
 statistics at load time (:func:`derived_reference`, logged as such): ``mean + std * z`` per taxel,
-z standard normal from a fixed seed.
-
-``biview-touch reference CKPT [--cache DIR [--index N]] [--out FILE]`` embeds a reference into an
-existing checkpoint (weights and everything else unchanged); from a window cache the default window
-is the least saturated one of 64 validation windows (:func:`default_window_index`), where a
-numerical error shows most in the probabilities.
+z standard normal from a fixed seed. From a window cache the default window is the least saturated
+one of 64 validation windows (:func:`default_window_index`), where a numerical error shows most in
+the probabilities; :mod:`biview_touch_ros.serving.reference_embedding` writes one into a checkpoint.
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime as _dt
-import logging
 import math
-import os
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -47,10 +38,8 @@ from biview_touch_ros.serving.frozen import OUTPUT_NAMES, output_shapes
 if TYPE_CHECKING:
     from biview_touch_ros.serving.frozen import FrozenBiView
 
-__all__ = ["REFERENCE_SEED", "REFERENCE_VERSION", "Reference", "compute_reference", "derived_reference",
-           "embed_reference", "reference_from_blob"]
-
-log = logging.getLogger("biview_touch.reference")
+__all__ = ["REFERENCE_POOL", "REFERENCE_SEED", "REFERENCE_VERSION", "Reference", "compute_reference",
+           "default_window_index", "derived_reference", "max_abs_diff", "output_sensitivity", "reference_from_blob"]
 
 REFERENCE_VERSION = 1
 #: seed of the derived reference window's standard-normal draws (left: this seed, right: seed + 1)
@@ -197,7 +186,7 @@ def max_abs_diff(outputs: Mapping[str, Tensor], reference: Reference) -> dict[st
     return diffs
 
 
-# ---------------------------------------------------------------------------------------- embedding
+# ---------------------------------------------------------------------------------------- window choice
 #: validation windows (evenly spaced) the default reference window is chosen among
 REFERENCE_POOL = 64
 
@@ -232,74 +221,3 @@ def default_window_index(cache: Any, frozen: FrozenBiView) -> int:
     right = torch.from_numpy(np.array(cache.right[pool], dtype=np.float32))
     outputs = dict(zip(OUTPUT_NAMES, frozen.eager_fp32(left, right), strict=True))
     return int(pool[int(torch.argmax(output_sensitivity(outputs)))])
-
-
-def embed_reference(path: str | os.PathLike, out: str | os.PathLike | None = None, *,
-                    cache: str | os.PathLike | None = None, index: int | None = None) -> Reference:
-    """Embed a reference window into an existing checkpoint (weights and every other entry unchanged).
-
-    Args:
-        path: the checkpoint (with readout heads).
-        out: where to write (default: ``path`` itself, atomically).
-        cache: a window cache to take the window from (default: the derived window).
-        index: the cache window (default: :func:`default_window_index`).
-
-    Raises:
-        CheckpointError: the checkpoint cannot be used; ValueError: a bad cache window.
-    """
-    from biview_touch_ros.serving.checkpoint import CheckpointError, load_checkpoint
-    from biview_touch_ros.serving.inference import frozen_from_checkpoint
-
-    p = Path(path)
-    ckpt = load_checkpoint(p)
-    frozen = frozen_from_checkpoint(ckpt)
-    if cache is None:
-        ref = derived_reference(frozen)
-        ref = Reference(ref.left, ref.right, ref.outputs, ref.source, stored=True, torch_version=ref.torch_version)
-    else:
-        from biview_touch_ros.data.cache_reader import WindowCache
-
-        wc = WindowCache(cache)
-        if index is None:
-            index = default_window_index(wc, frozen)
-        if not 0 <= index < len(wc):
-            raise ValueError(f"--index {index} is outside the cache {wc.path} (0..{len(wc) - 1})")
-        ref = compute_reference(frozen, wc.left[index], wc.right[index], f"window {index} of cache {wc.path}")
-    blob = torch.load(p, map_location="cpu", weights_only=True)
-    blob["reference"] = ref.to_blob()
-    blob["reference"]["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    dest = Path(out) if out is not None else p
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, dest)
-    back = load_checkpoint(dest)  # the file reads back with a valid reference
-    if back.reference is None:
-        raise CheckpointError(f"{dest}: the reference did not survive the round trip")
-    return back.reference
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``biview-touch reference``."""
-    parser.add_argument("checkpoint", help="checkpoint with readout heads (e.g. models/biview_small.pt)")
-    parser.add_argument("--cache", default=None, help="window cache to take the window from (default: a window "
-                        "derived from the checkpoint's input statistics)")
-    parser.add_argument("--index", type=int, default=None, help="window of --cache (default: the "
-                        "validation window whose outputs are least saturated, among 64)")
-    parser.add_argument("--out", default=None, help="write here instead of replacing the checkpoint")
-
-
-def main(args: argparse.Namespace) -> int:
-    """``biview-touch reference``; returns the exit code."""
-    from biview_touch_ros.data.cache_format import WindowsError
-    from biview_touch_ros.serving.checkpoint import CheckpointError
-
-    try:
-        ref = embed_reference(args.checkpoint, args.out, cache=args.cache, index=args.index)
-    except (CheckpointError, WindowsError, ValueError, FileNotFoundError) as exc:
-        print(f"biview-touch reference: {exc}", file=sys.stderr)
-        return 2
-    print(f"reference embedded into {args.out or args.checkpoint}: {ref.source}")
-    for name in OUTPUT_NAMES:
-        print(f"  {name}: {[round(v, 6) for v in ref.outputs[name].flatten().tolist()]}")
-    return 0

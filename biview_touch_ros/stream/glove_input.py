@@ -1,12 +1,14 @@
 """Raw integer glove input: ADC counts in wiring order -> the model's input units in canonical order.
 
-Public glove drivers publish raw ADC counts as ``std_msgs/UInt8MultiArray``, ``UInt16MultiArray``
-(or ``Int16MultiArray``) in the order the taxels are wired, headerless. :data:`INTEGER_INPUT_TYPES`
-names them (``input_type`` -> ROS type); such a frame is stamped on arrival, like
-``float32_multiarray``, and converted by a :class:`GloveCalibration` read from a calibration YAML
-(``GloveCalibration.load(path)``; a shipped example: ``config/calibration_example.yaml``). The same
-code converts frames in the node (``calibration_path`` parameter), ``replay`` and ``windows``
-(``--calibration FILE``, else the ``calibration_path`` of the node parameters they read).
+Public glove drivers publish raw ADC counts as integer MultiArrays in the order the taxels are
+wired, headerless: the wire types with ``needs_calibration`` in
+:data:`~biview_touch_ros.stream.wire_types.WIRE_TYPES` (:data:`INTEGER_INPUT_TYPES`: ``input_type`` ->
+ROS type, re-exported here). Such a frame is stamped on arrival and converted by a
+:class:`GloveCalibration` read from a calibration YAML (``GloveCalibration.load(path)``; a shipped
+example: ``config/calibration_example.yaml``). The same code converts frames in the node
+(``calibration_path`` parameter), ``replay`` and ``windows`` (``--calibration FILE``, else the
+``calibration_path`` of the node parameters they read:
+:func:`~biview_touch_ros.stream.calibration_lookup.offline_calibration`).
 No ROS import here.
 
 The calibration file (every key declared in :attr:`GloveCalibration.TABLE`; errors name the file,
@@ -63,34 +65,18 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from biview_touch_ros.core.schema import ConfigError, Field, Settings, check, fail
+from biview_touch_ros.stream.wire_types import INTEGER_INPUT_TYPES, RAW_DTYPES, is_integer_input
 
 if TYPE_CHECKING:
     from biview_touch_ros.core.layout import HandLayout
 
-__all__ = ["INTEGER_INPUT_TYPES", "INTEGER_MSG_TYPES", "RAW_DTYPES", "GloveCalibration", "is_integer_input",
-           "layout_index_map", "load_calibration", "offline_calibration"]
-
-#: ``input_type`` of a raw integer glove -> the ROS type name of its messages
-INTEGER_INPUT_TYPES: dict[str, str] = {
-    "uint8_multiarray": "std_msgs/msg/UInt8MultiArray",
-    "uint16_multiarray": "std_msgs/msg/UInt16MultiArray",
-    "int16_multiarray": "std_msgs/msg/Int16MultiArray",
-}
-#: ROS type name -> ``input_type`` (bag topics of these types are raw counts)
-INTEGER_MSG_TYPES: dict[str, str] = {v: k for k, v in INTEGER_INPUT_TYPES.items()}
-#: ``input_type`` -> the numpy dtype of its counts
-RAW_DTYPES: dict[str, np.dtype] = {"uint8_multiarray": np.dtype(np.uint8), "uint16_multiarray": np.dtype(np.uint16),
-                                   "int16_multiarray": np.dtype(np.int16)}
+__all__ = ["INTEGER_INPUT_TYPES", "RAW_DTYPES", "GloveCalibration", "is_integer_input", "layout_index_map",
+           "load_calibration"]
 
 MAX_TAXELS = 1_000_000
 #: the per-taxel keys: one number (every taxel) or a list of C numbers
 PER_TAXEL: tuple[tuple[str, ...], ...] = (("linear", "offset"), ("linear", "gain"), ("power_law", "a"),
                                           ("power_law", "b"), ("power_law", "c"), ("saturation",))
-
-
-def is_integer_input(input_type: str) -> bool:
-    """Whether ``input_type`` carries raw integer counts (and so needs a calibration)."""
-    return input_type in INTEGER_INPUT_TYPES
 
 
 def _per_taxel(item: Field, doc: str, nullable: bool = False) -> Field:
@@ -473,31 +459,3 @@ def load_calibration(path: str | os.PathLike | None, *, input_type: str | None =
     except (ConfigError, FileNotFoundError) as exc:
         raise ConfigError(f"{option}: {exc}") from None
     return cal
-
-
-def offline_calibration(path: str | os.PathLike | None, node_config: str | os.PathLike | None = None,
-                        layout: HandLayout | None = None) -> GloveCalibration | None:
-    """The calibration of ``replay`` / ``windows``: ``--calibration FILE``, else the node's ``calibration_path``.
-
-    Args:
-        path: the ``--calibration`` option (None / ``""``: not given).
-        node_config: the node parameter file the tool reads (None: the shipped ``config/node.yaml``);
-            its ``inference_node`` ``calibration_path`` is used when ``path`` is not given, so one file
-            serves node, replay and window cache.
-        layout: checked against (:meth:`GloveCalibration.check_layout`).
-
-    Returns:
-        the calibration, or None when neither names one (raw topics in a bag are then refused).
-
-    Raises:
-        ConfigError: an invalid or missing file (naming it, the key path and the option it came from).
-    """
-    if path not in (None, ""):
-        return load_calibration(path, layout=layout, option="--calibration")
-    from biview_touch_ros.stream.settings import INFERENCE_NODE, NodeSettings
-
-    node = NodeSettings.load(node_config)
-    if getattr(node, INFERENCE_NODE) is None:
-        return None
-    from_node = str(node.parameters(INFERENCE_NODE).get("calibration_path", ""))
-    return load_calibration(from_node, layout=layout, option=f"calibration_path of {node.source}")

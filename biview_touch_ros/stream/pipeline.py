@@ -358,6 +358,7 @@ class StreamPipeline:
     """Glove frames (per side, stamped) -> synchronized pairs -> rolling windows -> :class:`WindowJob`.
 
     Not thread-safe: call it from one thread (the node's executor thread, or an offline loop).
+    Everything after ``stride`` is a keyword (the settings' one way in: :meth:`from_settings`).
 
     Args:
         num_taxels: C.
@@ -400,6 +401,7 @@ class StreamPipeline:
         num_taxels: int,
         window: int,
         stride: int,
+        *,
         slop_ns: int,
         queue_size: int = DEFAULT_QUEUE_SIZE,
         regression_tolerance_ns: int = DEFAULT_REGRESSION_TOLERANCE_NS,
@@ -467,9 +469,10 @@ class StreamPipeline:
         if settings.resample and model_rate_hz is None:
             raise ValueError("StreamPipeline.from_settings: resample is on but no model_rate_hz was given "
                              "(the rate to resample the gloves to)")
-        return cls(num_taxels, settings.window, settings.stride, settings.slop_ns,
-                   settings.queue_size if queue_size is None else queue_size, settings.regression_tolerance_ns,
-                   settings.stale_gap_ns, keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
+        return cls(num_taxels, settings.window, settings.stride, slop_ns=settings.slop_ns,
+                   queue_size=settings.queue_size if queue_size is None else queue_size,
+                   regression_tolerance_ns=settings.regression_tolerance_ns, stale_gap_ns=settings.stale_gap_ns,
+                   keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
                    outlier_confirm_frames=settings.outlier_confirm_frames,
                    resample_hz=model_rate_hz if settings.resample else None, min_spacing_ns=settings.min_spacing_ns)
 

@@ -31,7 +31,7 @@ from typing import Any, ClassVar
 
 from biview_touch_ros.core.schema import ConfigError, Field, Settings
 from biview_touch_ros.core.vocab import COMPUTE_DTYPES
-from biview_touch_ros.stream.glove_input import INTEGER_INPUT_TYPES
+from biview_touch_ros.stream.wire_types import INTEGER_INPUT_TYPES
 
 __all__ = [
     "DTYPES", "GLOVE_SIM_NODE", "INFERENCE_NODE", "INPUT_TYPES", "NODE_TABLES", "QOS_PROFILES", "STALE_POLICIES",

@@ -111,22 +111,8 @@ class RollingWindow:
         return self._buf
 
     # ------------------------------------------------------------------ writing
-    def push(self, frame: np.ndarray, stamp_ns: int) -> bool:
-        """Append one frame; True when a new window is due.
-
-        Args:
-            frame: (C,) values of one frame, any real dtype castable to the window dtype.
-            stamp_ns: frame time, integer nanoseconds, increasing.
-
-        Returns:
-            True when the window is full and S frames arrived since the last due window (the first
-            window is due as soon as the ring is full). False otherwise, including after an automatic
-            reset (see the module docstring) and for a frame whose stamp equals the previous one
-            (ignored and counted in :attr:`duplicates`).
-
-        Raises:
-            ValueError: wrong frame shape / dtype, non-finite values, or a non-integer stamp.
-        """
+    def _check_frame(self, frame: np.ndarray, stamp_ns: int) -> None:
+        """Raise ``ValueError`` for a frame :meth:`push` cannot take (shape, dtype, NaN / inf, stamp type)."""
         if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, numbers.Integral):
             raise ValueError(f"RollingWindow.push: stamp_ns must be an integer (nanoseconds), got {stamp_ns!r}")
         if not isinstance(frame, np.ndarray):
@@ -155,6 +141,24 @@ class RollingWindow:
                 f"RollingWindow.push: frame at stamp {int(stamp_ns)} ns contains NaN or inf"
                 " (pass allow_nonfinite=True to keep such frames)"
             )
+
+    def push(self, frame: np.ndarray, stamp_ns: int) -> bool:
+        """Append one frame; True when a new window is due.
+
+        Args:
+            frame: (C,) values of one frame, any real dtype castable to the window dtype.
+            stamp_ns: frame time, integer nanoseconds, increasing.
+
+        Returns:
+            True when the window is full and S frames arrived since the last due window (the first
+            window is due as soon as the ring is full). False otherwise, including after an automatic
+            reset (see the module docstring) and for a frame whose stamp equals the previous one
+            (ignored and counted in :attr:`duplicates`).
+
+        Raises:
+            ValueError: wrong frame shape / dtype, non-finite values, or a non-integer stamp.
+        """
+        self._check_frame(frame, stamp_ns)
         stamp = int(stamp_ns)
         last = self._last_stamp
         if last is not None:

@@ -1,1 +1,5 @@
-"""Training and evaluation: pretraining, probing, metrics, interventions, reports (no ROS)."""
+"""Train: self-supervised pretraining, frozen-feature probes, evaluation (metrics, interventions, dependence maps,
+claims, reports) and bag replay with scoring.
+
+May import: ``core``, ``stream``, ``model``, ``data``, ``serving``. Not ``ros`` (independent of it), no ROS.
+"""

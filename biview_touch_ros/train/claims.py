@@ -37,7 +37,7 @@ import numpy as np
 from biview_touch_ros.train.metrics import mean_ci
 
 if TYPE_CHECKING:
-    from biview_touch_ros.train.evaluate import EvaluateSettings
+    from biview_touch_ros.train.evaluate_settings import EvaluateSettings
 
 __all__ = ["CLAIM_IDS", "build_claims"]
 
@@ -125,11 +125,22 @@ def _paired_drops(a: tuple[list[float], list[int]] | None, b: tuple[list[float],
 def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any]]:
     """Every claim of :data:`CLAIM_IDS` from an evaluation record (``evaluation.json``) and its settings."""
     cs = settings.claims
-    split, vis, budget = cs.split, cs.visibility, f"{cs.budget:g}"
-    main_name = settings.main_method
-    main = _pick(res, main_name) or main_name
-    claims: list[dict[str, Any]] = []
+    main = _pick(res, settings.main_method) or settings.main_method
     ctrl = _pick(res, cs.random_init) or cs.random_init
+    refs = [r for r in settings.reference_methods if r in res.get("methods", {})]
+    claims = _label_efficiency_claims(res, settings, main, ctrl, refs)
+    claims += _intervention_claims(res, settings)
+    claims += _hidden_load_claims(res, settings, main, ctrl, refs)
+    claims += _dependence_and_calibration_claims(res, settings, main)
+    return claims
+
+
+def _label_efficiency_claims(res: Mapping, settings: EvaluateSettings, main: str, ctrl: str,
+                             refs: Sequence[str]) -> list[dict[str, Any]]:
+    """Pretrained vs random init, cross vs within on coupled tasks, no gain on uncoupled tasks."""
+    cs = settings.claims
+    split, vis, budget = cs.split, cs.visibility, f"{cs.budget:g}"
+    claims: list[dict[str, Any]] = []
     for metric in ("phase.bacc", "contact.bacc"):
         claims.append(_claim(
             "pretrained_beats_random_init",
@@ -137,7 +148,6 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
             f"({metric.split('.')[0]}, {float(budget) * 100:g} % labels, {vis}-masked target)?",
             main, ctrl, f"{metric} difference (pp), {split}, {vis}, budget {budget}",
             paired_difference(res, main, ctrl, split, vis, budget, metric), "greater"))
-    refs = [r for r in settings.reference_methods if r in res.get("methods", {})]
     metric = cs.coupling_metric
     best_ref = _best_reference(res, refs, split, vis, budget, metric)
     claims.append(_claim(
@@ -153,17 +163,23 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
         main, best_ref, f"{metric} difference (pp) on uncoupled tasks, {split}, {vis}, budget {budget}",
         paired_difference(res, main, best_ref, split, vis, budget, metric, "uncoupled"), "no_gain",
         margin=cs.no_gain_margin))
+    return claims
+
+
+def _intervention_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any]]:
+    """L_sync shift sensitivity (ablation pair) and permutation vs substitution (per visibility)."""
+    metric, main_name = settings.claims.coupling_metric, settings.main_method
     isplit = settings.interventions.split
     pair = settings.sync_ablation
     w = _intervention_drop(res, pair.with_, isplit, "temporal_shift", "full", metric)
     wo = _intervention_drop(res, pair.without, isplit, "temporal_shift", "full", metric)
     stat = _paired_drops(w, wo)
-    claims.append(_claim(
+    claims = [_claim(
         "l_sync_gives_shift_sensitivity",
         "Does L_sync make the features sensitive to temporal misalignment of the source (a larger drop under a "
         "temporal shift with L_sync than without)?",
         pair.with_, pair.without, f"({metric} drop under temporal_shift) with - without (pp), {isplit}, full",
-        stat, "greater", detail="paired by (draw, head seed) of the interventions budget's heads"))
+        stat, "greater", detail="paired by (draw, head seed) of the interventions budget's heads")]
     for v in settings.interventions.visibilities:
         p = _intervention_drop(res, main_name, isplit, "region_permutation", v, metric)
         c = _intervention_drop(res, main_name, isplit, "cross_session_matched_phase", v, metric)
@@ -174,14 +190,19 @@ def build_claims(res: Mapping, settings: EvaluateSettings) -> list[dict[str, Any
             f"visibility)?", main_name, "cross_session_matched_phase",
             f"{metric} drop(region_permutation) - drop(cross_session_matched_phase) (pp), {isplit}, {v}", stat,
             "greater", detail="paired by (draw, head seed)"))
-    claims += _hidden_load_claims(res, settings, main, ctrl, refs)
+    return claims
+
+
+def _dependence_and_calibration_claims(res: Mapping, settings: EvaluateSettings, main: str) -> list[dict[str, Any]]:
+    """Dependence maps vs ground-truth coupling, and the ECE change of temperature scaling per task."""
+    cs, main_name = settings.claims, settings.main_method
     dep = (res.get("dependence") or {}).get(main_name, [])
     rhos = [d["rho"] for d in dep if d.get("coupled") and d.get("rho") is not None and math.isfinite(d["rho"])]
-    claims.append(_claim(
+    claims = [_claim(
         "dependence_maps_recover_coupling",
         "Do the region dependence maps recover the corpus's ground-truth coupling (Spearman rho > 0)?",
         main_name, "ground-truth coupling matrices", "Spearman rho over coupled (task, role, direction) maps",
-        mean_ci(rhos) if rhos else None, "greater"))
+        mean_ci(rhos) if rhos else None, "greater")]
     cal = (res.get("calibration") or {}).get(main, {})
     for task in cs.calibration_tasks:
         st = cal.get(task)

@@ -1,7 +1,7 @@
-"""``biview-touch evaluate``: score a probe run, intervene on the source context, map dependence.
+"""Evaluation of a probe run (``biview-touch evaluate``): scores, source-context interventions, dependence.
 
 Input: a probe directory (``biview-touch probe`` output; it names the cache, the backbones, the
-trained heads and their predictions). Stages (each can be skipped with ``--skip``):
+trained heads and their predictions). Stages (each can be skipped, ``run_evaluate(skip=...)``):
 
 * ``label_efficiency``: balanced accuracy / accuracy / macro-F1 (phase, contact, wrist), AUPRC +
   prevalence + bAcc per transition horizon, MAE / RMSE of force, per method x eval split x label
@@ -24,39 +24,30 @@ the interventions score it too (labels under the interventions' own masks). A pr
 the ``full`` visibility or without some tasks is evaluated as far as it goes: a stage (or a
 visibility of a stage) whose heads or tasks were not probed is skipped with a note.
 
-Writes ``OUT/evaluation.json``; ``--report DIR`` also renders the markdown report with plots.
+Writes ``OUT/evaluation.json`` and ``OUT/claims.json``; ``report_dir`` also renders the markdown report.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from biview_touch_ros.core.layout import HandLayout
-from biview_touch_ros.core.schema import ConfigError, Field, Record, Settings
-from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.model.losses import ObjectiveConfig
 from biview_touch_ros.model.teacher import EMATeacher
-from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint
+from biview_touch_ros.serving.checkpoint import build_model, load_checkpoint
 from biview_touch_ros.train.cachedata import CacheView, open_cache
+from biview_touch_ros.train.claims import build_claims
 from biview_touch_ros.train.dependence import dependence_map
-from biview_touch_ros.train.interventions import (
-    INTERVENTIONS,
-    VISIBILITIES,
-    intervened_outputs,
-    plan_intervention,
-    visibility_mask,
-)
+from biview_touch_ros.train.evaluate_settings import RUN_METRICS, EvaluateSettings
+from biview_touch_ros.train.interventions import intervened_outputs, plan_intervention, visibility_mask
 from biview_touch_ros.train.metrics import mean_ci
 from biview_touch_ros.train.probe import (
     PROBE_FILE,
@@ -69,162 +60,15 @@ from biview_touch_ros.train.probe import (
 from biview_touch_ros.train.runlog import provenance, read_jsonl, write_json
 from biview_touch_ros.train.scoring import aggregate_ci, confusions, score, score_target_hands
 
+__all__ = ["CLAIMS_FILE", "EVAL_FILE", "STAGES", "EvaluateError", "EvaluateSettings", "RUN_METRICS", "run_evaluate"]
+
 EVAL_FILE = "evaluation.json"
 STAGES = ("label_efficiency", "interventions", "transitions", "force", "dependence", "calibration")
 CLAIMS_FILE = "claims.json"
 
+
 class EvaluateError(RuntimeError):
     """Evaluation cannot run (missing probe run, bad settings, ...)."""
-
-
-# ---------------------------------------------------------------------------------------- settings
-#: metrics kept per run for the per-task tables and the paired claims
-RUN_METRICS = ("phase.bacc", "contact.bacc", "wrist.bacc", "force.mae", "hidden_load.r2", "hidden_load.mae")
-
-
-def _names(doc: str, choices: Sequence[str] | None = None) -> Field:
-    """A list of names (any names, or entries of ``choices``); may be empty."""
-    return Field("list", item=Field("str") if choices is None else Field("choice", choices=tuple(choices)), doc=doc)
-
-
-def _budget(doc: str) -> Field:
-    return Field("float", lo=0.0, lo_open=True, hi=1.0, doc=doc)
-
-
-@dataclass(frozen=True, init=False)
-class AblationPair(Record):
-    """``{with: NAME, without: NAME}``: the backbone names of one ablation pair.
-
-    ``with`` is a Python keyword, so the attribute is :attr:`with_` (the file key stays ``with``).
-    """
-
-    TABLE: ClassVar[dict[str, Field]] = {
-        "with": Field("str", doc="backbone name trained with the loss term"),
-        "without": Field("str", doc="backbone name trained without it"),
-    }
-
-    with_: str
-    without: str
-
-    def __init__(self, **keys: str) -> None:
-        object.__setattr__(self, "with_", keys["with"])
-        object.__setattr__(self, "without", keys["without"])
-
-    def to_dict(self) -> dict[str, Any]:
-        """``{"with": ..., "without": ...}`` (the file's keys)."""
-        return {"with": self.with_, "without": self.without}
-
-
-INTERVENTIONS_TABLE: dict[str, Field] = {
-    "methods": _names("backbones that get the full grid (absent ones are skipped); the ablation partners always"
-                      " get paired + temporal_shift / region_permutation at full visibility"),
-    "split": Field("str", doc="eval split the interventions run on"),
-    "budget": _budget("label budget of the fixed heads (every draw x head seed, per visibility)"),
-    "max_windows": Field("int", lo=0, doc="evenly spaced subset of the split (0 = all)"),
-    "visibilities": _names("target visibilities of the grid", VISIBILITIES),
-    "names": _names("interventions of the grid (train/interventions.py)", INTERVENTIONS),
-    "same_task": Field("bool", doc="cross-session donors come from the same task (falls back to any task)"),
-    "shift_frames": Field("int", lo=0, doc="whole-source temporal shift (frames)"),
-    "seed": Field("int", lo=0, doc="seed of the donors, permutations and visibility masks"),
-}
-TRANSITIONS_TABLE: dict[str, Field] = {
-    "split": Field("str", doc="split of the future-transition stage (the held-out task)"),
-    "names": _names("source-context conditions", INTERVENTIONS),
-}
-FORCE_TABLE: dict[str, Field] = {
-    "split": Field("str", doc="split of the force stage"),
-    "visibilities": _names("target masks besides full visibility", VISIBILITIES),
-}
-DEPENDENCE_TABLE: dict[str, Field] = {
-    "methods": _names("backbones that get dependence maps"),
-    "tasks": _names("tasks mapped ([] = every task)"),
-    "windows_per_group": Field("int", lo=2, doc="windows per (task, active hand) group, evenly spaced"),
-    "controls": Field("int", lo=0, doc="random-initialisation control models"),
-    "repeats": Field("int", lo=0, doc="split-half repeats"),
-    "batch_size": Field("int", lo=1, doc="windows per forward"),
-    "seed": Field("int", lo=0, doc="seed of the controls and the split halves"),
-}
-CALIBRATION_TABLE: dict[str, Field] = {
-    "split": Field("str", doc="split the calibrated heads are scored on (fitted on validation sessions)"),
-    "budget": _budget("label budget of the calibrated heads"),
-    "methods": _names("backbone names ([] = every frozen method)"),
-}
-CLAIMS_TABLE: dict[str, Field] = {
-    "split": Field("str", doc="eval split of the claims"),
-    "visibility": Field("choice", choices=VISIBILITIES, doc="target visibility of the label-efficiency claims"),
-    "budget": _budget("label budget of the label-efficiency claims"),
-    "random_init": Field("str", doc="method name of the random-init control row written by probe"),
-    "coupling_metric": Field("choice", choices=RUN_METRICS, doc="metric of the coupled / uncoupled claims"),
-    "no_gain_margin": Field("float", lo=0.0, doc="pp: 'no gain on uncoupled tasks' holds when the CI's upper end"
-                                                 " is below this"),
-    "calibration_tasks": _names("tasks of the calibration claims", ("phase", "contact", "transition", "wrist")),
-    "hidden_load_metric": Field("choice", choices=("hidden_load.r2",), optional=True, default="hidden_load.r2",
-                                doc="metric of the hidden-load claims (R², difference in R² units)"),
-    "hidden_load_visibilities": Field("list", item=Field("choice", choices=VISIBILITIES[1:]), optional=True,
-                                      default=("region",),
-                                      doc="masked target visibilities the hidden-load claims are made at (one"
-                                          " claim entry per visibility; hand = only the other hand shows the load)"),
-    "hidden_load_no_gain_margin": Field("float", lo=0.0, optional=True, default=0.02,
-                                        doc="R²: 'no hidden-load gain on uncoupled tasks' holds when the CI's upper"
-                                            " end is below this"),
-    "hidden_load_source_interventions": Field(
-        "list", item=Field("choice", choices=INTERVENTIONS[1:]), optional=True,
-        default=("temporal_shift", "cross_session_matched_phase"),
-        doc="interventions of the hidden_load_needs_synchronized_source claim (one entry per intervention and"
-            " hidden-load visibility): R² with the synchronized source minus R² with this source"),
-}
-
-
-@dataclass(frozen=True)
-class EvaluateSettings(Settings):
-    """``config/evaluate.yaml`` (see the file, and each field's ``doc``, for the meaning of every key).
-
-    Sections are frozen records: ``settings.interventions.seed``, ``settings.sync_ablation.with_``.
-    """
-
-    TABLE: ClassVar[dict[str, Field]] = {
-        "main_method": Field("str", doc="backbone name (from `probe --backbone NAME=...`) the report headlines"),
-        "reference_methods": _names("frozen SSL baselines for the relative-gain claim"),
-        "sync_ablation": Field("map", record=AblationPair, doc="backbone names of the L_sync ablation pair"),
-        "layout_ablation": Field("map", record=AblationPair, doc="backbone names of the L_layout ablation pair"),
-        "compute_dtype": Field("choice", choices=COMPUTE_DTYPES, doc="dtype of the intervention forwards"),
-        "batch_size": Field("int", lo=1, doc="windows per forward"),
-        "interventions": Field("map", spec=INTERVENTIONS_TABLE, doc="source-context interventions x visibility"),
-        "transitions": Field("map", spec=TRANSITIONS_TABLE, doc="future contact transitions on the held-out task"),
-        "force": Field("map", spec=FORCE_TABLE, doc="force regression under target masking"),
-        "dependence": Field("map", spec=DEPENDENCE_TABLE, doc="per-region dependence maps vs ground-truth coupling"),
-        "calibration": Field("map", spec=CALIBRATION_TABLE, doc="temperature per head, fitted on validation"),
-        "claims": Field("map", spec=CLAIMS_TABLE, doc="claims.json (train/claims.py): holds is computed from the CI"),
-    }
-    WHAT: ClassVar[str] = "evaluate settings"
-
-    main_method: str
-    reference_methods: tuple[str, ...]
-    sync_ablation: AblationPair
-    layout_ablation: AblationPair
-    compute_dtype: str
-    batch_size: int
-    interventions: Any
-    transitions: Any
-    force: Any
-    dependence: Any
-    calibration: Any
-    claims: Any
-
-    @classmethod
-    def default_name(cls) -> str:
-        """``config/evaluate.yaml``."""
-        return "evaluate"
-
-    @classmethod
-    def from_dict(cls, doc: Any, source: str = "evaluate settings") -> EvaluateSettings:
-        """Validate every key and sub-key against :attr:`TABLE`; raises :class:`ConfigError` naming ``source``."""
-        return super().from_dict(doc, source)
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """Compute dtype of the intervention forwards."""
-        return torch.bfloat16 if self.compute_dtype == "bfloat16" else torch.float32
 
 
 # ---------------------------------------------------------------------------------------- loading
@@ -305,37 +149,21 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView,
         {"draw", "seed", group -> {metric: value}} (for paired comparisons), "confusion", "fit"}``;
         each metrics entry is ``{"mean", "std", "min", "max", "n", "ci_low", "ci_high", "ci_method"}``.
     """
-    horizons = view.horizons_ms
     largest = max(record["settings"]["budgets"])
     task_of = np.asarray(view.task_names, dtype=object)[view.task_code]
-    coupled = view.task_coupled
     hidden = HiddenLoadTargets(view, layout or HandLayout.default(), record)
     groups: dict[tuple, list[tuple[int, dict]]] = {}
     run_values: dict = {}
     conf: dict = {}
     fit: dict = {}
     for run in record["runs"]:
-        vis, draw, b = run.get("visibility", "full"), int(run.get("draw", 0)), run["budget"]
+        vis, b = run.get("visibility", "full"), run["budget"]
         f = fit.setdefault(run["method"], {}).setdefault(vis, {}).setdefault(f"{b:g}", [])
         f.append({k: run.get(k) for k in ("draw", "seed", "steps", "best_step", "stopped", "lr", "train_windows")})
         for split, rel in run["predictions"].items():
             with np.load(probe_dir / rel) as z:
                 preds, labels, index = _prediction_labels(view, dict(z), hidden, vis)
-            rec = score(preds, labels, horizons)
-            groups.setdefault((run["method"], split, vis, b, "all"), []).append((draw, rec))
-            per_run: dict[str, Any] = {"draw": draw, "seed": run["seed"],
-                                       "all": {k: rec[k] for k in RUN_METRICS if k in rec}}
-            tasks_here = task_of[index]
-            subsets = {t: tasks_here == t for t in np.unique(tasks_here)}
-            subsets["coupled"] = np.array([coupled.get(t, False) for t in tasks_here], dtype=bool)
-            subsets["uncoupled"] = ~subsets["coupled"]
-            for g, rows in subsets.items():
-                if not rows.any():
-                    continue
-                r = score(_rows(preds, rows), _rows(labels, rows), horizons)
-                r = {k: r[k] for k in RUN_METRICS if k in r}
-                groups.setdefault((run["method"], split, vis, b, str(g)), []).append((draw, r))
-                per_run[str(g)] = r
+            per_run = _score_groups(view, task_of[index], run, split, preds, labels, groups)
             run_values.setdefault(run["method"], {}).setdefault(split, {}).setdefault(vis, {}).setdefault(
                 f"{b:g}", []).append(per_run)
             if abs(b - largest) < 1e-9 and vis == "full":
@@ -343,6 +171,39 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView,
                 slot = conf.setdefault(run["method"], {}).setdefault(split, {})
                 for k, v in c.items():
                     slot[k] = (np.asarray(slot[k]) + np.asarray(v)).tolist() if k in slot else v
+    fit_summary = {m: {v: {b: _fit_summary(rs) for b, rs in per_b.items()} for v, per_b in per_v.items()}
+                   for m, per_v in fit.items()}
+    return {**_aggregate_groups(groups), "run_values": run_values, "confusion": conf, "fit": fit_summary}
+
+
+def _score_groups(view: CacheView, tasks_here: np.ndarray, run: Mapping, split: str, preds: dict, labels: dict,
+                  groups: dict[tuple, list[tuple[int, dict]]]) -> dict[str, Any]:
+    """Score one prediction file overall and per task group (appended to ``groups``); returns its run values.
+
+    ``tasks_here``: the task name of each scored sample's window.
+    """
+    horizons = view.horizons_ms
+    vis, draw, b = run.get("visibility", "full"), int(run.get("draw", 0)), run["budget"]
+    rec = score(preds, labels, horizons)
+    groups.setdefault((run["method"], split, vis, b, "all"), []).append((draw, rec))
+    per_run: dict[str, Any] = {"draw": draw, "seed": run["seed"],
+                               "all": {k: rec[k] for k in RUN_METRICS if k in rec}}
+    coupled = view.task_coupled
+    subsets = {t: tasks_here == t for t in np.unique(tasks_here)}
+    subsets["coupled"] = np.array([coupled.get(t, False) for t in tasks_here], dtype=bool)
+    subsets["uncoupled"] = ~subsets["coupled"]
+    for g, rows in subsets.items():
+        if not rows.any():
+            continue
+        r = score(_rows(preds, rows), _rows(labels, rows), horizons)
+        r = {k: r[k] for k in RUN_METRICS if k in r}
+        groups.setdefault((run["method"], split, vis, b, str(g)), []).append((draw, r))
+        per_run[str(g)] = r
+    return per_run
+
+
+def _aggregate_groups(groups: Mapping[tuple, list[tuple[int, dict]]]) -> dict[str, dict]:
+    """``{"label_efficiency", "by_visibility", "by_task"}``: the CI of every (method, split, vis, budget, group)."""
     full: dict = {}
     by_vis: dict = {}
     by_task: dict = {}
@@ -355,10 +216,7 @@ def label_efficiency(probe_dir: Path, record: Mapping, view: CacheView,
         else:
             by_task.setdefault(method, {}).setdefault(split, {}).setdefault(vis, {}).setdefault(
                 f"{b:g}", {})[g] = agg
-    fit_summary = {m: {v: {b: _fit_summary(rs) for b, rs in per_b.items()} for v, per_b in per_v.items()}
-                   for m, per_v in fit.items()}
-    return {"label_efficiency": full, "by_visibility": by_vis, "by_task": by_task, "run_values": run_values,
-            "confusion": conf, "fit": fit_summary}
+    return {"label_efficiency": full, "by_visibility": by_vis, "by_task": by_task}
 
 
 def calibration_stage(probe_dir: Path, record: Mapping, view: CacheView, methods: Sequence[str], budget: float,
@@ -508,6 +366,221 @@ def pretraining_summaries(backbones: Mapping[str, str]) -> dict[str, dict[str, A
     return out
 
 
+class _Evaluation:
+    """State shared by the stages of one :func:`run_evaluate` call: the probe record, cache, results, backbones."""
+
+    def __init__(self, probe_dir: Path, record: Mapping, view: CacheView, layout: HandLayout,
+                 settings: EvaluateSettings, log) -> None:
+        self.probe_dir, self.record, self.view, self.layout, self.settings, self.log = (
+            probe_dir, record, view, layout, settings, log)
+        self.methods = record["methods"]
+        self.by_name = {name.split("/")[0]: m["backbone"] for name, m in self.methods.items()
+                        if m["kind"] == "frozen"}
+        self.results: dict[str, Any] = {
+            "settings": settings.to_dict(), "probe_dir": str(probe_dir), "cache": view.identity(),
+            "methods": self.methods, "budgets": record["settings"]["budgets"],
+            "head_seeds": record["settings"]["head_seeds"], "eval_splits": record["eval_splits"],
+            "horizons_ms": list(view.horizons_ms), "region_names": list(layout.region_names),
+            "timing_s": {}, "notes": []}
+        self.loaded: dict[str, tuple] = {}
+        self.probed_vis = set(record["settings"].get("visibilities", ["full"]))
+        self.probed_tasks = set(record["settings"].get("tasks", ()))
+
+    def note(self, text: str) -> None:
+        self.results["notes"].append(text)
+
+    def backbone(self, name: str) -> tuple:
+        """(model, teacher, note) of backbone ``name``, loaded once (its teacher noted on first use)."""
+        if name not in self.loaded:
+            self.loaded[name] = load_backbone(self.by_name[name], self.layout)
+            self.note(f"{name}: teacher = {self.loaded[name][2]}")
+        return self.loaded[name]
+
+    def readout_name(self, name: str) -> str:
+        cands = [m for m in self.methods if m.split("/")[0] == name]
+        return f"{name}/bilateral" if f"{name}/bilateral" in cands else cands[0]
+
+    def usable(self, stage: str, vis: Sequence[str]) -> list[str]:
+        """The visibilities of ``vis`` that have heads (their own, or full-visibility stand-ins); notes the rest."""
+        ok = [v for v in vis if v in self.probed_vis or "full" in self.probed_vis]
+        if len(ok) < len(vis):
+            self.note(f"{stage}: visibilities {[v for v in vis if v not in ok]} skipped: the probe run"
+                      f" has no heads there (probed: {sorted(self.probed_vis)}) and no full-visibility heads")
+        return ok
+
+    def has_tasks(self, stage: str, needed: Sequence[str]) -> bool:
+        if self.probed_tasks & set(needed):
+            return True
+        self.note(f"{stage}: skipped, the probe run fitted none of {list(needed)} (tasks:"
+                  f" {sorted(self.probed_tasks)})")
+        return False
+
+    def heads_at(self, method: str, model: nn.Module):
+        """visibility -> (heads trained under it, note, draws): every draw x seed of the interventions budget.
+
+        Full-visibility heads stand in where a visibility was not probed (said in the note).
+        """
+        budget = self.settings.interventions.budget
+
+        def get(vis: str):
+            v = vis if vis in self.probed_vis else "full"
+            hs, draws = _method_heads(self.probe_dir, self.record, method, budget, self.view, model, visibility=v,
+                                      draw=None)
+            note = (f"heads trained at {v} visibility ({len(hs)} = draws x seeds, budget {budget:g})")
+            return hs, note, draws
+        return get
+
+    def conditions(self, method: str, model: nn.Module, index: np.ndarray, pool: np.ndarray,
+                   names: Sequence[str], vis: Sequence[str]) -> dict:
+        """:func:`run_conditions` of ``method``'s heads with the settings' forward options."""
+        s = self.settings
+        return run_conditions(model, self.heads_at(method, model), self.view, self.layout, index, pool, names, vis,
+                              s.interventions, s.batch_size, s.dtype)
+
+
+def _stage_label_efficiency(ev: _Evaluation, t0: float) -> None:
+    res = ev.results
+    le = label_efficiency(ev.probe_dir, ev.record, ev.view, ev.layout)
+    res["label_efficiency"], res["confusion"] = le.pop("label_efficiency"), le.pop("confusion")
+    res["label_efficiency_by_visibility"] = le["by_visibility"]
+    res["label_efficiency_by_task"] = le["by_task"]
+    res["run_values"] = le["run_values"]
+    res["probe_fit"] = le["fit"]
+    res["task_coupled"] = ev.view.task_coupled
+    res["timing_s"]["label_efficiency"] = round(time.perf_counter() - t0, 1)
+    ev.log(f"evaluate: label efficiency of {len(res['label_efficiency_by_visibility'])} methods"
+           f" ({len(res['label_efficiency'])} at full visibility)")
+
+
+def _intervention_plan(ev: _Evaluation) -> dict[str, tuple[list[str], list[str]]]:
+    """backbone -> (interventions, visibilities): the grid, plus the ablation partners' shift / permutation."""
+    iv, by_name = ev.settings.interventions, ev.by_name
+    plan: dict[str, tuple[list[str], list[str]]] = {m: (list(iv.names), list(iv.visibilities))
+                                                   for m in iv.methods if m in by_name}
+    for pair, extra in ((ev.settings.sync_ablation, "temporal_shift"),
+                        (ev.settings.layout_ablation, "region_permutation")):
+        for m in (pair.with_, pair.without):
+            if m in by_name and m not in plan:
+                plan[m] = (["paired", extra], ["full"])
+            elif m in by_name and extra not in plan[m][0]:
+                plan[m][0].append(extra)
+    return plan
+
+
+def _stage_interventions(ev: _Evaluation) -> None:
+    t = time.perf_counter()
+    iv = ev.settings.interventions
+    index, pool = _subset(ev.view, iv.split, iv.max_windows)
+    plan = _intervention_plan(ev)
+    ev.results["interventions"] = {}
+    if not ev.has_tasks("interventions", ("phase", "contact", "wrist", "transition", "force", "hidden_load")):
+        plan = {}
+    for m, (names, vis) in plan.items():
+        vis = ev.usable(f"interventions on {m}", vis)
+        if not vis:
+            continue
+        model, _, _ = ev.backbone(m)
+        ev.results["interventions"][m] = {iv.split: ev.conditions(ev.readout_name(m), model, index, pool, names,
+                                                                  vis)}
+        ev.log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
+    ev.results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
+
+
+def _stage_transitions(ev: _Evaluation) -> None:
+    main = ev.settings.main_method
+    if main not in ev.by_name:
+        return
+    t = time.perf_counter()
+    tr = ev.settings.transitions
+    index, pool = _subset(ev.view, tr.split, ev.settings.interventions.max_windows)
+    if not ev.has_tasks("transitions", ("transition",)) or not ev.usable("transitions", ["full"]):
+        pass
+    elif index.size:
+        model, _, _ = ev.backbone(main)
+        ev.results["transitions"] = {main: {tr.split: ev.conditions(ev.readout_name(main), model, index, pool,
+                                                                    list(tr.names), ["full"])}}
+    else:
+        ev.note(f"transitions: split {tr.split!r} has no windows")
+    ev.results["timing_s"]["transitions"] = round(time.perf_counter() - t, 1)
+
+
+def _stage_force(ev: _Evaluation) -> None:
+    t = time.perf_counter()
+    fo = ev.settings.force
+    index, pool = _subset(ev.view, fo.split, ev.settings.interventions.max_windows)
+    ev.results["force"] = {}
+    fvis = ev.usable("force", ["full", *fo.visibilities]) if ev.has_tasks("force", ("force",)) else []
+    for m in ev.methods if fvis else ():
+        if ev.methods[m]["kind"] != "frozen":
+            continue
+        model, _, _ = ev.backbone(m.split("/")[0])
+        ev.results["force"][m] = {fo.split: ev.conditions(m, model, index, pool, ["paired"], fvis)}
+    ev.results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
+
+
+def _dependence_maps(ev: _Evaluation, model: nn.Module, teacher: EMATeacher, groups: Mapping) -> list[dict]:
+    """Dependence maps of one backbone over the coupling groups of the wanted tasks."""
+    de = ev.settings.dependence
+    wanted = set(de.tasks)
+    maps = []
+    for key, g in sorted(groups.items()):
+        if wanted and g["task"] not in wanted:
+            continue
+        idx = ev.view.cache.session_indices(g["sessions"])
+        cap = de.windows_per_group
+        if idx.size > cap:
+            idx = idx[np.linspace(0, idx.size - 1, cap).round().astype(np.int64)]
+        maps += [d.to_dict() | {"task": g["task"], "active": g["active"], "coupled": g["coupled"]}
+                 for d in dependence_map(model, teacher, ev.view, ev.layout, key, idx, g, de.controls,
+                                         de.repeats, de.seed, de.batch_size)]
+    return maps
+
+
+def _stage_dependence(ev: _Evaluation) -> None:
+    t = time.perf_counter()
+    groups = ev.view.coupling_groups()
+    ev.results["dependence"] = {}
+    for m in ev.settings.dependence.methods:
+        if m not in ev.by_name:
+            continue
+        model, teacher, _ = ev.backbone(m)
+        if model.cfg.decoder == "within":
+            ev.note(f"dependence: {m} has no cross-hand decoder; skipped")
+            continue
+        maps = _dependence_maps(ev, model, teacher, groups)
+        ev.results["dependence"][m] = maps
+        ev.log(f"evaluate: dependence maps of {m}: {len(maps)} (group, direction) maps")
+    if not groups:
+        ev.note("dependence: the cache's sessions carry no ground-truth coupling metadata")
+    ev.results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
+
+
+def _stage_calibration(ev: _Evaluation) -> None:
+    t = time.perf_counter()
+    ca, methods = ev.settings.calibration, ev.methods
+    wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca.methods
+              or m.split("/")[0] in ca.methods)]
+    ev.results["calibration"] = calibration_stage(ev.probe_dir, ev.record, ev.view, wanted, ca.budget, ca.split)
+    if "full" not in ev.probed_vis:
+        ev.note("calibration: no full-visibility heads in the probe run (calibration is fitted on"
+                " those); nothing to calibrate")
+    ev.results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
+    ev.log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca.split})")
+
+
+def _write_outputs(results: dict, settings: EvaluateSettings, out_dir: Path, report_dir: str | Path | None) -> None:
+    """Claims, ``evaluation.json``, ``claims.json`` and (with ``report_dir``) the markdown report."""
+    results["provenance"] = provenance()
+    results["claims"] = build_claims(results, settings)
+    write_json(out_dir / EVAL_FILE, results)
+    write_json(out_dir / CLAIMS_FILE, {"claims": results["claims"], "evaluation": str(out_dir / EVAL_FILE),
+                                       "rules": "holds is computed from the 95 % CI (train/claims.py), never typed"})
+    if report_dir is not None:
+        from biview_touch_ros.train.report import write_report  # matplotlib: only when a report is asked for
+
+        write_report(json.loads((out_dir / EVAL_FILE).read_text()), report_dir)
+
+
 def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: EvaluateSettings,
                  cache: str | Path | None = None, skip: Sequence[str] = (), report_dir: str | Path | None = None,
                  log=print, layout: HandLayout | None = None) -> dict:
@@ -520,203 +593,15 @@ def run_evaluate(probe_dir: str | Path, out_dir: str | Path | None, settings: Ev
     out_dir = Path(out_dir) if out_dir else probe_dir / "eval"
     layout = layout or HandLayout.default()
     view = open_cache(cache or record["cache"]["path"], layout)
-    methods = record["methods"]
-    by_name = {name.split("/")[0]: m["backbone"] for name, m in methods.items() if m["kind"] == "frozen"}
-    results: dict[str, Any] = {"settings": settings.to_dict(), "probe_dir": str(probe_dir), "cache": view.identity(),
-                               "methods": methods, "budgets": record["settings"]["budgets"],
-                               "head_seeds": record["settings"]["head_seeds"], "eval_splits": record["eval_splits"],
-                               "horizons_ms": list(view.horizons_ms), "region_names": list(layout.region_names),
-                               "timing_s": {}, "notes": []}
-    results["pretraining"] = pretraining_summaries(by_name)
+    ev = _Evaluation(probe_dir, record, view, layout, settings, log)
+    ev.results["pretraining"] = pretraining_summaries(ev.by_name)
     t0 = time.perf_counter()
     if "label_efficiency" not in skip:
-        le = label_efficiency(probe_dir, record, view, layout)
-        results["label_efficiency"], results["confusion"] = le.pop("label_efficiency"), le.pop("confusion")
-        results["label_efficiency_by_visibility"] = le["by_visibility"]
-        results["label_efficiency_by_task"] = le["by_task"]
-        results["run_values"] = le["run_values"]
-        results["probe_fit"] = le["fit"]
-        results["task_coupled"] = view.task_coupled
-        results["timing_s"]["label_efficiency"] = round(time.perf_counter() - t0, 1)
-        log(f"evaluate: label efficiency of {len(results['label_efficiency_by_visibility'])} methods"
-            f" ({len(results['label_efficiency'])} at full visibility)")
-    loaded: dict[str, tuple] = {}
-
-    def backbone(name: str):
-        if name not in loaded:
-            loaded[name] = load_backbone(by_name[name], layout)
-            results["notes"].append(f"{name}: teacher = {loaded[name][2]}")
-        return loaded[name]
-
-    def readout_name(name: str) -> str:
-        cands = [m for m in methods if m.split("/")[0] == name]
-        return f"{name}/bilateral" if f"{name}/bilateral" in cands else cands[0]
-
-    iv = settings.interventions
-    dtype, bs = settings.dtype, settings.batch_size
-    probed_vis = set(record["settings"].get("visibilities", ["full"]))
-    probed_tasks = set(record["settings"].get("tasks", ()))
-
-    def usable(stage: str, vis: Sequence[str]) -> list[str]:
-        """The visibilities of ``vis`` that have heads (their own, or full-visibility stand-ins); notes the rest."""
-        ok = [v for v in vis if v in probed_vis or "full" in probed_vis]
-        if len(ok) < len(vis):
-            results["notes"].append(f"{stage}: visibilities {[v for v in vis if v not in ok]} skipped: the probe run"
-                                    f" has no heads there (probed: {sorted(probed_vis)}) and no full-visibility heads")
-        return ok
-
-    def has_tasks(stage: str, needed: Sequence[str]) -> bool:
-        if probed_tasks & set(needed):
-            return True
-        results["notes"].append(f"{stage}: skipped, the probe run fitted none of {list(needed)} (tasks:"
-                                f" {sorted(probed_tasks)})")
-        return False
-
-    def heads_at(method: str, model: nn.Module):
-        """visibility -> (heads trained under it, note, draws): every draw x seed of the interventions budget.
-
-        Full-visibility heads stand in where a visibility was not probed (said in the note).
-        """
-        def get(vis: str):
-            v = vis if vis in probed_vis else "full"
-            hs, draws = _method_heads(probe_dir, record, method, iv.budget, view, model, visibility=v,
-                                      draw=None)
-            note = (f"heads trained at {v} visibility ({len(hs)} = draws x seeds, budget {iv.budget:g})")
-            return hs, note, draws
-        return get
-    if "interventions" not in skip:
-        t = time.perf_counter()
-        index, pool = _subset(view, iv.split, iv.max_windows)
-        plan: dict[str, tuple[list[str], list[str]]] = {m: (list(iv.names), list(iv.visibilities))
-                                                       for m in iv.methods if m in by_name}
-        for pair, extra in ((settings.sync_ablation, "temporal_shift"),
-                            (settings.layout_ablation, "region_permutation")):
-            for m in (pair.with_, pair.without):
-                if m in by_name and m not in plan:
-                    plan[m] = (["paired", extra], ["full"])
-                elif m in by_name and extra not in plan[m][0]:
-                    plan[m][0].append(extra)
-        results["interventions"] = {}
-        if not has_tasks("interventions", ("phase", "contact", "wrist", "transition", "force", "hidden_load")):
-            plan = {}
-        for m, (names, vis) in plan.items():
-            vis = usable(f"interventions on {m}", vis)
-            if not vis:
-                continue
-            model, _, _ = backbone(m)
-            results["interventions"][m] = {iv.split: run_conditions(
-                model, heads_at(readout_name(m), model), view, layout, index, pool, names, vis, iv, bs, dtype)}
-            log(f"evaluate: interventions on {m}: {len(names)} x {len(vis)} conditions, {index.size} windows")
-        results["timing_s"]["interventions"] = round(time.perf_counter() - t, 1)
-    main = settings.main_method
-    if "transitions" not in skip and main in by_name:
-        t = time.perf_counter()
-        tr = settings.transitions
-        index, pool = _subset(view, tr.split, iv.max_windows)
-        if not has_tasks("transitions", ("transition",)) or not usable("transitions", ["full"]):
-            pass
-        elif index.size:
-            model, _, _ = backbone(main)
-            results["transitions"] = {main: {tr.split: run_conditions(
-                model, heads_at(readout_name(main), model), view, layout, index, pool, list(tr.names),
-                ["full"], iv, bs, dtype)}}
-        else:
-            results["notes"].append(f"transitions: split {tr.split!r} has no windows")
-        results["timing_s"]["transitions"] = round(time.perf_counter() - t, 1)
-    if "force" not in skip:
-        t = time.perf_counter()
-        fo = settings.force
-        index, pool = _subset(view, fo.split, iv.max_windows)
-        results["force"] = {}
-        fvis = usable("force", ["full", *fo.visibilities]) if has_tasks("force", ("force",)) else []
-        for m in methods if fvis else ():
-            if methods[m]["kind"] != "frozen":
-                continue
-            model, _, _ = backbone(m.split("/")[0])
-            results["force"][m] = {fo.split: run_conditions(model, heads_at(m, model), view, layout, index, pool,
-                                                            ["paired"], fvis, iv, bs, dtype)}
-        results["timing_s"]["force"] = round(time.perf_counter() - t, 1)
-    if "dependence" not in skip:
-        t = time.perf_counter()
-        de = settings.dependence
-        groups = view.coupling_groups()
-        wanted = set(de.tasks)
-        results["dependence"] = {}
-        for m in de.methods:
-            if m not in by_name:
-                continue
-            model, teacher, _ = backbone(m)
-            if model.cfg.decoder == "within":
-                results["notes"].append(f"dependence: {m} has no cross-hand decoder; skipped")
-                continue
-            maps = []
-            for key, g in sorted(groups.items()):
-                if wanted and g["task"] not in wanted:
-                    continue
-                idx = view.cache.session_indices(g["sessions"])
-                cap = de.windows_per_group
-                if idx.size > cap:
-                    idx = idx[np.linspace(0, idx.size - 1, cap).round().astype(np.int64)]
-                maps += [d.to_dict() | {"task": g["task"], "active": g["active"], "coupled": g["coupled"]}
-                         for d in dependence_map(model, teacher, view, layout, key, idx, g, de.controls,
-                                                 de.repeats, de.seed, de.batch_size)]
-            results["dependence"][m] = maps
-            log(f"evaluate: dependence maps of {m}: {len(maps)} (group, direction) maps")
-        if not groups:
-            results["notes"].append("dependence: the cache's sessions carry no ground-truth coupling metadata")
-        results["timing_s"]["dependence"] = round(time.perf_counter() - t, 1)
-    if "calibration" not in skip:
-        t = time.perf_counter()
-        ca = settings.calibration
-        wanted = [m for m in methods if methods[m]["kind"] == "frozen" and (not ca.methods
-                  or m.split("/")[0] in ca.methods)]
-        results["calibration"] = calibration_stage(probe_dir, record, view, wanted, ca.budget, ca.split)
-        if "full" not in probed_vis:
-            results["notes"].append("calibration: no full-visibility heads in the probe run (calibration is fitted on"
-                                    " those); nothing to calibrate")
-        results["timing_s"]["calibration"] = round(time.perf_counter() - t, 1)
-        log(f"evaluate: calibration of {len(wanted)} methods (fitted on validation sessions, scored on {ca.split})")
-    results["provenance"] = provenance()
-    from biview_touch_ros.train.claims import build_claims
-
-    results["claims"] = build_claims(results, settings)
-    write_json(out_dir / EVAL_FILE, results)
-    write_json(out_dir / CLAIMS_FILE, {"claims": results["claims"], "evaluation": str(out_dir / EVAL_FILE),
-                                       "rules": "holds is computed from the 95 % CI (train/claims.py), never typed"})
-    if report_dir is not None:
-        from biview_touch_ros.train.report import write_report
-
-        write_report(json.loads((out_dir / EVAL_FILE).read_text()), report_dir)
-    return results
-
-
-# ---------------------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``biview-touch evaluate``."""
-    parser.add_argument("probe", help="probe directory (from `biview-touch probe`)")
-    parser.add_argument("--out", default=None, help="output directory (default: PROBE/eval)")
-    parser.add_argument("--cache", default=None, help="window cache (default: the one the probe run used)")
-    parser.add_argument("--config", default=None, help="evaluate settings YAML (default: config/evaluate.yaml)")
-    parser.add_argument("--report", default=None, metavar="DIR", help="also write the markdown report + PNGs to DIR")
-    parser.add_argument("--skip", nargs="*", default=[], choices=STAGES, help="stages to skip")
-    parser.add_argument("--layout", default=None,
-                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-
-
-def main(args: argparse.Namespace) -> int:
-    """Entry point of ``biview-touch evaluate``."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        settings = EvaluateSettings.load(args.config)
-        layout = HandLayout.from_file(args.layout) if args.layout else None
-        res = run_evaluate(args.probe, args.out, settings, cache=args.cache, skip=args.skip, report_dir=args.report,
-                           layout=layout)
-    except (EvaluateError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
-        print(f"biview-touch evaluate: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else Path(args.probe) / "eval"
-    print(f"evaluate: wrote {out / EVAL_FILE}" + (f" and the report in {args.report}" if args.report else "")
-          + f" (stage seconds: {res['timing_s']})")
-    return 0
+        _stage_label_efficiency(ev, t0)
+    for stage, step in (("interventions", _stage_interventions), ("transitions", _stage_transitions),
+                        ("force", _stage_force), ("dependence", _stage_dependence),
+                        ("calibration", _stage_calibration)):
+        if stage not in skip:
+            step(ev)
+    _write_outputs(ev.results, settings, out_dir, report_dir)
+    return ev.results

@@ -1,4 +1,4 @@
-"""``biview-touch pretrain``: self-supervised BiView-Touch pretraining from a window cache.
+"""Self-supervised BiView-Touch pretraining from a window cache (``biview-touch pretrain``).
 
 Objective (seed §Method): functional masking (one primary group + distractors, p from
 ``config/objective.yaml``), both directions alternating with shared parameters, EMA-teacher targets,
@@ -42,13 +42,11 @@ batch is split over ranks and rank 0 writes every file.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +72,7 @@ from biview_touch_ros.train.batches import (
     step_seed,
 )
 from biview_touch_ros.train.cachedata import CacheView, open_cache
-from biview_touch_ros.train.config import DTYPES, TrainConfig
+from biview_touch_ros.train.config import TrainConfig
 from biview_touch_ros.train.online_probe import OnlineProbe, probe_indices
 from biview_touch_ros.train.plots import plot_convergence, plot_loss_curve
 from biview_touch_ros.train.precision import AUTO, ComputeCopy, choose_dtype, resolve_dtype
@@ -237,6 +235,24 @@ class Pretrainer:
             self.total_steps = cfg.total_steps(int(self.train_index.size))
         except ConfigError as exc:
             raise PretrainError(str(exc)) from exc
+        self._build_networks(compile)
+        self.optimizer = build_optimizer(self.model, cfg)
+        try:
+            self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
+                                             cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
+                                             self.ctx.rank, self.ctx.world_size, delta_source=cfg.delta_source)
+        except ValueError as exc:
+            raise PretrainError(str(exc)) from exc
+        self.compiled = bool(compile)
+        self.step = 0
+        self.probe_history: list[dict[str, Any]] = []
+        if resume:
+            self._load_state()
+        self._init_online_probe(cache)
+
+    def _build_networks(self, compile: bool) -> None:
+        """Student (seeded, with the split's input statistics), EMA teacher, compute copies and the step module."""
+        cfg = self.cfg
         torch.manual_seed(cfg.seed)
         self.model = BiViewTouch(self.model_cfg, self.layout).to(self.ctx.device)
         mean, std = input_stats(self.view, self.train_index, cfg.stats_windows, cfg.seed, cfg.std_floor_ratio)
@@ -258,18 +274,10 @@ class Pretrainer:
         if compile:
             self.ddp = torch.compile(self.ddp)
             self.teacher_fn = torch.compile(self.teacher_fn)
-        self.optimizer = build_optimizer(self.model, cfg)
-        try:
-            self.sampler = WindowPairSampler(self.train_index, self.view.session_code, self.view.frame_end,
-                                             cfg.batch_size, cfg.seed, cfg.delta_min_shift_frames,
-                                             self.ctx.rank, self.ctx.world_size, delta_source=cfg.delta_source)
-        except ValueError as exc:
-            raise PretrainError(str(exc)) from exc
-        self.compiled = bool(compile)
-        self.step = 0
-        self.probe_history: list[dict[str, Any]] = []
-        if resume:
-            self._load_state()
+
+    def _init_online_probe(self, cache: str | Path) -> None:
+        """Online probe and its random-init control scores (rank 0, when ``probe_every`` is set)."""
+        cfg = self.cfg
         self.online_probe = self.random_init_scores = None
         if cfg.probe_every and self.ctx.is_main:
             try:
@@ -539,7 +547,7 @@ class Pretrainer:
                 schedules still span the whole run).
             budget_s: stop (resumably) once this much wall time has passed in this call.
         """
-        cfg, main = self.cfg, self.ctx.is_main
+        main = self.ctx.is_main
         total = self.total_steps
         end = total if stop_after is None else min(total, int(stop_after))
         start = self.step
@@ -548,72 +556,89 @@ class Pretrainer:
             return PretrainResult(self.run_dir, start, start, total, 0.0, 0.0, {}, 0)
         mlog = MetricsLog(self.run_dir / METRICS_FILE, resume_step=start if start > 0 else None, enabled=main)
         bar = _progress(total=total, initial=start, enabled=main and self.progress)
-        sched = self.schedule_report()
-        if main:
-            mlog.write({"event": "schedule", "step": start, **sched})
-            if sched["too_short"]:
-                msg = (f"run too short for its EMA schedule: after {total} steps ({sched['epochs']:g} epochs)"
-                       f" {100 * sched['teacher_init_fraction_at_end']:.1f} % of the teacher is still its random"
-                       f" initialisation (limit {100 * TEACHER_INIT_LIMIT:g} %); train longer or lower"
-                       " momentum_start")
-                mlog.write({"event": "schedule_warning", "step": start, "message": msg})
-                _write_line(bar, "WARNING " + msg)
-        warnings = 0
-        final: dict[str, float] = {}
-        stop_reason = "finished" if end == total else "stop_after"
-        t0 = time.perf_counter()
-        t_last, steps_last = t0, start
+        sched = self._log_schedule(mlog, bar, start)
+        seg = _Segment(start=start, stop_reason="finished" if end == total else "stop_after")
         try:
             if self.online_probe is not None and start == 0:
                 self._probe(mlog, bar)
             while self.step < end:
                 m = self.train_step()
                 s = self.step
-                if s % cfg.log_every == 0 or s == end:
-                    now = time.perf_counter()
-                    m = dist_glue.all_reduce_mean(m, self.ctx)
-                    m["windows_per_s"] = (s - steps_last) * cfg.batch_size / max(now - t_last, 1e-9)
-                    t_last, steps_last = now, s
-                    mlog.write({"step": s, "epoch": round(self.sampler.epoch_of(s), 4), **m})
-                    collapsed = [k for k in ("zt_std_ratio", "zhat_std_ratio")
-                                 if m[k] < self.objective.collapse_std_ratio]
-                    if collapsed:
-                        warnings += 1
-                        msg = (f"step {s}: possible representation collapse: "
-                               + ", ".join(f"{k}={m[k]:.4f}" for k in collapsed)
-                               + f" < floor {self.objective.collapse_std_ratio}")
-                        mlog.write({"event": "collapse_warning", "step": s, "message": msg})
-                        if main:
-                            _write_line(bar, "WARNING " + msg)
-                    final = m
-                    bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "comp", "sync", "layout") if k in m})
+                if s % self.cfg.log_every == 0 or s == end:
+                    self._log_step(mlog, bar, m, seg)
                 bar.update(1)
-                plateau = (self.online_probe is not None and (s % cfg.probe_every == 0 or s == end)
-                           and self._probe(mlog, bar))
-                out_of_time = budget_s is not None and time.perf_counter() - t0 >= budget_s
-                if self.ctx.distributed and (budget_s is not None or cfg.plateau_patience):
-                    # every rank must stop at the same step: rank 0 alone probes, clocks differ
-                    flags = dist_glue.all_reduce_mean({"plateau": float(plateau), "time": float(out_of_time)},
-                                                      self.ctx)
-                    plateau, out_of_time = flags["plateau"] > 0, flags["time"] > 0
-                if cfg.snapshot_every and (s % cfg.snapshot_every == 0 or s == end):
-                    self.save_snapshot()
-                if s % cfg.checkpoint_every == 0 or s == end or plateau or out_of_time:
-                    self.save()
-                if plateau or out_of_time:
-                    stop_reason = "plateau" if plateau else "wall-time budget"
-                    if main:
-                        mlog.write({"event": "stop", "step": s, "reason": stop_reason})
-                        _write_line(bar, f"stopping at step {s}: {stop_reason}")
+                if self._checkpoint_or_stop(mlog, bar, end, budget_s, seg):
                     break
         finally:
             bar.close()
-        seconds = time.perf_counter() - t0
+        return self._finish(seg, sched)
+
+    def _log_schedule(self, mlog: MetricsLog, bar: Any, start: int) -> dict[str, Any]:
+        """Log the run's schedule (rank 0), warning when it is too short for its EMA; returns the report."""
+        sched = self.schedule_report()
+        if self.ctx.is_main:
+            mlog.write({"event": "schedule", "step": start, **sched})
+            if sched["too_short"]:
+                msg = (f"run too short for its EMA schedule: after {self.total_steps} steps ({sched['epochs']:g}"
+                       f" epochs) {100 * sched['teacher_init_fraction_at_end']:.1f} % of the teacher is still its"
+                       f" random initialisation (limit {100 * TEACHER_INIT_LIMIT:g} %); train longer or lower"
+                       " momentum_start")
+                mlog.write({"event": "schedule_warning", "step": start, "message": msg})
+                _write_line(bar, "WARNING " + msg)
+        return sched
+
+    def _log_step(self, mlog: MetricsLog, bar: Any, m: dict[str, float], seg: _Segment) -> None:
+        """One ``log_every`` line: rank-averaged metrics, windows/s, and a collapse warning below the floor."""
+        s = self.step
+        now = time.perf_counter()
+        m = dist_glue.all_reduce_mean(m, self.ctx)
+        m["windows_per_s"] = (s - seg.steps_last) * self.cfg.batch_size / max(now - seg.t_last, 1e-9)
+        seg.t_last, seg.steps_last = now, s
+        mlog.write({"step": s, "epoch": round(self.sampler.epoch_of(s), 4), **m})
+        collapsed = [k for k in ("zt_std_ratio", "zhat_std_ratio") if m[k] < self.objective.collapse_std_ratio]
+        if collapsed:
+            seg.warnings += 1
+            msg = (f"step {s}: possible representation collapse: "
+                   + ", ".join(f"{k}={m[k]:.4f}" for k in collapsed)
+                   + f" < floor {self.objective.collapse_std_ratio}")
+            mlog.write({"event": "collapse_warning", "step": s, "message": msg})
+            if self.ctx.is_main:
+                _write_line(bar, "WARNING " + msg)
+        seg.final = m
+        bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "comp", "sync", "layout") if k in m})
+
+    def _checkpoint_or_stop(self, mlog: MetricsLog, bar: Any, end: int, budget_s: float | None,
+                            seg: _Segment) -> bool:
+        """Probe, snapshot and save as scheduled; True when the plateau rule or the wall-time budget stops the run."""
+        cfg, s = self.cfg, self.step
+        plateau = (self.online_probe is not None and (s % cfg.probe_every == 0 or s == end)
+                   and self._probe(mlog, bar))
+        out_of_time = budget_s is not None and time.perf_counter() - seg.t0 >= budget_s
+        if self.ctx.distributed and (budget_s is not None or cfg.plateau_patience):
+            # every rank must stop at the same step: rank 0 alone probes, clocks differ
+            flags = dist_glue.all_reduce_mean({"plateau": float(plateau), "time": float(out_of_time)}, self.ctx)
+            plateau, out_of_time = flags["plateau"] > 0, flags["time"] > 0
+        if cfg.snapshot_every and (s % cfg.snapshot_every == 0 or s == end):
+            self.save_snapshot()
+        if s % cfg.checkpoint_every == 0 or s == end or plateau or out_of_time:
+            self.save()
+        if not (plateau or out_of_time):
+            return False
+        seg.stop_reason = "plateau" if plateau else "wall-time budget"
+        if self.ctx.is_main:
+            mlog.write({"event": "stop", "step": s, "reason": seg.stop_reason})
+            _write_line(bar, f"stopping at step {s}: {seg.stop_reason}")
+        return True
+
+    def _finish(self, seg: _Segment, sched: dict[str, Any]) -> PretrainResult:
+        """The segment's result; rank 0 also writes the plots and ``run.json``."""
+        cfg, start = self.cfg, seg.start
+        seconds = time.perf_counter() - seg.t0
         done = self.step - start
-        result = PretrainResult(self.run_dir, start, self.step, total, seconds,
-                                done * cfg.batch_size / max(seconds, 1e-9), final, warnings,
-                                stop_reason if self.step < total else "finished")
-        if main:
+        result = PretrainResult(self.run_dir, start, self.step, self.total_steps, seconds,
+                                done * cfg.batch_size / max(seconds, 1e-9), seg.final, seg.warnings,
+                                seg.stop_reason if self.step < self.total_steps else "finished")
+        if self.ctx.is_main:
             records = read_jsonl(self.run_dir / METRICS_FILE)
             plot_loss_curve(records, self.run_dir / "loss_curve.png", title=f"pretraining ({cfg.variant})")
             plot_convergence(records, self.run_dir / "convergence.png", title=f"convergence ({cfg.variant})")
@@ -626,10 +651,26 @@ class Pretrainer:
                                  "stop_reason": result.stop_reason,
                                  "windows_per_s": round(result.windows_per_s, 3), "dtype": cfg.dtype,
                                  "torch_threads": torch.get_num_threads()},
-                "final_metrics": final, "collapse_warnings": warnings,
+                "final_metrics": seg.final, "collapse_warnings": seg.warnings,
                 "provenance": provenance(),
             })
         return result
+
+
+@dataclass
+class _Segment:
+    """Loop state of one :meth:`Pretrainer.run` call (wall clock, throughput window, warnings, last metrics)."""
+
+    start: int
+    stop_reason: str
+    t0: float = field(default_factory=time.perf_counter)
+    t_last: float = 0.0
+    steps_last: int = 0
+    warnings: int = 0
+    final: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.t_last, self.steps_last = self.t0, self.start
 
 
 class _NullBar:
@@ -656,65 +697,3 @@ def _write_line(bar: Any, msg: str) -> None:
         bar.write(msg, file=sys.stderr)
     else:
         print(msg, file=sys.stderr)
-
-
-# ---------------------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``biview-touch pretrain``."""
-    parser.add_argument("cache", help="window cache directory (from `biview-touch windows`)")
-    parser.add_argument("--out", required=True, help="run directory (checkpoint, state, metrics, plots)")
-    parser.add_argument("--config", default="small", help="train settings: name (config/train_<name>.yaml) or path")
-    parser.add_argument("--layout", default=None,
-                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
-    parser.add_argument("--variant", choices=("cross", "dense", "within", "no_sync", "no_layout"),
-                        help="override the settings' variant")
-    parser.add_argument("--steps", type=int, help="override the run length in optimizer steps")
-    parser.add_argument("--epochs", type=float, help="override the run length in epochs of the split")
-    parser.add_argument("--batch-size", type=int, help="override the global batch size")
-    parser.add_argument("--seed", type=int, help="override the seed")
-    parser.add_argument("--dtype", choices=DTYPES,
-                        help="override the compute dtype (auto: bfloat16 where the CPU has native bf16, else float32)")
-    parser.add_argument("--resume", action="store_true", help="continue from RUN/train_state.pt")
-    parser.add_argument("--stop-after", type=int, metavar="STEP",
-                        help="stop at this step (schedules still span the run; continue later with --resume)")
-    parser.add_argument("--budget-minutes", type=float, metavar="MIN",
-                        help="stop resumably after this much wall time (continue later with --resume)")
-    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads per process (0 = default)")
-    parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the student step and the teacher (see `biview-touch bench --train`)")
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def main(args: argparse.Namespace) -> int:
-    """Entry point of ``biview-touch pretrain``."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        cfg = TrainConfig.load(args.config).replace(variant=args.variant, steps=args.steps, epochs=args.epochs,
-                                                    batch_size=args.batch_size, seed=args.seed, dtype=args.dtype)
-    except ConfigError as exc:
-        print(f"biview-touch pretrain: {exc}", file=sys.stderr)
-        return 2
-    ctx = dist_glue.init_distributed(args.device)
-    try:
-        layout = HandLayout.from_file(args.layout) if args.layout else None
-        trainer = Pretrainer(args.cache, args.out, cfg, layout=layout, resume=args.resume, ctx=ctx,
-                             progress=not args.no_progress, compile=args.compile)
-        budget = None if args.budget_minutes is None else 60.0 * args.budget_minutes
-        result = trainer.run(stop_after=args.stop_after, budget_s=budget)
-    except (PretrainError, ValueError, FileNotFoundError) as exc:
-        print(f"biview-touch pretrain: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        with contextlib.suppress(Exception):
-            dist_glue.shutdown(ctx)
-    if ctx.is_main:
-        state = ("finished" if result.finished else
-                 f"stopped at step {result.end_step}/{result.total_steps} ({result.stop_reason})")
-        print(f"pretrain {cfg.variant} ({trainer.cfg.dtype}): {state}; steps {result.start_step}->{result.end_step} in "
-              f"{result.seconds:.1f} s ({result.windows_per_s:.2f} windows/s); loss "
-              f"{result.final.get('loss', float('nan')):.4f}; collapse warnings {result.collapse_warnings};"
-              f" checkpoint {Path(args.out) / CHECKPOINT_FILE}")
-    return 0

@@ -1,4 +1,4 @@
-"""``biview-touch probe``: frozen-backbone readouts and raw baselines on identical label subsets.
+"""Probe protocol (``biview-touch probe``): frozen-backbone readouts and raw baselines on identical label subsets.
 
 Protocol (every number of it in ``config/probe.yaml``):
 
@@ -38,11 +38,8 @@ computed by ``biview-touch evaluate``.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import json
 import os
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -54,7 +51,7 @@ import torch
 from torch import nn
 
 from biview_touch_ros.core.layout import HandLayout
-from biview_touch_ros.core.schema import ConfigError, Field, Settings, fail, thaw
+from biview_touch_ros.core.schema import Field, Settings, fail, thaw
 from biview_touch_ros.core.vocab import COMPUTE_DTYPES
 from biview_touch_ros.model.heads import ALL_TASKS
 from biview_touch_ros.serving.checkpoint import CheckpointError, build_model, load_checkpoint, save_checkpoint
@@ -632,6 +629,175 @@ def _same_control(path: Path, model: nn.Module, layout: HandLayout, reference: A
 
 
 # ---------------------------------------------------------------------------------------- probe run
+class _ProbeRun:
+    """One :func:`run_probe` call: the budget plan, the labelled / eval samples and the record being written."""
+
+    def __init__(self, view: CacheView, out: Path, settings: ProbeSettings, layout: HandLayout,
+                 backbones: Mapping[str, Path], record_file: str, progress: bool, log) -> None:
+        self.view, self.out, self.settings, self.layout = view, out, settings, layout
+        self.record_file, self.progress, self.log = record_file, progress, log
+        self.plan = budget_plan(view, settings)
+        self.labelled = np.unique(np.concatenate([np.concatenate([p["fit_index"], p["val_index"]])
+                                                  for per in self.plan.values() for p in per.values()]))
+        evals = {s: eval_index(view, s, settings.max_eval_windows) for s in settings.eval_splits}
+        for s in [s for s, i in evals.items() if i.size == 0]:
+            log(f"probe: eval split {s!r} has no windows in this cache; skipped")
+            evals.pop(s)
+        self.cfg0 = _baseline_model_config(backbones)
+        masks = VisibilityMasks(layout, len(view), self.cfg0.num_patches, settings.visibility_seed)
+        self.lab_samples = {v: masks.samples(self.labelled, v) for v in settings.visibilities}
+        self.eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
+        self.lab_labels = {v: view.target_labels(smp.window, smp.target) for v, smp in self.lab_samples.items()}
+        self.patch_len = view.window // self.cfg0.num_patches
+        if "hidden_load" in settings.tasks:
+            for v, smp in self.lab_samples.items():
+                if v != "full":
+                    self.lab_labels[v]["hidden_load"] = hidden_load_labels(view, smp, layout, self.patch_len)
+        self.record = self._new_record(evals)
+        self.chosen_lr: dict[tuple[str, str, float], float] = {}
+
+    def _new_record(self, evals: Mapping[str, np.ndarray]) -> dict[str, Any]:
+        settings, plan = self.settings, self.plan
+        record: dict[str, Any] = {
+            "cache": self.view.identity(), "settings": settings.to_record(), "methods": {}, "runs": [],
+            "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
+                                 | {"fit_windows": int(p["fit_index"].size), "val_windows": int(p["val_index"].size)}
+                                 for b, p in per.items()} for d, per in plan.items()},
+            "eval_splits": {s: int(i.size) for s, i in evals.items()},
+            "provenance": provenance(),
+        }
+        if "hidden_load" in settings.tasks:  # what evaluate needs to recompute the labels (no cache change)
+            record["targets"] = {"hidden_load": {
+                "definition": "mean raw reading over the target hand's hidden taxel-time cells (data/hidden_load.py)",
+                "units": "raw sensor reading", "num_patches": int(self.cfg0.num_patches),
+                "patch_len": int(self.patch_len), "visibility_seed": int(settings.visibility_seed),
+                "visibilities": [v for v in settings.visibilities if v != "full"]}}
+        return record
+
+    def write(self) -> None:
+        write_json(self.out / self.record_file, self.record)
+
+    def train_cells(self, m: Method, build, fit_source, eval_source, feats_desc: dict) -> None:
+        """Every (visibility, draw, budget, seed) of method ``m``.
+
+        ``fit_source(vis, rows)``: source of rows of the labelled samples; ``eval_source(vis, split)``:
+        source of an eval split's samples; ``build(seed, tasks)``: a fresh readout / baseline.
+        """
+        settings = self.settings
+        for vis in settings.visibilities:
+            tasks = settings.tasks_at(vis)
+            if not tasks:
+                self.log(f"probe {m.name} {vis}: skipped, {list(settings.tasks)} are not defined under {vis}"
+                         " visibility")
+                continue
+            smp, labs = self.lab_samples[vis], self.lab_labels[vis]
+            desc = {**feats_desc, "tasks": list(tasks)}
+            evs = {s: (smp_e, eval_source(vis, s)) for s, smp_e in self.eval_samples[vis].items()}
+            for d, per in self.plan.items():
+                for b, p in per.items():
+                    fit_rows, val_rows = smp.rows_of(p["fit_index"]), smp.rows_of(p["val_index"])
+                    train = (fit_source(vis, fit_rows), _subset_labels(labs, fit_rows))
+                    val = (fit_source(vis, val_rows), _subset_labels(labs, val_rows)) if val_rows.size else None
+                    for k, seed in enumerate(settings.head_seeds):
+                        module, info = self._fit_cell(m, vis, b, k, seed, build, tasks, train, val)
+                        val_eval = (smp.subset(val_rows), val[0]) if val is not None else None
+                        rec = _finish_run(self.out, m, vis, d, b, seed, module, info, desc, evs, val_eval)
+                        rec.update(fit_sessions=len(p["fit_sessions"]), val_sessions=len(p["val_sessions"]),
+                                   val_windows=int(val_rows.size))
+                        self.record["runs"].append(rec)
+                        self.log(f"probe {m.name} {vis} d{d} {budget_tag(b)} s{seed}: {info['rows']} samples, "
+                                 f"lr {info['lr']:g}, {info['steps']} steps (best {info['best_step']},"
+                                 f" {info['stopped']}), val {_fmt_loss(info['best_val_loss'])}"
+                                 f" ({info['seconds']:.1f} s)")
+                self.write()
+
+    def _fit_cell(self, m: Method, vis: str, b: float, k: int, seed: int, build, tasks: tuple[str, ...],
+                  train: tuple, val: tuple | None) -> tuple[nn.Module, dict[str, Any]]:
+        """One head: the lr is chosen on validation by the first head seed of a (method, visibility, budget)."""
+        settings = self.settings
+        cell = (m.name, vis, b)
+        if cell not in self.chosen_lr and k == 0:
+            module, info = fit_with_lr_choice(lambda s=seed, t=tasks: build(s, t), *train, tasks,
+                                              settings.fit, settings.lr_grid, seed, val)
+            self.chosen_lr[cell] = info["lr"]
+        else:
+            lr = self.chosen_lr.get(cell, settings.lr_grid[0])
+            module = build(seed, tasks)
+            info = fit_module(module, *train, tasks, settings.fit.with_lr(lr), seed, val=val)
+            info["lr"] = lr
+        return module, info
+
+    def probe_backbone(self, name: str, ckpt_path: Path) -> None:
+        """Cache the frozen features of one backbone and train its readouts."""
+        settings, tasks = self.settings, self.settings.tasks
+        try:
+            ckpt = load_checkpoint(ckpt_path)
+        except CheckpointError as exc:
+            raise ProbeError(f"--backbone {name}: {exc}") from exc
+        model = build_model(ckpt, self.layout).eval()
+        for p_ in model.parameters():
+            p_.requires_grad_(False)
+        cfg = ckpt.config
+        if cfg.num_patches != self.cfg0.num_patches:
+            raise ProbeError(f"--backbone {name}: {cfg.num_patches} patches per window, the first backbone has"
+                             f" {self.cfg0.num_patches}; probe backbones of one patch layout together")
+        store = FeatureStore(self.out / "features" / name, model, self.view, Path(ckpt_path), settings, self.progress)
+        t0 = time.perf_counter()
+        feats = {v: store.get(f"labelled_{v}", self.lab_samples[v]) for v in settings.visibilities}
+        efeats = {v: {s: store.get(f"{s}_{v}", smp) for s, smp in self.eval_samples[v].items()}
+                  for v in settings.visibilities}
+        feat_seconds = time.perf_counter() - t0
+
+        def fit_source(vis, rows, feats=feats):
+            return feature_source(feats[vis], rows)
+
+        def eval_source(vis, split, efeats=efeats):
+            return feature_source(efeats[vis][split])
+
+        for readout in settings.readouts_for(cfg.decoder):
+            multi = len(settings.readouts_for(cfg.decoder)) > 1
+            m = Method(f"{name}/{readout}" if multi else name, "frozen", name, readout)
+            self.record["methods"][m.name] = {
+                "kind": "frozen", "backbone": str(ckpt_path), "decoder": cfg.decoder, "readout": readout,
+                "variant": ckpt.provenance.get("variant"), "model_config": cfg.name,
+                "control": name == RANDOM_INIT,
+                "backbone_parameters": int(sum(p_.numel() for p_ in model.parameters())),
+                "feature_seconds": round(feat_seconds, 2),
+                "readout_parameters": make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks,
+                                                   0).param_counts(),
+            }
+
+            def build(seed, tasks, readout=readout, cfg=cfg, model=model):
+                return make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
+
+            self.train_cells(m, build, fit_source, eval_source, {"readout": readout, "tasks": list(tasks),
+                                                                 "model_config": cfg.to_dict()})
+
+    def probe_baseline(self, bname: str) -> None:
+        """Train supervised baseline ``bname`` end to end from normalized raw windows."""
+        settings, view, cfg0, tasks = self.settings, self.view, self.cfg0, self.settings.tasks
+        block = settings.baseline_settings(bname)  # ProbeError when the settings offer no such baseline
+        m = Method(bname, "supervised", None, bname)
+        proto = build_baseline(bname, cfg0, view.num_taxels, block, tasks, 0)
+        self.record["methods"][m.name] = {"kind": "supervised", "baseline": bname, "settings": block,
+                                          "parameters": int(sum(p_.numel() for p_ in proto.parameters())),
+                                          "param_counts": proto.param_counts()}
+        mean, std = _raw_stats(view, self.labelled)  # statistics of the labelled windows only
+
+        def raw_fit(vis, rows, mean=mean, std=std):
+            return raw_source(view, self.lab_samples[vis].subset(rows), mean, std, preload=True, layout=self.layout)
+
+        def raw_eval(vis, split, mean=mean, std=std):
+            return raw_source(view, self.eval_samples[vis][split], mean, std, layout=self.layout)
+
+        def build(seed, tasks, bname=bname, block=block):
+            return build_baseline(bname, cfg0, view.num_taxels, block, tasks, seed)
+
+        self.train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": block,
+                                                       "tasks": list(tasks), "input_mean": mean.tolist(),
+                                                       "input_std": std.tolist(), "model_config": cfg0.to_dict()})
+
+
 def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path], baselines: Sequence[str],
               settings: ProbeSettings, layout: HandLayout | None = None, progress: bool = True,
               log=print, part: str | None = None, random_init: bool = True,
@@ -655,146 +821,13 @@ def run_probe(cache: str | Path, out: str | Path, backbones: Mapping[str, Path],
         ref = random_init_from if random_init_from is not None else next(iter(backbones.values()))
         backbones[RANDOM_INIT] = random_init_checkpoint(Path(ref), out / "controls" / f"{RANDOM_INIT}.pt", layout,
                                                         settings.random_init_seed)
-    plan = budget_plan(view, settings)
-    labelled = np.unique(np.concatenate([np.concatenate([p["fit_index"], p["val_index"]])
-                                         for per in plan.values() for p in per.values()]))
-    evals = {s: eval_index(view, s, settings.max_eval_windows) for s in settings.eval_splits}
-    for s in [s for s, i in evals.items() if i.size == 0]:
-        log(f"probe: eval split {s!r} has no windows in this cache; skipped")
-        evals.pop(s)
-    cfg0 = _baseline_model_config(backbones)
-    masks = VisibilityMasks(layout, len(view), cfg0.num_patches, settings.visibility_seed)
-    lab_samples = {v: masks.samples(labelled, v) for v in settings.visibilities}
-    eval_samples = {v: {s: masks.samples(i, v) for s, i in evals.items()} for v in settings.visibilities}
-    lab_labels = {v: view.target_labels(smp.window, smp.target) for v, smp in lab_samples.items()}
-    patch_len = view.window // cfg0.num_patches
-    if "hidden_load" in settings.tasks:
-        for v, smp in lab_samples.items():
-            if v != "full":
-                lab_labels[v]["hidden_load"] = hidden_load_labels(view, smp, layout, patch_len)
-    record: dict[str, Any] = {
-        "cache": view.identity(), "settings": settings.to_record(), "methods": {}, "runs": [],
-        "budgets": {str(d): {f"{b:g}": {k: v for k, v in p.items() if not k.endswith("_index")}
-                             | {"fit_windows": int(p["fit_index"].size), "val_windows": int(p["val_index"].size)}
-                             for b, p in per.items()} for d, per in plan.items()},
-        "eval_splits": {s: int(i.size) for s, i in evals.items()},
-        "provenance": provenance(),
-    }
-    if "hidden_load" in settings.tasks:  # what evaluate needs to recompute the labels (no cache change)
-        record["targets"] = {"hidden_load": {
-            "definition": "mean raw reading over the target hand's hidden taxel-time cells (data/hidden_load.py)",
-            "units": "raw sensor reading", "num_patches": int(cfg0.num_patches), "patch_len": int(patch_len),
-            "visibility_seed": int(settings.visibility_seed),
-            "visibilities": [v for v in settings.visibilities if v != "full"]}}
-    tasks = settings.tasks
-    chosen_lr: dict[tuple[str, str, float], float] = {}
-
-    def train_cells(m: Method, build, fit_source, eval_source, feats_desc: dict) -> None:
-        """Every (visibility, draw, budget, seed) of method ``m``.
-
-        ``fit_source(vis, rows)``: source of rows of the labelled samples; ``eval_source(vis, split)``:
-        source of an eval split's samples; ``build(seed, tasks)``: a fresh readout / baseline.
-        """
-        for vis in settings.visibilities:
-            tasks = settings.tasks_at(vis)
-            if not tasks:
-                log(f"probe {m.name} {vis}: skipped, {list(settings.tasks)} are not defined under {vis} visibility")
-                continue
-            smp, labs = lab_samples[vis], lab_labels[vis]
-            desc = {**feats_desc, "tasks": list(tasks)}
-            evs = {s: (smp_e, eval_source(vis, s)) for s, smp_e in eval_samples[vis].items()}
-            for d, per in plan.items():
-                for b, p in per.items():
-                    fit_rows, val_rows = smp.rows_of(p["fit_index"]), smp.rows_of(p["val_index"])
-                    train = (fit_source(vis, fit_rows), _subset_labels(labs, fit_rows))
-                    val = (fit_source(vis, val_rows), _subset_labels(labs, val_rows)) if val_rows.size else None
-                    for k, seed in enumerate(settings.head_seeds):
-                        cell = (m.name, vis, b)
-                        if cell not in chosen_lr and k == 0:
-                            module, info = fit_with_lr_choice(lambda s=seed, t=tasks: build(s, t), *train, tasks,
-                                                              settings.fit, settings.lr_grid, seed, val)
-                            chosen_lr[cell] = info["lr"]
-                        else:
-                            lr = chosen_lr.get(cell, settings.lr_grid[0])
-                            module = build(seed, tasks)
-                            info = fit_module(module, *train, tasks, settings.fit.with_lr(lr), seed, val=val)
-                            info["lr"] = lr
-                        val_eval = (smp.subset(val_rows), val[0]) if val is not None else None
-                        rec = _finish_run(out, m, vis, d, b, seed, module, info, desc, evs, val_eval)
-                        rec.update(fit_sessions=len(p["fit_sessions"]), val_sessions=len(p["val_sessions"]),
-                                   val_windows=int(val_rows.size))
-                        record["runs"].append(rec)
-                        log(f"probe {m.name} {vis} d{d} {budget_tag(b)} s{seed}: {info['rows']} samples, "
-                            f"lr {info['lr']:g}, {info['steps']} steps (best {info['best_step']}, {info['stopped']}),"
-                            f" val {_fmt_loss(info['best_val_loss'])} ({info['seconds']:.1f} s)")
-                write_json(out / record_file, record)
-
+    run = _ProbeRun(view, out, settings, layout, backbones, record_file, progress, log)
     for name, ckpt_path in backbones.items():
-        try:
-            ckpt = load_checkpoint(ckpt_path)
-        except CheckpointError as exc:
-            raise ProbeError(f"--backbone {name}: {exc}") from exc
-        model = build_model(ckpt, layout).eval()
-        for p_ in model.parameters():
-            p_.requires_grad_(False)
-        cfg = ckpt.config
-        if cfg.num_patches != cfg0.num_patches:
-            raise ProbeError(f"--backbone {name}: {cfg.num_patches} patches per window, the first backbone has"
-                             f" {cfg0.num_patches}; probe backbones of one patch layout together")
-        store = FeatureStore(out / "features" / name, model, view, Path(ckpt_path), settings, progress)
-        t0 = time.perf_counter()
-        feats = {v: store.get(f"labelled_{v}", lab_samples[v]) for v in settings.visibilities}
-        efeats = {v: {s: store.get(f"{s}_{v}", smp) for s, smp in eval_samples[v].items()}
-                  for v in settings.visibilities}
-        feat_seconds = time.perf_counter() - t0
-
-        def fit_source(vis, rows, feats=feats):
-            return feature_source(feats[vis], rows)
-
-        def eval_source(vis, split, efeats=efeats):
-            return feature_source(efeats[vis][split])
-
-        for readout in settings.readouts_for(cfg.decoder):
-            multi = len(settings.readouts_for(cfg.decoder)) > 1
-            m = Method(f"{name}/{readout}" if multi else name, "frozen", name, readout)
-            record["methods"][m.name] = {
-                "kind": "frozen", "backbone": str(ckpt_path), "decoder": cfg.decoder, "readout": readout,
-                "variant": ckpt.provenance.get("variant"), "model_config": cfg.name,
-                "control": name == RANDOM_INIT,
-                "backbone_parameters": int(sum(p_.numel() for p_ in model.parameters())),
-                "feature_seconds": round(feat_seconds, 2),
-                "readout_parameters": make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks,
-                                                   0).param_counts(),
-            }
-
-            def build(seed, tasks, readout=readout, cfg=cfg, model=model):
-                return make_readout(readout, cfg, cfg.num_patches, model.num_regions, tasks, seed)
-
-            train_cells(m, build, fit_source, eval_source, {"readout": readout, "tasks": list(tasks),
-                                               "model_config": cfg.to_dict()})
+        run.probe_backbone(name, ckpt_path)
     for bname in baselines:
-        block = settings.baseline_settings(bname)  # ProbeError when the settings offer no such baseline
-        m = Method(bname, "supervised", None, bname)
-        proto = build_baseline(bname, cfg0, view.num_taxels, block, tasks, 0)
-        record["methods"][m.name] = {"kind": "supervised", "baseline": bname, "settings": block,
-                                     "parameters": int(sum(p_.numel() for p_ in proto.parameters())),
-                                     "param_counts": proto.param_counts()}
-        mean, std = _raw_stats(view, labelled)  # statistics of the labelled windows only
-
-        def raw_fit(vis, rows, mean=mean, std=std):
-            return raw_source(view, lab_samples[vis].subset(rows), mean, std, preload=True, layout=layout)
-
-        def raw_eval(vis, split, mean=mean, std=std):
-            return raw_source(view, eval_samples[vis][split], mean, std, layout=layout)
-
-        def build(seed, tasks, bname=bname, block=block):
-            return build_baseline(bname, cfg0, view.num_taxels, block, tasks, seed)
-
-        train_cells(m, build, raw_fit, raw_eval, {"baseline": bname, "settings": block,
-                                        "tasks": list(tasks), "input_mean": mean.tolist(),
-                                        "input_std": std.tolist(), "model_config": cfg0.to_dict()})
-    write_json(out / record_file, record)
-    return record
+        run.probe_baseline(bname)
+    run.write()
+    return run.record
 
 
 def part_file(part: str) -> str:
@@ -928,28 +961,48 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
     probabilities; the before / after NLL and ECE on those sessions go into the provenance.
     """
     from biview_touch_ros.data.budgets import carve_validation
-    from biview_touch_ros.model.heads import ReadoutHeads
     from biview_touch_ros.train.calibration import calibrate
 
     ckpt = load_checkpoint(backbone)
     model = build_model(ckpt, layout).eval()
     if model.cfg.decoder == "within":
         raise ProbeError("--export needs a cross-hand backbone (cross or dense decoder), not the within-hand baseline")
-    cfg = ckpt.config
-
-    def fresh(seed: int = settings.export_seed) -> ReadoutHeads:
-        return ReadoutHeads(cfg, cfg.num_patches, model.num_regions, tasks=ALL_TASKS, seed=seed)
-
     ordered = view.ordered_budget(settings.export_budget, settings.budget_seed, 0)
     fit_s, val_s = carve_validation(ordered, settings.val_fraction)
     fit_idx, val_idx = view.session_index(fit_s), view.session_index(val_s)
-    masks = VisibilityMasks(layout, len(view), cfg.num_patches, settings.visibility_seed)
+    masks = VisibilityMasks(layout, len(view), ckpt.config.num_patches, settings.visibility_seed)
     store = FeatureStore(probe_dir / "features" / (name or "export"), model, view, Path(backbone), settings,
                          progress=False)
     tag = budget_tag(settings.export_budget)
     val_smp = masks.samples(val_idx, "full")
     val = ((feature_source(store.get(f"export_val_{tag}", val_smp)), view.labels(val_idx))
            if val_idx.size else None)
+    heads, rows = _export_heads(ckpt.config, model, probe_dir, view, settings, record, name, store, masks, fit_idx,
+                                val, log)
+    calib: dict[str, Any] = {"fitted_on": "none: the export budget has no validation sessions"}
+    if val is not None:
+        calib = {"fitted_on": f"{len(val_s)} validation sessions of the {tag} budget ({val_idx.size} windows)",
+                 "tasks": calibrate(heads, val[0], val[1], int(val_idx.size))}
+        log("export calibration: " + ", ".join(f"{t} T={c['temperature']:.2f} ECE {c['ece_before']:.3f}->"
+                                               f"{c['ece_after']:.3f}" for t, c in calib["tasks"].items()))
+    prov = dict(ckpt.provenance)
+    prov.update(kind="backbone + readout heads", backbone=str(backbone), heads_budget=settings.export_budget,
+                heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
+                heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
+                probe=provenance(cache=view.identity()))
+    return _save_export(path, ckpt, model, heads, view, layout, prov)
+
+
+def _export_heads(cfg: Any, model: nn.Module, probe_dir: Path, view: CacheView, settings: ProbeSettings,
+                  record: Mapping[str, Any], name: str | None, store: FeatureStore, masks: VisibilityMasks,
+                  fit_idx: np.ndarray, val: tuple | None, log) -> tuple[nn.Module, int]:
+    """(heads, training windows) of the export: the probe's own when it trained exactly them, else trained now."""
+    from biview_touch_ros.model.heads import ReadoutHeads
+
+    def fresh(seed: int = settings.export_seed) -> ReadoutHeads:
+        return ReadoutHeads(cfg, cfg.num_patches, model.num_regions, tasks=ALL_TASKS, seed=seed)
+
+    tag = budget_tag(settings.export_budget)
     methods = {name, f"{name}/bilateral"} if name else set()
     done = [r for r in record.get("runs", []) if r["method"] in methods and r.get("visibility", "full") == "full"
             and r.get("draw", 0) == 0 and abs(r["budget"] - settings.export_budget) < 1e-9
@@ -967,18 +1020,12 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
         how = (f"trained in {info['seconds']:.1f} s, lr {info['lr']:g}, {info['steps']} steps"
                f" (best {info['best_step']}), val loss {_fmt_loss(info['best_val_loss'])}")
     log(f"export heads: {rows} windows ({tag}, seed {settings.export_seed}): {how}")
-    calib: dict[str, Any] = {"fitted_on": "none: the export budget has no validation sessions"}
-    if val is not None:
-        calib = {"fitted_on": f"{len(val_s)} validation sessions of the {tag} budget ({val_idx.size} windows)",
-                 "tasks": calibrate(heads, val[0], val[1], int(val_idx.size))}
-        log("export calibration: " + ", ".join(f"{t} T={c['temperature']:.2f} ECE {c['ece_before']:.3f}->"
-                                               f"{c['ece_after']:.3f}" for t, c in calib["tasks"].items()))
-    prov = dict(ckpt.provenance)
-    prov.update(kind="backbone + readout heads", backbone=str(backbone), heads_budget=settings.export_budget,
-                heads_seed=settings.export_seed, heads_windows=rows, heads_spec=heads.spec(),
-                heads_sessions=sorted(fit_s), heads_val_sessions=sorted(val_s), calibration=calib,
-                probe=provenance(cache=view.identity()))
-    # the reference window every inference runtime / export is checked against (biview_touch_ros/serving/reference.py)
+    return heads, rows
+
+
+def _save_export(path: str | Path, ckpt: Any, model: nn.Module, heads: nn.Module, view: CacheView,
+                 layout: HandLayout, prov: dict[str, Any]) -> Path:
+    """Write the export with the reference window every inference runtime is checked against."""
     from biview_touch_ros.serving.frozen import FrozenBiView
     from biview_touch_ros.serving.reference import compute_reference, default_window_index
 
@@ -989,68 +1036,3 @@ def export_checkpoint(path: str | Path, backbone: Path, probe_dir: Path, view: C
     return save_checkpoint(path, model, layout, heads=heads, provenance=prov,
                            frame_rate_hz=ckpt.frame_rate_hz if ckpt.frame_rate_recorded else None,
                            reference=reference)
-
-
-# ---------------------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``biview-touch probe``."""
-    parser.add_argument("cache", help="window cache directory")
-    parser.add_argument("--out", required=True, help="probe directory (features, heads, predictions, probe.json)")
-    parser.add_argument("--backbone", action="append", default=[], metavar="NAME=CHECKPOINT",
-                        help="a pretrained backbone to probe (repeat for several methods)")
-    parser.add_argument("--baselines", nargs="*", default=None, metavar="NAME",
-                        help=f"supervised baselines to train ({', '.join(BASELINES)}; default: all in the settings)")
-    parser.add_argument("--config", default=None, help="probe settings YAML (default: config/probe.yaml)")
-    parser.add_argument("--export", default=None, metavar="FILE",
-                        help="also write a Predictor checkpoint (backbone + heads) to FILE")
-    parser.add_argument("--export-backbone", default=None, metavar="NAME",
-                        help="backbone to export (default: the first --backbone)")
-    parser.add_argument("--part", default=None, metavar="NAME",
-                        help="run a shard of the methods in its own process: write probe.part-NAME.json")
-    parser.add_argument("--no-random-init", action="store_true",
-                        help="leave the random-init control out of this run (another --part trains it)")
-    parser.add_argument("--random-init-from", default=None, metavar="CHECKPOINT",
-                        help="architecture and input statistics of the random-init control (default: the first"
-                             " --backbone); lets a controls shard run before the backbones are trained")
-    parser.add_argument("--merge-parts", action="store_true",
-                        help="only join OUT/probe.part-*.json into OUT/probe.json (no training)")
-    parser.add_argument("--layout", default=None,
-                        help="hand layout YAML the cache was built with (default: shipped config/hand_layout.yaml)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
-    parser.add_argument("--no-progress", action="store_true")
-
-
-def main(args: argparse.Namespace) -> int:
-    """Entry point of ``biview-touch probe``."""
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    try:
-        if args.merge_parts:
-            merge_parts(args.out)
-            return 0
-        settings = ProbeSettings.load(args.config)
-        backbones = parse_backbones(args.backbone)
-        baselines = list(settings.baseline_names) if args.baselines is None else list(args.baselines)
-        unknown = [b for b in baselines if b not in BASELINES]
-        if unknown:
-            raise ProbeError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
-        if not backbones and not baselines and not args.random_init_from:
-            raise ProbeError("nothing to probe: give --backbone NAME=CHECKPOINT and/or --baselines")
-        layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
-        record = run_probe(args.cache, args.out, backbones, baselines, settings, layout, progress=not args.no_progress,
-                           part=args.part, random_init=not args.no_random_init,
-                           random_init_from=Path(args.random_init_from) if args.random_init_from else None)
-        if args.export:
-            name = args.export_backbone or next(iter(backbones), None)
-            if name not in backbones:
-                raise ProbeError(f"--export-backbone {name!r} is not one of the --backbone names {list(backbones)}")
-            path = export_checkpoint(args.export, backbones[name], Path(args.out), open_cache(args.cache, layout),
-                                     settings, layout, record, name=name)
-            print(f"exported {path}")
-    except (ProbeError, ConfigError, CheckpointError, ValueError, FileNotFoundError) as exc:
-        print(f"biview-touch probe: {exc}", file=sys.stderr)
-        return 2
-    with contextlib.suppress(Exception):
-        where = Path(args.out) / (PROBE_FILE if args.part is None else part_file(args.part))
-        print(f"probe: {len(record['runs'])} readouts trained; results in {where}")
-    return 0

@@ -24,17 +24,23 @@ is an error naming both rates unless ``--accept-rate`` (then it is recorded in `
 ``--resample`` (or node.yaml ``resample: true``) resamples each glove to that rate before pairing,
 as the node does (:class:`~biview_touch_ros.stream.pipeline.StreamResampler`), so the check passes.
 
+Outputs (:func:`replay_bag`): ``predictions.csv`` (``window, generation, stamp_ns`` then one column
+per ``prediction_names`` entry), ``predictions.npz`` (stamps, names, values (N, F) and the per-head
+arrays phase_probs (N,2,6), contact_prob (N,2), transition_probs (N,2,H), force (N,2),
+wrist_motion_probs (N,4), plus the labels when derivable), ``metrics.json`` (when the bag has
+force / pose topics; :func:`replay_metrics`) and ``summary.json`` (counts, ``frame_drops``
+``{topic: {reason: n}}``, ``pipeline_drops`` ``{side: {reason: n}}``, ``pair_dt``, ``reset_log``,
+``rate``, ``salvaged``, ``failed_bags``).
+
 No ROS import here: this module is part of the ML core.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import os
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,13 +48,12 @@ from typing import Any
 
 import numpy as np
 
-from biview_touch_ros.commands.bag_args import add_bag_input_arguments, bag_topics
-from biview_touch_ros.core.vocab import DTYPE_CHOICES
-from biview_touch_ros.serving.runtime_settings import RUNTIME_CHOICES
-from biview_touch_ros.stream.glove_input import GloveCalibration, offline_calibration
+from biview_touch_ros.stream.glove_input import GloveCalibration
 from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
-from biview_touch_ros.stream.settings import StreamSettings, ms_to_ns
-from biview_touch_ros.stream.sync import SIDES
+from biview_touch_ros.stream.settings import StreamSettings
+
+#: the force / pose topic roles (labels), passed to ``read_glove_streams`` as ``<role>_topic``
+_LABEL_ROLES = ("left_force", "right_force", "left_pose", "right_pose")
 
 
 class ReplayError(ValueError):
@@ -129,13 +134,8 @@ def replay_bag(
     """Run the node's pipeline and the Predictor over a bag without ROS transport; write the results.
 
     ``config``: the node's stream settings (:meth:`StreamSettings.from_node_config`, ``config/node.yaml``).
-    Writes ``out_dir``/``predictions.csv`` (``window, generation, stamp_ns`` then one column per
-    ``prediction_names`` entry), ``predictions.npz`` (stamps, names, values (N, F) and the per-head
-    arrays phase_probs (N,2,6), contact_prob (N,2), transition_probs (N,2,H), force (N,2),
-    wrist_motion_probs (N,4), plus the labels when derivable), ``metrics.json`` (when the bag has
-    force / pose topics; :func:`replay_metrics`) and ``summary.json`` (counts, ``frame_drops``
-    ``{topic: {reason: n}}``, ``pipeline_drops`` ``{side: {reason: n}}``, ``pair_dt``, ``reset_log``,
-    ``rate``, ``salvaged``, ``failed_bags``). Deterministic: same bag, model and config -> same files.
+    Writes the files of the module docstring's *Outputs* into ``out_dir``. Deterministic: same bag,
+    model and config -> same files.
 
     Args:
         topics: role -> topic (``left``, ``right``, ``left_force``, ``right_force``, ``left_pose``,
@@ -145,32 +145,81 @@ def replay_bag(
         salvage: read a truncated / corrupt MCAP up to its intact part.
         accept_rate: replay even when the bag's paired frame rate is not the model's (recorded in ``rate``).
         calibration: converts raw (integer) taxel topics, as the node's ``calibration_path`` does
-            (:func:`~biview_touch_ros.stream.glove_input.offline_calibration`); recorded in ``calibration``.
+            (:func:`~biview_touch_ros.stream.calibration_lookup.offline_calibration`); recorded in ``calibration``.
 
     Raises:
         ReplayError: window or frame-rate mismatch; BagError: the bag cannot be used.
     """
-    from biview_touch_ros.data.bagio import DEFAULT_TOPICS, read_glove_streams
+    from biview_touch_ros.data.bagio import read_glove_streams
     from biview_touch_ros.serving.inference import prediction_names
 
     bag_path = Path(bag)
     out = Path(out_dir)
     if predictor.window != config.window:
         raise ReplayError(f"model window T={predictor.window} but the replay config has window={config.window}")
+    role_topic = _role_topics(left_topic, right_topic, topics)
+    streams = read_glove_streams(bag_path, role_topic["left"], role_topic["right"], num_taxels=predictor.num_taxels,
+                                 strict=strict, salvage=salvage, calibration=calibration,
+                                 **{f"{r}_topic": role_topic[r] for r in _LABEL_ROLES})
+    model_hz = model_rate_hz(predictor)
+    pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True, model_rate_hz=model_hz)
+    names = prediction_names(predictor.horizons_ms)
+    heads, meta = _predict_stream(pipe, streams, predictor, batch_size)
+    pairs = pipe.pair_stamps()
+    measured, warning = _check_rate(bag_path, pairs, model_hz, config.rate_tolerance, accept_rate)
+    n = len(meta["stamp_ns"])
+    arrays = _head_arrays(heads, len(predictor.horizons_ms))
+    stamps = np.asarray(meta["stamp_ns"], dtype=np.int64)
+    values = _flat_values(arrays)
+    pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
+    labels = (_labels(streams, pairs, pair_index, predictor.horizons_ms, bag_path, pipe.resample_hz is not None)
+              if n else None)
+    metrics = replay_metrics(labels, arrays, predictor.horizons_ms) if labels is not None else None
+    out.mkdir(parents=True, exist_ok=True)
+    _write_predictions(out, names, meta, stamps, values, arrays, labels)
+    rate = {"measured_hz": None if measured is None else round(measured, 4), "model_hz": model_hz,
+            "tolerance": config.rate_tolerance, "warning": warning, "accepted": warning is not None}
+    summary = _summary(bag_path, predictor, config, pipe, streams, n, role_topic, rate, labels is not None,
+                       {"strict": strict, "salvage": salvage, "accept_rate": accept_rate}, calibration)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    if metrics is not None:
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return ReplayResult(out, n, stamps, values, names, metrics, summary)
+
+
+def _check_rate(bag_path: Path, pairs: np.ndarray, model_hz: float, tolerance: float,
+                accept_rate: bool) -> tuple[float | None, str | None]:
+    """(measured paired rate Hz, mismatch warning); a mismatch is a :class:`ReplayError` unless ``accept_rate``."""
+    measured = span_rate_hz(pairs[:, 2])  # resampled (config.resample): the model's rate
+    warning = rate_mismatch(measured, model_hz, tolerance)
+    if warning is not None and not accept_rate:
+        raise ReplayError(
+            f"bag {bag_path}: {warning}; the model was trained on {model_hz:g} Hz frames (the checkpoint's frame "
+            "rate), so its windows and horizons would span other times than it learned -- replay a bag recorded at "
+            "that rate, or pass --accept-rate to replay anyway (the warning is recorded in summary.json)"
+        )
+    return measured, warning
+
+
+def _role_topics(left_topic: str | None, right_topic: str | None,
+                 topics: Mapping[str, str | None] | None) -> dict[str, str]:
+    """Role -> topic: the given ones, the package's defaults for the rest; an unknown role is an error."""
+    from biview_touch_ros.data.bagio import DEFAULT_TOPICS
+
     given = {**{"left": left_topic, "right": right_topic}, **{r: t for r, t in (topics or {}).items() if t}}
     unknown = sorted(set(given) - set(DEFAULT_TOPICS))
     if unknown:
         raise ReplayError(f"unknown topic role(s) {unknown}; expected some of {list(DEFAULT_TOPICS)}")
-    role_topic = {r: given.get(r) or DEFAULT_TOPICS[r] for r in DEFAULT_TOPICS}
-    streams = read_glove_streams(bag_path, role_topic["left"], role_topic["right"],
-                                 left_force_topic=role_topic["left_force"],
-                                 right_force_topic=role_topic["right_force"],
-                                 left_pose_topic=role_topic["left_pose"], right_pose_topic=role_topic["right_pose"],
-                                 num_taxels=predictor.num_taxels, strict=strict, salvage=salvage,
-                                 calibration=calibration)
-    model_hz = model_rate_hz(predictor)
-    pipe = StreamPipeline.from_settings(config, predictor.num_taxels, keep_pairs=True, model_rate_hz=model_hz)
-    names = prediction_names(predictor.horizons_ms)
+    return {r: given.get(r) or DEFAULT_TOPICS[r] for r in DEFAULT_TOPICS}
+
+
+def _predict_stream(pipe: StreamPipeline, streams: Any, predictor: Any, batch_size: int
+                    ) -> tuple[dict[str, list[np.ndarray]], dict[str, list[Any]]]:
+    """Feed the bag's frames through ``pipe`` in arrival order, predicting in batches of ``batch_size`` windows.
+
+    Returns (head -> per-batch arrays, window metadata lists ``index``, ``generation``, ``stamp_ns``,
+    ``pair_index``).
+    """
     heads: dict[str, list[np.ndarray]] = {k: [] for k in HEAD_ARRAYS}
     meta: dict[str, list[Any]] = {"index": [], "generation": [], "stamp_ns": [], "pair_index": []}
     pending: list[WindowJob] = []
@@ -195,33 +244,25 @@ def replay_bag(
         if len(pending) >= batch_size:
             run(pending)
     run(pending)
+    return heads, meta
 
-    pairs = pipe.pair_stamps()
-    measured = span_rate_hz(pairs[:, 2])  # resampled (config.resample): the model's rate
-    warning = rate_mismatch(measured, model_hz, config.rate_tolerance)
-    if warning is not None and not accept_rate:
-        raise ReplayError(
-            f"bag {bag_path}: {warning}; the model was trained on {model_hz:g} Hz frames (the checkpoint's frame "
-            "rate), so its windows and horizons would span other times than it learned -- replay a bag recorded at "
-            "that rate, or pass --accept-rate to replay anyway (the warning is recorded in summary.json)"
-        )
-    n = len(meta["stamp_ns"])
-    H = len(predictor.horizons_ms)
+
+def _head_arrays(heads: Mapping[str, list[np.ndarray]], num_horizons: int) -> dict[str, np.ndarray]:
+    """Per-head arrays of every window (empty ones shaped (0, ...) when the bag gave no window)."""
+    H = num_horizons
     empty = {"phase_probs": (0, 2, 6), "contact_prob": (0, 2), "transition_probs": (0, 2, H), "force": (0, 2),
              "wrist_motion_probs": (0, 4)}
-    arrays = {k: (np.concatenate(v) if v else np.zeros(empty[k], np.float32)) for k, v in heads.items()}
-    stamps = np.asarray(meta["stamp_ns"], dtype=np.int64)
-    values = _flat_values(arrays)
-    pair_index = np.stack(meta["pair_index"]) if n else np.zeros((0, config.window), np.int64)
-    labels = (_labels(streams, pairs, pair_index, predictor.horizons_ms, bag_path, pipe.resample_hz is not None)
-              if n else None)
-    metrics = replay_metrics(labels, arrays, predictor.horizons_ms) if labels is not None else None
+    return {k: (np.concatenate(v) if v else np.zeros(empty[k], np.float32)) for k, v in heads.items()}
 
-    out.mkdir(parents=True, exist_ok=True)
+
+def _write_predictions(out: Path, names: Sequence[str], meta: Mapping[str, list[Any]], stamps: np.ndarray,
+                       values: np.ndarray, arrays: Mapping[str, np.ndarray],
+                       labels: Mapping[str, np.ndarray] | None) -> None:
+    """``predictions.csv`` and ``predictions.npz`` (with the labels when derivable)."""
     with open(out / "predictions.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(["window", "generation", "stamp_ns", *names])
-        for r in range(n):
+        for r in range(len(meta["stamp_ns"])):
             w.writerow([meta["index"][r], meta["generation"][r], int(stamps[r]),
                         *(f"{v:.9g}" for v in values[r].tolist())])
     npz: dict[str, Any] = {"stamp_ns": stamps, "names": np.asarray(names), "values": values,
@@ -229,28 +270,27 @@ def replay_bag(
     if labels is not None:
         npz.update({f"label_{k}": v for k, v in labels.items()})
     np.savez(out / "predictions.npz", **npz)
-    summary = {
+
+
+def _summary(bag_path: Path, predictor: Any, config: StreamSettings, pipe: StreamPipeline, streams: Any, n: int,
+             role_topic: Mapping[str, str], rate: dict[str, Any], labelled: bool, options: dict[str, bool],
+             calibration: GloveCalibration | None) -> dict[str, Any]:
+    """``summary.json``: counts, pipeline state, the rate check (``rate`` + resampling), drops, salvage, session."""
+    return {
         "bag": str(bag_path), "model_id": predictor.model_id, "config": config.to_dict(), "windows": n,
         "pairs": pipe.pairs_pushed, "pipeline_resets": pipe.resets,
         "reset_log": [[int(st), str(why)] for st, why in pipe.reset_log], "sync": pipe.sync.stats.as_dict(),
-        "pair_dt": pipe.pair_dt.summary(),
-        "rate": {"measured_hz": None if measured is None else round(measured, 4), "model_hz": model_hz,
-                 "tolerance": config.rate_tolerance, "warning": warning, "accepted": warning is not None,
-                 "resampled": pipe.resample_stats()},
+        "pair_dt": pipe.pair_dt.summary(), "rate": {**rate, "resampled": pipe.resample_stats()},
         "topics": role_topic,
         "frame_drops": streams.drops.as_dict(), "frame_drops_line": streams.drops.line(),
         "frame_drop_examples": streams.drop_examples(), "pipeline_drops": pipe.drops.as_dict(),
         "failed_bags": [], "salvaged": [r.as_dict() for r in streams.info.salvaged],
-        "options": {"strict": strict, "salvage": salvage, "accept_rate": accept_rate},
+        "options": options,
         "calibration": None if calibration is None else calibration.describe(),
         "streams": streams.stats(), "session": streams.info.session and {
             k: streams.info.session.get(k) for k in ("session_id", "task", "participant", "split", "roles")},
-        "labels": labels is not None, "label_topics_missing": list(streams.missing),
+        "labels": labelled, "label_topics_missing": list(streams.missing),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-    if metrics is not None:
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    return ReplayResult(out, n, stamps, values, names, metrics, summary)
 
 
 HEAD_ARRAYS = ("phase_probs", "contact_prob", "transition_probs", "force", "wrist_motion_probs")
@@ -272,7 +312,7 @@ def _labels(streams: Any, pairs: np.ndarray, pair_index: np.ndarray, horizons_ms
     from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
     from biview_touch_ros.data.windows_config import WindowsConfig
 
-    if all(getattr(streams, r) is None for r in ("left_force", "right_force", "left_pose", "right_pose")):
+    if all(getattr(streams, r) is None for r in _LABEL_ROLES):
         return None
     wcfg = WindowsConfig.load()
     hands = session_label_inputs(streams, pairs, wcfg, bag, resampled)
@@ -290,75 +330,6 @@ def _flat_values(a: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate(cols, axis=1).astype(np.float64) if n else np.zeros((0, sum(c.shape[1] for c in cols)))
 
 
-# ================================================================================ CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``biview-touch replay``."""
-    parser.add_argument("bag", help="bag directory, .mcap or .db3 file")
-    parser.add_argument("--out", required=True, help="output directory (predictions.csv/.npz, metrics.json)")
-    parser.add_argument("--model", default=None, help="checkpoint (default: the shipped models/biview_small.pt)")
-    parser.add_argument("--layout", default=None, help="hand layout file (default: the shipped one)")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--dtype", default="float32", choices=DTYPE_CHOICES,
-                        help="compute dtype (auto: bf16 where the runtime and CPU compute it natively; with "
-                             "--runtime auto, each candidate's own dtype)")
-    parser.add_argument("--runtime", default="torch", choices=RUNTIME_CHOICES,
-                        help="inference runtime (default: torch, eager); auto = the fastest that passes the check "
-                             "against eager fp32 on the checkpoint's reference window (config/runtimes.yaml)")
-    parser.add_argument("--runtime-cache-dir", default=None, metavar="DIR",
-                        help="where converted / compiled models are cached (default: $BIVIEW_TOUCH_CACHE_DIR or "
-                             "~/.cache/biview_touch_ros)")
-    parser.add_argument("--stride", type=int, default=None, help="override the node's stride")
-    parser.add_argument("--window", type=int, default=None, help="override the node's window T (must match the model)")
-    parser.add_argument("--slop-ms", type=float, default=None, help="override the node's sync slop (ms)")
-    parser.add_argument("--node-config", default=None, help="node parameter file (default: config/node.yaml)")
-    add_bag_input_arguments(parser, topic_default="the package's", rate_of="the checkpoint's training frame rate")
-    parser.add_argument("--batch-size", type=int, default=64, help="windows per forward pass")
-
-
-def main(args: argparse.Namespace) -> int:
-    """``biview-touch replay``; returns the exit code."""
-    from biview_touch_ros.core.layout import HandLayout, LayoutError
-    from biview_touch_ros.core.schema import ConfigError
-    from biview_touch_ros.data.bagio import BagError
-    from biview_touch_ros.serving.checkpoint import CheckpointError
-    from biview_touch_ros.serving.inference import Predictor
-    from biview_touch_ros.serving.runtimes import RuntimeBuildError, RuntimeCheckError
-
-    try:
-        cfg = StreamSettings.from_node_config(
-            args.node_config, stride=args.stride, window=args.window,
-            slop_ns=None if args.slop_ms is None else ms_to_ns(args.slop_ms), resample=args.resample or None)
-        layout = HandLayout.from_file(args.layout) if args.layout else HandLayout.default()
-        calibration = offline_calibration(args.calibration, args.node_config, layout)
-        predictor = Predictor.from_checkpoint(args.model, device=args.device, dtype=args.dtype, layout=layout,
-                                              runtime=args.runtime, cache_dir=args.runtime_cache_dir)
-        print(f"runtime: {predictor.runtime_summary()}")
-        res = replay_bag(args.bag, args.out, predictor, cfg, batch_size=args.batch_size, topics=bag_topics(args),
-                         strict=args.strict, salvage=args.salvage, accept_rate=args.accept_rate,
-                         calibration=calibration)
-    except (ReplayError, ConfigError, BagError, CheckpointError, LayoutError, FileNotFoundError, RuntimeBuildError,
-            RuntimeCheckError) as exc:
-        print(f"biview-touch replay: {exc}", file=sys.stderr)
-        return 2
-    print(f"{res.windows} windows from {res.summary['pairs']} paired frames -> {res.out_dir}/predictions.csv")
-    for line in replay_fault_lines(res.summary):
-        print(line)
-    if res.metrics is not None:
-        for hand in SIDES:
-            m = res.metrics[hand]
-            print(f"  {hand}: phase acc {_fmt(m['phase.acc'])} bacc {_fmt(m['phase.bacc'])} (n={m['phase.n']}), "
-                  f"contact bacc {_fmt(m['contact.bacc'])} auprc {_fmt(m['contact.auprc'])}, "
-                  f"force mae {_fmt(m['force.mae'])} N")
-        w = res.metrics["both"]
-        print(f"  wrist: acc {_fmt(w['wrist.acc'])} bacc {_fmt(w['wrist.bacc'])} (n={w['wrist.n']})")
-        print(f"  metrics -> {res.out_dir}/metrics.json")
-    else:
-        print("  no force / pose topics in the bag: no labels, no metrics")
-    return 0
-
-
 def replay_fault_lines(summary: dict[str, Any]) -> list[str]:
     """The one-line fault reports of a replay: frame drops (always), pipeline drops, salvage, an accepted rate."""
     from biview_touch_ros.core.frame_faults import DropCounts
@@ -374,7 +345,3 @@ def replay_fault_lines(summary: dict[str, Any]) -> list[str]:
     if summary["rate"]["warning"]:
         lines.append(f"rate accepted (--accept-rate): {summary['rate']['warning']}")
     return lines
-
-
-def _fmt(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.3f}"

@@ -32,7 +32,7 @@ from biview_touch_ros.train import plots
 from biview_touch_ros.train.runlog import read_jsonl
 
 if TYPE_CHECKING:
-    from biview_touch_ros.train.evaluate import EvaluateSettings
+    from biview_touch_ros.train.evaluate_settings import EvaluateSettings
 
 __all__ = ["record_settings", "render_markdown", "write_report"]
 
@@ -83,7 +83,7 @@ def _pct(b: str) -> str:
 
 def record_settings(res: Mapping) -> EvaluateSettings:
     """The evaluate settings the record was made with (``res["settings"]``), validated into their frozen form."""
-    from biview_touch_ros.train.evaluate import EvaluateSettings
+    from biview_touch_ros.train.evaluate_settings import EvaluateSettings
 
     return EvaluateSettings.from_dict(res["settings"], "evaluation record: settings")
 

@@ -19,13 +19,12 @@ ratios measured in one run), and each reports
   an eager fp32 candidate gets one added (``eager fp32 (<sampler>) [loss reference]``, 1 thread,
   1 rank), run in the first round only.
 
-Settings: the ``train:`` section of ``config/bench.yaml``, read by ``bench_settings.BenchSettings`` into
-:class:`TrainBenchSettings`. Pure torch, no ROS.
+Settings: the ``train:`` section of ``config/bench.yaml``
+(:class:`~biview_touch_ros.train.bench_settings.TrainBenchSettings`). Pure torch, no ROS.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -38,10 +37,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from biview_touch_ros.serving.bench_settings import Candidate, TrainBenchSettings
 from biview_touch_ros.serving.runtimes import ISA_FLAGS, cpu_flags, cpu_model, native_bf16
+from biview_touch_ros.train.bench_settings import Candidate, TrainBenchSettings
 
-__all__ = ["Candidate", "TrainBenchError", "TrainBenchSettings", "format_train_table", "run_train_bench"]
+__all__ = ["TrainBenchError", "cpu_facts", "format_train_table", "loss_references", "run_train_bench"]
 
 
 class TrainBenchError(ValueError):
@@ -103,8 +102,7 @@ def _launch(cache: str, settings: TrainBenchSettings, cand: Candidate) -> dict[s
             "warmup_steps": settings.warmup_steps, "steps": settings.steps}
     with tempfile.TemporaryDirectory() as tmp:
         result = Path(tmp) / "result.json"
-        worker = ["-m", "biview_touch_ros.train.trainbench", cache, "--worker", json.dumps(spec),
-                  "--result", str(result)]
+        worker = ["-m", "biview_touch_ros.train.trainbench", cache, json.dumps(spec), str(result)]
         if cand.ranks > 1:
             cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(cand.ranks),
                    "--master-addr", "127.0.0.1", "--master-port", str(_free_port()), *worker]
@@ -212,13 +210,14 @@ def _cpu_line(cpu: dict[str, Any] | None) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Worker entry point (``python -m biview_touch_ros.train.trainbench CACHE --worker SPEC --result FILE``)."""
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("cache")
-    p.add_argument("--worker", required=True, help="JSON candidate spec (internal)")
-    p.add_argument("--result", required=True)
-    args = p.parse_args(argv)
-    _worker(args.cache, json.loads(args.worker), args.result)
+    """Worker entry point: ``python -m biview_touch_ros.train.trainbench CACHE SPEC_JSON RESULT_FILE`` (internal)."""
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 3:
+        print("usage: python -m biview_touch_ros.train.trainbench CACHE SPEC_JSON RESULT_FILE (internal: the"
+              " bench --train candidate worker)", file=sys.stderr)
+        return 2
+    cache, spec, result = args
+    _worker(cache, json.loads(spec), result)
     return 0
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from biview_touch_ros.stream.wire_types import IMAGE_WIRE
+
 _ENCAPSULATION = b"\x00\x01\x00\x00"
 
 
@@ -51,16 +53,19 @@ def _stamp_bytes(stamp_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ImageCdr:
-    """``sensor_msgs/msg/Image`` with height 1, ``width`` float32 pixels (encoding 32FC1)."""
+    """The image-row glove wire type (:data:`~biview_touch_ros.stream.wire_types.IMAGE_WIRE`: a
+    ``sensor_msgs/msg/Image`` with height 1, ``width`` float32 pixels, encoding 32FC1)."""
 
     def __init__(self, frame_id: str, width: int) -> None:
+        if IMAGE_WIRE.dtype != np.float32:
+            raise ValueError(f"ImageCdr writes float32 pixels, not the {IMAGE_WIRE.dtype} of {IMAGE_WIRE.input_type}")
         lay = _Layout()
         lay.prim("sec", 4)
         lay.prim("nsec", 4)
         lay.string(frame_id)
         lay.prim("height", 4, np.uint32(1).tobytes())
         lay.prim("width", 4, np.uint32(width).tobytes())
-        lay.string("32FC1")
+        lay.string(IMAGE_WIRE.encoding)
         lay.prim("is_bigendian", 1, b"\x00")
         lay.prim("step", 4, np.uint32(4 * width).tobytes())
         lay.blob("data", 4 * width)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
+from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.resources import config_path, load_settings
 from biview_touch_ros.core.schema import ConfigError, Field, Settings, check, fail, thaw
 
@@ -291,3 +292,16 @@ def config_digest(cfg: CorpusSettings | Mapping[str, Any]) -> str:
     if "config" in doc and isinstance(doc["config"], dict):
         doc["config"] = {k: v for k, v in doc["config"].items() if k not in NON_CONTENT_SECTIONS}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def corpus_layout(name: str) -> HandLayout:
+    """The hand layout ``corpus.layout`` names: a file path, else a shipped ``config/`` name.
+
+    Raises:
+        ConfigError: no such file; LayoutError: the file is not a valid layout.
+    """
+    p = Path(name)
+    try:
+        return HandLayout.from_file(p if p.exists() else config_path(name))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"corpus.layout: hand layout {name!r} not found: {exc}") from exc

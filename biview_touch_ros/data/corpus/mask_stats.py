@@ -1,12 +1,12 @@
 """Does the pretraining mask leave the other hand anything to add? A corpus statistic per mask rate.
 
-``corpus_stats.json`` shows that a single masked region is predicted from the rest of its own
-hand almost perfectly (R^2 gain from the other hand <= 0.013), while the coupling-target regions
-masked *together* gain up to 0.4 on coupled tasks. The completion objective only rewards reading
-the other hand where the own hand's visible context falls short, so this module measures that
-incentive directly for the functional masks pretraining draws (``model/masking.py``): a primary
-functional group of the layout (uniform) plus distractor regions masked independently with
-probability ``p``, at least one region left visible, for several ``p``.
+A single masked region is predicted almost perfectly from the rest of its own hand, whereas the
+coupling-target regions masked *together* are where the other hand helps (``corpus_stats.json``).
+The completion objective only rewards reading the other hand where the own hand's visible context
+falls short, so this module measures that incentive directly for the functional masks pretraining
+draws (``model/masking.py``): a primary functional group of the layout (uniform) plus distractor
+regions masked independently with probability ``p``, at least one region left visible, for
+several ``p``.
 
 For each task, role (active / support as the target hand) and mask draw, a ridge regression
 predicts the primary group's summed region signal (lag 0) from the target hand's *visible*
@@ -21,8 +21,6 @@ Shapes: K regions, G functional groups, L lags, n samples.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +28,10 @@ import numpy as np
 
 from biview_touch_ros.data.corpus.stats import (
     ROLES,
-    _layout_of,
-    _prepare,
-    _Prepared,
+    PreparedSession,
+    layout_of,
     load_corpus_signals,
+    prepare_by_task,
     ridge_lags,
     ridge_r2,
     role_design,
@@ -65,7 +63,7 @@ def sample_masks(group_regions: np.ndarray, p: float, draws: int, rng: np.random
     return out
 
 
-def _task_incentive(sessions: list[_Prepared], sc: Any, rate: float, masks: list[tuple[np.ndarray,
+def _task_incentive(sessions: list[PreparedSession], sc: Any, rate: float, masks: list[tuple[np.ndarray,
                     np.ndarray]], K: int) -> dict[str, float] | None:
     lags = ridge_lags(sc, rate)
     halves = session_halves(sessions)
@@ -100,13 +98,8 @@ def masking_incentive(corpus_dir: str | Path, p_values: list[float], draws: int 
     man, signals = load_corpus_signals(corpus_dir)
     full = written_config(man, str(Path(corpus_dir) / "corpus.json"))  # the config the bags were written with
     sc, rate = full.stats, float(full.glove.rate_hz)
-    layout = _layout_of(man)
-    wl = full.wrist_load
-    prepared: dict[str, list[_Prepared]] = {}
-    for sig in signals:
-        pr = _prepare(sig, sc, rate, full.tracker.home, np.asarray(wl.normal, dtype=np.float64), wl.gravity_m_s2)
-        if pr is not None:
-            prepared.setdefault(sig.task, []).append(pr)
+    layout = layout_of(man)
+    prepared = prepare_by_task(signals, full)
     groups = layout.group_region_mask()
     tasks = man.get("tasks", {})
     out: dict[str, Any] = {"format": "biview_touch_mask_incentive", "corpus": str(corpus_dir), "draws": draws,
@@ -147,29 +140,3 @@ def format_markdown(res: dict[str, Any]) -> str:
                  if p in by_p else "n/a" for p in ps]
         lines.append(f"| **mean, {label}** | | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m biview_touch_ros.data.corpus.mask_stats CORPUS --p 0.25 0.5 0.75 0.9 --out JSON``."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("corpus", help="a written corpus directory (biview-touch corpus)")
-    ap.add_argument("--p", nargs="+", type=float, default=[0.0, 0.25, 0.5, 0.75, 0.9], help="distractor rates")
-    ap.add_argument("--draws", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", required=True, help="JSON output path (a .md table is written beside it)")
-    args = ap.parse_args(argv)
-    bad = [p for p in args.p if not 0.0 <= p <= 1.0]
-    if bad:
-        print(f"mask_stats: --p values must be in [0, 1], got {bad}")
-        return 2
-    res = masking_incentive(args.corpus, args.p, args.draws, args.seed)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=1))
-    table = format_markdown(res)
-    Path(args.out).with_suffix(".md").write_text(table + "\n")
-    print(table)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

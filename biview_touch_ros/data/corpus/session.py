@@ -85,6 +85,21 @@ def side_key(target_side: str) -> str:
     return "L<-R" if target_side == "left" else "R<-L"
 
 
+@dataclass
+class _SessionModels:
+    """What one session draws before sampling clocks: program, per-side force / wrist models, masses, lags."""
+
+    plan: SessionPlan
+    builder: ProgramBuilder
+    duration: float
+    hands: dict[str, HandForceModel]
+    lags: dict[str, float]
+    wrists: dict[str, WristModel]
+    mass: dict[str, float]
+    normal_home: np.ndarray
+    free_pattern: dict[str, np.ndarray]
+
+
 class SessionSimulator:
     """Simulates sessions of one validated config on one layout (shared precomputations)."""
 
@@ -98,37 +113,63 @@ class SessionSimulator:
 
     def simulate(self, plan: SessionPlan) -> SessionRecording:
         """Simulate ``plan``; deterministic in ``(corpus seed, plan.index)``."""
-        cfg, layout = self.cfg, self.layout
-        c = cfg.corpus
-        rng = stream(c.seed, SESSION, plan.index)
-        who = plan.participant
+        rng = stream(self.cfg.corpus.seed, SESSION, plan.index)
+        m = self._models(plan, rng)
+        glove: dict[str, GloveStream] = {}
+        sensor_info: dict[str, dict[str, Any]] = {}
+        for side in SIDES:
+            glove[side], sensor_info[side] = self._glove(m, side, rng)
+        wrist = self._poses(m, rng)
         task = plan.task
-        b = ProgramBuilder(rng, self.patterns, cfg.contact, who, np.asarray(cfg.motion.reach_direction),
+        keys = {side: (side_key(side), direction_key(plan, side)) for side in SIDES}
+        return SessionRecording(plan=plan, duration_s=m.duration, glove=glove, wrist=wrist,
+                                coupling={k: task.coupling[d] for k, d in keys.values()},
+                                lag_s={k: m.lags[d] for k, d in keys.values()}, sensor=sensor_info,
+                                contacts={side: len(m.builder.contacts[role_of(plan, side)]) for side in SIDES},
+                                coupling_free={k: task.coupling_free[d] for k, d in keys.values()},
+                                object_mass_kg=m.mass)
+
+    def _models(self, plan: SessionPlan, rng: np.random.Generator) -> _SessionModels:
+        """Draw the session's program, force and wrist models, lags and contact-free patterns (in this order)."""
+        cfg = self.cfg
+        c = cfg.corpus
+        task = plan.task
+        b = ProgramBuilder(rng, self.patterns, cfg.contact, plan.participant, np.asarray(cfg.motion.reach_direction),
                            carry_roles=task.carry_roles,
                            jitter_s={"support": cfg.choreography.support_jitter_s})
         t_start = float(rng.uniform(*c.idle_start_s))
         idle_end = float(rng.uniform(*c.idle_end_s))
         end = build_session_program(task, b, t_start, plan.duration_s - idle_end, c.cycle_gap_s)
-        duration = max(plan.duration_s, end + idle_end)
-
-        K, C = layout.num_regions, layout.num_taxels
-        n_trem = cfg.contact.tremor_components
-        hands = {}
-        for side in SIDES:
-            hands[side] = HandForceModel(
-                contacts=b.contacts[role_of(plan, side)], tremor_amp=who.force_tremor,
-                tremor_freqs=rng.uniform(*cfg.contact.tremor_hz, size=n_trem),
-                tremor_phases=rng.uniform(0, 2 * np.pi, size=n_trem), num_regions=K)
+        hands = self._hand_models(plan, b, rng)
         lags = {d: float(rng.uniform(*task.lag_s[d])) for d in task.lag_s}
+        wrists, mass = self._wrist_models(plan, b, rng)
+        normal_home = np.asarray(cfg.wrist_load.normal, dtype=np.float64)
+        normal_home /= np.linalg.norm(normal_home)
+        return _SessionModels(plan=plan, builder=b, duration=max(plan.duration_s, end + idle_end), hands=hands,
+                              lags=lags, wrists=wrists, mass=mass, normal_home=normal_home,
+                              free_pattern=self._free_patterns(plan, rng))
 
-        tr = cfg.tracker
+    def _hand_models(self, plan: SessionPlan, b: ProgramBuilder, rng: np.random.Generator
+                     ) -> dict[str, HandForceModel]:
+        """Each side's contacts (of its role) with its own force tremor."""
+        cc = self.cfg.contact
+        n_trem = cc.tremor_components
+        return {side: HandForceModel(
+            contacts=b.contacts[role_of(plan, side)], tremor_amp=plan.participant.force_tremor,
+            tremor_freqs=rng.uniform(*cc.tremor_hz, size=n_trem),
+            tremor_phases=rng.uniform(0, 2 * np.pi, size=n_trem), num_regions=self.layout.num_regions)
+            for side in SIDES}
+
+    def _wrist_models(self, plan: SessionPlan, b: ProgramBuilder, rng: np.random.Generator
+                      ) -> tuple[dict[str, WristModel], dict[str, float]]:
+        """Each side's wrist model (moves of its role, tremor) and held-object mass (0 for a role that carries none)."""
+        cfg, task, who = self.cfg, plan.task, plan.participant
         mc = cfg.motion
-        wl = cfg.wrist_load
+        mass_range = task.mass_kg if task.mass_kg is not None else cfg.wrist_load.mass_kg
         wrists: dict[str, WristModel] = {}
         mass: dict[str, float] = {}
-        mass_range = task.mass_kg if task.mass_kg is not None else wl.mass_kg
         for side in SIDES:
-            home = getattr(tr.home, side)
+            home = getattr(cfg.tracker.home, side)
             wrists[side] = WristModel(
                 side=side, home_pos=np.asarray(home.position_m),
                 home_quat=quat_from_rpy(np.asarray(home.rpy_rad)),
@@ -137,69 +178,67 @@ class SessionSimulator:
                 tremor_phases=rng.uniform(0, 2 * np.pi, size=(2, 3, mc.tremor_components)))
             carrying = role_of(plan, side) in task.carry_roles
             mass[side] = float(rng.uniform(*mass_range)) if carrying else 0.0
-        normal_home = np.asarray(wl.normal, dtype=np.float64)
-        normal_home /= np.linalg.norm(normal_home)
-        gate_n = cfg.contact.coupling_gate_n
+        return wrists, mass
 
-        def own_force(side: str, t: np.ndarray, with_taxels: bool) -> tuple[np.ndarray | None, np.ndarray]:
-            """The hand's own (T, C) taxel (or None) and (T, K) region force: contacts + held-object load."""
-            R = hands[side].region_force(t)
-            F = hands[side].taxel_force(t, C) if with_taxels else None
-            if mass[side] > 0:
-                acc, rot = wrists[side].kinematics(t)
-                load = holding_load(acc, rotate(normal_home, rot), normal_home, mass[side], wl.gravity_m_s2)
-                carry = hands[side].region_force(t, carrying_only=True)
-                F, R = apply_holding_load(F, R, carry, load, wl.gate_n, layout.region_of_taxel)
-            return F, R
-
+    def _free_patterns(self, plan: SessionPlan, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Per direction, (K, C) contact blobs of the regions a contact-free coupling loads."""
+        K, C = self.layout.num_regions, self.layout.num_taxels
         free_pattern: dict[str, np.ndarray] = {}
-        for d in task.lag_s:
-            Mf = task.coupling_free[d]
+        for d in plan.task.lag_s:
+            Mf = plan.task.coupling_free[d]
             P = np.zeros((K, C))
             for k in np.flatnonzero(Mf.any(axis=1)):
                 P[k] = self.patterns.sample(np.eye(K)[k], rng)[0]
             free_pattern[d] = P
+        return free_pattern
 
-        g = cfg.glove
-        glove: dict[str, GloveStream] = {}
-        coupling: dict[str, np.ndarray] = {}
-        coupling_free: dict[str, np.ndarray] = {}
-        lag_by_side: dict[str, float] = {}
-        sensor_info: dict[str, dict[str, Any]] = {}
-        for side in SIDES:
-            other = "right" if side == "left" else "left"
-            t = sample_clock(duration, g.rate_hz, float(rng.uniform(*g.clock_offset_s)), g.stamp_jitter_s,
-                             g.stamp_jitter_max_s, g.drop_rate, g.burst_rate_hz, tuple(g.burst_frames), rng)
-            d = direction_key(plan, side)
-            M = task.coupling[d]
-            own_F, own_R = own_force(side, t, with_taxels=True)
-            src_R = own_force(other, t - lags[d], with_taxels=False)[1] if M.any() else np.zeros_like(own_R)
-            force, _ = couple(own_F, own_R, src_R, M, gate_n, layout.region_of_taxel,
-                              M_free=task.coupling_free[d], free_pattern=free_pattern[d])
-            force = force.astype(np.float32)
-            sensor = GloveSensor.sample(cfg.sensor, layout, who.gain, rng, weights=self.crosstalk)
-            taxels = sensor.read(force, t, rng)
-            stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
-            log = stamp + np.round(transport_delay(len(t), g.transport_delay_s, rng) * 1e9).astype(np.int64)
-            glove[side] = GloveStream(stamp_ns=stamp, log_ns=log, taxels=taxels, force=force)
-            coupling[side_key(side)] = M
-            coupling_free[side_key(side)] = task.coupling_free[d]
-            lag_by_side[side_key(side)] = lags[d]
-            sensor_info[side] = {"dead_taxels": np.flatnonzero(sensor.dead).tolist(),
-                                 "saturated_taxels": np.flatnonzero(sensor.saturated).tolist(),
-                                 "gain": round(sensor.gain, 6)}
+    def _own_force(self, m: _SessionModels, side: str, t: np.ndarray,
+                   with_taxels: bool) -> tuple[np.ndarray | None, np.ndarray]:
+        """The hand's own (T, C) taxel (or None) and (T, K) region force: contacts + held-object load."""
+        hand = m.hands[side]
+        wl = self.cfg.wrist_load
+        R = hand.region_force(t)
+        F = hand.taxel_force(t, self.layout.num_taxels) if with_taxels else None
+        if m.mass[side] > 0:
+            acc, rot = m.wrists[side].kinematics(t)
+            load = holding_load(acc, rotate(m.normal_home, rot), m.normal_home, m.mass[side], wl.gravity_m_s2)
+            carry = hand.region_force(t, carrying_only=True)
+            F, R = apply_holding_load(F, R, carry, load, wl.gate_n, self.layout.region_of_taxel)
+        return F, R
 
+    def _glove(self, m: _SessionModels, side: str, rng: np.random.Generator
+               ) -> tuple[GloveStream, dict[str, Any]]:
+        """One glove's clock, coupled ground-truth force and sensor readings; and its sensor's description."""
+        g, plan, task = self.cfg.glove, m.plan, m.plan.task
+        other = "right" if side == "left" else "left"
+        t = sample_clock(m.duration, g.rate_hz, float(rng.uniform(*g.clock_offset_s)), g.stamp_jitter_s,
+                         g.stamp_jitter_max_s, g.drop_rate, g.burst_rate_hz, tuple(g.burst_frames), rng)
+        d = direction_key(plan, side)
+        M = task.coupling[d]
+        own_F, own_R = self._own_force(m, side, t, with_taxels=True)
+        src_R = self._own_force(m, other, t - m.lags[d], with_taxels=False)[1] if M.any() else np.zeros_like(own_R)
+        force, _ = couple(own_F, own_R, src_R, M, self.cfg.contact.coupling_gate_n, self.layout.region_of_taxel,
+                          M_free=task.coupling_free[d], free_pattern=m.free_pattern[d])
+        force = force.astype(np.float32)
+        sensor = GloveSensor.sample(self.cfg.sensor, self.layout, plan.participant.gain, rng, weights=self.crosstalk)
+        taxels = sensor.read(force, t, rng)
+        stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
+        log = stamp + np.round(transport_delay(len(t), g.transport_delay_s, rng) * 1e9).astype(np.int64)
+        info = {"dead_taxels": np.flatnonzero(sensor.dead).tolist(),
+                "saturated_taxels": np.flatnonzero(sensor.saturated).tolist(),
+                "gain": round(sensor.gain, 6)}
+        return GloveStream(stamp_ns=stamp, log_ns=log, taxels=taxels, force=force), info
+
+    def _poses(self, m: _SessionModels, rng: np.random.Generator) -> dict[str, PoseStream]:
+        """Both wrists' tracker streams (one tracker clock offset)."""
+        tr = self.cfg.tracker
         wrist: dict[str, PoseStream] = {}
         tracker_offset = float(rng.uniform(*tr.clock_offset_s))
         for side in SIDES:
-            t = sample_clock(duration, tr.rate_hz, tracker_offset, tr.stamp_jitter_s, tr.stamp_jitter_max_s,
+            t = sample_clock(m.duration, tr.rate_hz, tracker_offset, tr.stamp_jitter_s, tr.stamp_jitter_max_s,
                              tr.drop_rate, 0.0, (1, 1), rng)
-            poses = wrists[side].poses(t, tr.position_noise_m, tr.rotation_noise_rad, rng)
-            stamp = plan.start_ns + np.round(t * 1e9).astype(np.int64)
+            poses = m.wrists[side].poses(t, tr.position_noise_m, tr.rotation_noise_rad, rng)
+            stamp = m.plan.start_ns + np.round(t * 1e9).astype(np.int64)
             log = stamp + np.round(transport_delay(len(t), tr.transport_delay_s, rng) * 1e9).astype(np.int64)
             wrist[side] = PoseStream(stamp_ns=stamp, log_ns=log, poses=poses)
-
-        return SessionRecording(plan=plan, duration_s=duration, glove=glove, wrist=wrist, coupling=coupling,
-                                lag_s=lag_by_side, sensor=sensor_info,
-                                contacts={side: len(b.contacts[role_of(plan, side)]) for side in SIDES},
-                                coupling_free=coupling_free, object_mass_kg=mass)
+        return wrist

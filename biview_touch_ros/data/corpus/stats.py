@@ -49,7 +49,7 @@ import numpy as np
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.core.schema import thaw
-from biview_touch_ros.data.corpus.config import CorpusSettings
+from biview_touch_ros.data.corpus.config import CorpusSettings, corpus_layout
 from biview_touch_ros.data.corpus.motion import quat_from_rpy, quat_mul, to_tracker
 
 SIDES = ("left", "right")
@@ -141,7 +141,7 @@ def load_corpus_signals(out_dir: str | Path) -> tuple[dict[str, Any], list[Sessi
     """The manifest (the parsed ``corpus.json``) and every session's signals of a written corpus directory."""
     out = Path(out_dir)
     man = json.loads((out / "corpus.json").read_text())
-    layout = _layout_of(man)
+    layout = layout_of(man)
     return man, [read_session_signals(out / s["bag"], s, layout) for s in man["sessions"]]
 
 
@@ -150,10 +150,9 @@ def written_config(man: dict[str, Any], source: str = "corpus.json") -> CorpusSe
     return CorpusSettings.from_dict(man["config"], f"{source}: config")
 
 
-def _layout_of(man: dict[str, Any]) -> HandLayout:
-    from biview_touch_ros.data.corpus.generate import _layout
-
-    return _layout(written_config(man).corpus.layout)
+def layout_of(man: dict[str, Any]) -> HandLayout:
+    """The hand layout a written corpus (its parsed manifest) was generated with."""
+    return corpus_layout(written_config(man).corpus.layout)
 
 
 # ---------------------------------------------------------------------------------- signal prep
@@ -171,7 +170,7 @@ def _movavg(x: np.ndarray, n: int) -> np.ndarray:
 
 
 @dataclass
-class _Prepared:
+class PreparedSession:
     """One session on its common grid, by role: region signals (T, K), force totals (T,), wrist s (T,)."""
 
     task: str
@@ -205,8 +204,8 @@ def _wrist_signal(h: HandSignals, grid: np.ndarray, side: str, rate: float, smoo
     return (acc * n).sum(axis=1) + gravity * (n[:, 2] - n0[2])
 
 
-def _prepare(sig: SessionSignals, sc: Any, rate: float, home: Any, normal_home: np.ndarray,
-             gravity: float) -> _Prepared | None:
+def prepare_session(sig: SessionSignals, sc: Any, rate: float, home: Any, normal_home: np.ndarray,
+                    gravity: float) -> PreparedSession | None:
     """``sc``: the config's ``stats`` section; ``home``: ``tracker.home`` (``home.left.rpy_rad``)."""
     h = sig.hands
     t0 = max(h[s].stamp_ns[0] for s in SIDES)
@@ -228,11 +227,23 @@ def _prepare(sig: SessionSignals, sc: Any, rate: float, home: Any, normal_home: 
         force[role] = np.interp(tg, ts, hs.force_total)
         wrist[role] = _wrist_signal(hs, grid, side, rate, smooth, np.asarray(getattr(home, side).rpy_rad), normal_home,
                                     gravity)
-    return _Prepared(task=sig.task, active=sig.active, index=sig.index, region=region, force=force, wrist_s=wrist)
+    return PreparedSession(task=sig.task, active=sig.active, index=sig.index, region=region, force=force, wrist_s=wrist)
+
+
+def prepare_by_task(signals: list[SessionSignals], cfg: CorpusSettings) -> dict[str, list[PreparedSession]]:
+    """Every session long enough to score on its common grid (:func:`prepare_session`), grouped by task."""
+    sc, rate, wl = cfg.stats, float(cfg.glove.rate_hz), cfg.wrist_load
+    normal_home = np.asarray(wl.normal, dtype=np.float64)
+    prepared: dict[str, list[PreparedSession]] = {}
+    for sig in signals:
+        p = prepare_session(sig, sc, rate, cfg.tracker.home, normal_home, wl.gravity_m_s2)
+        if p is not None:
+            prepared.setdefault(sig.task, []).append(p)
+    return prepared
 
 
 # ---------------------------------------------------------------------------------- statistics
-def _xcorr(sessions: list[_Prepared], max_lag: int) -> tuple[float, int]:
+def _xcorr(sessions: list[PreparedSession], max_lag: int) -> tuple[float, int]:
     """Best-|r| pooled correlation of d(active total)(t) vs d(support total)(t + lag); (r, lag frames)."""
     pairs = []
     for p in sessions:
@@ -268,9 +279,9 @@ def ridge_lags(sc: Any, rate: float) -> list[int]:
     return sorted({int(round(k * st * rate)) for k in range(math.ceil(lo / st - 1e-9), math.floor(hi / st + 1e-9) + 1)})
 
 
-def session_halves(sessions: list[_Prepared]) -> dict[str, list[_Prepared]]:
+def session_halves(sessions: list[PreparedSession]) -> dict[str, list[PreparedSession]]:
     """Fit / score halves: sessions of each (task, active side) group alternately, groups one after the other."""
-    groups: dict[str, list[_Prepared]] = {}
+    groups: dict[str, list[PreparedSession]] = {}
     for p in sorted(sessions, key=lambda q: q.index):
         groups.setdefault(p.active, []).append(p)
     ordered = [p for key in sorted(groups) for p in groups[key]]
@@ -289,7 +300,8 @@ class RoleDesign:
     gram: np.ndarray
 
 
-def role_design(halves: dict[str, list[_Prepared]], role: str, lags: list[int], frame_step: int) -> RoleDesign | None:
+def role_design(halves: dict[str, list[PreparedSession]], role: str, lags: list[int],
+                frame_step: int) -> RoleDesign | None:
     """Own-hand then other-hand region signals at ``lags``, every ``frame_step``-th frame; None if a half is empty."""
     other = "support" if role == "active" else "active"
     m = max(abs(v) for v in lags)
@@ -319,7 +331,7 @@ def ridge_r2(d: RoleDesign, cols: np.ndarray, y_fit: np.ndarray, y_score: np.nda
     return 1.0 - float(((y_score - pred) ** 2).sum() / ((y_score - y_score.mean()) ** 2).sum())
 
 
-def _completion(sessions: list[_Prepared], sc: Any, rate: float, targets: dict[str, set[int]],
+def _completion(sessions: list[PreparedSession], sc: Any, rate: float, targets: dict[str, set[int]],
                 K: int) -> dict[str, Any]:
     """Ridge masked-region completion R^2, own vs own+other (module docstring)."""
     lags = ridge_lags(sc, rate)
@@ -361,7 +373,7 @@ def _completion(sessions: list[_Prepared], sc: Any, rate: float, targets: dict[s
     return out
 
 
-def _wrist_trace(sessions: list[_Prepared], sc: Any, rate: float) -> dict[str, Any]:
+def _wrist_trace(sessions: list[PreparedSession], sc: Any, rate: float) -> dict[str, Any]:
     """Correlation of the detrended hand signal with the pose-implied held load, holding vs empty."""
     hp = max(2, int(round(sc.highpass_s * rate)))
     # a frame counts only if its whole detrend window (and smoothing) is holding / empty, so that the
@@ -403,15 +415,8 @@ def corpus_stats(signals: list[SessionSignals], tasks: dict[str, Any], cfg: Corp
     """
     sc = cfg.stats
     rate = float(cfg.glove.rate_hz)
-    wl = cfg.wrist_load
-    normal_home = np.asarray(wl.normal, dtype=np.float64)
-    prepared: dict[str, list[_Prepared]] = {}
-    for sig in signals:
-        p = _prepare(sig, sc, rate, cfg.tracker.home, normal_home, wl.gravity_m_s2)
-        if p is not None:
-            prepared.setdefault(sig.task, []).append(p)
     per_task: dict[str, Any] = {}
-    for name, ps in prepared.items():
+    for name, ps in prepare_by_task(signals, cfg).items():
         info = tasks.get(name, {})
         targets = {role: set(np.flatnonzero(np.asarray(info["coupling"][DIRECTION_INTO[role]]).any(axis=1)).tolist())
                    for role in ROLES} if "coupling" in info else {}

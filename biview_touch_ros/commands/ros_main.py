@@ -7,7 +7,8 @@ namespace (subcommand) or ``sys.argv`` (console script).
 
 :func:`run_node` is the body of every executable's ``main()`` (``inference_node``,
 ``glove_sim_node``, ``bag_player``): init rclpy, build the node (a refused setting -> one line on
-stderr, exit code 2), run it (Ctrl-C / external shutdown -> exit code 0), then always destroy the
+stderr, exit code 2), run it (Ctrl-C / external shutdown -> exit code 0, also when a callback
+failed because the shutdown invalidated the context under it), then always destroy the
 node and shut rclpy down.
 """
 
@@ -73,6 +74,13 @@ def run_node(prog: str, argv: Any, make_node: Callable[[], N], run: Callable[[N]
         try:
             return run(node)
         except (KeyboardInterrupt, ExternalShutdownException):
+            return 0
+        except Exception:
+            # Ctrl-C / SIGTERM: rclpy's signal handler shuts the context down from the signal, so a callback
+            # running at that moment fails inside rcl ("publisher's context is invalid") before Python gets
+            # to raise KeyboardInterrupt. That is a shutdown, not a failure; anything else is.
+            if node.context.ok():
+                raise
             return 0
     finally:
         if node is not None:
