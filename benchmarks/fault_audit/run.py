@@ -49,7 +49,7 @@ def run_case(case: Case) -> dict:
         try:
             out = case.run(Path(tmp))
             row = {"error": None, **asdict(out)}
-        except Exception as exc:  # the harness broke: never counted as handled
+        except Exception as exc:  # noqa: BLE001 -- the harness broke: listed as an error, never as handled
             row = {"error": f"{type(exc).__name__}: {exc}", **asdict(Outcome(handled=False)),
                    "note": traceback.format_exc(limit=3).splitlines()[-1]}
     row.update(area=case.area, name=case.name, seconds=round(time.monotonic() - t0, 2))
