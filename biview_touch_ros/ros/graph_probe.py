@@ -32,6 +32,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -82,7 +83,9 @@ class GraphProbe:
         name: str = "biview_probe",
     ) -> None:
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=int(domain_id))
+        # no rclpy signal handlers: the process that embeds a probe (the demo, a test) owns Ctrl-C; rclpy's
+        # handler would shut this context down from the signal and leave the KeyboardInterrupt to chance
+        rclpy.init(context=self.context, domain_id=int(domain_id), signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(name, context=self.context)
         self.node_fqn = node_fqn.rstrip("/")
         self.qos = qos or QoSProfile(depth=100)
