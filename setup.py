@@ -11,11 +11,15 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
+    # the browser view's page ships inside the package (found next to ros/view_server.py, editable installs too)
+    package_data={package_name: ["ros/view_assets/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
         (f"share/{package_name}", ["package.xml"]),
         (f"share/{package_name}/config", sorted(f for f in glob("config/*") if os.path.isfile(f))),
         (f"share/{package_name}/config/layouts", sorted(glob("config/layouts/*.*"))),
+        (f"share/{package_name}/config/foxglove", sorted(glob("config/foxglove/*.json"))),
+        (f"share/{package_name}/launch", sorted(glob("launch/*.launch.py"))),
         (f"share/{package_name}/models", sorted(glob("models/*.*"))),
         (f"share/{package_name}/models/report", sorted(glob("models/report/*.*"))),
     ],
@@ -34,6 +38,7 @@ setup(
             "inference_node = biview_touch_ros.commands.node:main",
             "glove_sim_node = biview_touch_ros.commands.sim_glove:main",
             "bag_player = biview_touch_ros.commands.play:main",
+            "view_node = biview_touch_ros.commands.view:main",
         ],
     },
 )

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("biview_touch_ros.commands.replay", "bag -> predictions (+ metrics) offline, the node's exact pipeline"),
     "layout": ("biview_touch_ros.commands.layout", "build + check a hand_layout.yaml (+ PNG) from a grid spec or CSV"),
     "demo": ("biview_touch_ros.commands.demo", "simulated gloves + inference node over DDS with a live terminal view"),
+    "view": ("biview_touch_ros.commands.view", "the inference node's live view in a browser (heat maps, predictions)"),
     "export": ("biview_touch_ros.commands.export", "checkpoint -> OpenVINO IR / ONNX (frozen model, sidecar, checked)"),
     "reference": ("biview_touch_ros.commands.reference", "embed a reference window (+ fp32 outputs) in a checkpoint"),
 }

@@ -16,8 +16,10 @@ index_map: null               # canonical taxel i <- raw[index_map[i]] (C wiring
 adc:                          # counts -> volts: U = offset + scale * count
   scale: 0.000805860805860806 # V per count: 3.3 V / 4095
   offset: 0.0                 # V at count 0
-  min_count: 0
-  max_count: 4095             # 12 bits
+  min_count: 0                # a frame with a count outside min_count..max_count cannot come from this
+  max_count: 4095             # 12 bits; ADC: it is dropped as out_of_range (never clamped and served)
+# The readings must be finite float32 over the whole ADC range (checked at load at both ends: the
+# conversion is monotone): e.g. power_law.b: 0.01 overflows from count 2224 and is refused.
 power_law:                    # U = a * F^b + c, inverted per taxel: F = ((U - c) / a)^(1 / b); U <= c reads 0
   a: 0.7216                   # V per N^b (one number: every taxel; or a list of 290, canonical order)
   b: 0.5025

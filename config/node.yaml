@@ -24,9 +24,21 @@ inference_node:
     input_type: image         # image (sensor_msgs/Image 32FC1 1xC) | float32_multiarray | raw ADC counts:
                               # uint8_multiarray | uint16_multiarray | int16_multiarray (need calibration_path)
     calibration_path: ""      # raw glove calibration YAML (e.g. config/calibration_example.yaml); "" = none
+    oversize_factor: 2.0      # a message with > 2 x the values of a frame (C, or the wiring width) is dropped
+                              # as oversized before it is converted
+    oversize_release_s: 1.0   # 1 s after a glove's last oversized message its subscription is recreated (frees
+                              # the DDS history buffers that message grew)
+    input:                    # what a glove can report (README "When inputs go wrong"); raw counts are also
+                              # checked against the calibration's adc.min_count..max_count
+      reading_min: -1000.0    # a calibrated reading (model input units) below this, or NaN/inf -> out_of_range
+      reading_max: 1000.0     # ... above this -> out_of_range (the shipped model reads ~0..1, the example
+                              # calibration 0..20 N; 1e25 is no reading)
+      saturation_window_frames: 120  # a raw glove's saturated share of taxels is measured over 2 s at 60 Hz
+      saturation_warn_fraction: 0.25 # above 25 % saturated over that window -> WARN naming the hand
     qos:
       profile: sensor_data    # sensor_data (best effort) | reliable
-      depth: 10
+      depth: 10               # messages DDS keeps per glove subscription (and for the outputs): bounds the memory
+                              # a burst of huge messages can pin (README "When inputs go wrong")
     sync:
       slop_ms: 8.0            # pair frames with |left - right| <= 8 ms (half a 60 Hz period)
       queue_size: 120         # per-side bound: 2 s at 60 Hz
@@ -50,6 +62,7 @@ inference_node:
       drop_window_s: 1.0      # drop fractions over the last 1 s
       drop_fraction_warn: 0.1 # > 10% of a glove's frames dropped in the window -> WARN (per reason)
       drop_error_after_s: 5.0 # ... for 5 s -> ERROR
+      output_error_hold_s: 2.0  # a non-finite model output is withheld; inference ERROR until 2 s after the last
     markers:
       enabled: true
       max_rate_hz: 10.0

@@ -91,7 +91,7 @@ def test_export_writes_model_sidecar_reference_and_passes_its_check(fmt: str, ex
     for name in OUTPUT_NAMES:
         assert f"  {name}" in text and "max abs diff" in text
     side = json.loads((d / SIDECAR).read_text())
-    assert side["format"] == "biview_touch_export" and side["format_version"] == 1 and side["model_format"] == fmt
+    assert side["format"] == "biview_touch_export" and side["format_version"] == 2 and side["model_format"] == fmt
     assert side["layout"]["fingerprint"] == layout.fingerprint()
     assert (side["window"], side["num_taxels"], side["frame_rate_hz"]) == (60, 290, 60.0)
     assert [i["name"] for i in side["inputs"]] == ["left", "right"]
@@ -167,6 +167,12 @@ def test_bad_export_directories_are_clear_errors(exported, tmp_path: Path) -> No
         arrays = {k: z[k] for k in z.files}
     arrays["output_phase"] = arrays["output_phase"] + 0.5  # reference outputs that the model does not reproduce
     np.savez(d / REFERENCE_FILE, **arrays)
+    with pytest.raises(ExportError, match=rf"{REFERENCE_FILE}: sha256: expected .* found .*files\.{REFERENCE_FILE}"):
+        Predictor.from_export(d, dtype="float32")
+    from biview_touch_ros.serving.verify import file_record
+
+    side["files"][REFERENCE_FILE] = file_record(d / REFERENCE_FILE)  # its record rewritten too: the check catches it
+    (d / SIDECAR).write_text(json.dumps(side))
     with pytest.raises(RuntimeCheckError, match="output 'phase' differs"):
         Predictor.from_export(d, dtype="float32")
 

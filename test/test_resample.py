@@ -146,7 +146,10 @@ def test_each_grid_frame_comes_with_the_first_input_frame_at_or_after_it() -> No
     for i in range(stamps.size):
         for g, _ in r.add(int(stamps[i]), x[i]):
             assert stamps[i] >= g and (i == 0 or stamps[i - 1] < g)  # latency: no later than needed
-    assert r.stats() == {"received": 400, "emitted": r.emitted, "late": 0, "restarts": 0}
+    # a 200 Hz glove on a 60 Hz grid leaves about 40 % of its frames out: downsampled, none resampled away
+    assert r.stats() == {"received": 400, "emitted": r.emitted, "late": 0, "restarts": 0,
+                         "downsampled": r.downsampled, "resampled_away": 0}
+    assert 0.35 < r.downsampled / 400 < 0.45
 
 
 def test_a_frame_on_a_grid_stamp_is_passed_through_exactly() -> None:

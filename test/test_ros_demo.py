@@ -19,7 +19,7 @@ from test_ros_node import make_tiny_checkpoint
 
 from biview_touch_ros.core.resources import config_path
 from biview_touch_ros.ros.graph_probe import GraphProbe
-from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
+from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env, stoppable_child
 
 pytestmark = pytest.mark.ros
 BIVIEW = [sys.executable, "-m", "biview_touch_ros.cli"]
@@ -69,7 +69,8 @@ def test_demo_runs_prints_summary_and_cleans_up(tiny_ckpt: Path, tmp_path: Path)
 def test_demo_ctrl_c_stops_children(tiny_ckpt: Path, tmp_path: Path) -> None:
     cfg, corpus = demo_config(tmp_path)
     proc = subprocess.Popen([*BIVIEW, "demo", "--duration", "60", "--model", str(tiny_ckpt), "--config", str(cfg),
-                             "--no-live"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             "--no-live"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=stoppable_child)
     try:
         lines: list[str] = []
         deadline = time.monotonic() + 180
@@ -79,8 +80,13 @@ def test_demo_ctrl_c_stops_children(tiny_ckpt: Path, tmp_path: Path) -> None:
             if line.startswith("inputs"):
                 break
         assert any(ln.startswith("inputs") for ln in lines), "".join(lines)
+        signals = [ln.strip() for ln in Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                   if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))]  # named if the SIGINT is lost
         proc.send_signal(signal.SIGINT)
-        rest, _ = proc.communicate(timeout=60)
+        try:
+            rest, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"demo still running 60 s after SIGINT; its signal state when sent: {signals}")
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -179,6 +179,15 @@ def test_torch_compile_reproduces_eager_fp32_and_caches_in_its_entry(ckpts, eage
     entry = rt.cache_entry
     assert entry is not None and entry.parent.parent == cache and (entry / runtimes.KEY_FILE).is_file()
     assert any(p.is_file() for p in entry.rglob("*") if p.name != runtimes.KEY_FILE)  # inductor wrote there
+    import json
+
+    recorded = json.loads((entry / runtimes.KEY_FILE).read_text())["files"]  # and its files are in the key record
+    assert recorded and all((entry / rel).is_file() for rel in recorded)
+    tc, rc = SETTINGS.torch_compile, runtimes.RuntimeCache(cache)
+    key = rc.key("torch-compile", rt.dtype, FrozenBiView(*_model_heads(load_checkpoint(ckpts["a"]))),
+                 {"mode": tc.mode, "freezing": tc.freezing, "device": "cpu"})
+    assert rc.open(key) == entry  # the entry passes its verification as it is (nothing removed)
+    assert json.loads((entry / runtimes.KEY_FILE).read_text())["files"] == recorded
 
 
 # ----------------------------------------------------------------------------- auto

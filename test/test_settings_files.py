@@ -48,6 +48,7 @@ LOADERS: dict[str, str] = {
     "runtimes.yaml": "biview_touch_ros.serving.runtime_settings:RuntimeSettings",
     "train_small.yaml": "biview_touch_ros.train.config:TrainConfig",
     "train_small_mask90.yaml": "biview_touch_ros.train.config:TrainConfig",
+    "view.yaml": "biview_touch_ros.ros.view_state:ViewSettings",
     "train_small_partner.yaml": "biview_touch_ros.train.config:TrainConfig",
     "train_tiny.yaml": "biview_touch_ros.train.config:TrainConfig",
     "windows.yaml": "biview_touch_ros.data.windows_config:WindowsConfig",

@@ -118,6 +118,7 @@ def test_gap_restarts_windows_and_unpaired_frames(tmp_path: Path, cfg) -> None:
     meta = build_cache([bag], tmp_path / "c", cfg)
     assert meta["sessions"][0]["paired_frames"] == 198
     assert meta["sessions"][0]["sync"]["dropped"]["right"]["unmatched"] == 2
+    assert meta["unpaired_frames"] == {"right": {"unmatched": 2}}  # counted in the build's report (was: not)
     # 118 contiguous pairs before the hole (frames lost at 30/31 do not break the 60 Hz run) + 80 after
     assert meta["num_windows"] == expected_windows(118, 10) + expected_windows(80, 10)
     c = WindowCache(tmp_path / "c")
@@ -268,6 +269,15 @@ def test_errors_duplicate_session_existing_output_rate(tmp_path: Path, cfg) -> N
         build_cache([a], tmp_path / "d", dataclasses.replace(cfg, rate_hz=100.0))
     with pytest.raises(WindowsError, match="no metadata.json|not a window cache"):
         WindowCache(tmp_path / "a")
+
+
+def test_cli_reports_the_frames_no_pair_used(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    s = make_session(90, seed=6)
+    msgs = [m for m in session_messages(s, force=False, pose=False)
+            if not (m[0] == "/glove/left/taxels" and m[3].header.stamp.nanosec == s.stamps[40] % 10**9)]
+    rc = cli.main(["windows", str(write_bag(tmp_path / "bag", msgs)), "--out", str(tmp_path / "c"), "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "unpaired frames: 1 frame(s) no pair used: right unmatched 1" in out.splitlines()
 
 
 def test_config_validation(tmp_path: Path) -> None:

@@ -2,8 +2,9 @@
 
 Starts ``glove_sim_node`` and ``inference_node`` as child processes on a free ``ROS_DOMAIN_ID``,
 shows the predictions next to the simulator's ground truth for ``--duration`` seconds and prints a
-summary (:mod:`biview_touch_ros.ros.demo`: settings, view, agreement). Exit codes: 0 done, 130
-after Ctrl-C (both children stopped), 1 a failed demo, 2 no model.
+summary (:mod:`biview_touch_ros.ros.demo`: settings, view, agreement). ``--view PORT`` also starts
+``view_node`` (the browser view, :mod:`biview_touch_ros.ros.view_node`) on that port. Exit codes: 0
+done, 130 after Ctrl-C (every child stopped), 1 a failed demo, 2 no model.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from biview_touch_ros.ros.demo import (
 )
 from biview_touch_ros.ros.graph_probe import GraphProbe
 from biview_touch_ros.ros.processes import ManagedProcess, executable, pick_free_domain, ros_env
+from biview_touch_ros.ros.view_state import ViewSettings
 from biview_touch_ros.stream.settings import ms_to_ns
 
 
@@ -41,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID to use (default: a free one)")
     parser.add_argument("--config", default=None, help="demo settings (default: config/demo.yaml)")
     parser.add_argument("--no-live", action="store_true", help="plain status lines instead of the live view")
+    parser.add_argument("--view", type=int, default=None, metavar="PORT",
+                        help="also serve the live browser view on PORT (biview-touch view; host from config/view.yaml)")
 
 
 @dataclass
@@ -56,6 +60,7 @@ class _Run:
     agree: Agreement = field(default_factory=Agreement)
     started: float = 0.0
     received: int = 0
+    view_port: int | None = None
 
 
 def _start(run: _Run, model: Path) -> None:
@@ -68,6 +73,11 @@ def _start(run: _Run, model: Path) -> None:
     run.children.append(ManagedProcess([*executable("inference_node"), "--ros-args", "-p", f"model_path:={model}",
                                         *ros_param_args(dict(cfg.node_parameters))],
                                        env, logs / "inference_node.log", "inference_node"))
+    if run.view_port is not None:
+        run.children.append(ManagedProcess([*executable("view_node"), "--port", str(run.view_port)],
+                                           env, logs / "view_node.log", "view_node"))
+        print(f"live view: http://{ViewSettings.load().host}:{run.view_port}/ (log {logs / 'view_node.log'})",
+              flush=True)
     run.probe = probe = GraphProbe(run.domain, sim_fqn="/glove_sim_node", max_records=20000, name="biview_demo_view")
     print("starting the simulated gloves and the inference node (model load + warm-up) ...", flush=True)
     deadline = time.monotonic() + cfg.startup_timeout_s
@@ -114,10 +124,14 @@ def run_demo(args: argparse.Namespace) -> int:
     duration = float(args.duration if args.duration is not None else cfg.duration_s)
     if not duration > 0:
         raise DemoError(f"--duration must be > 0 s, got {duration}")
+    view_port = getattr(args, "view", None)
+    if view_port is not None and not 0 < view_port <= 65535:
+        raise DemoError(f"--view: expected a TCP port in 1..65535, got {view_port}")
     lo, hi = cfg.domain_range
     domain = args.domain_id if args.domain_id is not None else pick_free_domain(
         lo, hi, cfg.domain_probe_s, cfg.domain_attempts)
-    run = _Run(cfg, domain, Path(tempfile.mkdtemp(prefix="biview-demo-")), sys.stdout.isatty() and not args.no_live)
+    run = _Run(cfg, domain, Path(tempfile.mkdtemp(prefix="biview-demo-")), sys.stdout.isatty() and not args.no_live,
+               view_port=view_port)
     print(f"biview-touch demo: ROS_DOMAIN_ID={domain}, model {model}, logs in {run.logs}", flush=True)
     elapsed = 0.0
     interrupted = False

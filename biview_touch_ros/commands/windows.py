@@ -67,7 +67,8 @@ def _sigterm_as_exit() -> Iterator[None]:
 
 
 def fault_lines(meta: dict[str, Any]) -> list[str]:
-    """The one-line fault reports of a build: frame drops (always), pipeline drops, failed bags, salvage, rate."""
+    """The one-line fault reports of a build: frame drops (always), pipeline drops, unpaired frames, a recovered
+    swap, failed bags, salvage, rate."""
     from biview_touch_ros.core.frame_faults import DropCounts
 
     drops = DropCounts()
@@ -77,6 +78,14 @@ def fault_lines(meta: dict[str, Any]) -> list[str]:
     pipe.merge(meta.get("pipeline_drops", {}))
     if pipe.total():
         lines.append(f"pipeline drops: {pipe.line()}")
+    unpaired = meta.get("unpaired_frames", {})
+    if unpaired:
+        n = sum(sum(per.values()) for per in unpaired.values())
+        listed = "; ".join(f"{side} " + ", ".join(f"{r} {k}" for r, k in per.items()) for side, per in unpaired.items())
+        lines.append(f"unpaired frames: {n} frame(s) no pair used: {listed}")
+    for r in meta.get("swap_recovered", []):
+        lines.append(f"recovered {r['restored_to']}: moved the {r['cache']} cache back from {r['path']} "
+                     f"(process {r['pid']} was killed during its build / --overwrite swap)")
     failed = meta.get("failed_bags", [])
     if failed:
         listed = "; ".join(f"{f['bag']} ({f['reason']})" for f in failed)

@@ -12,7 +12,27 @@ A frame that cannot be used is dropped and counted under one reason of :data:`FR
 ``bad_stamp``       a stamp that cannot be a sample time (0, or far from its neighbours: an outlier)
 ``duplicate``       a stamp equal to the previous one of its side
 ``undecodable``     any other message that cannot be decoded (the message names why)
+``out_of_range``    a reading the glove cannot report: a raw count outside the calibration's
+                    ``adc.min_count..max_count``, a calibrated reading outside ``input.reading_min..
+                    reading_max`` (``config/node.yaml``), or one that is not a finite float32
+``resampled_away``  (``resample: true``) a frame no grid frame depends on beyond those the rate
+                    ratio explains (bursts of frames stamped on arrival), or one stamped before its
+                    predecessor within the regression tolerance
+``downsampled``     (``resample: true``) a frame the grid skips because the glove is faster than the
+                    model's rate: expected, counted, never a fault (:data:`EXPECTED_REASONS`)
+``lost``            frames missing in a gap of a sample-stamped glove's stamps (DDS or glove losses:
+                    more than 1.5 of the side's usual spacing); never received, so not in its count
+                    (frames received but dropped for another reason are not counted again)
+``oversized``       a message with more values than ``oversize_factor`` x a frame's (the layout's C,
+                    or the calibration's wiring width): dropped before any conversion
+``ignored_channel`` (bags) messages of a wanted topic in a channel that is not read: another message
+                    type than the one the topic's role reads, or an MCAP channel ``metadata.yaml``
+                    does not list
 =================  ==================================================================
+
+The pipeline reasons ``resampled_away``, ``downsampled`` and ``lost`` describe frames other than the
+one just offered (the resampler judges a frame when the next one arrives; ``lost`` frames never
+arrived): :data:`PIPELINE_LATER_REASONS`.
 
 :class:`FrameError` carries the reason; :class:`DropCounts` counts drops per topic (or side) and
 reason, for the node's diagnostics and the offline tools' JSON summaries and one-line reports.
@@ -23,10 +43,27 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 
-__all__ = ["FRAME_DROP_REASONS", "DropCounts", "FrameError"]
+__all__ = ["DROP_TEXT", "EXPECTED_REASONS", "FRAME_DROP_REASONS", "PIPELINE_LATER_REASONS", "DropCounts",
+           "FrameError"]
 
 FRAME_DROP_REASONS: tuple[str, ...] = ("wrong_encoding", "wrong_shape", "wrong_width", "truncated", "non_finite",
-                                       "bad_stamp", "duplicate", "undecodable")
+                                       "bad_stamp", "duplicate", "undecodable", "out_of_range", "resampled_away",
+                                       "downsampled", "lost", "oversized", "ignored_channel")
+#: reasons counted but never a fault (not part of a drop fraction that WARNs)
+EXPECTED_REASONS: tuple[str, ...] = ("downsampled",)
+#: pipeline reasons about frames other than the one just offered (see the module docstring)
+PIPELINE_LATER_REASONS: tuple[str, ...] = ("resampled_away", "downsampled", "lost")
+#: what each reason means, for logs (one clause)
+DROP_TEXT: dict[str, str] = {
+    "non_finite": "it holds NaN / inf",
+    "bad_stamp": "its stamp cannot be a sample time (0, or far from the glove's other stamps)",
+    "duplicate": "its stamp equals the previous one",
+    "out_of_range": "it holds a reading outside what the glove can report (input.reading_min..reading_max)",
+    "resampled_away": "frames the resampling grid never used (bursts of frames stamped on arrival, or out of order)",
+    "downsampled": "frames the grid skips because the glove is faster than the model's rate",
+    "oversized": "it carries far more values than a frame has (oversize_factor)",
+    "lost": "frames missing in a gap of the glove's sample stamps (lost in transport or by the glove)",
+}
 
 
 class FrameError(ValueError):

@@ -27,7 +27,8 @@ Shapes: N messages per topic, C taxels per hand. Stamps are int64 nanoseconds.
 Malformed frames (skip-and-count): a message that cannot be used as a frame is dropped and counted
 per topic under its reason of :data:`~biview_touch_ros.core.frame_faults.FRAME_DROP_REASONS` (the node's
 names: ``wrong_encoding``, ``wrong_shape``, ``wrong_width``, ``truncated``, ``non_finite``,
-``bad_stamp``, ``undecodable``), every other frame is kept (:attr:`TopicStream.drops`,
+``bad_stamp``, ``undecodable``, ``out_of_range``: a raw count outside the calibration's ADC
+range), every other frame is kept (:attr:`TopicStream.drops`,
 :attr:`GloveStreams.drops`); ``strict=True`` raises a :class:`MalformedFrameError` on the first one
 instead. A truncated or corrupt MCAP file is an error unless ``salvage=True``: then the records up
 to the break are read (the mcap library's non-seeking stream reader) and what was lost is reported
@@ -41,7 +42,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,6 +132,14 @@ class UnsupportedMessageTypeError(BagError):
     """A glove / force / pose topic carries a message type we do not decode."""
 
 
+class AmbiguousTopicTypeError(UnsupportedMessageTypeError):
+    """A wanted topic carries two or more message types that its role could decode (which one is the glove?)."""
+
+
+class EmptyBagError(CorruptBagError):
+    """Every storage file of the bag is empty (0 bytes): nothing was recorded, nothing can be salvaged."""
+
+
 class CalibrationError(UnsupportedMessageTypeError):
     """A raw (integer) glove topic without a calibration, or with one that does not fit its type."""
 
@@ -177,7 +186,7 @@ class CorruptFrameError(CorruptBagError, MalformedFrameError):
 
 _STRICT_ERRORS: dict[str, type[MalformedFrameError]] = {
     "wrong_encoding": WrongEncodingError, "wrong_shape": TaxelWidthError, "wrong_width": TaxelWidthError,
-    "non_finite": NonFiniteFrameError,
+    "non_finite": NonFiniteFrameError, "out_of_range": MalformedFrameError,
 }
 
 
@@ -191,6 +200,42 @@ class TopicInfo:
     name: str
     msgtype: str
     count: int
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One message type of a topic as stored: topic, type, message count, and whether the bag's index lists it.
+
+    ``listed=False``: a channel of an MCAP file that the bag's ``metadata.yaml`` does not list (the
+    rosbag2 reader never returns its messages); reported, never silently lost.
+    """
+
+    topic: str
+    msgtype: str
+    count: int
+    listed: bool = True
+
+
+def _merge_channels(rows: Iterable[tuple[str, str, int, bool]]) -> tuple[ChannelInfo, ...]:
+    """One :class:`ChannelInfo` per (topic, type, listed), counts summed, in first-seen order."""
+    merged: dict[tuple[str, str, bool], int] = {}
+    for topic, msgtype, count, listed in rows:
+        key = (str(topic), str(msgtype), bool(listed))
+        merged[key] = merged.get(key, 0) + int(count)
+    return tuple(ChannelInfo(t, m, n, lst) for (t, m, lst), n in merged.items())
+
+
+def _topics_of(channels: Sequence[ChannelInfo]) -> dict[str, TopicInfo]:
+    """The topics the reader returns (listed channels): one type, or the types joined by `` + ``."""
+    types: dict[str, list[str]] = {}
+    counts: dict[str, int] = {}
+    for c in channels:
+        if c.listed:
+            types.setdefault(c.topic, [])
+            if c.msgtype not in types[c.topic]:
+                types[c.topic].append(c.msgtype)
+            counts[c.topic] = counts.get(c.topic, 0) + c.count
+    return {t: TopicInfo(t, " + ".join(sorted(ms)), counts[t]) for t, ms in types.items()}
 
 
 @dataclass(frozen=True)
@@ -210,6 +255,7 @@ class BagInfo:
         session: the parsed ``biview_touch/session`` JSON, or ``None`` when absent.
         size_bytes: total size of the storage files.
         salvaged: one :class:`SalvageReport` per storage file read only up to a break (``salvage=True``).
+        channels: every (topic, type) stored, with counts (:class:`ChannelInfo`; ``listed=False``: not readable).
     """
 
     path: Path
@@ -225,6 +271,7 @@ class BagInfo:
     session: dict[str, Any] | None = None
     size_bytes: int = 0
     salvaged: tuple[SalvageReport, ...] = ()
+    channels: tuple[ChannelInfo, ...] = ()
 
     @property
     def duration_ns(self) -> int:
@@ -360,6 +407,10 @@ def _diagnose(files: Sequence[Path], cause: BaseException, what: str, message_in
     for f in files:
         if not f.exists():
             return CorruptBagError(f"{what}: storage file {f} is missing", file=f, message_index=message_index)
+        if f.stat().st_size == 0:
+            rest = " (--salvage reads the bag's other storage files)" if len(files) > 1 else ""
+            return CorruptBagError(f"{what}: storage file {f} is empty (0 bytes): nothing was recorded into it{rest}",
+                                   file=f, offset=0, message_index=message_index)
         if f.suffix == ".mcap":
             ok, offset, n, detail = _scan_mcap(f)
             if not ok:
@@ -409,9 +460,17 @@ class _RosbagsBackend:
     def topics(self) -> dict[str, TopicInfo]:
         out: dict[str, TopicInfo] = {}
         for name, info in self._reader.topics.items():
-            msgtype = info.msgtype or "/".join(sorted({c.msgtype for c in info.connections}))
+            msgtype = info.msgtype or " + ".join(sorted({c.msgtype for c in info.connections}))
             out[name] = TopicInfo(name, msgtype, int(info.msgcount))
         return out
+
+    def channels(self) -> tuple[ChannelInfo, ...]:
+        """The storage files' channels; one that no metadata entry maps (rosbags' rule) is ``listed=False``."""
+        listed = list(self._reader.connections)
+        st = self._reader.storage
+        stored = [c for s in (getattr(st, "storages", None) or [st]) for c in getattr(s, "connections", ())]
+        return _merge_channels((c.topic, c.msgtype, int(c.msgcount), any(_same_channel(c, y) for y in listed))
+                               for c in stored or listed)
 
     def span(self) -> tuple[int, int, int]:
         n = int(self._reader.message_count)
@@ -419,9 +478,8 @@ class _RosbagsBackend:
             return 0, 0, 0
         return int(self._reader.start_time), int(self._reader.end_time) - 1, n
 
-    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        wanted = set(topics)
-        conns = [c for c in self._reader.connections if c.topic in wanted]
+    def raw(self, topics: Mapping[str, str | None]) -> Iterator[tuple[str, int, bytes]]:
+        conns = [c for c in self._reader.connections if c.topic in topics and topics[c.topic] in (None, c.msgtype)]
         if not conns:
             return
         for conn, log_ns, data in self._reader.messages(connections=conns):
@@ -430,6 +488,12 @@ class _RosbagsBackend:
     def close(self) -> None:
         with suppress(Exception):
             self._reader.close()
+
+
+def _same_channel(stored: Any, listed: Any) -> bool:
+    """Whether rosbags maps a storage file's connection to a metadata connection (topic, type, QoS, type hash)."""
+    return (stored.topic == listed.topic and stored.msgtype == listed.msgtype and stored.ext == listed.ext
+            and (not stored.digest or not listed.digest or stored.digest == listed.digest))
 
 
 class _SqliteBackend:
@@ -480,6 +544,13 @@ class _SqliteBackend:
         total = sum(n for n, _, _ in by_id.values())
         self._span = (min(lows), max(highs), total) if total else (0, 0, 0)
         self._id_topic = {cid: name for cid, name, _, _ in rows}
+        self._id_type = {cid: msgtype for cid, _, msgtype, _ in rows}
+        self._channels = _merge_channels((name, msgtype, by_id.get(cid, (0, 0, 0))[0], True)
+                                         for cid, name, msgtype, _ in rows)
+        self._topics = _topics_of(self._channels)
+
+    def channels(self) -> tuple[ChannelInfo, ...]:
+        return self._channels
 
     def embedded_metadata(self) -> tuple[int | None, dict[str, str]]:
         if "metadata" not in self._tables:
@@ -496,8 +567,8 @@ class _SqliteBackend:
     def span(self) -> tuple[int, int, int]:
         return self._span
 
-    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        ids = [cid for t in topics for cid in self._ids.get(t, [])]
+    def raw(self, topics: Mapping[str, str | None]) -> Iterator[tuple[str, int, bytes]]:
+        ids = [cid for t, mt in topics.items() for cid in self._ids.get(t, []) if mt in (None, self._id_type[cid])]
         if not ids:
             return
         marks = ",".join("?" * len(ids))
@@ -538,6 +609,7 @@ class _SalvageMcapBackend:
         lo, hi, total = None, None, 0
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
+        self._per_type: dict[tuple[str, str], int] = {}
         for f in self.files:
             n, last = 0, None
             for _, _, log_ns, _ in self._records(f, None, types, counts):
@@ -557,10 +629,14 @@ class _SalvageMcapBackend:
             if not ok:
                 self.reports.append(SalvageReport(f, f.stat().st_size, good, n, last, detail,
                                                   listed if listed is not None else expected_messages))
-        self._topics = {t: TopicInfo(t, types[t], counts.get(t, 0)) for t in types}
+        self._channels = _merge_channels((t, m, n, True) for (t, m), n in self._per_type.items())
+        self._topics = _topics_of(self._channels)
         self._span = (lo, hi, total) if total else (0, 0, 0)
 
-    def _records(self, f: Path, want: set[str] | None, types: dict[str, str],
+    def channels(self) -> tuple[ChannelInfo, ...]:
+        return self._channels
+
+    def _records(self, f: Path, want: Mapping[str, str | None] | None, types: dict[str, str],
                  counts: dict[str, int]) -> Iterator[tuple[str, str, int, bytes]]:
         """(topic, msgtype, log_ns, payload) of the intact messages of ``f``.
 
@@ -584,9 +660,11 @@ class _SalvageMcapBackend:
                         if not topic:
                             continue
                         counts[topic] = counts.get(topic, 0) + 1
+                        if want is None:
+                            self._per_type[(topic, msgtype)] = self._per_type.get((topic, msgtype), 0) + 1
                         if self._first_log is None or rec.log_time < self._first_log:
                             self._first_log = int(rec.log_time)
-                        if want is None or topic in want:
+                        if want is None or (topic in want and want[topic] in (None, msgtype)):
                             data = rec.data
                             if self._zstd and want is not None:
                                 data = _zstd_decompress(data)
@@ -616,8 +694,8 @@ class _SalvageMcapBackend:
     def span(self) -> tuple[int, int, int]:
         return self._span
 
-    def raw(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
-        want = set(topics)
+    def raw(self, topics: Mapping[str, str | None]) -> Iterator[tuple[str, int, bytes]]:
+        want = dict(topics)
         if not want:
             return
         out: list[tuple[int, int, str, bytes]] = []
@@ -724,6 +802,7 @@ class Bag:
             raise BagNotFoundError(f"bag not found: {path} (expected a rosbag2 directory, a .mcap or a .db3 file)")
         self.path = path
         self.salvage = bool(salvage)
+        self.chosen: dict[str, _TopicChoice] = {}  # topic -> the type read_glove_streams reads from it
         self._expected: int | None = None
         self._msg_zstd = False
         self._compression = ""
@@ -734,6 +813,7 @@ class Bag:
             storage, files, version, custom = self._open_mcap()
         elif path.suffix == ".db3":
             storage, files = "sqlite3", (path,)
+            _refuse_empty(path, files)
             self._backend = _SqliteBackend(path)
             version, custom = self._backend.embedded_metadata()
         else:
@@ -759,6 +839,7 @@ class Bag:
         if missing:
             raise CorruptBagError(f"bag {path}: metadata.yaml lists storage file(s) that do not exist: {missing}",
                                   file=Path(missing[0]))
+        _refuse_empty(path, files)
         mode = str(meta.get("compression_mode") or "").lower()
         if mode and mode != "none":
             self._compression = f"{mode}:{meta.get('compression_format') or '?'}"
@@ -778,6 +859,7 @@ class Bag:
         """A single .mcap file: its backend and embedded metadata (salvage reader if allowed and needed)."""
         path = self.path
         storage, files = "mcap", (path,)
+        _refuse_empty(path, files)
         try:
             self._backend = _RosbagsBackend(path, files)
             try:
@@ -798,12 +880,13 @@ class Bag:
 
     def _set_info(self, files: tuple[Path, ...]) -> None:
         start, end, count = self._backend.span()
+        channels = self._backend.channels()
         self.info = BagInfo(
             path=self.path,
             storage=self._storage,
             metadata_version=self._version,
             files=files,
-            topics=self._backend.topics(),
+            topics=self._backend.topics() if not any(c.listed for c in channels) else _topics_of(channels),
             start_ns=start,
             end_ns=end,
             message_count=count,
@@ -812,6 +895,7 @@ class Bag:
             session=self._session,
             size_bytes=sum(f.stat().st_size for f in files if f.exists()),
             salvaged=tuple(getattr(self._backend, "reports", ())),
+            channels=channels,
         )
 
     def _can_salvage(self, storage: str, files: Sequence[Path]) -> bool:
@@ -826,15 +910,18 @@ class Bag:
         """Whether the bag is read by the salvage reader (a damaged MCAP, ``salvage=True``)."""
         return isinstance(self._backend, _SalvageMcapBackend)
 
-    def messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+    def messages(self, topics: Iterable[str] | Mapping[str, str | None]) -> Iterator[tuple[str, int, bytes]]:
         """Yield ``(topic, log_time_ns, payload)`` for the given topics in log-time order.
+
+        ``topics``: names (every type stored under them), or topic -> the message type to read (None: every type).
 
         Raises:
             CorruptBagError: naming the damaged file and the index of the failing message.
         """
         n = 0
+        wanted = dict(topics) if isinstance(topics, Mapping) else dict.fromkeys(topics)
         try:
-            for item in self._backend.raw(list(topics)):
+            for item in self._backend.raw(wanted):
                 yield item
                 n += 1
         except BagError:
@@ -842,10 +929,10 @@ class Bag:
         except Exception as exc:  # noqa: BLE001 - storage libraries raise many unrelated error types
             raise _diagnose(self.info.files, exc, f"bag {self.path}", n) from exc
 
-    def read_all(self, topics: Iterable[str]) -> list[tuple[str, int, bytes]]:
-        """Every ``(topic, log_time_ns, payload)`` of ``topics``; with ``salvage``, a read that breaks
-        mid-way (a damaged chunk behind an intact summary) is redone by the salvage reader."""
-        wanted = list(topics)
+    def read_all(self, topics: Iterable[str] | Mapping[str, str | None]) -> list[tuple[str, int, bytes]]:
+        """Every ``(topic, log_time_ns, payload)`` of ``topics`` (see :meth:`messages`); with ``salvage``, a read
+        that breaks mid-way (a damaged chunk behind an intact summary) is redone by the salvage reader."""
+        wanted = dict(topics) if isinstance(topics, Mapping) else dict.fromkeys(topics)
         try:
             return list(self.messages(wanted))
         except CorruptBagError:
@@ -865,6 +952,17 @@ class Bag:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _refuse_empty(path: Path, files: Sequence[Path]) -> None:
+    """Every storage file 0 bytes: an :class:`EmptyBagError` (salvage has no intact part to read either)."""
+    if files and all(f.exists() and f.stat().st_size == 0 for f in files):
+        names = ", ".join(str(f) for f in files)
+        raise EmptyBagError(
+            f"bag {path}: storage file{'s' if len(files) > 1 else ''} {names} {'are' if len(files) > 1 else 'is'} "
+            "empty (0 bytes): nothing was recorded into it (the recorder stopped before writing, or a copy "
+            "failed); --salvage cannot help, there is no intact part to read -- record or copy the bag again",
+            file=files[0], offset=0)
 
 
 def open_bag(path: str | Path, *, salvage: bool = False) -> Bag:
@@ -903,6 +1001,9 @@ class TopicStream:
         dropped_index: (D,) int64 index (among the topic's messages) of every dropped message, ascending.
         calibration: the calibration file that converted a raw glove's counts (None: not raw).
         saturated: calibrated taxel readings (of the kept frames) at/above their saturation count.
+        ignored_channels: the topic's channels not read (``{"topic", "msgtype", "messages", "listed"}``:
+            another message type, or an MCAP channel metadata.yaml does not list); counted in ``drops`` as
+            ``ignored_channel``.
     """
 
     topic: str
@@ -918,6 +1019,7 @@ class TopicStream:
     dropped_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     calibration: str | None = None
     saturated: int = 0
+    ignored_channels: list[dict[str, Any]] = field(default_factory=list)
 
     def __len__(self) -> int:
         return int(self.stamps_ns.shape[0])
@@ -932,6 +1034,7 @@ class TopicStream:
             "nonfinite_dropped": self.nonfinite_dropped,
             "dropped": dict(self.drops),
             "stamp_source": self.stamp_source,
+            **({"ignored_channels": list(self.ignored_channels)} if self.ignored_channels else {}),
             "first_stamp_ns": int(self.stamps_ns[0]) if len(self) else None,
             "last_stamp_ns": int(self.stamps_ns[-1]) if len(self) else None,
             **({"calibration": self.calibration, "saturated_readings": self.saturated}
@@ -1027,8 +1130,12 @@ def _decode_batch(msgtype: str, payloads: list[bytes], width: int,
         return _Batch(cdr.decode_glove_batch(payloads, wire, width=width), wire.stamp_source, _LAYOUT_WIDTH)
     assert calibration is not None  # read_glove_streams refuses a raw topic without one
     d = cdr.decode_glove_batch(payloads, wire, width=calibration.wiring_width)
-    values, saturated = calibration.apply_counted(d.values)
-    return _Batch(cdr.Decoded(d.stamps, values, d.bad), wire.stamp_source,
+    values, saturated, out_of_range = calibration.apply_screened(d.values)  # counts outside the ADC's range
+    bad = dict(d.bad)
+    for i, why in out_of_range.items():
+        bad.setdefault(i, cdr.CdrError(why, i, "out_of_range"))
+    bad = dict(sorted(bad.items()))
+    return _Batch(cdr.Decoded(d.stamps, values, bad), wire.stamp_source,
                   f"the wiring_width W of the calibration {calibration.source}", np.asarray(saturated))
 
 
@@ -1178,7 +1285,7 @@ class _TopicMessages:
 def _read_topics(bag: Bag, topic_roles: dict[str, list[str]]) -> dict[str, _TopicMessages]:
     """Every message of the wanted topics, in one pass over the bag."""
     per_topic = {t: _TopicMessages() for t in topic_roles}
-    for i, (topic, log_ns, data) in enumerate(bag.read_all(topic_roles)):
+    for i, (topic, log_ns, data) in enumerate(bag.read_all({t: bag.chosen[t].msgtype for t in topic_roles})):
         m = per_topic.get(topic)
         if m is not None:
             m.payloads.append(data)
@@ -1193,16 +1300,30 @@ def _decode_topics(bag: Bag, topic_roles: dict[str, list[str]], per_topic: dict[
     streams: dict[str, TopicStream] = {}
     for t, rs in topic_roles.items():
         m = per_topic[t]
-        s = _decode(t, bag.info.topics[t].msgtype, m.payloads, m.logs, num_taxels, bag, m.positions, strict,
+        s = _decode(t, bag.chosen[t].msgtype, m.payloads, m.logs, num_taxels, bag, m.positions, strict,
                     required=bool({"left", "right"} & set(rs)), calibration=calibration)
+        _count_ignored(s, bag.chosen[t], bag.path)
         for r in rs:
             streams[r] = s
         m.payloads = []
     return streams
 
 
+def _count_ignored(s: TopicStream, choice: _TopicChoice, path: str | Path) -> None:
+    """Count the topic's channels not read (another type, or not in metadata.yaml) as ``ignored_channel`` drops."""
+    n = sum(c.count for c in choice.ignored)
+    if n:
+        s.drops["ignored_channel"] = s.drops.get("ignored_channel", 0) + n
+        s.drop_examples.setdefault("ignored_channel", choice.ignored_text(path, s.topic))
+        s.ignored_channels = [{"topic": c.topic, "msgtype": c.msgtype, "messages": c.count, "listed": c.listed}
+                              for c in choice.ignored]
+
+
 def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> dict[str, list[str]]:
-    """The bag's topics of the wanted roles (topic -> roles); raises when a taxel topic is absent / empty."""
+    """The bag's topics of the wanted roles (topic -> roles); raises when a taxel topic is absent / empty.
+
+    Sets ``bag.chosen``: topic -> the one type read from it (:func:`_choose_type`).
+    """
     info = bag.info
     left_topic, right_topic = roles["left"], roles["right"]
     present = {r: t for r, t in roles.items() if t is not None and t in info.topics}
@@ -1219,26 +1340,77 @@ def _check_topics(bag: Bag, path: str | Path, roles: dict[str, str | None]) -> d
         if info.topics[roles[r]].count == 0:
             lost = "; the salvaged part holds none of them" if info.salvaged else ""
             raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages{lost}")
-    for r, t in present.items():
-        msgtype = info.topics[t].msgtype
-        allowed = POSE_TYPES if r.endswith("_pose") else FRAME_TYPES + INT_FRAME_TYPES if r in ("left", "right") \
-            else FRAME_TYPES
-        if msgtype not in allowed:
-            raise UnsupportedMessageTypeError(
-                f"bag {path}: topic {t} ({r.replace('_', ' ')}) has message type {msgtype!r}, expected one of "
-                f"{list(allowed)}"
-            )
     topic_roles: dict[str, list[str]] = {}
     for r, t in present.items():
         topic_roles.setdefault(t, []).append(r)
+    bag.chosen = {t: _choose_type(info, path, t, rs[0]) for t, rs in topic_roles.items()}
+    for r in ("left", "right"):
+        choice = bag.chosen[roles[r]]
+        if choice.count == 0 and choice.ignored:
+            raise MissingTopicError(f"bag {path}: {r} glove topic {roles[r]} has no messages of type "
+                                    f"{choice.msgtype}; {choice.ignored_text(path, roles[r])}")
     return topic_roles
+
+
+def _role_types(role: str) -> tuple[str, ...]:
+    return POSE_TYPES if role.endswith("_pose") else FRAME_TYPES + INT_FRAME_TYPES if role in ("left", "right") \
+        else FRAME_TYPES
+
+
+def _choose_type(info: BagInfo, path: str | Path, topic: str, role: str) -> _TopicChoice:
+    """The one message type of ``topic`` its role can decode; every other channel of it is ignored (and counted).
+
+    Raises:
+        UnsupportedMessageTypeError: no type of the topic is one the role decodes.
+        AmbiguousTopicTypeError: two or more are (e.g. the topic listed twice in metadata.yaml with two types).
+    """
+    chans = [c for c in info.channels if c.topic == topic] or [ChannelInfo(topic, *_type_count(info, topic))]
+    listed: dict[str, int] = {}
+    for c in chans:
+        if c.listed:
+            listed[c.msgtype] = listed.get(c.msgtype, 0) + c.count
+    allowed = _role_types(role)
+    usable = [m for m in listed if m in allowed]
+    where = f"bag {path}: topic {topic} ({role.replace('_', ' ')})"
+    if len(usable) > 1:
+        kinds = ", ".join(f"{m} ({listed[m]} msgs)" for m in usable)
+        raise AmbiguousTopicTypeError(
+            f"{where} carries {len(usable)} message types it could read: {kinds}; expected one type per topic (two "
+            "publishers of different types recorded on one topic, or a metadata.yaml listing the topic twice): "
+            "which is the glove is not known, the bag is refused -- record each type on its own topic")
+    if not usable:
+        got = " + ".join(repr(m) for m in listed) or "(none)"
+        raise UnsupportedMessageTypeError(f"{where} has message type {got}, expected one of {list(allowed)}")
+    msgtype = usable[0]
+    ignored = tuple(c for c in chans if not (c.listed and c.msgtype == msgtype))
+    return _TopicChoice(msgtype, listed[msgtype], ignored)
+
+
+def _type_count(info: BagInfo, topic: str) -> tuple[str, int]:
+    t = info.topics[topic]
+    return t.msgtype, t.count
+
+
+@dataclass(frozen=True)
+class _TopicChoice:
+    """The message type read from a wanted topic, its message count, and the topic's channels not read."""
+
+    msgtype: str
+    count: int
+    ignored: tuple[ChannelInfo, ...] = ()
+
+    def ignored_text(self, path: str | Path, topic: str) -> str:
+        """What was not read and why (the drop example of reason ``ignored_channel``)."""
+        parts = [f"{c.count} message(s) of type {c.msgtype} " + ("in an MCAP channel that metadata.yaml does not "
+                 "list" if not c.listed else f"(read: {self.msgtype})") for c in self.ignored]
+        return f"bag {path}, topic {topic}: not read: " + "; ".join(parts)
 
 
 def _check_calibration(bag: Bag, path: str | Path, topic_roles: dict[str, list[str]],
                        calibration: GloveCalibration | None, num_taxels: int, option: str) -> None:
     """A raw (integer) taxel topic needs a calibration that fits its type and the taxel count C."""
     for t in topic_roles:
-        msgtype = bag.info.topics[t].msgtype
+        msgtype = bag.chosen[t].msgtype
         if msgtype not in INT_FRAME_TYPES:
             continue
         if calibration is None:
@@ -1259,13 +1431,16 @@ def _check_calibration(bag: Bag, path: str | Path, topic_roles: dict[str, list[s
 __all__ = [
     "DEFAULT_TOPICS",
     "SESSION_KEY",
+    "AmbiguousTopicTypeError",
     "Bag",
     "BagError",
     "BagInfo",
     "BagNotFoundError",
     "CalibrationError",
+    "ChannelInfo",
     "CorruptBagError",
     "CorruptFrameError",
+    "EmptyBagError",
     "GloveStreams",
     "MalformedFrameError",
     "MetadataError",

@@ -6,7 +6,6 @@ The files and their dtypes / shapes: :mod:`biview_touch_ros.data.cache_format`; 
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,9 +15,11 @@ import numpy as np
 
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.data.budgets import BudgetError, ordered_budget, session_budget
-from biview_touch_ros.data.cache_format import CACHE_FORMAT, CACHE_VERSION, META_FILE, SESSION_FIELDS, WindowsError
+from biview_touch_ros.data.cache_format import SESSION_FIELDS, WindowsError, locate_cache, open_arrays, read_meta
 
 __all__ = ["WindowCache", "WindowsError"]
+
+_LOCATE_TRIES = 3  # a sibling read while a swap renames it into place: look again (the swap is a few renames)
 
 
 class WindowCache:
@@ -32,32 +33,15 @@ class WindowCache:
         end_stamp_ns, frame_end: (N,) int64.
         session_of: (N,) int32 row into :attr:`sessions`.
         sessions: per-session records (session_id, task, participant, split, window_start, window_stop, ...).
+        found_at: the folder read: ``path``, or while ``path`` is missing after a killed build / ``--overwrite``
+            swap, the complete cache it left beside it (:func:`~biview_touch_ros.data.cache_format.locate_cache`).
+        found_note: why ``found_at`` is not ``path`` (None when it is).
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        meta_path = self.path / META_FILE
-        if not meta_path.is_file():
-            raise WindowsError(f"{self.path} is not a window cache: no {META_FILE} (build one with "
-                               "`biview-touch windows BAGS --out DIR`; an interrupted build leaves none)")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise WindowsError(f"{meta_path} is not valid JSON ({exc})") from None
-        if meta.get("format") != CACHE_FORMAT or meta.get("version") != CACHE_VERSION:
-            raise WindowsError(f"{meta_path}: format {meta.get('format')!r} v{meta.get('version')!r}, expected "
-                               f"{CACHE_FORMAT!r} v{CACHE_VERSION}")
+        self.found_at, self.found_note, meta, self._arrays = self._open(self.path)
         self.meta = meta
-        self._arrays: dict[str, np.ndarray] = {}
-        for name, spec in meta["arrays"].items():
-            f = self.path / spec["file"]
-            if not f.is_file():
-                raise WindowsError(f"window cache {self.path}: array file {f.name} is missing")
-            a = np.lib.format.open_memmap(f, mode="r")
-            if list(a.shape) != spec["shape"] or str(a.dtype) != spec["dtype"]:
-                raise WindowsError(f"window cache {self.path}: {f.name} is {a.dtype}{list(a.shape)}, meta.json says "
-                                   f"{spec['dtype']}{spec['shape']} (the cache was modified)")
-            self._arrays[name] = a
         self.left = self._arrays["left"]
         self.right = self._arrays["right"]
         self.end_stamp_ns = self._arrays["end_stamp_ns"]
@@ -65,6 +49,19 @@ class WindowCache:
         self.session_of = self._arrays["session"]
         self.labels = {k: self._arrays[k] for k in meta["label_arrays"]}
         self.sessions: list[dict[str, Any]] = meta["sessions"]
+
+    @staticmethod
+    def _open(path: Path) -> tuple[Path, str | None, dict[str, Any], dict[str, np.ndarray]]:
+        """Locate, read and map the cache; a sibling that a finishing swap moves away meanwhile is looked up again."""
+        for attempt in range(_LOCATE_TRIES):
+            found, note = locate_cache(path)
+            try:
+                meta = read_meta(found)
+                return found, note, meta, open_arrays(found, meta)
+            except WindowsError:
+                if found == path or attempt == _LOCATE_TRIES - 1:
+                    raise
+        raise AssertionError("unreachable")
 
     def __len__(self) -> int:
         return int(self.meta["num_windows"])

@@ -38,20 +38,23 @@ Faults (skip-and-count; ``strict=True`` restores abort-on-first-error):
 * ``calibration`` converts a raw glove's integer taxel topics (the node's conversion,
   :mod:`biview_touch_ros.stream.glove_input`); a raw topic without one fails its bag (``CalibrationError``).
 
+* frames no pair used (the synchronizer's ``unmatched`` / ``late`` / ... per side) are summed in
+  ``unpaired_frames`` (per session: ``sync.dropped``); a glove topic's channel that is not read
+  (another type, an MCAP channel ``metadata.yaml`` does not list) is a frame drop ``ignored_channel``.
+
 Staging: the cache is built in the hidden sibling ``.<out name>.partial-<pid>`` (with an ``OWNER``
-file naming the process) and renamed into place at the end. A run killed before that leaves the
-folder behind; every later run for the same ``--out`` removes the staging folders whose owner is
-no longer running (:func:`remove_stale_staging`) and reports them (``stale_staging_removed``).
+file naming the process) and put in place by :func:`~biview_touch_ros.data.cache_swap.publish`,
+crash-safe at every file-system operation (an ``--overwrite`` swaps under a lock with two renames;
+a kill between them leaves ``out`` missing and a complete sibling that readers read and the next
+run moves back: ``swap_recovered``). Every later run for the same ``--out`` removes the staging
+folders whose owner is no longer running (:func:`remove_stale_staging`, never a complete copy while
+``out`` is not one) and reports them (``stale_staging_removed``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import glob
-import json
 import os
 import shutil
-import socket
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -72,20 +75,34 @@ from biview_touch_ros.data.cache_format import (
     CACHE_VERSION,
     HANDS,
     LABEL_ARRAYS,
-    META_FILE,
     MISSING,
+    OWNER_FILE,
+    REPLACED_TAG,
     SESSION_FIELDS,
+    STAGING_TAG,
     UNASSIGNED_SPLIT,
     UNKNOWN_FIELD,
     WindowsError,
     array_specs,
+    staging_dir,
+)
+from biview_touch_ros.data.cache_swap import (
+    check_out,
+    owner_alive,
+    publish,
+    recover,
+    remove_stale_staging,
+    start_staging,
+    swap_lock,
 )
 from biview_touch_ros.data.label_alignment import session_label_inputs, window_labels
 from biview_touch_ros.data.windows_config import WindowsConfig
 from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch, span_rate_hz, stream_recording
 
-__all__ = ["NpyStreamWriter", "build_cache", "find_bags", "format_label_stats", "measured_rate_hz",
-           "remove_stale_staging", "session_fields", "session_pipeline", "staging_dir"]
+__all__ = ["OWNER_FILE", "REPLACED_TAG", "STAGING_TAG", "NpyStreamWriter", "build_cache", "find_bags",
+           "format_label_stats", "measured_rate_hz", "remove_stale_staging", "session_fields", "session_pipeline",
+           "staging_dir", "unpaired", "unpaired_line"]
+_owner_alive = owner_alive  # the older private name (callers that check a staging folder's owner)
 
 
 # ============================================================================= streaming .npy writer
@@ -128,6 +145,8 @@ class NpyStreamWriter:
         header = b"\x93NUMPY\x01\x00" + (room + 1).to_bytes(2, "little") + text.ljust(room).encode("latin1") + b"\n"
         self._f.seek(0)
         self._f.write(header)
+        self._f.flush()
+        os.fsync(self._f.fileno())  # on disk before meta.json makes the cache complete
         self._f.close()
 
     def abort(self) -> None:
@@ -355,7 +374,8 @@ def _process_bag(bag: Path, job: _BuildInputs, writers: _Writers, session_row: i
     rec = session_fields(g.info.session, bag)
     ids = _register_session(rec, bag, tables, seen)
     pipe = session_pipeline(cfg, C, len(g.left) + len(g.right), job.resample)
-    jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs")
+    jobs = stream_recording(pipe, g.left.stamps_ns, g.left.values, g.right.stamps_ns, g.right.values, order="epochs",
+                            sources={"left": g.left, "right": g.right})
     win_idx = _write_windows(jobs, cfg.window, C, cfg.write_chunk_windows, writers)
     pairs = pipe.pair_stamps()
     pst = pairs[:, 2]
@@ -409,99 +429,6 @@ def find_bags(paths: Sequence[str | os.PathLike], *, failed: list[dict[str, str]
     if not out and not failed:
         raise WindowsError("no bags given")
     return out
-
-
-# ============================================================================= staging
-
-STAGING_TAG = "partial"
-REPLACED_TAG = "replaced"
-OWNER_FILE = "OWNER"
-
-
-def staging_dir(out: Path, pid: int | None = None, tag: str = STAGING_TAG) -> Path:
-    """The hidden sibling a cache for ``out`` is built in: ``<parent>/.<out name>.partial-<pid>``."""
-    return out.parent / f".{out.name}.{tag}-{os.getpid() if pid is None else int(pid)}"
-
-
-def _proc_stat(pid: int) -> list[str] | None:
-    """``/proc/<pid>/stat`` from field 3 (state) on, None where unknown (no procfs, no such process)."""
-    try:
-        stat = Path(f"/proc/{int(pid)}/stat").read_text()
-    except OSError:
-        return None
-    return stat[stat.rfind(")") + 2:].split()
-
-
-def _proc_start(pid: int) -> str | None:
-    """The kernel's start time of process ``pid`` (``/proc/<pid>/stat`` field 22), None where unknown."""
-    fields = _proc_stat(pid)
-    return fields[19] if fields is not None and len(fields) > 19 else None
-
-
-def _owner_record() -> dict[str, Any]:
-    return {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-
-
-def _owner_alive(pid: int, owner: dict[str, Any] | None) -> bool | None:
-    """Whether the process that made a staging folder still runs (None: cannot tell, another host)."""
-    if owner and owner.get("host") not in (None, socket.gethostname()):
-        return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # it exists, owned by someone else
-    except OSError:
-        return None
-    fields = _proc_stat(pid)
-    if fields is not None and fields[:1] in (["Z"], ["X"]):
-        return False  # killed, not yet reaped by its parent
-    start = owner.get("start") if owner else None
-    if start is not None and fields is not None and len(fields) > 19 and fields[19] != start:
-        return False  # the pid was reused by another process
-    return True
-
-
-def _tree_bytes(path: Path) -> int:
-    total = 0
-    for f in path.rglob("*"):
-        with contextlib.suppress(OSError):
-            if f.is_file():
-                total += f.stat().st_size
-    return total
-
-
-def remove_stale_staging(out: str | os.PathLike) -> list[dict[str, Any]]:
-    """Remove the staging folders of ``out`` left by runs that no longer run (killed, crashed).
-
-    Looks for ``.<out name>.partial-<pid>`` (and ``.<out name>.replaced-<pid>``, an old cache moved
-    aside during ``--overwrite``) beside ``out``; one whose owner process is gone is deleted. A
-    folder of a live process, or of another host, is left alone.
-
-    Returns:
-        ``[{"path", "pid", "bytes"}]`` of what was removed.
-    """
-    out = Path(out)
-    removed: list[dict[str, Any]] = []
-    if not out.parent.is_dir():
-        return removed
-    for tag in (STAGING_TAG, REPLACED_TAG):
-        for d in sorted(out.parent.glob(f".{glob.escape(out.name)}.{tag}-*")):
-            suffix = d.name.rsplit("-", 1)[-1]
-            if not d.is_dir() or not suffix.isdigit():
-                continue
-            owner = None
-            with contextlib.suppress(OSError, ValueError):
-                owner = json.loads((d / OWNER_FILE).read_text(encoding="utf-8"))
-            if _owner_alive(int(suffix), owner if isinstance(owner, dict) else None) is not False:
-                continue
-            size = _tree_bytes(d)
-            shutil.rmtree(d, ignore_errors=True)
-            if not d.exists():
-                removed.append({"path": str(d), "pid": int(suffix), "bytes": size})
-    return removed
 
 
 def _label_stats(arrays: dict[str, np.ndarray], horizons_ms: Sequence[float]) -> dict[str, Any]:
@@ -592,15 +519,15 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
     lcfg = label_config or L.default_config()
     say = log or (lambda _msg: None)
     out = Path(out)
-    stale = _clear_stale(out, say)
-    _check_out(out, overwrite)
+    recovered, stale = _recover_and_clear(out, say)
+    check_out(out, overwrite)
     failed: list[dict[str, str]] = []
     bag_paths = find_bags(bags, failed=None if strict else failed)
     if not bag_paths:
         raise WindowsError(_none_usable(failed))
     job = _BuildInputs(cfg, layout, lcfg, L.horizon_frames(lcfg.horizons_ms, cfg.rate_hz), strict=strict,
                        salvage=salvage, accept_rate=accept_rate, resample=resample, calibration=calibration)
-    tmp = _start_staging(out)
+    tmp = start_staging(out)
     writers = _open_writers(tmp, cfg.window, layout.num_taxels, len(job.horizons))
     try:
         t0 = time.perf_counter()
@@ -610,7 +537,8 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
             raise WindowsError(_none_usable(failed))
         writers.close()
         meta = _cache_meta(tmp, writers, job, tables, sessions, failed, n_bags, stale)
-        _publish(tmp, out, meta)
+        meta["swap_recovered"] = recovered
+        publish(tmp, out, meta, overwrite)
         used = f"{len(sessions)} of {n_bags} bag(s)" if failed else f"{len(sessions)} bag(s)"
         say(f"wrote {meta['num_windows']} windows from {used} to {out} in {time.perf_counter() - t0:.1f} s")
         return meta
@@ -620,33 +548,20 @@ def build_cache(bags: Sequence[str | os.PathLike], out: str | os.PathLike, confi
         raise
 
 
-def _clear_stale(out: Path, say: Callable[[str], None]) -> list[dict[str, Any]]:
-    """Remove (and report) the staging folders of dead earlier runs for ``out``."""
-    stale = remove_stale_staging(out)
+def _recover_and_clear(out: Path, say: Callable[[str], None]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Put back a cache a killed run left beside a missing ``out``, then remove (and report) dead runs' folders."""
+    if not out.parent.is_dir():
+        return [], []
+    with swap_lock(out):
+        recovered = recover(out)
+        stale = remove_stale_staging(out)
+    for r in recovered:
+        say(f"recovered the window cache {out}: process {r['pid']} was killed during its build / --overwrite swap "
+            f"and left out missing; moved the {r['cache']} cache back from {r['path']}")
     for r in stale:
         say(f"removed stale staging folder {r['path']} ({r['bytes'] / 2**20:.1f} MB) left by process {r['pid']}, "
             "which no longer runs (a killed or crashed earlier run)")
-    return stale
-
-
-def _check_out(out: Path, overwrite: bool) -> None:
-    """``out`` is free, or a window cache that ``overwrite`` allows to replace."""
-    if out.exists():
-        if not overwrite:
-            raise WindowsError(f"output {out} exists (pass --overwrite to replace a window cache)")
-        if not (out / META_FILE).is_file():
-            raise WindowsError(f"output {out} exists and is not a window cache (no {META_FILE}); refusing to replace")
-
-
-def _start_staging(out: Path) -> Path:
-    """A fresh staging folder for ``out`` holding this process's ``OWNER`` record."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = staging_dir(out)
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    (tmp / OWNER_FILE).write_text(json.dumps(_owner_record()) + "\n", encoding="utf-8")
-    return tmp
+    return recovered, stale
 
 
 def _add_bags(bag_paths: list[Path], job: _BuildInputs, writers: _Writers, failed: list[dict[str, str]],
@@ -692,9 +607,26 @@ def _bag_line(rec: dict[str, Any]) -> str:
             f"{rec['paired_frames']} paired frames -> {rec['windows']} windows"
             + (f"; frame drops: {drops.line()}" if drops.total() else "")
             + (f"; pipeline drops: {pdrops.line()}" if pdrops.total() else "")
+            + (f"; unpaired frames: {unpaired_line(rec['sync']['dropped'])}" if _unpaired_total(rec) else "")
             + (f"; rate accepted: {rec['rate']['warning']}" if rec["rate"]["warning"] else "")
             + "".join(f"; {_salvage_line(r)}" for r in rec["salvaged"])
             + (f"; label notes: {'; '.join(notes)}" if notes else ""))
+
+
+def unpaired(sync_dropped: dict[str, dict[str, int]]) -> dict[str, dict[str, int]]:
+    """``{side: {reason: n}}`` of the frames the synchronizer never paired (non-zero only; ``sync.dropped``)."""
+    return {side: {r: int(n) for r, n in per.items() if n} for side, per in sync_dropped.items()
+            if any(per.values())}
+
+
+def unpaired_line(sync_dropped: dict[str, dict[str, int]]) -> str:
+    """``"left unmatched 4; right unmatched 4"`` (the frames no pair used, per side and reason)."""
+    return "; ".join(f"{side} " + ", ".join(f"{r} {n}" for r, n in per.items())
+                     for side, per in unpaired(sync_dropped).items()) or "none"
+
+
+def _unpaired_total(rec: dict[str, Any]) -> int:
+    return sum(sum(per.values()) for per in unpaired(rec["sync"]["dropped"]).values())
 
 
 def _cache_meta(tmp: Path, writers: _Writers, job: _BuildInputs, tables: dict[str, list[str]],
@@ -734,6 +666,7 @@ def _cache_meta(tmp: Path, writers: _Writers, job: _BuildInputs, tables: dict[st
         "frame_drops": frame_drops.as_dict(),
         "frame_drops_line": frame_drops.line(),
         "pipeline_drops": pipeline_drops.as_dict(),
+        "unpaired_frames": _sum_unpaired(sessions),
         "failed_bags": failed,
         "salvaged": [dict(s, bag=r["bag"]) for r in sessions for s in r["salvaged"]],
         "rate_warnings": [{"bag": r["bag"], "warning": r["rate"]["warning"]} for r in sessions
@@ -745,17 +678,14 @@ def _cache_meta(tmp: Path, writers: _Writers, job: _BuildInputs, tables: dict[st
     }
 
 
-def _publish(tmp: Path, out: Path, meta: dict[str, Any]) -> None:
-    """Write ``meta.json`` into the staging folder and rename it to ``out`` (an old cache is moved aside first)."""
-    (tmp / OWNER_FILE).unlink()
-    (tmp / META_FILE).write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
-    if out.exists():  # move the old cache aside first, so a kill leaves one of the two complete
-        old = staging_dir(out, tag=REPLACED_TAG)
-        out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        tmp.rename(out)
+def _sum_unpaired(sessions: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """The sessions' unpaired frames summed: ``{side: {reason: n}}``."""
+    total: dict[str, dict[str, int]] = {}
+    for r in sessions:
+        for side, per in unpaired(r["sync"]["dropped"]).items():
+            for reason, n in per.items():
+                total.setdefault(side, {})[reason] = total.get(side, {}).get(reason, 0) + n
+    return total
 
 
 def _salvage_line(r: dict[str, Any]) -> str:

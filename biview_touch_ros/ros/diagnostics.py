@@ -15,7 +15,10 @@ since when), most severe first, and takes the level of the worst one:
   over the last ``drop_window_s``); the paired input rate vs the model's frame rate; publishers of
   another message type on the input topics.
   WARN: a glove's drop fraction over the window > ``drop_fraction_warn`` (ERROR once that lasted
-  ``drop_error_after_s``), a rate below ``min_rate_fraction`` x nominal, a paired rate off the
+  ``drop_error_after_s``; ``downsampled`` frames are counted but are no fault), a raw glove's
+  saturated fraction of taxel readings over ``input.saturation_window_frames`` above
+  ``input.saturation_warn_fraction`` (naming the hand and the fraction), a rate below
+  ``min_rate_fraction`` x nominal, a paired rate off the
   model's beyond ``frame_rate_tolerance``, a publisher of the wrong type (ERROR while that glove
   sends nothing the node can read).
 * ``sync``      pairs, synchronizer drops by reason per side, resets, queued entries, pair dt
@@ -30,9 +33,11 @@ since when), most severe first, and takes the level of the worst one:
   p50/p99 (``latency_minus_inference_ms``: what the node and transport add) and where it goes, per
   window, p50/p99 of each stage of :data:`LATENCY_STAGES` (``stage_ms.<stage>.p50``), pipeline
   resets, last model (re)load.
-  ERROR: no model. WARN: frames arrive but no prediction went out for ``stall_warn_s`` beyond the
-  time a window takes to fill, or beyond the first unanswered frame once ``window + stride`` pairs
-  formed without one (ERROR at ``stall_error_s``); the last reload was refused.
+  ERROR: no model; a prediction with a NaN / inf value withheld (never published) less than
+  ``output_error_hold_s`` ago (``withheld_non_finite`` counts them). WARN: frames arrive but no
+  prediction went out for ``stall_warn_s`` beyond the time a window takes to fill, or beyond the
+  first unanswered frame once ``window + stride`` pairs formed without one (ERROR at
+  ``stall_error_s``); the last reload was refused.
 * ``staleness`` per glove: stale flag, waiting flag (no frame yet since activation, for longer than
   the stale timeout), seconds since its last frame, policy. WARN: a glove stale or still awaited.
 """
@@ -49,6 +54,7 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from biview_touch_ros.core.frame_faults import EXPECTED_REASONS
 from biview_touch_ros.ros.messages import ns_to_stamp
 
 HANDS = ("left", "right")
@@ -410,7 +416,8 @@ class FaultMonitor:
         for s in HANDS:
             counts[f"in.{s}"] = int(received.get(s, 0))
             for reason, n in frame_drops.get(s, {}).items():
-                counts[f"drop.{s}.{reason}"] = int(n)
+                if reason not in EXPECTED_REASONS:  # counted (values), never a fault (downsampled)
+                    counts[f"drop.{s}.{reason}"] = int(n)
             counts[f"sync_in.{s}"] = int(sync.get("received", {}).get(s, 0))
             for reason, n in sync.get("dropped", {}).get(s, {}).items():
                 if reason in SYNC_FRACTION_REASONS:
@@ -505,6 +512,13 @@ class NodeHealth:
     stage_ms: dict[str, tuple[float, float]] = field(default_factory=dict)
     #: per glove: synchronizer spacing violations over the last ``drop_window_s``
     spacing_window: dict[str, int] = field(default_factory=dict)
+    #: per raw glove: (saturated fraction of its live readings, frames measured, persistent, WARN threshold)
+    saturation: dict[str, tuple[float, int, bool, float]] = field(default_factory=dict)
+    #: windows whose prediction had a NaN / inf value (never published), and seconds since the last one
+    outputs_withheld: int = 0
+    withheld_age_s: float | None = None
+    #: the inference status is ERROR while the last withheld window is younger than this (s)
+    output_error_hold_s: float = 2.0
 
 
 def _kv(values: Mapping[str, Any]) -> list[KeyValue]:
@@ -592,6 +606,12 @@ def _inputs_status(h: NodeHealth) -> DiagnosticStatus:
         problems.append((level, f"type mismatch on {topic}: {'; '.join(found)}"))
         values[f"type_mismatch.{topic}"] = "; ".join(found)
     problems += _drop_problems(h.frame_window, h.limits, "dropped")
+    for s, (fraction, frames, persistent, warn) in h.saturation.items():
+        values[f"{s}.saturated_fraction"] = fraction
+        if persistent:
+            problems.append((WARN, f"persistent saturation: {s} glove {100 * fraction:.0f}% of its taxel readings "
+                                   f"saturated over its last {frames} frames (> {100 * warn:g}%, "
+                                   "input.saturation_warn_fraction)"))
     if h.rate_problem:
         problems.append((WARN, h.rate_problem))
     low = [s for s in HANDS if h.rates_hz[s] < h.min_rate_fraction * h.nominal_rate_hz]
@@ -647,6 +667,7 @@ def _inference_values(h: NodeHealth) -> dict[str, Any]:
         "window_dropped_latest_only": h.slot_dropped,
         "discarded_after_reset": h.discarded_after_reset,
         "failures": h.inference_failures,
+        "withheld_non_finite": h.outputs_withheld,
         "last_failure": h.last_failure or "(none)",
         "buffer_fill.left": f"{h.buffer_fill['left']}/{h.window}",
         "buffer_fill.right": f"{h.buffer_fill['right']}/{h.window}",
@@ -667,6 +688,15 @@ def _inference_values(h: NodeHealth) -> dict[str, Any]:
     return iv
 
 
+def _withheld_problem(h: NodeHealth) -> Problems:
+    """ERROR while the last window withheld for a non-finite model output is younger than the hold."""
+    age = h.withheld_age_s
+    if age is None or age >= h.output_error_hold_s:
+        return []
+    return [(ERROR, f"model output non-finite: {h.outputs_withheld} windows withheld (not published), the last "
+                    f"{age:.1f} s ago; ERROR until {h.output_error_hold_s:g} s after the last")]
+
+
 def _inference_status(h: NodeHealth) -> DiagnosticStatus:
     """``inference``: model, counts, latency and its stages; no model, prediction stalls, refused reloads."""
     problems: Problems = []
@@ -678,6 +708,7 @@ def _inference_status(h: NodeHealth) -> DiagnosticStatus:
             stall[0] = (stall[0][0], f"{stall[0][1]}; {h.inference_failures} inference failure(s), last: "
                         f"{h.last_failure}")
         problems += stall
+        problems += _withheld_problem(h)
         if h.reload_failed:
             problems.append((WARN, f"model reload refused, still serving {h.model_id}"))
     return _status(f"{h.node_name}: inference", problems, f"serving {h.model_id}", _inference_values(h), _HW)

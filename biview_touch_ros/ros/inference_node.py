@@ -33,7 +33,12 @@ inference, message, publish) and ``/diagnostics`` gives p50 / p99 of each stage 
 publish minus inference (:data:`~biview_touch_ros.ros.diagnostics.LATENCY_STAGES`). Bad frames (encoding, width,
 NaN/inf, and the pipeline's own ``duplicate`` / ``bad_stamp`` drops) are dropped, counted per reason
 and logged throttled per glove and reason (``log_throttle_s``; held-back messages are counted in the
-next one). Every pipeline reset is logged once with its reason. No bad message stops the node.
+next one). Every pipeline reset is logged once with its reason. No bad message stops the node. A
+message of more than ``oversize_factor`` x a frame's values is dropped as ``oversized`` before any
+conversion, and ``oversize_release_s`` after a glove's last one its subscription is recreated (DDS
+keeps history buffers at the largest size they held) and the freed heap returned to the OS. A
+prediction with a NaN / inf value is never published: counted, and ``/diagnostics`` ``inference``
+ERROR until ``diagnostics.output_error_hold_s`` after the last one.
 
 Faults (``/diagnostics``, :mod:`biview_touch_ros.ros.diagnostics`): both gloves send but no pair forms,
 or no prediction goes out beyond the time a window takes to fill (WARN after
@@ -48,7 +53,9 @@ topic (named with its type and node). Each status level change is logged once; p
 Lifecycle: configure loads the layout and model (``torch.set_num_threads`` once per process,
 warm-up forwards) and creates publishers and the reload service; activate subscribes and starts
 the timers; deactivate unsubscribes; cleanup releases everything. With ``autostart`` (default) the
-node walks itself to active; a failed configure then exits non-zero with the reason.
+node walks itself to active; a failed configure then exits non-zero with the reason. Every
+``~/change_state`` request is answered: one not available in the current state gets ``success:
+false`` and a log line (:mod:`~biview_touch_ros.ros.lifecycle_guard`; rclpy 7.1.6 would die on it).
 
 Model reload: a new ``model_path`` / ``device`` / ``dtype`` (parameter change) or ``~/reload`` is
 loaded and warmed on a loader thread while the old model keeps serving, then swapped in by one
@@ -80,8 +87,9 @@ from visualization_msgs.msg import MarkerArray
 from biview_touch_ros.core.layout import HandLayout
 from biview_touch_ros.ros import params as P
 from biview_touch_ros.ros.diagnostics import NodeHealth, build_diagnostics
-from biview_touch_ros.ros.frame_intake import FrameIntake
+from biview_touch_ros.ros.frame_intake import FrameIntake, trim_heap
 from biview_touch_ros.ros.input_watch import InputTypeWatch
+from biview_touch_ros.ros.lifecycle_guard import guard_change_state
 from biview_touch_ros.ros.markers import HandMarkers
 from biview_touch_ros.ros.messages import INPUT_MSG_CLASSES
 from biview_touch_ros.ros.model_slot import ModelSlot, set_torch_threads_once
@@ -116,6 +124,7 @@ class InferenceNode(LifecycleNode):
 
     def __init__(self, node_name: str = P.INFERENCE_NODE, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        guard_change_state(self)  # an invalid ~/change_state request is answered success: false (rclpy #1209)
         self.param_specs = P.spec_table(P.INFERENCE_SPECS)
         values = P.declare_params(self, P.INFERENCE_SPECS, P.load_defaults(P.INFERENCE_NODE))
         self.p = ParamValues(values, f"{self.get_name()} parameters")
@@ -217,6 +226,7 @@ class InferenceNode(LifecycleNode):
         pipeline = self._pipeline
         sync = pipeline.sync.stats.as_dict() if pipeline is not None else {}
         self._tm.faults.sample(now, self._tm.received, self._tm.frame_drop_counts(pipeline), sync)
+        self._release_oversized(now)
 
     # ================================================================== diagnostics
     def health(self) -> NodeHealth:
@@ -295,17 +305,37 @@ class InferenceNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         cfg = self.p.settings
-        qos = P.make_qos(cfg.qos.profile, cfg.qos.depth)
-        msg_type = INPUT_MSG_CLASSES[cfg.input_type]
-        self._subs = [
-            self.create_subscription(msg_type, f"{side}/taxels", lambda m, s=side: self._on_frame(s, m), qos)
-            for side in SIDES
-        ]
+        self._subs = [self._subscribe(side) for side in SIDES]
         self._io_timers = [self.create_timer(cfg.stale.check_period_s, self._check_stale, clock=self._steady)]
         self._tm.restart_watch(cfg, time.monotonic())
         topics = ", ".join(s.topic_name for s in self._subs)
         self.get_logger().info(f"active: subscribed to {topics} ({cfg.input_type}, {cfg.qos.profile})")
         return super().on_activate(state)
+
+    def _subscribe(self, side: str) -> Any:
+        """The subscription of ``side``'s glove topic (``input_type``, ``qos.*``)."""
+        cfg = self.p.settings
+        return self.create_subscription(INPUT_MSG_CLASSES[cfg.input_type], f"{side}/taxels",
+                                        lambda m, s=side: self._on_frame(s, m), P.make_qos(cfg.qos.profile,
+                                                                                          cfg.qos.depth))
+
+    def _release_oversized(self, now: float) -> None:
+        """Recreate the subscription of a glove whose last oversized message is ``oversize_release_s`` old.
+
+        DDS keeps each history slot's buffer at the size of the largest message it held until the reader is
+        deleted: a burst of huge messages would pin ``qos.depth`` x their size for good; the freed heap is then
+        handed back to the OS (:func:`~biview_touch_ros.ros.frame_intake.trim_heap`).
+        """
+        for side in self._tm.release_due(now, self.p.settings.oversize_release_s):
+            i = SIDES.index(side)
+            if i >= len(self._subs):
+                continue
+            self.destroy_subscription(self._subs[i])
+            self._subs[i] = self._subscribe(side)
+            trimmed = trim_heap()
+            self.get_logger().warning(f"{side}/taxels re-subscribed to release the DDS buffers its oversized "
+                                      f"messages grew ({self._tm.frame_drops[side]['oversized']} oversized so far"
+                                      f"{'; freed heap returned to the OS' if trimmed else ''})")
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._drop_io()

@@ -27,7 +27,7 @@ from biview_touch_ros.ros.markers import MarkerStyle
 from biview_touch_ros.ros.worker import LoadRequest
 from biview_touch_ros.stream.settings import INFERENCE_NODE_TABLE, StreamSettings, flat_table
 
-__all__ = ["DiagnosticsParams", "InferenceNodeParams", "InferenceParams", "MarkerParams", "ParamValues",
+__all__ = ["DiagnosticsParams", "InferenceNodeParams", "InferenceParams", "InputParams", "MarkerParams", "ParamValues",
            "QosParams", "StaleParams", "SyncParams"]
 
 _FIELDS = flat_table(INFERENCE_NODE_TABLE)
@@ -39,6 +39,16 @@ class QosParams:
 
     profile: str
     depth: int
+
+
+@dataclass(frozen=True)
+class InputParams:
+    """``input.*``: the physical range of a calibrated reading (model units) and the saturation WARN (frames, 0..1)."""
+
+    reading_min: float
+    reading_max: float
+    saturation_window_frames: int
+    saturation_warn_fraction: float
 
 
 @dataclass(frozen=True)
@@ -72,7 +82,8 @@ class InferenceParams:
 
 @dataclass(frozen=True)
 class DiagnosticsParams:
-    """``diagnostics.*``: publish period (s), latency samples kept, and the fault limits."""
+    """``diagnostics.*``: publish period (s), latency samples kept, the fault limits, the non-finite output ERROR
+    hold (s)."""
 
     period_s: float
     latency_samples: int
@@ -82,6 +93,7 @@ class DiagnosticsParams:
     drop_window_s: float
     drop_fraction_warn: float
     drop_error_after_s: float
+    output_error_hold_s: float
 
     @property
     def limits(self) -> FaultLimits:
@@ -109,7 +121,7 @@ class MarkerParams:
 
 
 #: section name -> its record (the nested maps of ``config/node.yaml``'s inference node)
-SECTIONS: dict[str, type] = {"qos": QosParams, "sync": SyncParams, "stale": StaleParams,
+SECTIONS: dict[str, type] = {"qos": QosParams, "input": InputParams, "sync": SyncParams, "stale": StaleParams,
                              "inference": InferenceParams, "diagnostics": DiagnosticsParams,
                              "markers": MarkerParams}
 
@@ -136,7 +148,10 @@ class InferenceNodeParams:
     resample: bool
     input_type: str
     calibration_path: str
+    oversize_factor: float
+    oversize_release_s: float
     qos: QosParams
+    input: InputParams
     sync: SyncParams
     stale: StaleParams
     inference: InferenceParams

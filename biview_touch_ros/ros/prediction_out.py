@@ -2,7 +2,9 @@
 
 A window from before the latest pipeline reset (its generation is old, also when the reset came
 while it was inferred) or arriving while a glove is stale under the ``stop`` policy is discarded
-(counted). Every published window's times go to the node's
+(counted). A prediction with any NaN / inf value is never published: it is counted
+(``NodeTelemetry.withheld``), logged throttled, and the ``inference`` status of ``/diagnostics`` is
+ERROR until ``diagnostics.output_error_hold_s`` after the last one. Every published window's times go to the node's
 :class:`~biview_touch_ros.ros.telemetry.NodeTelemetry`; ``~/markers`` follow at most at
 ``markers.max_rate_hz``.
 """
@@ -48,8 +50,12 @@ class PredictionPublisher:
         if job.generation != pipeline.generation:  # reset while inferring: the result is from old data
             tm.discarded += 1
             return
+        values = out.values()
+        if not np.isfinite(values).all():  # never published: counted, logged, /diagnostics ERROR for a while
+            self._withhold(job, values, t1)
+            return
         stale = (job.stale[0] or tm.live.stale["left"], job.stale[1] or tm.live.stale["right"])
-        msg = prediction_to_joint_state(names, out.values(), job.stamp_ns, stale=stale)
+        msg = prediction_to_joint_state(names, values, job.stamp_ns, stale=stale)
         built = time.monotonic()
         pub = node._pred_pub
         if pub is None or not node.context.ok():  # shutting down
@@ -59,6 +65,15 @@ class PredictionPublisher:
         latency_ms = (node.get_clock().now().nanoseconds - job.stamp_ns) / 1e6
         tm.record_published(timed, latency_ms, (started, t0, t1, built, done))
         self._maybe_publish_markers(job, out)
+
+    def _withhold(self, job: WindowJob, values: np.ndarray, now: float) -> None:
+        """A prediction with NaN / inf values: not published (nor its markers), counted and logged throttled."""
+        node = self._node
+        bad = int(np.count_nonzero(~np.isfinite(values)))
+        total = node._tm.record_withheld(now)
+        node._log.throttled("output_non_finite", "error",
+                            f"model output non-finite on the window ending {job.stamp_ns} ns: {bad} of {values.size} "
+                            f"values NaN/inf; not published [{total} windows withheld so far]")
 
     def _maybe_publish_markers(self, job: WindowJob, out: Any) -> None:
         node = self._node

@@ -24,6 +24,7 @@ MODULES = {
     "inference_node": "biview_touch_ros.commands.node",
     "glove_sim_node": "biview_touch_ros.commands.sim_glove",
     "bag_player": "biview_touch_ros.commands.play",
+    "view_node": "biview_touch_ros.commands.view",
 }
 # Fast DDS maps domain d to UDP ports 7400 + 250 d + ...; ids above 232 overflow the port range
 MAX_DOMAIN_ID = 232
@@ -54,6 +55,16 @@ def executable(name: str) -> list[str]:
     return [sys.executable, "-m", MODULES[name]]
 
 
+def stoppable_child() -> None:
+    """``preexec_fn`` of a child that :meth:`ManagedProcess.stop` (or Ctrl-C) must reach: SIGINT and SIGTERM back to
+    their defaults and unblocked. A child inherits an ignored or blocked signal from its parent (a shell's
+    background job, a worker process that ignores SIGINT); Python then installs no KeyboardInterrupt handler and
+    the graceful stop is lost."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 class ManagedProcess:
     """A child process with its output in ``log_path`` and a reliable :meth:`stop`.
 
@@ -72,7 +83,7 @@ class ManagedProcess:
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             self.cmd, env=dict(env), stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True,
+            start_new_session=True, preexec_fn=stoppable_child,
         )
         self.pid = self.proc.pid
 

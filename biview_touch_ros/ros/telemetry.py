@@ -5,8 +5,9 @@ received, saturated readings and frames dropped by decoding (per reason), the dr
 pipelines replaced since, the recent arrivals (for each window's latency path), the staleness
 tracker and the fault monitor; per published window the inference time, stamp -> publish latency,
 its overhead and stages (:data:`~biview_touch_ros.ros.diagnostics.LATENCY_STAGES`); the inference,
-discard and failure counts. :func:`node_health` gathers one snapshot from its owners: the
-telemetry, the stream pipeline (:func:`pipeline_health`), the parameters, the model and the node.
+discard and failure counts, and the windows withheld for a non-finite prediction.
+:func:`node_health` gathers one snapshot from its owners: the telemetry, the stream pipeline
+(:func:`pipeline_health`), the parameters, the model and the node.
 Times are ``time.monotonic()`` seconds unless named otherwise.
 """
 
@@ -21,6 +22,7 @@ from biview_touch_ros.core.frame_faults import FRAME_DROP_REASONS, DropCounts
 from biview_touch_ros.ros.diagnostics import LATENCY_STAGES, FaultMonitor, NodeHealth, RateMeter, SampleStats
 from biview_touch_ros.ros.node_settings import InferenceNodeParams
 from biview_touch_ros.ros.staleness import StaleTracker
+from biview_touch_ros.stream.glove_input import SaturationMeter
 from biview_touch_ros.stream.pipeline import StreamPipeline, WindowJob, rate_mismatch
 from biview_touch_ros.stream.sync import SIDES
 
@@ -66,6 +68,7 @@ class NodeTelemetry:
         self.rates = {s: RateMeter() for s in SIDES}
         self.received = {s: 0 for s in SIDES}
         self.saturated = {s: 0 for s in SIDES}  # calibrated taxel readings at/above their saturation count
+        self.saturation = self.new_saturation_meters(cfg)  # per raw glove: saturated fraction over recent frames
         self.frame_drops = _zeros()  # by decoding, per glove and reason
         self.infer_ms = SampleStats(n)
         self.latency_ms = SampleStats(n)
@@ -81,6 +84,10 @@ class NodeTelemetry:
         self.discarded = 0
         self.failures = 0
         self.last_failure = ""
+        self.withheld = 0  # windows whose prediction was not finite: never published
+        self.last_withheld: float | None = None
+        self.oversized_at: dict[str, float | None] = {s: None for s in SIDES}  # last oversized message, not released
+        self.resubscribed = 0  # subscriptions recreated to release what oversized messages grew
         self.live = StaleTracker(cfg.stale.timeout_s, now)
         self.faults = self.new_fault_monitor(cfg, now)
         self.pipe_drops_base = DropCounts(SIDES)  # drops of pipelines replaced by a rebuild
@@ -101,6 +108,16 @@ class NodeTelemetry:
     def set_limits(self, cfg: InferenceNodeParams) -> None:
         """Changed fault limits or stale timeout (parameter change)."""
         self.faults.set_limits(cfg.diagnostics.limits, cfg.stale.timeout_s)
+        meter = self.saturation["left"]
+        if (meter.window, meter.warn_fraction) != (cfg.input.saturation_window_frames,
+                                                   cfg.input.saturation_warn_fraction):
+            self.saturation = self.new_saturation_meters(cfg)
+
+    @staticmethod
+    def new_saturation_meters(cfg: InferenceNodeParams) -> dict[str, SaturationMeter]:
+        """Per glove a :class:`SaturationMeter` of ``cfg``'s ``input.saturation_*``."""
+        return {s: SaturationMeter(cfg.input.saturation_window_frames, cfg.input.saturation_warn_fraction)
+                for s in SIDES}
 
     # ------------------------------------------------------------------ drops
     def count_drop(self, side: str, reason: str) -> int:
@@ -145,6 +162,24 @@ class NodeTelemetry:
         for name, ms in stages.items():
             self.stage_ms[name].add(ms)
 
+    def note_oversized(self, side: str, now: float) -> None:
+        """An oversized message of ``side`` arrived at ``now``: its subscription's buffers are due for release."""
+        self.oversized_at[side] = now
+
+    def release_due(self, now: float, quiet_s: float) -> list[str]:
+        """Sides whose last oversized message is ``quiet_s`` old (each returned once per burst)."""
+        due = [s for s, t in self.oversized_at.items() if t is not None and now - t >= quiet_s]
+        for s in due:
+            self.oversized_at[s] = None
+        self.resubscribed += len(due)
+        return due
+
+    def record_withheld(self, now: float) -> int:
+        """A window's prediction was not finite (not published) at ``now``; returns the count so far."""
+        self.withheld += 1
+        self.last_withheld = now
+        return self.withheld
+
     def record_failure(self, exc: BaseException) -> str:
         """An inference failed; returns its description (``Type: message``)."""
         self.failures += 1
@@ -165,6 +200,8 @@ class NodeTelemetry:
             discarded_after_reset=self.discarded,
             inference_failures=self.failures,
             last_failure=self.last_failure,
+            outputs_withheld=self.withheld,
+            withheld_age_s=None if self.last_withheld is None else max(0.0, now - self.last_withheld),
             inference_ms=self.infer_ms.percentiles(50, 99),
             latency_ms=self.latency_ms.percentiles(50, 99),
             overhead_ms=self.overhead_ms.percentiles(50, 99),
@@ -176,6 +213,8 @@ class NodeTelemetry:
             frame_window=dict(self.faults.frame_window),
             sync_window=dict(self.faults.sync_window),
             spacing_window=dict(self.faults.spacing_window),
+            saturation={s: (m.fraction, m.frames, m.persistent(), m.warn_fraction)
+                        for s, m in self.saturation.items() if m.frames},
             pair_stall=pair_stall,
             inference_stall=inference_stall,
         )
@@ -195,7 +234,7 @@ def settings_health(cfg: InferenceNodeParams) -> dict[str, Any]:
     """The :class:`NodeHealth` fields the parameters give."""
     return dict(nominal_rate_hz=cfg.frame_rate_hz, min_rate_fraction=cfg.diagnostics.min_rate_fraction,
                 window=cfg.window, stride=cfg.stride, stale_policy=cfg.stale.policy,
-                rate_tolerance=cfg.frame_rate_tolerance)
+                rate_tolerance=cfg.frame_rate_tolerance, output_error_hold_s=cfg.diagnostics.output_error_hold_s)
 
 
 def node_health(telemetry: NodeTelemetry, pipeline: StreamPipeline | None, cfg: InferenceNodeParams, now: float,

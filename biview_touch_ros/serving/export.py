@@ -4,15 +4,22 @@ The directory format (model file, ``reference.npz``, sidecar) is :mod:`biview_to
 After writing, the exported file, read back by OpenVINO (its ONNX reader for ``.onnx``), runs the
 reference window at batch 1 and 3 in fp32; every output's max abs difference from the reference
 outputs must stay within the ``openvino`` float32 tolerance of ``config/runtimes.yaml``
-(:attr:`ExportResult.check`). No ROS.
+(:attr:`ExportResult.check`).
+
+The sidecar records the sha256 and size of every file it references, and the facts it states are
+embedded in the model file and the reference (what :func:`~.export_format.load_export` checks).
+The files are written into a staging folder ``OUT/.tmp-export-...`` first and moved into ``OUT``
+(the sidecar last, after the old sidecar is removed): a process killed while converting leaves the
+previous export whole, and its staging folder is removed by the next export into ``OUT``
+(:mod:`~biview_touch_ros.serving.staging`). No ROS.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,10 +36,14 @@ from biview_touch_ros.serving.checkpoint import Checkpoint, load_checkpoint
 from biview_touch_ros.serving.export_format import (
     EXPORT_FORMAT,
     EXPORT_VERSION,
+    FACTS_ARRAY,
+    FACTS_ONNX_KEY,
+    FACTS_RT_INFO,
     FORMATS,
     MODEL_FILES,
     REFERENCE_FILE,
     SIDECAR,
+    sidecar_facts,
 )
 from biview_touch_ros.serving.frozen import INPUT_NAMES, OUTPUT_NAMES, FrozenBiView
 from biview_touch_ros.serving.frozen_checkpoint import checkpoint_reference, frozen_from_checkpoint
@@ -45,8 +56,11 @@ from biview_touch_ros.serving.runtimes import (
     check_runtime,
     convert_to_openvino,
     load_runtime_settings,
+    read_ov_model,
     weights_fingerprint,
 )
+from biview_touch_ros.serving.staging import remove_stale, staging_path
+from biview_touch_ros.serving.verify import file_record, file_sha256
 
 __all__ = ["CHECK_BATCHES", "ExportResult", "check_export", "export_model", "file_sha256"]
 
@@ -54,8 +68,6 @@ __all__ = ["CHECK_BATCHES", "ExportResult", "check_export", "export_model", "fil
 CHECK_BATCHES: tuple[int, ...] = (1, 3)
 #: the exported weights' precision (runtimes may compute in bf16 from them)
 STORED_DTYPE = "float32"
-#: bytes read at a time when hashing a checkpoint file
-HASH_CHUNK = 1 << 20
 INPUT_UNITS = "raw glove readings in the layout's canonical taxel order"
 OUTPUT_KINDS = {
     "phase": "probabilities over phase_classes (softmax), hand axis (left, right)",
@@ -64,15 +76,6 @@ OUTPUT_KINDS = {
     "force": "force per hand, newtons (regression)",
     "wrist": "probabilities over wrist_classes (softmax)",
 }
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(HASH_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _write_openvino(frozen: FrozenBiView, out: Path) -> Path:
@@ -94,11 +97,36 @@ def _write_onnx(frozen: FrozenBiView, out: Path) -> Path:
     return path
 
 
+def _embed_facts(model_file: Path, fmt: str, facts: dict[str, Any]) -> None:
+    """Write ``facts`` (JSON) into the model file: IR rt_info / ONNX metadata_props."""
+    text = json.dumps(facts, sort_keys=True)
+    if fmt == "openvino":
+        import openvino as ov
+
+        model = read_ov_model(model_file)
+        model.set_rt_info(text, FACTS_RT_INFO)
+        tmp = model_file.with_name(f"facts-{model_file.name}")
+        ov.save_model(model, str(tmp), compress_to_fp16=False)
+        del model
+        os.replace(tmp.with_suffix(".bin"), model_file.with_suffix(".bin"))
+        os.replace(tmp, model_file)
+        return
+    import onnx
+
+    proto = onnx.load(str(model_file))
+    kept = [e for e in proto.metadata_props if e.key != FACTS_ONNX_KEY]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = FACTS_ONNX_KEY, text
+    onnx.save(proto, str(model_file))
+
+
 def _shape(dims: tuple[int, ...]) -> list[Any]:
     return ["batch", *dims]
 
 
-def _sidecar(fmt: str, model_file: Path, ckpt: Checkpoint, frozen: FrozenBiView, reference: Reference,
+def _sidecar(fmt: str, model_file: str, ckpt: Checkpoint, frozen: FrozenBiView, reference: Reference,
              weights: str) -> dict[str, Any]:
     import openvino as ov
 
@@ -108,7 +136,7 @@ def _sidecar(fmt: str, model_file: Path, ckpt: Checkpoint, frozen: FrozenBiView,
         "format": EXPORT_FORMAT,
         "format_version": EXPORT_VERSION,
         "model_format": fmt,
-        "model_file": model_file.name,
+        "model_file": model_file,
         "dtype": STORED_DTYPE,
         "model_id": ckpt.model_id,
         "layout": dict(ckpt.layout),
@@ -131,9 +159,10 @@ def _sidecar(fmt: str, model_file: Path, ckpt: Checkpoint, frozen: FrozenBiView,
     }
 
 
-def _save_reference(reference: Reference, path: Path) -> None:
+def _save_reference(reference: Reference, path: Path, facts: dict[str, Any]) -> None:
     arrays = {"left": reference.left.numpy(), "right": reference.right.numpy()}
     arrays.update({f"output_{n}": reference.outputs[n].numpy() for n in OUTPUT_NAMES})
+    arrays[FACTS_ARRAY] = np.array(json.dumps(facts, sort_keys=True))
     np.savez(path, **arrays)
 
 
@@ -176,17 +205,35 @@ def export_model(checkpoint: str | os.PathLike, out_dir: str | os.PathLike, fmt:
         log(f"note: {ckpt.path} has no reference window; exporting one {reference.source}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model_file = (_write_openvino if fmt == "openvino" else _write_onnx)(frozen, out)
-    _save_reference(reference, out / REFERENCE_FILE)
-    sidecar = _sidecar(fmt, model_file, ckpt, frozen, reference, weights_fingerprint(frozen))
-    check = check_export(model_file, reference, s)
-    sidecar["check"] = {"runtime": "openvino", "dtype": "float32", "batch_sizes": list(CHECK_BATCHES),
-                        "max_abs_diff": dict(check.max_abs_diff), "tolerance": dict(check.tolerance),
-                        "passed": check.passed}
+    remove_stale(out)
+    stage = staging_path(out, "export")
+    stage.mkdir()
+    try:
+        sidecar = _sidecar(fmt, MODEL_FILES[fmt], ckpt, frozen, reference, weights_fingerprint(frozen))
+        facts = sidecar_facts(sidecar)
+        staged = (_write_openvino if fmt == "openvino" else _write_onnx)(frozen, stage)
+        _embed_facts(staged, fmt, facts)
+        _save_reference(reference, stage / REFERENCE_FILE, facts)
+        names = [staged.name, *([staged.with_suffix(".bin").name] if fmt == "openvino" else []), REFERENCE_FILE]
+        sidecar["files"] = {n: file_record(stage / n) for n in names}
+        check = check_export(staged, reference, s)
+        sidecar["check"] = {"runtime": "openvino", "dtype": "float32", "batch_sizes": list(CHECK_BATCHES),
+                            "max_abs_diff": dict(check.max_abs_diff), "tolerance": dict(check.tolerance),
+                            "passed": check.passed}
+        _commit(stage, out, names, sidecar)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return ExportResult(out, out / staged.name, sidecar, check, time.perf_counter() - t0)
+
+
+def _commit(stage: Path, out: Path, names: list[str], sidecar: dict[str, Any]) -> None:
+    """Move the staged files into ``out``: old sidecar removed first, new sidecar written last (atomically)."""
+    (out / SIDECAR).unlink(missing_ok=True)  # from here until the end, ``out`` is no export (never a mixed one)
+    for n in names:
+        os.replace(stage / n, out / n)
     tmp = out / (SIDECAR + ".tmp")
     tmp.write_text(json.dumps(sidecar, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, out / SIDECAR)
-    return ExportResult(out, model_file, sidecar, check, time.perf_counter() - t0)
 
 
 def check_export(model_file: Path, reference: Reference, settings: RuntimeSettings) -> RuntimeCheck:

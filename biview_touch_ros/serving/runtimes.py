@@ -37,6 +37,19 @@ settings, the CPU's ISA flags (and OpenVINO's CPU capabilities). Cache root: the
 ``$XDG_CACHE_HOME/biview_touch_ros`` (``~/.cache/biview_touch_ros``). :data:`CONVERSIONS` counts
 conversions / compilations per runtime in this process.
 
+Every entry is verified before it is used (:meth:`RuntimeCache.open`): its key record ``key.json``
+must be there and equal the key (its ``weights`` the weights hash of this checkpoint), and every
+file must match the sha256 and size recorded in it (``files``). An openvino entry must also record
+its IR, whose ``rt_info`` carries the same weights hash, and OpenVINO must read and compile it; a
+torch-compile entry is inductor's cache directory: the files inductor writes are recorded after each
+compile and checked the same way on the next load (inductor itself finds them by its own hashes of
+the graph; a kernel that matches its record but is still wrong is what the reference-window check
+catches). A bad entry (no or another key record, another checkpoint's weights, a changed, missing or
+truncated file, a failed load) is named in a warning with what was wrong, removed and rebuilt,
+never served; a file nobody recorded (a compile killed before recording it) is removed. Staging
+folders of killed processes are removed by the next run (:mod:`biview_touch_ros.serving.staging`).
+The records detect corruption, copies and mix-ups, not a forger who rewrites the record too.
+
 Public API, used by the Predictor, ``biview-touch export`` and ``bench``::
 
     rt = build_runtime("openvino", frozen, dtype="auto", threads=1, cache_dir=None)
@@ -83,13 +96,16 @@ from biview_touch_ros.serving.runtime_settings import (
     RUNTIME_NAMES,
     RuntimeSettings,
 )
+from biview_touch_ros.serving.staging import remove_stale, staging_path
+from biview_touch_ros.serving.verify import inside, record_problem, tree_records
 
 __all__ = [
-    "CACHE_ENV", "CONVERSIONS", "RUNTIME_CHOICES", "RUNTIME_NAMES", "BUILDERS", "CandidateResult",
+    "CACHE_ENV", "CONVERSIONS", "RUNTIME_CHOICES", "RUNTIME_NAMES", "BUILDERS", "CacheEntryError", "CandidateResult",
     "CompileRuntime", "OpenVINORuntime", "Runtime", "RuntimeBuildError", "RuntimeCache", "RuntimeCheck",
     "RuntimeCheckError", "Selection", "TorchRuntime", "build_runtime", "check_runtime", "cpu_flags",
     "candidate_rows", "convert_to_openvino", "default_cache_root", "load_runtime_settings", "native_bf16",
-    "prepare_runtime", "resolve_cache_root", "resolve_runtime_dtype", "time_runtime", "weights_fingerprint",
+    "prepare_runtime", "read_ov_model", "resolve_cache_root", "resolve_runtime_dtype", "time_runtime",
+    "weights_fingerprint",
 ]
 
 log = logging.getLogger("biview_touch.runtimes")
@@ -98,8 +114,8 @@ log = logging.getLogger("biview_touch.runtimes")
 CACHE_ENV = "BIVIEW_TOUCH_CACHE_DIR"
 #: the cache root's name under $XDG_CACHE_HOME (or ~/.cache)
 CACHE_APP_DIR = "biview_touch_ros"
-#: bump when the layout of a cache entry changes
-CACHE_FORMAT = 1
+#: bump when the layout of a cache entry changes (2: the key record holds the files' content hashes)
+CACHE_FORMAT = 2
 #: hex digits of the key digest in an entry's directory name
 KEY_DIGITS = 24
 #: the example batch conversion traces with (2, not 1: a batch of 1 would be specialised into the graph)
@@ -115,7 +131,14 @@ OV_DEVICE = "CPU"
 #: OpenVINO performance hint: one request at a time, lowest latency
 OV_PERFORMANCE_HINT = "LATENCY"
 IR_FILE = "model.xml"
+IR_WEIGHTS = "model.bin"
 KEY_FILE = "key.json"
+#: the key record's field of content records (relative path -> {"sha256", "bytes"})
+FILES_FIELD = "files"
+#: OpenVINO's compiled-blob cache inside an openvino entry
+BLOB_DIR = "compiled"
+#: where a converted ``ov.Model`` carries the weights hash of the module it came from (rt_info path)
+RT_INFO_WEIGHTS = ["biview_touch", "weights_sha256"]
 
 #: conversions (openvino: torch -> IR) / compilations (torch-compile: one per batch class) in this process
 CONVERSIONS: collections.Counter[str] = collections.Counter()
@@ -252,8 +275,25 @@ def resolve_cache_root(cache_dir: str | os.PathLike | None = None, settings: Run
     return default_cache_root()
 
 
+class CacheEntryError(RuntimeError):
+    """A cache entry that must not be served (what is wrong, in words): removed and rebuilt."""
+
+
+def _unrecorded(rel: str) -> bool:
+    """Files of an entry that its record does not cover: the record itself (and its temporary), lock files."""
+    return rel == KEY_FILE or rel.startswith(f".{KEY_FILE}") or rel.endswith(".lock")
+
+
 class RuntimeCache:
-    """Cache entries ``<root>/<runtime>/<key digest>/`` (with ``key.json``, the key in words)."""
+    """Cache entries ``<root>/<runtime>/<key digest>/``, each with its key record ``key.json``.
+
+    The record is the key (see the module docstring; ``weights`` is the weights hash of the checkpoint
+    the entry came from) plus ``files``: relative path -> ``{"sha256", "bytes"}`` of every file in
+    the entry. :meth:`open` serves an entry only when its record is there, equals the key and every
+    file matches it; files written into the entry later by the runtime itself (OpenVINO's compiled
+    blobs, inductor's kernels) are added by :meth:`record` after each compile. Staging folders
+    (``.tmp-...``) of processes that no longer run are removed on the way (:mod:`.staging`).
+    """
 
     def __init__(self, root: str | os.PathLike) -> None:
         self.root = Path(root)
@@ -282,16 +322,103 @@ class RuntimeCache:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:KEY_DIGITS]
         return self.root / str(key["runtime"]) / digest
 
+    def open(self, key: Mapping[str, Any], required: Sequence[str] = ()) -> Path | None:
+        """The entry of ``key`` once verified, else None: no entry, or a bad one (named in the log, removed).
+
+        Args:
+            required: files the entry must hold (and record), e.g. the IR of an openvino entry.
+        """
+        entry = self.entry(key)
+        remove_stale(entry.parent)
+        if not entry.exists():
+            return None
+        try:
+            self._verify(entry, key, required)
+        except CacheEntryError as exc:
+            self.discard(entry, str(exc))
+            return None
+        return entry
+
+    def _verify(self, entry: Path, key: Mapping[str, Any], required: Sequence[str]) -> None:
+        """Raise :class:`CacheEntryError` saying what is wrong; remove files nobody recorded."""
+        files = self._check_record(entry, key)
+        for rel in required:
+            if rel not in files:
+                raise CacheEntryError(f"{KEY_FILE} does not record {rel}")
+        for rel, rec in sorted(files.items()):
+            path = inside(entry, rel)
+            if path is None:
+                raise CacheEntryError(f"{KEY_FILE} records {rel!r}, outside the entry")
+            problem = record_problem(path, rec)
+            if problem:
+                raise CacheEntryError(f"{rel}: {problem}")
+        for rel in sorted(set(tree_records(entry, _unrecorded, hash_files=False)) - set(files)):
+            with contextlib.suppress(OSError):
+                (entry / rel).unlink()
+                log.warning("runtime cache entry %s: removed %s, a file not recorded in its %s (a compile "
+                            "killed before recording it, or put there)", entry, rel, KEY_FILE)
+
+    @staticmethod
+    def _check_record(entry: Path, key: Mapping[str, Any]) -> dict[str, Any]:
+        """The record's ``files`` after checking that ``key.json`` is there, readable and equals ``key``."""
+        kf = entry / KEY_FILE
+        if not kf.is_file():
+            raise CacheEntryError(f"{KEY_FILE} is missing")
+        try:
+            rec = json.loads(kf.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CacheEntryError(f"{KEY_FILE} is unreadable ({type(exc).__name__}: {exc})") from None
+        if not isinstance(rec, dict):
+            raise CacheEntryError(f"{KEY_FILE} is not a mapping")
+        files = rec.pop(FILES_FIELD, None)
+        if rec.get("weights") != key.get("weights"):
+            raise CacheEntryError(f"{KEY_FILE} records weights {rec.get('weights')!r}, this checkpoint's are "
+                                f"{key.get('weights')!r}: an entry of another checkpoint")
+        diff = sorted(k for k in set(rec) | set(key) if rec.get(k) != key.get(k))
+        if diff:
+            raise CacheEntryError(f"{KEY_FILE} differs from this entry's key in {diff}: recorded "
+                                f"{ {k: rec.get(k) for k in diff} }, expected { {k: key.get(k) for k in diff} }")
+        if not isinstance(files, dict):
+            raise CacheEntryError(f"{KEY_FILE} records no file hashes ('{FILES_FIELD}')")
+        return files
+
+    def discard(self, entry: Path, why: str) -> None:
+        """Remove a bad entry (moved aside first, so a fresh one can take its place at once); logged."""
+        log.warning("runtime cache entry %s is bad: %s; removed, it is rebuilt (never served)", entry, why)
+        trash = staging_path(entry.parent, f"discard-{entry.name}")
+        try:
+            os.rename(entry, trash)
+        except FileNotFoundError:
+            return  # another process removed it first
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def record(self, entry: Path) -> None:
+        """Add the files the runtime wrote into ``entry`` since its record was written (after a compile)."""
+        kf = entry / KEY_FILE
+        try:
+            rec = json.loads(kf.read_text(encoding="utf-8"))
+            files = rec.setdefault(FILES_FIELD, {})
+            new = {rel: r for rel, r in tree_records(entry, _unrecorded).items() if rel not in files}
+            if not new:
+                return
+            files.update(new)
+            _write_record(entry, rec)
+        except (OSError, ValueError, AttributeError) as exc:  # the entry went away (discarded): nothing to record
+            log.debug("runtime cache entry %s: not recorded (%s)", entry, exc)
+
     @contextlib.contextmanager
     def writing(self, key: Mapping[str, Any]) -> Iterator[Path]:
-        """A fresh temporary directory to fill; on success it becomes the entry (atomically, first writer wins)."""
+        """A fresh staging directory to fill; on success its files are recorded and it becomes the entry
+        (atomically, first writer wins). A process killed inside leaves the staging directory, removed by
+        the next run (:func:`~biview_touch_ros.serving.staging.remove_stale`)."""
         dest = self.entry(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.parent / f".tmp-{dest.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        remove_stale(dest.parent)
+        tmp = staging_path(dest.parent, dest.name)
         tmp.mkdir()
         try:
             yield tmp
-            (tmp / KEY_FILE).write_text(json.dumps(dict(key), indent=1, sort_keys=True) + "\n", encoding="utf-8")
+            _write_record(tmp, {**dict(key), FILES_FIELD: tree_records(tmp, _unrecorded)})
             try:
                 os.rename(tmp, dest)
             except OSError:  # another process wrote it first: keep theirs
@@ -300,6 +427,13 @@ class RuntimeCache:
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _write_record(entry: Path, rec: Mapping[str, Any]) -> None:
+    """Write ``entry/key.json`` atomically."""
+    tmp = entry / f".{KEY_FILE}.{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.write_text(json.dumps(dict(rec), indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(tmp, entry / KEY_FILE)
 
 
 # ============================================================================== runtimes
@@ -398,7 +532,7 @@ class CompileRuntime(Runtime):
 
     def __init__(self, frozen: FrozenBiView, dtype: str, device: str | torch.device = "cpu",
                  mode: str = "default", freezing: bool = True, cache_entry: Path | None = None,
-                 cache_hit: bool | None = None) -> None:
+                 cache_hit: bool | None = None, on_compiled: Callable[[Path], None] | None = None) -> None:
         super().__init__(dtype, device)
         import torch._inductor
 
@@ -407,6 +541,7 @@ class CompileRuntime(Runtime):
         self._compiled = torch.compile(_compiled_forward(self.module), options=options)
         self.mode, self.freezing = mode, bool(freezing)
         self.cache_entry, self.cache_hit = cache_entry, cache_hit
+        self._on_compiled = on_compiled
         self._compiled_classes: set[int] = set()
         t0 = time.perf_counter()
         shape = (1, frozen.window, frozen.num_taxels)
@@ -427,6 +562,8 @@ class CompileRuntime(Runtime):
             out = tuple(self._compiled(left, right))
         CONVERSIONS[self.name] += 1
         self._compiled_classes.add(batch_class)
+        if self._on_compiled is not None and self.cache_entry is not None:
+            self._on_compiled(self.cache_entry)  # record the kernels inductor wrote into the entry
         what = "batch-1" if batch_class == 1 else "dynamic-batch"
         log.info("torch-compile (%s): compiled the %s graph in %.1f s", self.dtype, what, time.perf_counter() - t0)
         return out
@@ -465,6 +602,11 @@ def convert_to_openvino(frozen: FrozenBiView) -> Any:
     name_ports(model)
     CONVERSIONS["openvino"] += 1
     return model
+
+
+def read_ov_model(path: str | os.PathLike) -> Any:
+    """An ``ov.Model`` read from an IR ``.xml`` or ``.onnx`` file (not compiled)."""
+    return _ov_core().read_model(str(path))
 
 
 def name_ports(model: Any) -> None:
@@ -512,29 +654,55 @@ class OpenVINORuntime(Runtime):
 
     @classmethod
     def from_frozen(cls, frozen: FrozenBiView, dtype: str, threads: int, cache: RuntimeCache | None) -> OpenVINORuntime:
-        """Convert ``frozen`` (or read its IR from ``cache``), compile it."""
-        ov = _ov()
+        """Convert ``frozen`` (or read its IR from a verified ``cache`` entry), compile it.
+
+        A cache entry that fails verification (:meth:`RuntimeCache.open`) or fails to load (OpenVINO
+        cannot read or compile it, its IR carries other weights) is named in the log, removed and
+        converted again; it is never served.
+        """
         t0 = time.perf_counter()
-        entry, hit = None, None
         if cache is None:
+            rt = cls(convert_to_openvino(frozen), dtype, threads)
+            rt.prepare_seconds = time.perf_counter() - t0
+            return rt
+        key = cache.key(cls.name, dtype, frozen)
+        rt = cls._from_entry(cache, key, dtype, threads)
+        hit = rt is not None
+        if rt is None:
             model = convert_to_openvino(frozen)
-        else:
-            key = cache.key(cls.name, dtype, frozen)
-            entry = cache.entry(key)
-            hit = (entry / IR_FILE).is_file()
-            if hit:
-                model = _ov_core().read_model(str(entry / IR_FILE))
-                name_ports(model)
-            else:
-                model = convert_to_openvino(frozen)
-                with cache.writing(key) as tmp:
-                    ov.save_model(model, str(tmp / IR_FILE), compress_to_fp16=False)
-        rt = cls(model, dtype, threads, blob_cache=None if entry is None else entry / "compiled")
+            model.set_rt_info(key["weights"], RT_INFO_WEIGHTS)
+            with cache.writing(key) as tmp:
+                _ov().save_model(model, str(tmp / IR_FILE), compress_to_fp16=False)
+            rt = cls(model, dtype, threads, blob_cache=cache.entry(key) / BLOB_DIR)
+        entry = cache.entry(key)
+        cache.record(entry)  # the blobs this compile wrote
         rt.prepare_seconds = time.perf_counter() - t0
         rt.cache_entry, rt.cache_hit = entry, hit
         log.info("openvino (%s): %s in %.2f s", dtype, "IR read from the cache" if hit else "converted",
                  rt.prepare_seconds)
         return rt
+
+    @classmethod
+    def _from_entry(cls, cache: RuntimeCache, key: Mapping[str, Any], dtype: str,
+                    threads: int) -> OpenVINORuntime | None:
+        """The runtime compiled from the verified cache entry of ``key``; None: no usable entry (a bad one
+        is discarded)."""
+        entry = cache.open(key, required=(IR_FILE, IR_WEIGHTS))
+        if entry is None:
+            return None
+        try:
+            model = _ov_core().read_model(str(entry / IR_FILE))
+            stamped = model.get_rt_info(RT_INFO_WEIGHTS).astype(str) if model.has_rt_info(RT_INFO_WEIGHTS) else None
+            if stamped != key["weights"]:
+                raise CacheEntryError(f"{IR_FILE} carries weights {stamped!r} (rt_info {'/'.join(RT_INFO_WEIGHTS)}), "
+                                    f"this checkpoint's are {key['weights']!r}")
+            return cls(model, dtype, threads, blob_cache=entry / BLOB_DIR)
+        except Exception as exc:  # noqa: BLE001 - whatever OpenVINO raises on a bad file: named, rebuilt
+            text = str(exc).strip().splitlines()
+            detail = " / ".join(line.strip() for line in text[:3] if line.strip())
+            cache.discard(entry, str(exc) if isinstance(exc, CacheEntryError) else
+                          f"it failed to load ({type(exc).__name__}: {detail})")
+            return None
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, dtype: str, threads: int) -> OpenVINORuntime:
@@ -566,15 +734,21 @@ def _build_torch(frozen: FrozenBiView, *, dtype: str, device: str, threads: int 
 
 def _build_compile(frozen: FrozenBiView, *, dtype: str, device: str, threads: int | None, cache: RuntimeCache,
                    settings: RuntimeSettings) -> Runtime:
+    """A torch-compile runtime whose inductor cache is a verified entry (see :class:`CompileRuntime`)."""
     _set_torch_threads(threads)
     tc = settings.torch_compile
     key = cache.key("torch-compile", dtype, frozen, {"mode": tc.mode, "freezing": tc.freezing, "device": str(device)})
-    entry = cache.entry(key)
-    hit = (entry / KEY_FILE).is_file()
-    if not hit:
-        with cache.writing(key):
-            pass  # an entry with its key.json; inductor fills it
-    return CompileRuntime(frozen, dtype, device, tc.mode, tc.freezing, cache_entry=entry, cache_hit=hit)
+    entry = cache.open(key)
+    if entry is not None:
+        try:
+            return CompileRuntime(frozen, dtype, device, tc.mode, tc.freezing, cache_entry=entry, cache_hit=True,
+                                  on_compiled=cache.record)
+        except Exception as exc:  # noqa: BLE001 - a cached kernel inductor cannot load: named, rebuilt
+            cache.discard(entry, f"compiling from it failed ({type(exc).__name__}: {str(exc).strip()[:200]})")
+    with cache.writing(key):
+        pass  # an entry with its key record; inductor fills it, each compile is recorded
+    return CompileRuntime(frozen, dtype, device, tc.mode, tc.freezing, cache_entry=cache.entry(key), cache_hit=False,
+                          on_compiled=cache.record)
 
 
 def _build_openvino(frozen: FrozenBiView, *, dtype: str, device: str, threads: int | None, cache: RuntimeCache,

@@ -42,13 +42,29 @@ the fit was made in; the model reads the units it was trained on, so to read ``k
 
 Conversion (:meth:`GloveCalibration.apply`, per frame and taxel i, x = raw[index_map[i]]):
 
+0. range: a frame with a count outside ``[adc.min_count, adc.max_count]`` (on any wiring channel the
+   calibration reads) cannot come from this ADC (5000 or 65535 on a 12-bit one): it is refused as
+   ``out_of_range`` (:class:`~biview_touch_ros.core.frame_faults.FrameError`; batches:
+   :meth:`GloveCalibration.apply_screened`), never clamped and served;
 1. saturation: ``x >= saturation[i]`` is clamped to ``saturation[i]`` and counted
-   (:meth:`GloveCalibration.apply_counted`; dead taxels are not counted); ``x < min_count`` is
-   clamped to ``min_count``;
+   (:meth:`GloveCalibration.apply_counted`; dead taxels are not counted);
 2. ``U = adc.offset + adc.scale * x``;
 3. ``linear``: ``(U - offset[i]) * gain[i]``; ``power_law``: ``F = ((U - c[i]) / a[i]) ** (1 / b[i])``
    for ``U > c[i]``, else 0;
 4. dead taxels read 0 (no contact; the model sees what a dead taxel of the corpus reads).
+
+The conversion is evaluated in float64 and returned as float32. It is monotone in the count per taxel
+(``U`` rises with the count, ``scale > 0``; ``(U - offset) * gain`` with ``gain > 0`` and
+``((U - c) / a) ** (1 / b)`` with ``a, b > 0`` rise with ``U``), so its float32 readings are finite
+over the whole ADC range iff they are at ``min_count`` and ``max_count``. :meth:`GloveCalibration.validate`
+checks exactly that when the file is loaded and refuses a calibration that overflows float32 inside its
+ADC range (``power_law.b: 0.01``, ``linear.gain: 1e300``), naming the file, the key and the first count
+that overflows (found over every count, or a dense grid refined by bisection for ranges above 2**16).
+
+Persistent saturation: :class:`SaturationMeter` (the fraction of a glove's live taxel readings that
+were saturated over its last N frames; the node WARNs above ``input.saturation_warn_fraction``).
+Calibrated readings of any glove are checked against the physical range ``input.reading_min..
+reading_max`` of ``config/node.yaml`` by the stream pipeline (:func:`reading_fault`).
 
 :meth:`GloveCalibration.to_raw` is the inverse (model units -> counts in wiring order, rounded to
 whole counts and clipped to ``[min_count, max_count]``; unmapped wiring channels read ``min_count``):
@@ -64,16 +80,21 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from biview_touch_ros.core.frame_faults import FrameError
 from biview_touch_ros.core.schema import ConfigError, Field, Settings, check, fail
 from biview_touch_ros.stream.wire_types import INTEGER_INPUT_TYPES, RAW_DTYPES, is_integer_input
 
 if TYPE_CHECKING:
     from biview_touch_ros.core.layout import HandLayout
 
-__all__ = ["INTEGER_INPUT_TYPES", "RAW_DTYPES", "GloveCalibration", "is_integer_input", "layout_index_map",
-           "load_calibration"]
+__all__ = ["FLOAT32_MAX", "INTEGER_INPUT_TYPES", "RAW_DTYPES", "GloveCalibration", "SaturationMeter",
+           "is_integer_input", "layout_index_map", "load_calibration", "reading_fault"]
 
 MAX_TAXELS = 1_000_000
+#: the largest finite float32 (a reading above it is inf as the model's float32 input)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: ADC ranges up to this many counts are checked at every count; larger ones on a grid, then bisected
+DENSE_COUNTS = 1 << 16
 #: the per-taxel keys: one number (every taxel) or a list of C numbers
 PER_TAXEL: tuple[tuple[str, ...], ...] = (("linear", "offset"), ("linear", "gain"), ("power_law", "a"),
                                           ("power_law", "b"), ("power_law", "c"), ("saturation",))
@@ -203,12 +224,58 @@ class GloveCalibration(Settings):
         for i, d in enumerate(self.dead):
             if d >= C:
                 raise fail(source, f"dead[{i}]", f"taxel {d} out of range, expected a canonical index in [0, {C})")
+        self._check_float32(source)
+
+    def _float32(self, counts: np.ndarray) -> np.ndarray:
+        """(N,) counts -> (N, C) float32 readings as :meth:`apply` gives them (no clamping, no range check)."""
+        x = np.broadcast_to(np.asarray(counts, np.float64)[:, None], (len(counts), self.num_taxels))
         with np.errstate(all="ignore"):
-            top = self._convert(np.full((1, C), hi, np.float64))
-        if not np.isfinite(top).all():
-            bad = int(np.flatnonzero(~np.isfinite(top[0]))[0])
-            raise fail(source, model, f"taxel {bad} converts the top count {hi} to {top[0, bad]} (overflow); "
-                                      "expected finite readings over the ADC range")
+            return self._convert(np.array(x)).astype(np.float32)
+
+    def _check_float32(self, source: str) -> None:
+        """Refuse a conversion whose float32 reading is not finite somewhere in ``[min_count, max_count]``.
+
+        Monotone per taxel (module docstring): the two ends decide; the first bad count is then searched
+        for the message (every count up to :data:`DENSE_COUNTS` of them, else a grid and bisection).
+        """
+        lo, hi = self.adc.min_count, self.adc.max_count
+        ends = self._float32(np.array([lo, hi]))
+        bad = ~np.isfinite(ends).all(axis=0)
+        if not bad.any():
+            return
+        taxel = int(np.flatnonzero(bad)[0])
+        count = self._first_overflow(taxel, lo, hi)
+        value = float(self._float32(np.array([count]))[0, taxel])
+        if self.linear is not None:
+            key, what = "linear.gain", f"offset {self._arrays.p0[taxel]:g}, gain {self._arrays.p1[taxel]:g}"
+        else:
+            ar = self._arrays
+            key = "power_law.b" if ar.b[taxel] < 1 else "power_law.a"
+            what = f"a {ar.p0[taxel]:g}, b {ar.b[taxel]:g}, c {ar.p2[taxel]:g}"
+        if self.num_taxels > 1 and len(getattr(self.linear or self.power_law, key.split(".")[1])) > 1:
+            key = f"{key}[{taxel}]"
+        raise fail(source, key, f"taxel {taxel} ({what}) reads {value} at count {count}, inside the ADC range "
+                                f"[{lo}, {hi}]: the conversion overflows float32 (max {FLOAT32_MAX:.3g}); "
+                                "expected a calibration whose readings are finite float32 over the whole ADC range")
+
+    def _first_overflow(self, taxel: int, lo: int, hi: int) -> int:
+        """The lowest count in ``[lo, hi]`` whose float32 reading of ``taxel`` is not finite (one exists)."""
+        def finite(counts: np.ndarray) -> np.ndarray:
+            return np.isfinite(self._float32(counts)[:, taxel])
+
+        if hi - lo + 1 <= DENSE_COUNTS:
+            counts = np.arange(lo, hi + 1, dtype=np.int64)
+            return int(counts[np.flatnonzero(~finite(counts))[0]])
+        grid = np.unique(np.linspace(lo, hi, DENSE_COUNTS + 1).round().astype(np.int64))
+        ok = finite(grid)
+        j = int(np.flatnonzero(~ok)[0])
+        if j == 0:
+            return int(grid[0])
+        a, b = int(grid[j - 1]), int(grid[j])  # finite at a, not at b: monotone in between
+        while b - a > 1:
+            m = (a + b) // 2
+            a, b = (m, b) if finite(np.array([m]))[0] else (a, m)
+        return b
 
     # ------------------------------------------------------------------ derived
     @property
@@ -257,9 +324,27 @@ class GloveCalibration(Settings):
         return self.apply_counted(raw)[0]
 
     def apply_counted(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray | int]:
-        """:meth:`apply`, and how many (live) taxels of each frame were saturated: (N,) int64 (an int for (W,))."""
+        """:meth:`apply`, and how many (live) taxels of each frame were saturated: (N,) int64 (an int for (W,)).
+
+        Raises:
+            FrameError: ``out_of_range``: a count outside ``[adc.min_count, adc.max_count]`` (of the first such
+                frame of a batch; :meth:`apply_screened` drops those frames instead), naming the wiring channel.
+            ValueError: ``raw`` is not (W,) / (N, W) or not integer.
+        """
+        out, saturated, faults = self.apply_screened(raw)
+        if faults:
+            raise FrameError("out_of_range", faults[min(faults)])
+        if np.asarray(raw).ndim == 1:
+            return out[0], int(saturated[0])
+        return out, saturated
+
+    def apply_screened(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
+        """(W,) / (N, W) counts -> ``((N, C) float32 readings, (N,) int64 saturated, {row: why out_of_range})``.
+
+        A row with a count outside ``[adc.min_count, adc.max_count]`` (or, defensively, a reading that is
+        not a finite float32) is not converted: its readings are 0 and the dict says what was wrong.
+        """
         a = np.asarray(raw)
-        single = a.ndim == 1
         if a.ndim not in (1, 2) or a.shape[-1] != self.wiring_width:
             raise ValueError(f"{self.source}: expected (W,) or (N, W) counts with W = {self.wiring_width} "
                              f"(wiring_width), got shape {a.shape}")
@@ -269,14 +354,31 @@ class GloveCalibration(Settings):
         x = a.reshape(-1, self.wiring_width).astype(np.int64)
         if ar.index is not None:
             x = x[:, ar.index]
-        hit = x >= ar.sat
-        saturated = (hit & ar.live).sum(axis=1)
-        x = np.clip(x, self.adc.min_count, ar.sat)
+        lo, hi = self.adc.min_count, self.adc.max_count
+        outside = (x < lo) | (x > hi)
+        bad_rows = np.flatnonzero(outside.any(axis=1))
+        faults = {int(i): self._range_text(x[i], outside[i]) for i in bad_rows.tolist()}
+        if bad_rows.size:
+            x[bad_rows] = lo
+        saturated = ((x >= ar.sat) & ar.live).sum(axis=1).astype(np.int64)
+        x = np.minimum(x, ar.sat)
         with np.errstate(over="ignore", invalid="ignore"):
             out = self._convert(x.astype(np.float64)).astype(np.float32)
-        if single:
-            return out[0], int(saturated[0])
-        return out, saturated.astype(np.int64)
+        for i in np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist():  # cannot happen after validate()
+            faults.setdefault(int(i), f"{self.source}: frame converts to a reading that is not a finite float32")
+        if faults:
+            rows = np.fromiter(faults, np.int64, len(faults))
+            out[rows] = 0.0
+            saturated[rows] = 0
+        return out, saturated, faults
+
+    def _range_text(self, x: np.ndarray, outside: np.ndarray) -> str:
+        """Why one frame's counts (canonical order) are out of the ADC range: how many, the first, the range."""
+        i = int(np.flatnonzero(outside)[0])
+        channel = i if self._arrays.index is None else int(self._arrays.index[i])
+        return (f"{int(outside.sum())} count(s) outside the ADC range [{self.adc.min_count}, {self.adc.max_count}] "
+                f"of {self.source}, first {int(x[i])} on wiring channel {channel} (taxel {i}); expected counts "
+                "this ADC can produce")
 
     def to_raw(self, units: np.ndarray) -> np.ndarray:
         """The inverse of :meth:`apply`: (C,) / (N, C) model units (canonical) -> (W,) / (N, W) int64 counts (wiring).
@@ -357,6 +459,11 @@ class GloveCalibration(Settings):
                        f"(first at canonical taxel {first}: {self.index_map[first]} vs {from_layout[first]}); "
                        "expected it in one of the two files, or the same in both")
         return self
+
+    @property
+    def live_taxels(self) -> int:
+        """Taxels that are not dead (the ones saturation is counted on)."""
+        return self.num_taxels - len(self.dead)
 
     def describe(self) -> dict[str, Any]:
         """JSON-able summary for logs and summaries (file, model, W, C, index map, dead taxels)."""
@@ -459,3 +566,70 @@ def load_calibration(path: str | os.PathLike | None, *, input_type: str | None =
     except (ConfigError, FileNotFoundError) as exc:
         raise ConfigError(f"{option}: {exc}") from None
     return cal
+
+
+# ------------------------------------------------------------------------------------------ checks of frames
+
+
+def reading_fault(frame: np.ndarray, lo: float, hi: float) -> tuple[str, str] | None:
+    """Whether a (C,) calibrated frame is something a glove can report: None, or ``(reason, what was wrong)``.
+
+    ``non_finite``: a NaN / inf reading; ``out_of_range``: a reading outside ``[lo, hi]`` (the physical range,
+    ``input.reading_min`` / ``reading_max`` of ``config/node.yaml``). Cheap on good frames (one min / max).
+    """
+    f = np.asarray(frame)
+    if not f.size or (float(np.min(f)) >= lo and float(np.max(f)) <= hi):  # NaN compares False: checked below
+        return None
+    finite = np.isfinite(f)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        return "non_finite", f"{bad.size} NaN/inf reading(s), first at taxel {int(bad[0])}; expected finite readings"
+    bad = np.flatnonzero((f < lo) | (f > hi))
+    i = int(bad[0])
+    return "out_of_range", (f"{bad.size} reading(s) outside the physical range [{lo:g}, {hi:g}] "
+                            f"(input.reading_min, input.reading_max), first {float(f[i]):.4g} at taxel {i}")
+
+
+class SaturationMeter:
+    """The fraction of one glove's live taxel readings that were saturated over its last ``window`` frames.
+
+    ``add(saturated, live)`` per frame (counts from :meth:`GloveCalibration.apply_counted`); :attr:`fraction`
+    is ``sum(saturated) / sum(live)`` over the frames kept (0 before any). :meth:`persistent` is true once a
+    whole window of frames was seen and the fraction is above ``warn_fraction``. Bounded memory (one ring).
+
+    Args:
+        window: frames kept (>= 1).
+        warn_fraction: threshold in [0, 1] of :meth:`persistent`.
+    """
+
+    def __init__(self, window: int, warn_fraction: float) -> None:
+        if int(window) < 1 or not 0.0 <= float(warn_fraction) <= 1.0:
+            raise ValueError(f"SaturationMeter: window must be >= 1 and warn_fraction in [0, 1], got {window!r}, "
+                             f"{warn_fraction!r}")
+        self.window = int(window)
+        self.warn_fraction = float(warn_fraction)
+        self._ring = np.zeros((self.window, 2), dtype=np.int64)
+        self._n = 0
+        self._sum = np.zeros(2, dtype=np.int64)
+
+    def add(self, saturated: int, live: int) -> None:
+        """One frame: ``saturated`` of its ``live`` taxel readings were saturated."""
+        row = self._ring[self._n % self.window]
+        self._sum -= row
+        row[:] = (int(saturated), int(live))
+        self._sum += row
+        self._n += 1
+
+    @property
+    def frames(self) -> int:
+        """Frames in the window now (0..window)."""
+        return min(self._n, self.window)
+
+    @property
+    def fraction(self) -> float:
+        """Saturated share (0..1) of the live readings over the frames kept."""
+        return float(self._sum[0]) / float(self._sum[1]) if self._sum[1] > 0 else 0.0
+
+    def persistent(self) -> bool:
+        """A full window of frames was seen and its saturated fraction is above ``warn_fraction``."""
+        return self._n >= self.window and self.fraction > self.warn_fraction

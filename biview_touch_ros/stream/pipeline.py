@@ -70,14 +70,15 @@ No ROS import here: this module is part of the ML core.
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from biview_touch_ros.core.frame_faults import DropCounts
+from biview_touch_ros.stream.glove_input import reading_fault
 from biview_touch_ros.stream.settings import StreamSettings
 from biview_touch_ros.stream.sync import (
     DEFAULT_MIN_SPACING_NS,
@@ -130,6 +131,10 @@ RATE_SPAN = 8
 MIN_RATE_PAIRS = 3
 #: entries kept in :attr:`StreamPipeline.reset_log`
 RESET_LOG_LEN = 32
+#: recent stamp spacings per side whose median is the usual spacing of ``count_lost``
+LOST_SPACINGS = 32
+#: fewest spacings seen before a gap counts lost frames
+LOST_MIN_SPACINGS = 8
 
 
 def span_rate_hz(stamps: np.ndarray) -> float | None:
@@ -213,6 +218,13 @@ class StreamResampler:
     the previous one but within the tolerance (out of order, or a repeated stamp) is discarded and
     counted in :attr:`late`. Memory: the previous frame only. Not thread-safe.
 
+    Unused frames are counted when the next frame arrives (or at :meth:`reset` / a restart): a frame
+    no grid frame depends on (no grid stamp in ``(t_prev, t]`` nor in ``(t, t_next]`` of its run) is
+    :attr:`downsampled` while such frames number at most ``accepted - 2 * emitted`` (each grid frame
+    uses at most two input frames, so a glove faster than the grid must leave that many out), else
+    :attr:`resampled_away` (frames the rate ratio does not explain: bursts of frames stamped on
+    arrival, whose stamps crowd together); :attr:`late` frames are resampled away too.
+
     Args:
         grid: the time grid (shared by both sides of a pipeline, so their stamps coincide).
         max_gap_ns: largest input gap that is interpolated across, ns > 0.
@@ -222,6 +234,8 @@ class StreamResampler:
         received, emitted: input frames offered / grid frames returned.
         late: input frames discarded as older than (or as old as) the previous one.
         restarts: grid restarts after a gap or a regression (not counting the first frame).
+        downsampled: unused frames the rate ratio explains (the glove is faster than the grid).
+        resampled_away: unused frames beyond those, plus the :attr:`late` ones.
     """
 
     def __init__(self, grid: ResampleGrid, max_gap_ns: int,
@@ -235,13 +249,26 @@ class StreamResampler:
         self.emitted = 0
         self.late = 0
         self.restarts = 0
+        self.downsampled = 0
+        self.resampled_away = 0
+        self._t: int | None = None
         self.reset()
 
     def reset(self) -> None:
         """Forget the previous frame: the next frame starts the grid anew (counters are kept)."""
-        self._t: int | None = None
+        if self._t is not None and not self._prev_emitted:
+            self._unused()
+        self._t = None
         self._x: np.ndarray | None = None
         self._k = 0  # index of the next grid stamp to emit
+        self._prev_emitted = False  # whether the previous frame's arrival emitted a grid frame
+
+    def _unused(self) -> None:
+        """Count one frame no grid frame depends on: downsampled within the rate ratio's share, else resampled away."""
+        if self.downsampled < (self.received - self.late) - 2 * self.emitted:
+            self.downsampled += 1
+        else:
+            self.resampled_away += 1
 
     def add(self, stamp_ns: int, frame: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """Offer one (C,) frame stamped ``stamp_ns`` (ns); returns the grid frames now due.
@@ -258,12 +285,15 @@ class StreamResampler:
         if self._t is None or t < self._t - self.regression_tolerance_ns or t - self._t > self.max_gap_ns:
             if self._t is not None:
                 self.restarts += 1
+                if not self._prev_emitted:
+                    self._unused()
             self._k = grid.index_at_or_after(t)
             if grid.stamp(self._k) == t:
                 out.append((t, x.copy()))
                 self._k += 1
         elif t <= self._t:
             self.late += 1
+            self.resampled_away += 1
             return out
         else:
             g = grid.stamp(self._k)
@@ -278,13 +308,17 @@ class StreamResampler:
                         out.append((g, ((1.0 - w) * xa + w * xb).astype(np.float32)))
                     self._k += 1
                     g = grid.stamp(self._k)
+            if not out and not self._prev_emitted:
+                self._unused()  # the previous frame: no grid stamp before it, none after it
         self._t, self._x = t, x
         self.emitted += len(out)
+        self._prev_emitted = bool(out)
         return out
 
     def stats(self) -> dict[str, int]:
-        """``{"received", "emitted", "late", "restarts"}``."""
-        return {"received": self.received, "emitted": self.emitted, "late": self.late, "restarts": self.restarts}
+        """``{"received", "emitted", "late", "restarts", "downsampled", "resampled_away"}``."""
+        return {"received": self.received, "emitted": self.emitted, "late": self.late, "restarts": self.restarts,
+                "downsampled": self.downsampled, "resampled_away": self.resampled_away}
 
 
 class PairDtStats:
@@ -377,6 +411,12 @@ class StreamPipeline:
             the stamp gate passes on is first resampled onto the one :class:`ResampleGrid` of that
             rate by its side's :class:`StreamResampler` (a gap above ``stale_gap_ns``, or above
             ``outlier_ns`` when that is None, is not interpolated across).
+        reading_range: ``(lo, hi)``: a frame with a reading outside it (or NaN / inf) is dropped before the
+            stamp gate as ``out_of_range`` (``non_finite``; :func:`~.glove_input.reading_fault`);
+            None: only NaN / inf are.
+        count_lost: the stamps are sample times: a gap of more than 1.5 of the side's usual spacing (the
+            median of its last :data:`LOST_SPACINGS` spacings), up to the restart gap, counts the frames
+            missing in it as ``lost`` (``round(gap / spacing) - 1``).
         min_spacing_ns: least spacing of two consecutive stamps of one glove (ns >= 1), the
             synchronizer's rate-aware settling (:mod:`biview_touch_ros.stream.sync`); 1 (default): none.
             When resampling, a rate-aware pipeline (``min_spacing_ns`` > 1) gives the synchronizer the
@@ -384,8 +424,10 @@ class StreamPipeline:
             periodic whatever the glove's rate and jitter.
 
     Attributes:
-        drops: frames the pipeline itself dropped, per side (``"left"`` / ``"right"``): ``duplicate``
-            (stamp equal to the side's previous one) and ``bad_stamp`` (stamp outliers, never confirmed).
+        drops: frames the pipeline itself dropped, per side (``"left"`` / ``"right"``): ``out_of_range`` /
+            ``non_finite`` (readings no glove reports), ``duplicate`` (stamp equal to the side's previous one),
+            ``bad_stamp`` (stamp outliers, never confirmed), ``downsampled`` / ``resampled_away`` (frames the
+            resampler did not use) and ``lost`` (frames missing in a stamp gap, ``count_lost``).
             Frames the synchronizer drops are in ``sync.stats``.
         pair_dt: :class:`PairDtStats` of the synchronized pairs' left - right stamp difference.
         on_reset: None, or called with the reason once per pipeline reset (each :attr:`resets`
@@ -411,8 +453,16 @@ class StreamPipeline:
         outlier_confirm_frames: int = DEFAULT_OUTLIER_CONFIRM_FRAMES,
         resample_hz: float | None = None,
         min_spacing_ns: int = DEFAULT_MIN_SPACING_NS,
+        reading_range: tuple[float, float] | None = None,
+        count_lost: bool = False,
     ) -> None:
         self.num_taxels = int(num_taxels)
+        self.reading_range = (-np.inf, np.inf) if reading_range is None else tuple(map(float, reading_range))
+        self.count_lost = bool(count_lost)
+        self._spacings: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=LOST_SPACINGS) for s in SIDES}
+        self._last_stamp: dict[str, int | None] = {s: None for s in SIDES}
+        self._unusable = {s: 0 for s in SIDES}  # frames received but dropped before the pipeline, since the last
+        self.last_drop = ""  # why the frame last offered was dropped ("" if it passed; its text for logs)
         self.window = int(window)
         self.stride = int(stride)
         grid = None if resample_hz is None else ResampleGrid(float(resample_hz))
@@ -444,9 +494,9 @@ class StreamPipeline:
         self._stamp_now = 0  # the stamp being offered (or the newest one): reset_log's stamp
         self.resample_hz = None if resample_hz is None else float(resample_hz)
         self.resamplers: dict[str, StreamResampler] | None = None
+        self._max_gap_ns = max(1, int(outlier_ns if stale_gap_ns is None else stale_gap_ns))
         if grid is not None:
-            gap = outlier_ns if stale_gap_ns is None else stale_gap_ns
-            self.resamplers = {s: StreamResampler(grid, max(1, int(gap)), regression_tolerance_ns) for s in SIDES}
+            self.resamplers = {s: StreamResampler(grid, self._max_gap_ns, regression_tolerance_ns) for s in SIDES}
 
     @classmethod
     def from_settings(cls, settings: StreamSettings, num_taxels: int, *, queue_size: int | None = None,
@@ -474,7 +524,8 @@ class StreamPipeline:
                    regression_tolerance_ns=settings.regression_tolerance_ns, stale_gap_ns=settings.stale_gap_ns,
                    keep_pairs=keep_pairs, outlier_ns=settings.outlier_ns,
                    outlier_confirm_frames=settings.outlier_confirm_frames,
-                   resample_hz=model_rate_hz if settings.resample else None, min_spacing_ns=settings.min_spacing_ns)
+                   resample_hz=model_rate_hz if settings.resample else None, min_spacing_ns=settings.min_spacing_ns,
+                   reading_range=(settings.reading_min, settings.reading_max), count_lost=settings.sample_stamped)
 
     # ------------------------------------------------------------------ state
     @property
@@ -548,8 +599,14 @@ class StreamPipeline:
         """
         self._count_drops(self.gate.clear())
         if self.resamplers is not None:
-            for r in self.resamplers.values():
+            for side, r in self.resamplers.items():
+                before = (r.downsampled, r.resampled_away)
                 r.reset()
+                self._count_resampled(side, r, before)
+        for side in SIDES:
+            self._spacings[side].clear()
+            self._last_stamp[side] = None
+            self._unusable[side] = 0
         self.sync.reset(reason)  # calls _on_sync_reset
 
     def _count_drops(self, dropped: list) -> None:
@@ -584,16 +641,67 @@ class StreamPipeline:
         if side not in SIDES:
             raise ValueError(f"StreamPipeline.add: side must be 'left' or 'right', got {side!r}")
         stamp = int(stamp_ns)
+        self.last_drop = ""
+        if self._refused(side, frame):
+            self._unusable[side] += 1
+            return [], []
         released, dropped = self.gate.offer(side, stamp, frame)
         for _, _, reason in dropped:
             self.drops.add(side, reason)
+            self._unusable[side] += 1
         jobs: list[WindowJob] = []
         passed: list[tuple[int, np.ndarray]] = []
         for st, fr in released:
+            if self.count_lost:
+                self._count_lost(side, st)  # the frames the stamp gate passes on, in the side's order
             j, p = self._screened(side, st, fr)
             jobs += j
             passed += p
         return jobs, passed
+
+    def _refused(self, side: str, frame: np.ndarray) -> bool:
+        """A frame no glove can report (:func:`reading_fault`): counted, :attr:`last_drop` says why."""
+        lo, hi = self.reading_range
+        fault = reading_fault(frame, lo, hi)
+        if fault is None:
+            return False
+        self.drops.add(side, fault[0])
+        self.last_drop = f"{fault[0]}: {fault[1]}"
+        return True
+
+    def _count_lost(self, side: str, stamp: int) -> None:
+        """``count_lost``: the frames missing in the gap before ``stamp`` (a frame the stamp gate passed on).
+
+        Frames received since the last one but dropped (reading range, stamp gate, decoding:
+        :meth:`note_unusable`) are no loss. A step back starts the spacing history anew (a new timeline).
+        """
+        last, self._last_stamp[side] = self._last_stamp[side], stamp
+        if last is None or stamp <= last:
+            if last is not None and stamp < last:
+                self._spacings[side].clear()  # a new timeline
+            return
+        dt, spacings = stamp - last, self._spacings[side]
+        unusable, self._unusable[side] = self._unusable[side], 0
+        if len(spacings) >= LOST_MIN_SPACINGS and dt <= self._max_gap_ns:
+            ordered = sorted(spacings)  # <= LOST_SPACINGS ints: sorting in Python is ~10x cheaper than np.median
+            usual = (ordered[len(ordered) // 2] + ordered[(len(ordered) - 1) // 2]) / 2.0
+            if dt > 1.5 * usual:
+                missing = int(round(dt / usual)) - 1 - unusable  # frames dropped before us are no loss
+                if missing > 0:
+                    self.drops.add(side, "lost", missing)
+                return  # a gap is not a spacing
+        spacings.append(dt)
+
+    def note_unusable(self, side: str, n: int = 1) -> None:
+        """``n`` frames of ``side`` were received but dropped before the pipeline (decoding): the next stamp gap
+        does not count them as ``lost``."""
+        self._unusable[side] += int(n)
+
+    def _count_resampled(self, side: str, r: StreamResampler, before: tuple[int, int]) -> None:
+        for reason, was, now in (("downsampled", before[0], r.downsampled),
+                                 ("resampled_away", before[1], r.resampled_away)):
+            if now != was:
+                self.drops.add(side, reason, now - was)
 
     def _add_screened(self, side: str, stamp: int, frame: np.ndarray) -> list[WindowJob]:
         """One frame that passed the stamp gate: resample it (if so), hand the result to the synchronizer."""
@@ -605,7 +713,10 @@ class StreamPipeline:
         if self.resamplers is None:
             return self._to_sync(side, stamp, frame), [(stamp, frame)]
         self._stamp_now = stamp
-        samples = self.resamplers[side].add(stamp, frame)
+        r = self.resamplers[side]
+        before = (r.downsampled, r.resampled_away)
+        samples = r.add(stamp, frame)
+        self._count_resampled(side, r, before)
         jobs = []
         for st, fr in samples:
             jobs += self._to_sync(side, st, fr)
@@ -741,7 +852,7 @@ def epoch_frames(left_stamps: np.ndarray, right_stamps: np.ndarray,
 
 def stream_recording(pipe: StreamPipeline, left_stamps: np.ndarray, left_frames: np.ndarray,
                      right_stamps: np.ndarray, right_frames: np.ndarray,
-                     order: FeedOrder = "arrival") -> Iterator[WindowJob]:
+                     order: FeedOrder = "arrival", sources: Mapping[str, Any] | None = None) -> Iterator[WindowJob]:
     """Feed two recorded streams through ``pipe`` in the given order (module docstring); yield its windows.
 
     Args:
@@ -750,6 +861,9 @@ def stream_recording(pipe: StreamPipeline, left_stamps: np.ndarray, left_frames:
         left_frames, right_frames: (N_L, C), (N_R, C) float32 frames.
         order: ``"arrival"`` (as a live node receives them) or ``"epochs"`` (offline, flush at each
             stream's stamp regression).
+        sources: per side the decoded topic the frames come from (a
+            :class:`~biview_touch_ros.data.bagio.TopicStream`: ``stamp_source``, ``read``, ``dropped_index``):
+            stamp gaps count ``lost`` frames only for header stamps, and never for messages the reader dropped.
 
     Yields:
         every :class:`WindowJob`, in emission order, ending with the ones the final flush releases.
@@ -763,29 +877,101 @@ def stream_recording(pipe: StreamPipeline, left_stamps: np.ndarray, left_frames:
             raise ValueError(f"stream_recording: {side} has {st.size} stamps but {len(fr)} frames")
     frames = {"left": left_frames, "right": right_frames}
     stamps = {"left": ls, "right": rs}
-    g = pipe.gate
-    verdict = {side: screen_stamps(st, g.outlier_ns, g.regression_tolerance_ns, g.confirm_frames)
-               for side, st in stamps.items()}
+    before = {side: np.zeros(stamps[side].size, np.int64) for side in SIDES}  # frames the reader dropped
+    if sources is not None:
+        pipe.count_lost = pipe.count_lost and all(sources[side].stamp_source == "header" for side in SIDES)
+        before = {side: unusable_before(sources[side].read, sources[side].dropped_index) for side in SIDES}
     if order == "arrival":
-        # a dropped frame arrives where it was recorded, not where its bad stamp would sort it
-        keys = {side: _arrival_keys(stamps[side], verdict[side] == "") for side in SIDES}
-        for side, i in merged_frames(keys["left"], keys["right"]):
-            yield from pipe.add(side, int(stamps[side][i]), frames[side][i])
+        yield from _feed_arrival(pipe, stamps, frames, before)
     else:
-        # the gate's verdicts per stream (the same rule as live), then epochs of what it keeps
-        kept = {}
-        for side in SIDES:
-            for reason in verdict[side][verdict[side] != ""].tolist():
-                pipe.drops.add(side, reason)
-            kept[side] = np.flatnonzero(verdict[side] == "")
-        current = 0
-        for side, k, epoch in epoch_frames(ls[kept["left"]], rs[kept["right"]], pipe.sync.regression_tolerance_ns):
-            if epoch != current:
-                yield from pipe.end_epoch(f"recording epoch {epoch}: a stream's stamps went back (clock reset)")
-                current = epoch
-            i = int(kept[side][k])
-            yield from pipe._add_screened(side, int(stamps[side][i]), frames[side][i])
+        yield from _feed_epochs(pipe, stamps, frames, before)
     yield from pipe.flush()
+
+
+def _feed_arrival(pipe: StreamPipeline, stamps: dict[str, np.ndarray], frames: dict[str, np.ndarray],
+                  before: dict[str, np.ndarray]) -> Iterator[WindowJob]:
+    """``"arrival"`` order: frame by frame through :meth:`StreamPipeline.add`, as live."""
+    g = pipe.gate
+    keys = {}
+    for side in SIDES:  # a dropped frame arrives where it was recorded, not where its bad stamp would sort it
+        verdict = screen_stamps(stamps[side], g.outlier_ns, g.regression_tolerance_ns, g.confirm_frames)
+        keys[side] = _arrival_keys(stamps[side], verdict == "")
+    for side, i in merged_frames(keys["left"], keys["right"]):
+        if before[side][i]:
+            pipe.note_unusable(side, int(before[side][i]))
+        yield from pipe.add(side, int(stamps[side][i]), frames[side][i])
+
+
+def _feed_epochs(pipe: StreamPipeline, stamps: dict[str, np.ndarray], frames: dict[str, np.ndarray],
+                 before: dict[str, np.ndarray]) -> Iterator[WindowJob]:
+    """``"epochs"`` order: the live rules applied per stream up front (reading range, stamp gate, losses), then
+    the kept frames by epoch, flushing at each epoch's end."""
+    fault_free = {side: _reading_ok(pipe, frames[side]) for side in SIDES}
+    frames, stamps = _screen_readings(pipe, stamps, frames)  # live, such frames never reach the stamp gate
+    g = pipe.gate
+    kept = {}
+    for side in SIDES:
+        verdict = screen_stamps(stamps[side], g.outlier_ns, g.regression_tolerance_ns, g.confirm_frames)
+        for reason in verdict[verdict != ""].tolist():
+            pipe.drops.add(side, reason)
+        ok = verdict == ""
+        kept[side] = np.flatnonzero(ok)
+        if pipe.count_lost:  # the live rule, on each side's kept frames in recording (= arrival) order
+            unusable = _fold_unusable(_fold_unusable(before[side], fault_free[side]), ok)
+            for st, n in zip(stamps[side][ok].tolist(), unusable.tolist(), strict=True):
+                pipe.note_unusable(side, n)
+                pipe._count_lost(side, st)
+            pipe._last_stamp[side] = None  # counted up front: what follows starts its own history
+            pipe._spacings[side].clear()
+    ls, rs = stamps["left"], stamps["right"]
+    current = 0
+    for side, k, epoch in epoch_frames(ls[kept["left"]], rs[kept["right"]], pipe.sync.regression_tolerance_ns):
+        if epoch != current:
+            yield from pipe.end_epoch(f"recording epoch {epoch}: a stream's stamps went back (clock reset)")
+            current = epoch
+        i = int(kept[side][k])
+        yield from pipe._add_screened(side, int(stamps[side][i]), frames[side][i])
+
+
+def unusable_before(read: int, dropped_index: np.ndarray) -> np.ndarray:
+    """(N_kept,) int64: how many dropped messages of a topic of ``read`` messages came right before each kept one."""
+    kept = np.setdiff1d(np.arange(int(read), dtype=np.int64), np.asarray(dropped_index, np.int64))
+    return np.diff(kept, prepend=-1) - 1
+
+
+def _reading_ok(pipe: StreamPipeline, frames: np.ndarray) -> np.ndarray:
+    """(N,) bool: the recorded frames a glove can report (finite, inside ``pipe.reading_range``)."""
+    fr = np.asarray(frames)
+    if not fr.size:
+        return np.ones(len(fr), bool)
+    lo, hi = pipe.reading_range
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(fr).all(axis=1) & (fr >= lo).all(axis=1) & (fr <= hi).all(axis=1)
+
+
+def _fold_unusable(before: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Per kept frame (``keep``), the unusable frames right before it: its own ``before`` plus the dropped frames
+    (and theirs) since the previous kept one."""
+    total = np.asarray(before, np.int64) + (~keep).astype(np.int64)  # a dropped frame is itself one
+    csum = np.concatenate([[0], np.cumsum(total)])
+    idx = np.flatnonzero(keep)
+    prev = np.concatenate([[-1], idx[:-1]])
+    return csum[idx + 1] - csum[prev + 1]
+
+
+def _screen_readings(pipe: StreamPipeline, stamps: dict[str, np.ndarray],
+                     frames: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Drop (and count in ``pipe.drops``) the recorded frames no glove reports, as live before the stamp gate."""
+    lo, hi = pipe.reading_range
+    for side in SIDES:
+        fr = np.asarray(frames[side])
+        good = _reading_ok(pipe, fr)
+        if good.all():
+            continue
+        for i in np.flatnonzero(~good).tolist():
+            pipe.drops.add(side, reading_fault(fr[i], lo, hi)[0])
+        stamps[side], frames[side] = stamps[side][good], fr[good]
+    return frames, stamps
 
 
 def _arrival_keys(stamps: np.ndarray, keep: np.ndarray) -> np.ndarray:

@@ -99,6 +99,11 @@ RATE_TOLERANCE = Field("float", lo=0.0, hi=10.0, doc="largest relative deviation
                        "or an error (windows)")
 OUTLIER_CONFIRM = Field("int", lo=1, hi=1000, doc="consecutive frames that confirm a new timeline after a stamp "
                         "jump (a bag loop, a clock reset); fewer are dropped as bad_stamp outliers")
+#: bound of a calibrated reading (model input units) that no glove reports; beyond it a frame is ``out_of_range``
+READING_MIN = Field("float", doc="lowest calibrated reading (model input units) a glove can report; a frame with a "
+                    "reading below it (or NaN / inf) is dropped as out_of_range (node, replay, windows)")
+READING_MAX = Field("float", doc="highest calibrated reading (model input units) a glove can report; a frame with a "
+                    "reading above it is dropped as out_of_range (node, replay, windows)")
 RESAMPLE = Field("bool", doc="resample each glove to the model's frame rate (the checkpoint's) by linear "
                  "interpolation on stamps before pairing, onto one time grid for both gloves, so a 100 or 200 Hz "
                  "glove feeds a 60 Hz model (stream.pipeline.StreamResampler); false: frames pair as they "
@@ -130,6 +135,16 @@ class StreamSettings(Settings):
             (:func:`~biview_touch_ros.stream.pipeline.rate_mismatch`; node, replay and window cache alike).
         resample: resample each glove onto the model's frame-rate grid before pairing
             (:class:`~biview_touch_ros.stream.pipeline.StreamResampler`; the pipeline is given the model's rate).
+        reading_min, reading_max: the physical range of a calibrated reading (model input units,
+            ``input.reading_min`` / ``input.reading_max``): a frame with a reading outside it is dropped as
+            ``out_of_range`` before the stamp gate (node, replay and window cache alike).
+        sample_stamped: the frames carry their sample time (:data:`SAMPLE_STAMPED` input): a gap between
+            consecutive stamps of more than 1.5 of the side's usual spacing counts the frames missing in it
+            as ``lost`` (DDS or glove losses); headerless input (stamped on arrival) counts none.
+
+    Rules: ``stride <= window`` (a stride above T would skip frames no window ever sees; the first
+    window is due when the ring is full, then every S pairs: :class:`~biview_touch_ros.stream.window.RollingWindow`)
+    and ``reading_min < reading_max``.
     """
 
     TABLE: ClassVar = {
@@ -145,6 +160,10 @@ class StreamSettings(Settings):
                                 "settling; 1 = none), ns"),
         "rate_tolerance": RATE_TOLERANCE,
         "resample": RESAMPLE,
+        "reading_min": Field("float", optional=True, default=-1000.0, doc=READING_MIN.doc),
+        "reading_max": Field("float", optional=True, default=1000.0, doc=READING_MAX.doc),
+        "sample_stamped": Field("bool", optional=True, default=False, doc="frames carry their sample time "
+                                "(stamp gaps count lost frames)"),
     }
     WHAT: ClassVar[str] = "stream settings"
 
@@ -159,6 +178,20 @@ class StreamSettings(Settings):
     min_spacing_ns: int
     rate_tolerance: float
     resample: bool
+    reading_min: float = -1000.0
+    reading_max: float = 1000.0
+    sample_stamped: bool = False
+
+    def validate(self, source: str) -> None:
+        """``stride <= window`` and ``reading_min < reading_max`` (the class docstring)."""
+        if self.stride > self.window:
+            raise ConfigError(
+                f"{source}: stride = {self.stride} exceeds window = {self.window}: a window is due every stride "
+                f"pairs once T = {self.window} are held, so {self.stride - self.window} pair(s) between two windows "
+                f"would never reach any window; expected 1 <= stride <= window ({self.window})")
+        if not self.reading_min < self.reading_max:
+            raise ConfigError(f"{source}: input.reading_min = {self.reading_min:g} is not below input.reading_max = "
+                              f"{self.reading_max:g}; expected the physical range of a calibrated reading, min < max")
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any], source: str = "inference_node parameters") -> StreamSettings:
@@ -191,6 +224,9 @@ class StreamSettings(Settings):
                                if params["sync.rate_aware"] and params["input_type"] in SAMPLE_STAMPED else 1),
             "rate_tolerance": params["frame_rate_tolerance"],
             "resample": params["resample"],
+            "reading_min": params["input.reading_min"],
+            "reading_max": params["input.reading_max"],
+            "sample_stamped": params["input_type"] in SAMPLE_STAMPED,
         }, source)
 
     @classmethod
@@ -210,7 +246,8 @@ class StreamSettings(Settings):
 STREAM_PARAMS: tuple[str, ...] = ("window", "stride", "sync.slop_ms", "sync.queue_size",
                                   "sync.regression_tolerance_ms", "sync.outlier_ms", "sync.outlier_confirm_frames",
                                   "sync.rate_aware", "sync.jitter_ms", "frame_rate_hz", "input_type",
-                                  "stale.timeout_s", "frame_rate_tolerance", "resample")
+                                  "stale.timeout_s", "frame_rate_tolerance", "resample", "input.reading_min",
+                                  "input.reading_max")
 
 
 # ------------------------------------------------------------------------------------------ node.yaml
@@ -252,7 +289,23 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
                               "required for the integer input types, empty = none. Checked at configure (an "
                               "invalid file fails it naming the key); a runtime change is loaded and checked "
                               "before it replaces the old one"),
+    "oversize_factor": Field("float", lo=1.0, hi=1000.0, doc="a glove message carrying more than this many "
+                             "times the values a frame has (the layout's C; raw counts: the calibration's "
+                             "wiring_width) is dropped as oversized before any conversion"),
+    "oversize_release_s": _positive("once a glove sent no oversized message for this long (s) after one, its "
+                                    "subscription is recreated: DDS keeps the buffers of the largest messages of "
+                                    "its history (qos.depth) until the reader goes, which would pin that memory"),
     "qos": _QOS,
+    "input": Field("map", doc="what a glove can report (checked on every frame; biview_touch_ros.stream.glove_input)",
+                   spec={
+        "reading_min": READING_MIN,
+        "reading_max": READING_MAX,
+        "saturation_window_frames": Field("int", lo=1, hi=MAX_FRAMES, doc="frames per glove over which the fraction "
+                                          "of saturated taxels is measured (raw gloves)"),
+        "saturation_warn_fraction": Field("float", lo=0.0, hi=1.0, doc="fraction (0..1) of a glove's live "
+                                          "taxel readings saturated over the last saturation_window_frames above "
+                                          "which /diagnostics WARNs, naming the hand and the fraction"),
+    }),
     "sync": Field("map", doc="the TimeSynchronizer (biview_touch_ros.stream.sync)", spec={
         "slop_ms": Field("float", lo=0.0, doc="largest |left - right| stamp difference that pairs (ms, inclusive); "
                          "changing it resets the synchronizer"),
@@ -299,6 +352,8 @@ INFERENCE_NODE_TABLE: dict[str, Field] = {
                                     "(any reason) or dropped by the synchronizer over drop_window_s above this: "
                                     "WARN naming each reason"),
         "drop_error_after_s": _positive("a drop fraction above drop_fraction_warn for this long: ERROR (s)"),
+        "output_error_hold_s": _positive("a model output that is not finite is never published; the inference "
+                                         "status stays ERROR for this long after the last withheld window (s)"),
     }),
     "markers": Field("map", doc="~/markers (visualization_msgs/MarkerArray)", spec={
         "enabled": Field("bool", doc="publish ~/markers"),

@@ -239,7 +239,8 @@ def _predict_stream(pipe: StreamPipeline, streams: Any, predictor: Any, batch_si
         jobs.clear()
 
     for job in stream_recording(pipe, streams.left.stamps_ns, streams.left.values, streams.right.stamps_ns,
-                                streams.right.values, order="arrival"):
+                                streams.right.values, order="arrival",
+                                sources={"left": streams.left, "right": streams.right}):
         pending.append(job)
         if len(pending) >= batch_size:
             run(pending)
