@@ -349,8 +349,12 @@ def test_reload_swaps_and_refuses_bad_models_and_lifecycle(tiny_ckpt: Path, star
                                       (probe.publisher("left"), probe.publisher("right"))), 10.0)
     assert probe.wait_for(lambda: probe.node.count_publishers("/inference_node/prediction") > 0, 10.0)
     time.sleep(0.3)
-    probe.publish_pairs(left, right, stamps + 60 * DT_NS * 100, 120.0)
-    assert probe.wait_for(lambda: len(probe.snapshot()) == 3, timeout=20.0), node.output()
+    again = stamps + 60 * DT_NS * 100
+    probe.publish_pairs(left, right, again, 120.0)
+    # 3 windows (stride 5 over T + 10 pairs); a busy worker may drop a pending one (latest-only slot), never the last
+    assert probe.wait_for(lambda: probe.snapshot() and probe.snapshot()[-1].stamp_ns == int(again[-1]),
+                          timeout=20.0), node.output()
+    assert 1 <= len(probe.snapshot()) <= 3
 
 
 def test_missing_or_mismatched_checkpoint_fails_at_startup(tiny_ckpt: Path, start_node, tmp_path: Path) -> None:
