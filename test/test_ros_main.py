@@ -42,3 +42,41 @@ def test_run_node_exit_codes(case: str, code: int, text: str, ros_domain_id: int
     proc = subprocess.run([sys.executable, "-c", SCRIPT, case], env=env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == code, proc.stderr
     assert text in proc.stderr
+
+
+PARENT = """
+import os, sys, time
+from biview_touch_ros.ros.processes import ManagedProcess
+child = ManagedProcess([sys.executable, "-c", "import time; time.sleep(120)"], os.environ, sys.argv[1], "child")
+print(child.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def test_a_managed_child_ends_with_its_killed_parent(tmp_path) -> None:
+    """A parent killed with SIGKILL (a hung demo a test had to kill) leaves no child running (PR_SET_PDEATHSIG)."""
+    import signal
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(tmp_path / "child.log")], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert _running(child)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        while _running(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(child), "the child outlived its killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()

@@ -31,6 +31,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from biview_touch_ros.core.process_owner import process_alive, process_start_time
 from biview_touch_ros.data.cache_format import (
     META_FILE,
     OWNER_FILE,
@@ -128,23 +129,11 @@ def swap_lock(out: Path) -> Iterator[None]:
 # ============================================================================= owners
 
 
-def _proc_stat(pid: int) -> list[str] | None:
-    """``/proc/<pid>/stat`` from field 3 (state) on, None where unknown (no procfs, no such process)."""
-    try:
-        stat = Path(f"/proc/{int(pid)}/stat").read_text()
-    except OSError:
-        return None
-    return stat[stat.rfind(")") + 2:].split()
 
-
-def _proc_start(pid: int) -> str | None:
-    """The kernel's start time of process ``pid`` (``/proc/<pid>/stat`` field 22), None where unknown."""
-    fields = _proc_stat(pid)
-    return fields[19] if fields is not None and len(fields) > 19 else None
 
 
 def _owner_record() -> dict[str, Any]:
-    return {"pid": os.getpid(), "host": socket.gethostname(), "start": _proc_start(os.getpid()),
+    return {"pid": os.getpid(), "host": socket.gethostname(), "start": process_start_time(os.getpid()),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
@@ -152,21 +141,7 @@ def owner_alive(pid: int, owner: dict[str, Any] | None) -> bool | None:
     """Whether the process that made a staging folder still runs (None: cannot tell, another host)."""
     if owner and owner.get("host") not in (None, socket.gethostname()):
         return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # it exists, owned by someone else
-    except OSError:
-        return None
-    fields = _proc_stat(pid)
-    if fields is not None and fields[:1] in (["Z"], ["X"]):
-        return False  # killed, not yet reaped by its parent
-    start = owner.get("start") if owner else None
-    if start is not None and fields is not None and len(fields) > 19 and fields[19] != start:
-        return False  # the pid was reused by another process
-    return True
+    return process_alive(pid, owner.get("start") if owner else None)
 
 
 def _owner_of(d: Path) -> dict[str, Any] | None:

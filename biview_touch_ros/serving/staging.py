@@ -22,6 +22,8 @@ import socket
 import uuid
 from pathlib import Path
 
+from biview_touch_ros.core.process_owner import process_alive, process_start_time
+
 __all__ = ["STAGING_PREFIX", "owner_alive", "remove_stale", "staging_path"]
 
 log = logging.getLogger("biview_touch.runtimes")
@@ -37,18 +39,7 @@ def _host() -> str:
     return hashlib.sha256(socket.gethostname().encode()).hexdigest()[:HOST_DIGITS]
 
 
-def _proc_stat(pid: int) -> list[str] | None:
-    """``/proc/<pid>/stat`` from field 3 (state) on; None where unknown (no procfs, no such process)."""
-    try:
-        stat = Path(f"/proc/{int(pid)}/stat").read_text()
-    except OSError:
-        return None
-    return stat[stat.rfind(")") + 2:].split()
-
-
-def _start_time(pid: int) -> str | None:
-    fields = _proc_stat(pid)
-    return fields[19] if fields is not None and len(fields) > 19 else None
+_start_time = process_start_time  # the staging name's start field
 
 
 def staging_path(parent: Path, what: str) -> Path:
@@ -57,22 +48,7 @@ def staging_path(parent: Path, what: str) -> Path:
     return parent / f"{STAGING_PREFIX}{what}-{_host()}-{pid}.{_start_time(pid) or 'x'}-{uuid.uuid4().hex[:8]}"
 
 
-def owner_alive(pid: int, start: str | None = None) -> bool | None:
-    """Whether process ``pid`` (started at ``start``, kernel ticks) still runs here; None: cannot tell."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # it exists, owned by another user
-    except OSError:
-        return None
-    fields = _proc_stat(pid)
-    if fields is not None and fields[:1] in (["Z"], ["X"]):
-        return False  # killed, not yet reaped by its parent
-    if start is not None and fields is not None and len(fields) > 19 and fields[19] != start:
-        return False  # the pid was reused by another process
-    return True
+owner_alive = process_alive  # a staging folder's owner: pid + start time (core.process_owner)
 
 
 def _stale(name: str) -> bool:
