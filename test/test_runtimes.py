@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_models import tiny_frozen
 
 from biview_touch_ros.core.layout import HandLayout
-from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.heads import ReadoutHeads
 from biview_touch_ros.serving import runtimes
 from biview_touch_ros.serving.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from biview_touch_ros.serving.frozen import OUTPUT_NAMES, FrozenBiView, output_kind
@@ -44,12 +43,7 @@ BATCH = 3
 PERTURBATION = 0.1
 
 
-def _frozen(layout: HandLayout, seed: int) -> FrozenBiView:
-    torch.manual_seed(seed)
-    cfg = ModelConfig.load("tiny")
-    model = BiViewTouch(cfg, layout)
-    model.set_input_stats(torch.full((layout.num_taxels,), 0.2), torch.full((layout.num_taxels,), 0.5))
-    return FrozenBiView(model, ReadoutHeads(cfg, cfg.num_patches, layout.num_regions))
+_frozen = tiny_frozen  # tiny-config FrozenBiView (test/tiny_models.py)
 
 
 def _save(path: Path, frozen: FrozenBiView, layout: HandLayout, reference: Reference | None) -> Path:

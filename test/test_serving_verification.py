@@ -21,16 +21,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from tiny_models import tiny_frozen
 
 from biview_touch_ros.core.layout import HandLayout
-from biview_touch_ros.model import BiViewTouch, ModelConfig
-from biview_touch_ros.model.heads import ReadoutHeads
 from biview_touch_ros.serving import runtimes
 from biview_touch_ros.serving.checkpoint import save_checkpoint
 from biview_touch_ros.serving.export import export_model
 from biview_touch_ros.serving.export_format import REFERENCE_FILE, SIDECAR, ExportError, load_export
-from biview_touch_ros.serving.frozen import FrozenBiView
 from biview_touch_ros.serving.inference import Predictor
 from biview_touch_ros.serving.reference import compute_reference
 from biview_touch_ros.serving.runtime_settings import RuntimeSettings
@@ -47,12 +44,7 @@ RT_LOG = "biview_touch.runtimes"
 CHILD_READY_S = 240.0
 
 
-def _frozen(layout: HandLayout, seed: int) -> FrozenBiView:
-    torch.manual_seed(seed)
-    cfg = ModelConfig.load("tiny")
-    model = BiViewTouch(cfg, layout)
-    model.set_input_stats(torch.full((layout.num_taxels,), 0.2), torch.full((layout.num_taxels,), 0.5))
-    return FrozenBiView(model, ReadoutHeads(cfg, cfg.num_patches, layout.num_regions))
+_frozen = tiny_frozen  # tiny-config FrozenBiView (test/tiny_models.py)
 
 
 def _windows(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
